@@ -1,0 +1,1 @@
+"""Built-in loss plugins (one per module)."""

@@ -1,0 +1,1 @@
+"""Built-in pipeline stages (one per module)."""

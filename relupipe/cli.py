@@ -1,0 +1,178 @@
+"""Command line: ``relupipe run | validate | stages``."""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from functools import wraps
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import RelupipeError
+
+
+def _fail(message: str, code: int = 1):
+    click.secho(f"error: {message}", fg="red", err=True)
+    sys.exit(code)
+
+
+def guarded(fn):
+    """One-line errors and a non-zero exit; tracebacks only with --debug."""
+
+    @wraps(fn)
+    def wrapper(*args, **kwargs):
+        ctx = click.get_current_context()
+        debug = ctx.find_root().params.get("debug") or kwargs.get("debug")
+        try:
+            return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            _fail("interrupted", 130)
+        except RelupipeError as exc:
+            if debug:
+                traceback.print_exc()
+            _fail(str(exc))
+        except click.exceptions.Exit:
+            raise
+        except click.ClickException:
+            raise
+        except Exception as exc:  # unexpected: still one line unless --debug
+            if debug:
+                traceback.print_exc()
+            _fail(f"{type(exc).__name__}: {exc} (rerun with --debug for a traceback)")
+
+    return wrapper
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="relupipe")
+@click.option("--debug", is_flag=True, help="Show full tracebacks on errors.")
+def main(debug: bool) -> None:
+    """relupipe: polycube labelings from activated vertex fields on triangle meshes."""
+
+
+def _assignments(values, what):
+    from .pipeline import parse_assignment
+
+    return [parse_assignment(v, what) for v in values]
+
+
+def load_pipeline(pipeline_file, input_path=None, out=None, sets=(), var=()):
+    """Read and validate a pipeline; raise the first problem (all are printed by validate)."""
+    from .errors import PipelineError
+    from .pipeline import read_spec
+
+    variables = dict(_assignments(var, "--var"))
+    if input_path is not None:
+        variables["input"] = str(input_path)
+    if out is not None:
+        variables["out"] = str(out)
+    pipeline, problems = read_spec(pipeline_file, variables, _assignments(sets, "--set"))
+    if problems:
+        for p in problems[1:]:
+            click.secho(f"error: {p}", fg="red", err=True)
+        first = problems[0]
+        if len(problems) > 1:
+            raise PipelineError(f"{first} ({len(problems)} problems in all)")
+        raise first
+    return pipeline
+
+
+def check_device(device: str) -> str:
+    from .errors import RelupipeError
+
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise RelupipeError("--device cuda: no CUDA device is available here (torch sees none)")
+    return device
+
+
+set_option = click.option("--set", "sets", multiple=True, metavar="STAGE.OPTION=VALUE",
+                          help="Override a stage option (repeatable); VALUE is read as YAML.")
+var_option = click.option("--var", "var", multiple=True, metavar="NAME=VALUE",
+                          help="Set a pipeline variable ${NAME} (repeatable).")
+
+
+@main.command()
+@click.argument("pipeline_file", metavar="PIPELINE", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--input", "-i", "input_path", type=click.Path(path_type=Path), help="Input mesh (sets ${input}).")
+@click.option("--out", "-o", type=click.Path(file_okay=False, path_type=Path), default=Path("runs"),
+              show_default=True, help="Output root; results go to OUT/<mesh name>/.")
+@set_option
+@var_option
+@click.option("--device", default="cpu", show_default=True, help="Torch device: cpu, cuda, cuda:1 ...")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed (runs are deterministic).")
+@click.option("--quiet", "-q", is_flag=True, help="Print only where the results are.")
+@guarded
+def run(pipeline_file, input_path, out, sets, var, device, seed, quiet):
+    """Run PIPELINE on one mesh."""
+    from .pipeline import run as run_pipeline
+
+    pipeline = load_pipeline(pipeline_file, input_path, out, sets, var)
+    check_device(device)
+    log = (lambda m: None) if quiet else (lambda m: click.echo(m, err=True))
+    run_dir = run_pipeline(pipeline, out, device=device, seed=seed, log=log)
+    click.echo(f"results: {run_dir}")
+
+
+@main.command()
+@click.argument("pipeline_file", metavar="PIPELINE", type=click.Path(dir_okay=False, path_type=Path))
+@set_option
+@var_option
+@guarded
+def validate(pipeline_file, sets, var):
+    """Check PIPELINE without running it; report every problem with its YAML line."""
+    from .pipeline import read_spec
+
+    pipeline, problems = read_spec(pipeline_file, dict(_assignments(var, "--var")), _assignments(sets, "--set"))
+    for p in problems:
+        click.secho(f"error: {p}", fg="red", err=True)
+    if problems:
+        sys.exit(1)
+    click.echo(f"{pipeline_file}: ok ({len(pipeline.stages)} stages: "
+               f"{', '.join(e.name for e in pipeline.stages)})")
+
+
+@main.command()
+@click.argument("name", required=False)
+@guarded
+def stages(name):
+    """List stages and losses; with NAME, every option with type, default and help."""
+    from . import registry
+    from .stage import options_table
+
+    if name is None:
+        for kind, title in (("stage", "Stages"), ("loss", "Losses")):
+            names = registry.names(kind)
+            click.echo(f"{title}:")
+            width = max((len(n) for n in names), default=0)
+            for n in names:
+                click.echo(f"  {n.ljust(width)}  {registry.summary(kind, n)}")
+        return
+    kinds = [k for k in ("stage", "loss") if name in registry.names(k)] or (["stage"] if ":" in name else [])
+    if not kinds:
+        registry.resolve(name, "stage")  # raises with a suggestion
+    for kind in kinds:
+        cls = registry.resolve(name, kind)
+        doc = (cls.__doc__ or "").strip()
+        click.echo(f"{name} ({kind})")
+        if doc:
+            click.echo("\n".join("  " + line.strip() for line in doc.splitlines()))
+        reads, writes = getattr(cls, "reads", ()), getattr(cls, "writes", ())
+        if reads or writes:
+            click.echo(f"  reads: {', '.join(reads) or '-'}    writes: {', '.join(writes) or '-'}")
+        click.echo("options:")
+        rows = options_table(cls.Config)
+        if not rows:
+            click.echo("  (none)")
+        for row in rows:
+            click.echo(f"  {row['name']}: {row['type']} = {row['default']!r}")
+            if row["help"]:
+                click.echo(f"      {row['help']}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,385 @@
+"""Pipeline specs (YAML) and the runner.
+
+A spec is a YAML mapping::
+
+    name: polycube
+    vars: {input: samples/lblock.obj}
+    stages:
+      - type: load            # registered name, or package.module:Class
+        path: ${input}
+      - type: clean
+        name: tidy            # optional; used by --set tidy.OPTION=VALUE
+
+Loading is two-phase: every stage type is resolved and every stage's options validated
+(``validate``) before anything runs (``run``). Errors carry the YAML line.
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+import re
+import shutil
+import time
+from dataclasses import dataclass, field as dc_field
+from pathlib import Path
+from typing import Any, Callable
+
+import yaml
+from pydantic import ValidationError
+
+from . import registry
+from .atomic import write_json
+from .errors import PipelineError, RelupipeError, StageError
+from .stage import Stage
+from .state import State
+
+# ---------------------------------------------------------------------------------------
+# YAML with line numbers
+
+
+class LineDict(dict):
+    """A dict that remembers the YAML line of itself and of each key."""
+
+    line: int = 0
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.lines: dict[Any, int] = {}
+
+
+class _LineLoader(yaml.SafeLoader):
+    pass
+
+
+def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> LineDict:
+    loader.flatten_mapping(node)
+    out = LineDict()
+    out.line = node.start_mark.line + 1
+    for key_node, value_node in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        if key in out:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key '{key}'", key_node.start_mark)
+        out[key] = loader.construct_object(value_node, deep=True)
+        out.lines[key] = key_node.start_mark.line + 1
+    return out
+
+
+_LineLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def load_yaml(text: str, file: str | None = None) -> Any:
+    try:
+        return yaml.load(text, Loader=_LineLoader)  # noqa: S506 - SafeLoader subclass
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        line = mark.line + 1 if mark else None
+        raise PipelineError(f"YAML syntax error: {exc.problem or exc}", file=file, line=line) from exc
+    except yaml.YAMLError as exc:
+        raise PipelineError(f"YAML error: {exc}", file=file) from exc
+
+
+def parse_value(text: str) -> Any:
+    """A command-line value, read as YAML (``3``, ``0.5``, ``true``, ``[1, 2]``, ``name``)."""
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def parse_assignment(text: str, what: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise PipelineError(f"{what} expects KEY=VALUE, got '{text}'")
+    return key.strip(), parse_value(value)
+
+
+# ---------------------------------------------------------------------------------------
+# Variables
+
+_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
+
+
+def substitute(value: Any, variables: dict[str, Any], file: str | None, line: int | None) -> Any:
+    if isinstance(value, str):
+        whole = _VAR.fullmatch(value)
+        if whole:
+            return _lookup(whole.group(1), variables, file, line)
+        return _VAR.sub(lambda m: str(_lookup(m.group(1), variables, file, line)), value)
+    if isinstance(value, LineDict):
+        out = LineDict({k: substitute(v, variables, file, value.lines.get(k, line)) for k, v in value.items()})
+        out.line, out.lines = value.line, dict(value.lines)
+        return out
+    if isinstance(value, dict):
+        return {k: substitute(v, variables, file, line) for k, v in value.items()}
+    if isinstance(value, list):
+        return [substitute(v, variables, file, line) for v in value]
+    return value
+
+
+def _lookup(name: str, variables: dict[str, Any], file, line):
+    if name not in variables:
+        close = difflib.get_close_matches(name, list(variables), n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        raise PipelineError(f"unknown variable '${{{name}}}'{hint} (set it with --var {name}=VALUE)",
+                            file=file, line=line)
+    return variables[name]
+
+
+# ---------------------------------------------------------------------------------------
+# Spec
+
+
+@dataclass
+class StageEntry:
+    index: int
+    type: str
+    name: str
+    options: dict[str, Any]
+    line: int | None
+    option_lines: dict[str, int] = dc_field(default_factory=dict)
+    cls: type[Stage] | None = None
+    config: Any = None
+
+    def build(self) -> Stage:
+        return self.cls(self.config, name=self.name)
+
+
+@dataclass
+class Pipeline:
+    name: str
+    file: str | None
+    vars: dict[str, Any]
+    stages: list[StageEntry]
+    description: str = ""
+
+    @property
+    def run_name(self) -> str:
+        """The run folder's name: the input mesh's stem when there is one."""
+        value = self.vars.get("input")
+        if value:
+            return Path(str(value)).stem
+        return self.name
+
+
+def read_spec(
+    path: str | os.PathLike,
+    variables: dict[str, Any] | None = None,
+    overrides: list[tuple[str, Any]] | None = None,
+) -> tuple[Pipeline, list[RelupipeError]]:
+    """Parse a pipeline file and validate every stage; return the pipeline and all problems."""
+    file = str(path)
+    p = Path(path)
+    if not p.is_file():
+        raise PipelineError("pipeline file not found", file=file)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PipelineError(f"cannot read pipeline: {exc}", file=file) from exc
+    return parse_spec(text, file=file, variables=variables, overrides=overrides)
+
+
+def parse_spec(
+    text: str,
+    file: str | None = None,
+    variables: dict[str, Any] | None = None,
+    overrides: list[tuple[str, Any]] | None = None,
+) -> tuple[Pipeline, list[RelupipeError]]:
+    doc = load_yaml(text, file)
+    if not isinstance(doc, dict):
+        raise PipelineError("a pipeline is a YAML mapping with a 'stages' list", file=file, line=1)
+    lines = getattr(doc, "lines", {})
+    unknown = set(doc) - {"name", "description", "vars", "stages"}
+    if unknown:
+        key = sorted(unknown)[0]
+        raise PipelineError(f"unknown top-level key '{key}' (allowed: name, description, vars, stages)",
+                            file=file, line=lines.get(key))
+    spec_vars = doc.get("vars") or {}
+    if not isinstance(spec_vars, dict):
+        raise PipelineError("'vars' must be a mapping", file=file, line=lines.get("vars"))
+    all_vars = {**spec_vars, **(variables or {})}
+    stages_doc = doc.get("stages")
+    if not isinstance(stages_doc, list) or not stages_doc:
+        raise PipelineError("'stages' must be a non-empty list", file=file, line=lines.get("stages", 1))
+
+    problems: list[RelupipeError] = []
+    entries: list[StageEntry] = []
+    for i, raw in enumerate(stages_doc):
+        line = getattr(raw, "line", lines.get("stages"))
+        if not isinstance(raw, dict) or "type" not in raw:
+            problems.append(PipelineError(f"stage #{i + 1} must be a mapping with a 'type'", file=file, line=line))
+            continue
+        try:
+            raw = substitute(raw, all_vars, file, line)
+        except PipelineError as exc:
+            problems.append(exc)
+            continue
+        opts = {k: v for k, v in raw.items() if k not in ("type", "name")}
+        entries.append(StageEntry(
+            index=i, type=str(raw["type"]), name=str(raw.get("name") or raw["type"]), options=opts,
+            line=line, option_lines=dict(getattr(raw, "lines", {})),
+        ))
+
+    for key, value in overrides or []:
+        try:
+            _apply_override(entries, key, value)
+        except PipelineError as exc:
+            problems.append(exc.located(file=file))
+
+    for e in entries:
+        problems.extend(_validate_entry(e, file))
+    pipeline = Pipeline(name=str(doc.get("name") or Path(file or "pipeline").stem), file=file,
+                        vars=all_vars, stages=entries, description=str(doc.get("description") or ""))
+    return pipeline, problems
+
+
+def _apply_override(entries: list[StageEntry], key: str, value: Any) -> None:
+    target, dot, option = key.partition(".")
+    if not dot or not option:
+        raise PipelineError(f"--set expects STAGE.OPTION=VALUE, got '{key}'")
+    if "#" in target:  # name#k picks the k-th stage of that name (1-based)
+        base, _, k = target.partition("#")
+        matches = [e for e in entries if e.name == base or e.type == base]
+        if not k.isdigit() or not 1 <= int(k) <= len(matches):
+            raise PipelineError(f"--set {key}: no stage '{target}'")
+        matches = [matches[int(k) - 1]]
+    else:
+        matches = [e for e in entries if e.name == target] or [e for e in entries if e.type == target]
+    if not matches:
+        close = difflib.get_close_matches(target, [e.name for e in entries], n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        raise PipelineError(f"--set {key}: no stage named '{target}'{hint}")
+    if len(matches) > 1:
+        raise PipelineError(f"--set {key}: {len(matches)} stages are named '{target}'; use {target}#1, {target}#2, ...")
+    entry = matches[0]
+    parts = option.split(".")
+    node: Any = entry.options
+    for part in parts[:-1]:
+        if isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        elif isinstance(node, dict):
+            node = node.setdefault(part, {})
+        else:
+            raise PipelineError(f"--set {key}: cannot descend into '{part}'", stage=entry.name)
+    last = parts[-1]
+    if isinstance(node, list) and last.isdigit() and int(last) < len(node):
+        node[int(last)] = value
+    elif isinstance(node, dict):
+        node[last] = value
+    else:
+        raise PipelineError(f"--set {key}: cannot set '{last}'", stage=entry.name)
+
+
+def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
+    try:
+        cls = registry.resolve(entry.type, "stage")
+    except PipelineError as exc:
+        return [exc.located(file=file, line=entry.line, stage=entry.name)]
+    if not (isinstance(cls, type) and issubclass(cls, Stage)):
+        return [PipelineError(f"'{entry.type}' is not a relupipe Stage class", file=file,
+                              line=entry.line, stage=entry.name, field="type")]
+    entry.cls = cls
+    try:
+        entry.config = cls.Config.model_validate(entry.options)
+    except ValidationError as exc:
+        return [pydantic_problem(err, cls.Config, file=file, stage=entry.name,
+                                 line_of=lambda k: entry.option_lines.get(k, entry.line))
+                for err in exc.errors()]
+    return []
+
+
+def pydantic_problem(err: dict, config_cls, *, file, stage, line_of: Callable[[Any], int | None]):
+    """Turn one pydantic error into a one-line PipelineError with the YAML line."""
+    loc = [str(x) for x in err.get("loc", ())]
+    field = ".".join(loc) if loc else None
+    line = line_of(loc[0]) if loc else line_of(None)
+    if err.get("type") == "extra_forbidden":
+        known = list(config_cls.model_fields)
+        close = difflib.get_close_matches(loc[-1], known, n=1) if loc else []
+        hint = f"; did you mean '{close[0]}'?" if close else f"; options: {', '.join(known) or '(none)'}"
+        msg = f"unknown option{hint}"
+    else:
+        msg = err.get("msg", "invalid value")
+        if "input" in err and err.get("type") != "missing":
+            msg += f" (got {err['input']!r})"
+    return PipelineError(msg, file=file, line=line, stage=stage, field=field)
+
+
+# ---------------------------------------------------------------------------------------
+# Runner
+
+
+def run(
+    pipeline: Pipeline,
+    out_root: str | os.PathLike,
+    *,
+    device: str = "cpu",
+    seed: int = 0,
+    log: Callable[[str], None] | None = None,
+) -> Path:
+    """Run every stage; results land in ``out_root/<run_name>`` only if all stages succeed.
+
+    The run writes into a hidden partial folder that replaces the final one at the end, so an
+    earlier result is never lost or mixed with a failed run's files.
+    """
+    log = log or (lambda msg: None)
+    out_root = Path(out_root)
+    final = out_root / pipeline.run_name
+    partial = out_root / f".{pipeline.run_name}.partial-{os.getpid()}"
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.mkdir(parents=True)
+    input_value = pipeline.vars.get("input")
+    state = State(out_dir=partial, run_name=pipeline.run_name, device=device, seed=seed,
+                  vars=dict(pipeline.vars), input_path=Path(str(input_value)) if input_value else None)
+    timing: dict[str, float] = {}
+    n = len(pipeline.stages)
+    try:
+        for k, entry in enumerate(pipeline.stages, 1):
+            stage = entry.build()
+            state.current_stage = entry.name
+            log(f"[{k}/{n}] {entry.name}")
+            t0 = time.perf_counter()
+            try:
+                stage.run(state)
+            except RelupipeError as exc:
+                raise exc.located(stage=entry.name)
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except Exception as exc:
+                raise StageError(f"{type(exc).__name__}: {exc}", stage=entry.name) from exc
+            timing[entry.name if entry.name not in timing else f"{entry.name}#{k}"] = time.perf_counter() - t0
+        state.current_stage = None
+        state.metrics["timing_s"] = {**timing, "total": sum(timing.values())}
+        state.metrics.setdefault("run", {}).update(
+            {"pipeline": pipeline.name, "pipeline_file": pipeline.file, "device": device, "seed": seed,
+             "input": str(input_value) if input_value else None})
+        write_json(state.path("metrics.json"), state.metrics)
+        write_json(partial / "run.json", {"status": "complete", "files": sorted(set(state.files))})
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    _swap_into_place(partial, final)
+    return final
+
+
+def _swap_into_place(partial: Path, final: Path) -> None:
+    old = None
+    if final.exists():
+        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        os.replace(final, old)
+    os.replace(partial, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def is_complete(run_dir: str | os.PathLike) -> bool:
+    """True when ``run_dir`` holds a finished run (written last, atomically)."""
+    import json
+
+    marker = Path(run_dir) / "run.json"
+    try:
+        return json.loads(marker.read_text()).get("status") == "complete"
+    except (OSError, ValueError):
+        return False
