@@ -15,17 +15,6 @@ import numpy as np
 
 from .errors import MeshError
 
-_DERIVED = (
-    "face_normals",
-    "face_areas",
-    "edges",
-    "face_edges",
-    "edge_faces",
-    "face_adjacency",
-    "bbox_diagonal",
-    "mean_edge_length",
-    "vertex_normals",
-)
 
 
 class Mesh:
@@ -80,7 +69,7 @@ class Mesh:
         self._clear_cache()
 
     def _clear_cache(self) -> None:
-        for key in _DERIVED:
+        for key in _CACHED:
             self.__dict__.pop(key, None)
 
     @property
@@ -266,3 +255,7 @@ class Mesh:
     @classmethod
     def from_pymeshlab(cls, pm, name: str = "mesh") -> "Mesh":
         return cls(pm.vertex_matrix(), pm.face_matrix(), name=name)
+
+
+#: every cached derived property, dropped whenever vertices or faces change
+_CACHED = tuple(k for k, v in vars(Mesh).items() if isinstance(v, cached_property))

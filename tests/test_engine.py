@@ -1,0 +1,157 @@
+"""Pipeline spec, validation and runner, with out-of-tree stages named by module:Class."""
+
+import json
+import textwrap
+
+import pytest
+
+from relupipe.errors import PipelineError, StageError
+from relupipe.pipeline import is_complete, parse_spec, run
+
+PLUGIN = '''
+from pydantic import Field
+from relupipe.atomic import write_text
+from relupipe.stage import Stage, StageConfig
+from relupipe.loss import LossSpec
+
+
+class Count(Stage):
+    """Write a number to a file."""
+    writes = ("metrics",)
+
+    class Config(StageConfig):
+        value: int = Field(1, description="the number")
+        label: str = Field("n", description="file stem")
+
+    def run(self, state):
+        write_text(state.path(self.config.label + ".txt"), str(self.config.value))
+        state.metrics.setdefault("count", []).append(self.config.value)
+
+
+class Boom(Stage):
+    """Fail on purpose."""
+    def run(self, state):
+        write_text(state.path("half.txt"), "x")
+        raise ValueError("boom")
+
+
+class WithLosses(Stage):
+    """Declares losses."""
+    class Config(StageConfig):
+        losses: list[LossSpec] = Field(default_factory=list)
+
+    def run(self, state):
+        pass
+'''
+
+
+@pytest.fixture
+def plug(tmp_path, monkeypatch):
+    (tmp_path / "rp_testplug.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return "rp_testplug"
+
+
+def spec(text):
+    return textwrap.dedent(text).strip() + "\n"
+
+
+def test_vars_and_overrides(plug):
+    text = spec(f"""
+        name: demo
+        vars: {{k: 5}}
+        stages:
+          - type: {plug}:Count
+            name: first
+            value: ${{k}}
+            label: v${{k}}
+          - type: {plug}:Count
+            name: second
+    """)
+    p, problems = parse_spec(text, "demo.yaml", {"k": 7}, [("second.value", 3)])
+    assert problems == []
+    assert p.stages[0].config.value == 7 and p.stages[0].config.label == "v7"
+    assert p.stages[1].config.value == 3
+    assert p.run_name == "demo"
+
+
+def test_every_problem_reported_with_line(plug):
+    text = spec(f"""
+        stages:
+          - type: {plug}:Count
+            valeu: 3
+          - type: clen
+          - type: {plug}:Count
+            value: many
+    """)
+    _, problems = parse_spec(text, "bad.yaml")
+    msgs = [str(p) for p in problems]
+    assert len(problems) == 3
+    assert "bad.yaml:3" in msgs[0] and "did you mean 'value'" in msgs[0] and "valeu" in msgs[0]
+    assert "bad.yaml:4" in msgs[1] and "unknown stage type 'clen'" in msgs[1]
+    assert "bad.yaml:6" in msgs[2] and "field 'value'" in msgs[2] and "'many'" in msgs[2]
+
+
+def test_yaml_syntax_error_has_line():
+    with pytest.raises(PipelineError) as err:
+        parse_spec("stages:\n  - type: load\n    path: [unclosed\n", "s.yaml")
+    assert err.value.line is not None and "s.yaml:" in str(err.value)
+
+
+def test_unknown_variable_and_set_target(plug):
+    _, problems = parse_spec(spec(f"""
+        stages:
+          - type: {plug}:Count
+            value: ${{missing}}
+    """), "v.yaml", overrides=[("nosuch.value", 1)])
+    text = " | ".join(map(str, problems))
+    assert "unknown variable '${missing}'" in text and "no stage named 'nosuch'" in text
+
+
+def test_loss_specs_validated_before_running(plug):
+    _, problems = parse_spec(spec(f"""
+        stages:
+          - type: {plug}:WithLosses
+            losses:
+              - type: no_such_loss
+    """), "l.yaml")
+    assert len(problems) == 1 and "unknown loss type 'no_such_loss'" in str(problems[0])
+
+
+def test_run_swaps_results_in_atomically(plug, tmp_path):
+    text = spec(f"""
+        name: atom
+        stages:
+          - type: {plug}:Count
+            value: 4
+    """)
+    p, _ = parse_spec(text, "a.yaml")
+    out = tmp_path / "out"
+    run_dir = run(p, out)
+    assert (run_dir / "n.txt").read_text() == "4"
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["count"] == [4] and "total" in metrics["timing_s"]
+    assert is_complete(run_dir)
+
+    # a failing rerun leaves the earlier result untouched and no partial folder behind
+    bad, _ = parse_spec(spec(f"""
+        name: atom
+        stages:
+          - type: {plug}:Count
+            value: 9
+          - type: {plug}:Boom
+    """), "a.yaml")
+    with pytest.raises(StageError) as err:
+        run(bad, out)
+    assert err.value.stage == f"{plug}:Boom" and "boom" in str(err.value)
+    assert (run_dir / "n.txt").read_text() == "4"
+    assert sorted(x.name for x in out.iterdir()) == ["atom"]
+
+
+def test_missing_state_is_a_clear_error(tmp_path):
+    from relupipe.state import State
+
+    s = State(out_dir=tmp_path, current_stage="optimize")
+    with pytest.raises(StageError) as err:
+        s.require("mesh")
+    assert "stage 'optimize'" in str(err.value) and "field 'mesh'" in str(err.value)
