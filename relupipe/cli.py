@@ -140,19 +140,21 @@ def validate(pipeline_file, sets, var):
 @click.argument("name", required=False)
 @guarded
 def stages(name):
-    """List stages and losses; with NAME, every option with type, default and help."""
+    """List stages, losses and initializers; with NAME, every option with type, default and help."""
     from . import registry
     from .stage import options_table
 
     if name is None:
-        for kind, title in (("stage", "Stages"), ("loss", "Losses")):
+        for kind, title in (("stage", "Stages"), ("loss", "Losses"), ("initializer", "Initializers")):
             names = registry.names(kind)
+            if not names and kind == "initializer":
+                continue
             click.echo(f"{title}:")
             width = max((len(n) for n in names), default=0)
             for n in names:
                 click.echo(f"  {n.ljust(width)}  {registry.summary(kind, n)}")
         return
-    kinds = [k for k in ("stage", "loss") if name in registry.names(k)] or (["stage"] if ":" in name else [])
+    kinds = [k for k in ("stage", "loss", "initializer") if name in registry.names(k)] or (["stage"] if ":" in name else [])
     if not kinds:
         registry.resolve(name, "stage")  # raises with a suggestion
     for kind in kinds:
