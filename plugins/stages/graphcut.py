@@ -1,0 +1,155 @@
+"""``graphcut``: polycube face labeling by alpha-expansion, with Evocube's costs.
+
+The classic baseline of PolyCut / Evocube / validity-first: one label per face, chosen by
+multi-label graph cut over the face adjacency graph (``gco-wrapper``'s alpha-expansion).
+
+Costs, as in Evocube's ``graphcutFlagging`` (``src/graphcut_labeling.cpp``):
+
+* data cost of label ``l`` at face ``f``: ``int(fidelity * 100 * (1 - exp(-0.5 ((n_f . a_l - 1) / 0.2)^2)))``;
+* pairwise cost across the edge between faces ``p`` and ``q`` with different labels:
+  ``int(compactness * 100 * exp(-0.5 ((n_p . n_q - 1) / 0.25)^2))`` (a Potts model; cheap
+  to cut across sharp dihedral edges). Evocube sets every neighbour pair twice (once from
+  each face's triangle-triangle adjacency row) and GCO adds both, so the pair weight is
+  doubled; ``count_pairs_twice`` reproduces that.
+* ``expansion(2)``: two alpha-expansion sweeps.
+
+Evocube does not weight the pairwise term by edge length; ``edge_length_weighting`` offers
+it (weight times edge length / mean edge length, which keeps the cost scale-free).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from relupipe.stage import Stage, StageConfig
+
+
+def data_costs(normals: np.ndarray, sigma: float = 0.2) -> np.ndarray:
+    """(M, 6) Evocube data cost ``1 - exp(-0.5 ((n . a_l - 1) / sigma)^2)`` in [0, 1)."""
+    from relupipe.state import LABEL_AXES
+
+    dots = np.asarray(normals, dtype=np.float64) @ LABEL_AXES.T
+    return 1.0 - np.exp(-0.5 * ((dots - 1.0) / sigma) ** 2)
+
+
+def pair_weights(normals: np.ndarray, pairs: np.ndarray, sigma: float = 0.25) -> np.ndarray:
+    """Evocube/PolyCut neighbour weight ``exp(-0.5 ((n_p . n_q - 1) / sigma)^2)`` per face pair."""
+    n = np.asarray(normals, dtype=np.float64)
+    dots = np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]])
+    return np.exp(-0.5 * ((dots - 1.0) / sigma) ** 2)
+
+
+def graphcut_labels(
+    mesh,
+    *,
+    fidelity: float = 3.0,
+    compactness: float = 1.0,
+    data_sigma: float = 0.2,
+    pair_sigma: float = 0.25,
+    n_iter: int = 2,
+    count_pairs_twice: bool = True,
+    edge_length_weighting: bool = False,
+    scale: float = 100.0,
+    locked: np.ndarray | None = None,
+    forbidden: np.ndarray | None = None,
+    init_labels: np.ndarray | None = None,
+) -> np.ndarray:
+    """Per-face polycube labels (M,) int64 of ``mesh`` by alpha-expansion.
+
+    ``locked`` / ``forbidden``: optional (M,) label per face (-1 for none) that must / must
+    not be used, enforced through the data costs as Evocube does (cost 1e5).
+
+    Examples
+    --------
+    >>> import numpy as np, trimesh
+    >>> from relupipe.mesh import Mesh
+    >>> m = Mesh.from_trimesh(trimesh.creation.box())
+    >>> labels = graphcut_labels(m)
+    >>> sorted(np.bincount(labels).tolist())
+    [2, 2, 2, 2, 2, 2]
+    """
+    import gco
+
+    normals = mesh.face_normals
+    M = mesh.n_faces
+    unary = (fidelity * scale * data_costs(normals, data_sigma)).astype(np.int64)
+    big = 100_000
+    if locked is not None:
+        locked = np.asarray(locked).reshape(-1)
+        rows = np.flatnonzero(locked >= 0)
+        unary[rows] = big
+        unary[rows, locked[rows]] = 0
+    if forbidden is not None:
+        forbidden = np.asarray(forbidden).reshape(-1)
+        rows = np.flatnonzero(forbidden >= 0)
+        unary[rows, forbidden[rows]] = big
+    pairs = np.sort(mesh.face_adjacency, axis=1)
+    keep = pairs[:, 0] != pairs[:, 1]
+    pairs = pairs[keep]
+    w = pair_weights(normals, pairs, pair_sigma) * compactness * scale
+    if edge_length_weighting:
+        e = mesh.edges[mesh.edge_faces[:, 1] >= 0][keep]
+        length = np.linalg.norm(mesh.vertices[e[:, 0]] - mesh.vertices[e[:, 1]], axis=1)
+        w = w * length / max(mesh.mean_edge_length, 1e-300)
+    w = w.astype(np.int64)
+    if count_pairs_twice:
+        w = 2 * w
+    if M == 0:
+        return np.zeros(0, dtype=np.int64)
+    if len(pairs) == 0:
+        return np.argmin(unary, axis=1).astype(np.int64)
+    # The low-level GCO object with integer energies: exactly Evocube's integer costs.
+    # (gco.cut_general_graph divides integer energies by their maximum and truncates them
+    # to zero, so it cannot be used with integer costs.)
+    gc = gco.GCO()
+    gc.create_general_graph(M, 6, energy_is_float=False)
+    try:
+        gc.set_data_cost(np.ascontiguousarray(unary, dtype=np.intc))
+        gc.set_all_neighbors(pairs[:, 0].astype(np.intc), pairs[:, 1].astype(np.intc),
+                             np.ascontiguousarray(w, dtype=np.intc))
+        gc.set_smooth_cost((1 - np.eye(6)).astype(np.intc))
+        if init_labels is not None:
+            for i, lab in enumerate(np.asarray(init_labels, dtype=np.int64)):
+                gc.init_label_at_site(i, int(lab))
+        gc.expansion(int(n_iter))
+        labels = gc.get_labels()
+    finally:
+        gc.destroy_graph()
+    return np.asarray(labels, dtype=np.int64)
+
+
+class GraphcutConfig(StageConfig):
+    fidelity: float = Field(3.0, ge=0, description="weight of the normal-fidelity data cost (Evocube: 3)")
+    compactness: float = Field(1.0, ge=0, description="weight of the pairwise (compactness) cost (Evocube: 1)")
+    data_sigma: float = Field(0.2, gt=0, description="width of the Gaussian data cost in n.axis - 1")
+    pair_sigma: float = Field(0.25, gt=0, description="width of the Gaussian neighbour weight in n_p.n_q - 1")
+    n_iter: int = Field(2, ge=-1, description="alpha-expansion sweeps (Evocube: 2; -1 until convergence)")
+    count_pairs_twice: bool = Field(
+        True, description="double pair weights as Evocube does (it sets each neighbour pair from both faces)")
+    edge_length_weighting: bool = Field(
+        False, description="multiply pair weights by edge length / mean edge length (Evocube: no)")
+    scale: float = Field(100.0, gt=0, description="cost scale before integer truncation (Evocube: 100)")
+
+
+class Graphcut(Stage):
+    """Per-face polycube labeling by alpha-expansion graph cut with Evocube's costs."""
+
+    Config = GraphcutConfig
+    reads = ("mesh",)
+    writes = ("labels",)
+
+    def run(self, state) -> None:
+        import time
+
+        mesh = state.require("mesh")
+        c = self.config
+        t0 = time.perf_counter()
+        labels = graphcut_labels(
+            mesh, fidelity=c.fidelity, compactness=c.compactness, data_sigma=c.data_sigma,
+            pair_sigma=c.pair_sigma, n_iter=c.n_iter, count_pairs_twice=c.count_pairs_twice,
+            edge_length_weighting=c.edge_length_weighting, scale=c.scale)
+        state.labels = labels
+        state.metrics.setdefault("graphcut", {}).update(
+            {"seconds": time.perf_counter() - t0, "faces": int(mesh.n_faces),
+             "label_counts": np.bincount(labels, minlength=6).tolist()})

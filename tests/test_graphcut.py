@@ -1,0 +1,71 @@
+"""Graph-cut labeling with Evocube's costs (plugins/stages/graphcut.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relupipe.mesh import Mesh
+from relupipe.state import LABEL_AXES, State
+from plugins.stages.graphcut import Graphcut, data_costs, graphcut_labels, pair_weights
+from plugins.stages.repair import FaceChartGraph
+from tests.conftest import shared_mesh
+
+
+def _load(path) -> Mesh:
+    import trimesh
+
+    return Mesh.from_trimesh(trimesh.load(str(path), process=True, force="mesh"))
+
+
+def test_costs_closed_form():
+    n = np.array([[1.0, 0, 0], [0, 0, -1.0]])
+    d = data_costs(n)
+    assert d[0, 0] == 0 and d[1, 5] == 0
+    # orthogonal axis: n.a = 0 -> 1 - exp(-0.5 (1/0.2)^2)
+    assert d[0, 2] == pytest.approx(1 - np.exp(-12.5))
+    assert d[0, 1] == pytest.approx(1 - np.exp(-0.5 * (2 / 0.2) ** 2))
+    w = pair_weights(np.array([[1.0, 0, 0], [0, 1.0, 0], [1.0, 0, 0]]), np.array([[0, 1], [0, 2]]))
+    assert w[0] == pytest.approx(np.exp(-0.5 * (1 / 0.25) ** 2)) and w[1] == 1.0
+
+
+def test_unit_cube_six_charts():
+    m = _load(shared_mesh("cad_unit_cube.stl"))
+    labels = graphcut_labels(m)
+    # every face takes the label of its own normal
+    expected = np.argmax(m.face_normals @ LABEL_AXES.T, axis=1)
+    assert np.array_equal(labels, expected)
+    g = FaceChartGraph(m, labels)
+    assert g.n_charts == 6 and g.valid
+    assert sorted(np.bincount(labels, minlength=6).tolist()) == [2] * 6
+
+
+def test_seven_eighths_cube_nine_charts():
+    m = _load(shared_mesh("cad_7_8ths_cube.stl"))
+    labels = graphcut_labels(m)
+    g = FaceChartGraph(m, labels)
+    assert g.n_charts == 9 and g.valid
+    assert len(g.corner_vertices) == 14  # every vertex of the L-shape is a valid corner
+
+
+def test_cuts_are_cheap_across_sharp_edges():
+    # the cube's charts are kept even with a large compactness: the pairwise weight across a
+    # 90-degree edge is exp(-8) ~ 3e-4 of a flat one
+    m = _load(shared_mesh("cad_unit_cube.stl"))
+    assert FaceChartGraph(m, graphcut_labels(m, compactness=20.0)).n_charts == 6
+
+
+def test_stage_writes_labels(tmp_path):
+    m = _load(shared_mesh("cad_7_8ths_cube.stl"))
+    state = State(out_dir=tmp_path)
+    state.mesh = m
+    Graphcut().run(state)
+    assert state.labels.shape == (m.n_faces,) and state.labels.dtype == np.int64
+    assert state.metrics["graphcut"]["faces"] == m.n_faces
+
+
+def test_organic_mesh_runs():
+    m = _load(shared_mesh("org_decimated_knight.off"))
+    labels = graphcut_labels(m)
+    fid = float((m.face_areas * np.einsum("ij,ij->i", m.face_normals, LABEL_AXES[labels])).sum() / m.area)
+    assert fid > 0.7
