@@ -1,0 +1,117 @@
+"""The ``export`` stage."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from relupipe.stage import Stage, StageConfig
+
+
+class ExportConfig(StageConfig):
+    filename: str = Field("surface.ply", description="Mesh file written in the run folder "
+                                                    "(.ply keeps attributes and colours; .obj/.off/.stl geometry only).")
+    labels_file: str = Field("labels.txt", description="One label per face of the mesh, one integer per "
+                                                       "line (written when labels exist; '' to skip).")
+    input_labels_file: str = Field(
+        "input_labels.txt", description="Labels transferred to the faces of the input mesh by closest point, "
+                                        "written when the mesh was cleaned or remeshed and labels exist ('' to skip).")
+    input_filename: str = Field("", description="Also write the input mesh (coloured by the transferred labels) "
+                                                "under this name, e.g. input.ply ('' to skip).")
+    samples_per_face: int = Field(4, ge=1, le=16, description="Points per input face voted over when "
+                                                              "transferring labels (1: the centroid only).")
+
+
+class Export(Stage):
+    """Write the mesh with its attributes, coloured by face label when labels exist.
+
+    ``surface.ply`` holds ``state.mesh`` with every vertex / face attribute, plus per-face
+    properties ``label`` and ``red green blue alpha`` (palette ``relupipe.colors.LABEL_COLORS``)
+    when ``state.labels`` is set. ``labels.txt`` has one label per face. When the mesh differs
+    from the input mesh (cleaned, remeshed), each input face gets the label found by closest
+    point on the labelled mesh, voted over a few points of the face: ``input_labels.txt``.
+    """
+
+    Config = ExportConfig
+    reads = ("mesh", "labels", "input_mesh")
+    writes = ("files", "metrics")
+
+    def run(self, state) -> None:
+        import numpy as np
+
+        from relupipe.atomic import write_lines
+        from relupipe.colors import label_colors_u8
+        from relupipe.errors import StageError
+        from relupipe.io import write_mesh
+
+        mesh = state.require("mesh")
+        cfg = self.config
+        labels = state.labels
+        out = mesh.copy()
+        face_colors = None
+        info = {"mesh_file": cfg.filename, "vertices": mesh.n_vertices, "faces": mesh.n_faces}
+        if labels is not None:
+            labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+            if len(labels) != mesh.n_faces:
+                raise StageError(f"labels has {len(labels)} entries for {mesh.n_faces} faces", field="labels")
+            out.face_attributes["label"] = labels
+            face_colors = label_colors_u8(labels)
+            info["label_counts"] = np.bincount(labels[labels >= 0], minlength=6).tolist()
+        write_mesh(out, state.path(cfg.filename), face_colors=face_colors)
+        if labels is not None and cfg.labels_file:
+            write_lines(state.path(cfg.labels_file), labels)
+            info["labels_file"] = cfg.labels_file
+        inp = state.input_mesh
+        if inp is not None and _differs(inp, mesh):
+            in_labels = None
+            if labels is not None and (cfg.input_labels_file or cfg.input_filename):
+                in_labels = transfer_face_labels(mesh, labels, inp, cfg.samples_per_face)
+                if cfg.input_labels_file:
+                    write_lines(state.path(cfg.input_labels_file), in_labels)
+                    info["input_labels_file"] = cfg.input_labels_file
+            if cfg.input_filename:
+                im = inp.copy()
+                colors = None
+                if in_labels is not None:
+                    im.face_attributes["label"] = in_labels
+                    colors = label_colors_u8(in_labels)
+                write_mesh(im, state.path(cfg.input_filename), face_colors=colors)
+                info["input_file"] = cfg.input_filename
+        state.metrics["export"] = info
+
+
+def _differs(a, b) -> bool:
+    import numpy as np
+
+    if a is b:
+        return False
+    return not (a.vertices.shape == b.vertices.shape and a.faces.shape == b.faces.shape
+                and np.array_equal(a.faces, b.faces) and np.allclose(a.vertices, b.vertices))
+
+
+def transfer_face_labels(source, labels, target, samples_per_face: int = 4):
+    """Label of each face of ``target``: majority over points of the face of the label of the
+    closest face of ``source`` (exact closest point, trimesh). Ties go to the centroid's label.
+    """
+    import numpy as np
+    import trimesh
+
+    labels = np.asarray(labels, dtype=np.int64)
+    bary = [np.array([1 / 3, 1 / 3, 1 / 3])]
+    if samples_per_face > 1:
+        k = samples_per_face - 1
+        rng = np.random.default_rng(0)
+        fixed = [np.array([2 / 3, 1 / 6, 1 / 6]), np.array([1 / 6, 2 / 3, 1 / 6]), np.array([1 / 6, 1 / 6, 2 / 3])]
+        extra = fixed[:k] + [w / w.sum() for w in rng.random((max(0, k - 3), 3)) + 0.05]
+        bary += extra
+    B = np.stack(bary)  # (S, 3)
+    tri = target.vertices[target.faces]  # (M, 3, 3)
+    pts = np.einsum("sk,mkd->msd", B, tri).reshape(-1, 3)
+    tm = trimesh.Trimesh(source.vertices, source.faces, process=False)
+    _, _, fid = trimesh.proximity.closest_point(tm, pts)
+    votes = labels[np.asarray(fid)].reshape(len(target.faces), len(B))
+    nl = max(int(labels.max()) + 1, 1)
+    onehot = np.zeros((len(votes), nl + 1))
+    np.add.at(onehot, (np.repeat(np.arange(len(votes)), len(B)), np.where(votes.ravel() >= 0, votes.ravel(), nl)), 1.0)
+    onehot[np.arange(len(votes)), np.where(votes[:, 0] >= 0, votes[:, 0], nl)] += 0.5  # centroid breaks ties
+    out = onehot.argmax(axis=1)
+    return np.where(out == nl, -1, out)

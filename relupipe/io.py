@@ -1,0 +1,331 @@
+"""Reading and writing meshes.
+
+``read_mesh(path)`` returns one triangle ``Mesh`` for every format relupipe accepts:
+
+* surfaces: OBJ, OFF, PLY, STL (trimesh, never processed, so vertex order is the file's;
+  STL vertices are welded by exact coordinates since STL stores three corners per facet);
+* volumes: tetrahedral VTK / VTU / Medit ``.mesh`` and hexahedral ``.mesh`` / VTK (HexaLab's
+  formats), read with meshio and reduced to their boundary surface: the cell faces used by
+  exactly one cell, each oriented away from its cell's centroid (so outward), quads split into
+  two triangles, unused interior vertices dropped. A file with both cells and a surface
+  section (Medit ``Triangles`` / ``Quadrilaterals``) gives the boundary of its cells.
+
+Every problem (missing, empty or unreadable file, NaN coordinates, faces indexing missing
+vertices, no faces, unsupported extension) raises a one-line ``MeshError`` naming the file.
+
+``write_mesh(mesh, path)`` writes OBJ / OFF / STL (trimesh) and PLY with every attribute:
+per-vertex and per-face arrays become PLY properties (a 2D attribute ``a`` of width k becomes
+``a_0 .. a_{k-1}``), an attribute named ``color`` (RGB or RGBA in [0, 1]) becomes
+``red green blue alpha``. Vertex coordinates are written as doubles. All writes are atomic.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_open, atomic_path
+from .errors import MeshError
+from .mesh import Mesh
+
+SURFACE_FORMATS = (".obj", ".off", ".ply", ".stl")
+VOLUME_FORMATS = (".mesh", ".vtk", ".vtu")
+READ_FORMATS = SURFACE_FORMATS + VOLUME_FORMATS
+WRITE_FORMATS = (".ply", ".obj", ".off", ".stl")
+
+# Faces of each volume cell type (meshio / VTK corner order). Orientation is fixed later
+# geometrically, so only the corner cycle of each face matters here.
+_CELL_FACES = {
+    "tetra": [(0, 1, 2), (0, 1, 3), (1, 2, 3), (0, 2, 3)],
+    "hexahedron": [(0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)],
+    "wedge": [(0, 1, 2), (3, 4, 5), (0, 1, 4, 3), (1, 2, 5, 4), (2, 0, 3, 5)],
+    "pyramid": [(0, 1, 2, 3), (0, 1, 4), (1, 2, 4), (2, 3, 4), (3, 0, 4)],
+}
+_CELL_CORNERS = {"tetra": 4, "tetra10": 4, "hexahedron": 8, "hexahedron20": 8, "hexahedron27": 8,
+                 "wedge": 6, "wedge15": 6, "pyramid": 5, "pyramid13": 5}
+_SURFACE_CELLS = {"triangle": 3, "triangle6": 3, "quad": 4, "quad8": 4, "quad9": 4, "polygon": None}
+_COLOR_PROPS = ("red", "green", "blue", "alpha")
+
+
+# ---------------------------------------------------------------------------------------
+# reading
+
+
+def read_mesh(path: str | os.PathLike) -> Mesh:
+    """Read a surface or volume mesh file as one validated triangle ``Mesh``."""
+    p = Path(path)
+    file = str(path)
+    ext = p.suffix.lower()
+    if ext not in READ_FORMATS:
+        raise MeshError(f"unsupported mesh format '{p.suffix or '(no extension)'}' "
+                        f"(readable: {', '.join(READ_FORMATS)})", file=file)
+    if not p.exists():
+        raise MeshError("mesh file not found", file=file)
+    if not p.is_file():
+        raise MeshError("not a file", file=file)
+    if p.stat().st_size == 0:
+        raise MeshError("mesh file is empty", file=file)
+    try:
+        if ext in VOLUME_FORMATS:
+            mesh = _read_volume(p)
+        else:
+            mesh = _read_surface(p, ext)
+    except MeshError as exc:
+        raise exc.located(file=file)
+    except Exception as exc:  # library parsers raise anything on garbage
+        msg = " ".join(str(exc).split())[:200] or type(exc).__name__
+        raise MeshError(f"cannot read {ext[1:].upper()} file ({type(exc).__name__}: {msg})", file=file) from exc
+    mesh.name = p.stem
+    if mesh.n_vertices == 0 and mesh.n_faces == 0:
+        raise MeshError(f"no mesh data found (not a valid {ext[1:].upper()} file?)", file=file)
+    return mesh.validate(file)
+
+
+def _read_surface(p: Path, ext: str) -> Mesh:
+    import trimesh
+
+    kwargs = {"process": False}
+    if ext == ".obj":
+        kwargs.update(maintain_order=True, skip_materials=True)
+    with open(p, "rb") as fh:
+        data = fh.read()
+    if ext in (".obj", ".off") and b"\x00" in data[:4096]:
+        raise MeshError(f"binary data in a text {ext[1:].upper()} file")
+    loaded = trimesh.load(trimesh.util.wrap_as_stream(data), file_type=ext[1:], force="mesh", **kwargs)
+    if isinstance(loaded, trimesh.Scene):  # several objects: concatenate
+        geoms = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
+        loaded = trimesh.util.concatenate(geoms) if geoms else trimesh.Trimesh()
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)
+    faces = np.asarray(loaded.faces, dtype=np.int64).reshape(-1, 3)
+    vattr: dict[str, np.ndarray] = {}
+    fattr: dict[str, np.ndarray] = {}
+    if ext == ".ply":
+        raw = loaded.metadata.get("_ply_raw", {})
+        vraw = raw.get("vertex", {}).get("data")
+        fraw = raw.get("face", {}).get("data")
+        if vraw is not None and len(vraw) == len(vertices):
+            vertices = np.column_stack([np.asarray(vraw[c], dtype=np.float64) for c in "xyz"])
+            vattr = _ply_attributes(vraw, skip={"x", "y", "z"})
+        if fraw is not None and len(fraw) == len(faces):
+            fattr = _ply_attributes(fraw, skip={"vertex_indices", "vertex_index"})
+    elif ext == ".stl":
+        vertices, inverse = np.unique(vertices, axis=0, return_inverse=True)
+        faces = inverse.reshape(-1)[faces]
+    return Mesh(vertices, faces, vattr, fattr)
+
+
+def _ply_attributes(data, skip: set[str]) -> dict[str, np.ndarray]:
+    names = [n for n in data.dtype.names if n not in skip]
+    out: dict[str, np.ndarray] = {}
+    colors = [c for c in _COLOR_PROPS if c in names]
+    if {"red", "green", "blue"} <= set(colors):
+        col = np.column_stack([np.asarray(data[c], dtype=np.float64) for c in colors])
+        out["color"] = col / 255.0 if np.issubdtype(data.dtype["red"], np.integer) else col
+        names = [n for n in names if n not in colors]
+    groups: dict[str, list[tuple[int, str]]] = {}
+    for n in names:
+        m = re.fullmatch(r"(.+)_(\d+)", n)
+        if m:
+            groups.setdefault(m.group(1), []).append((int(m.group(2)), n))
+    for base, parts in groups.items():
+        parts.sort()
+        if [k for k, _ in parts] == list(range(len(parts))) and base not in names:
+            out[base] = np.column_stack([np.asarray(data[n]) for _, n in parts])
+            names = [n for n in names if n not in {x for _, x in parts}]
+    for n in names:
+        arr = np.asarray(data[n])
+        if arr.dtype.kind in "iufb" and arr.ndim == 1:
+            out[n] = arr.copy()
+    return out
+
+
+def _read_volume(p: Path) -> Mesh:
+    import meshio
+
+    try:
+        m = meshio.read(str(p))
+    except meshio.ReadError as exc:
+        raise MeshError(f"cannot read {p.suffix[1:].upper()} file: {' '.join(str(exc).split())}") from exc
+    points = np.asarray(m.points, dtype=np.float64)
+    if points.ndim == 2 and points.shape[1] == 2:
+        points = np.column_stack([points, np.zeros(len(points))])
+    volume = [(c.type, np.asarray(c.data)) for c in m.cells if c.type in _CELL_CORNERS and len(c.data)]
+    if volume:
+        faces = volume_boundary(points, volume)
+    else:
+        surface = [(c.type, c.data) for c in m.cells if c.type in _SURFACE_CELLS and len(c.data)]
+        faces = _triangulate([np.asarray(d, dtype=np.int64)[:, : _SURFACE_CELLS[t] or None]
+                              for t, d in surface if t != "polygon"] +
+                             [np.asarray(d, dtype=np.int64) for t, d in surface if t == "polygon"])
+    if len(faces) and (faces.min() < 0 or faces.max() >= len(points)):
+        hi = int(faces.max())
+        raise MeshError(f"cells index vertex {hi} but the file has {len(points)} vertices", field="cells")
+    # keep only the vertices the surface uses (a volume's interior vertices are not on it)
+    used, inverse = np.unique(faces.reshape(-1), return_inverse=True)
+    return Mesh(points[used], inverse.reshape(-1, 3), name=p.stem)
+
+
+def volume_boundary(points: np.ndarray, cells: list[tuple[str, np.ndarray]]) -> np.ndarray:
+    """Outward triangles of the faces used by exactly one cell (quads split in two).
+
+    ``cells``: (meshio type, (K, corners) array) pairs. Each boundary face is oriented so that
+    its normal points away from the centroid of the one cell it belongs to.
+    """
+    polys: dict[int, list[np.ndarray]] = {}
+    owners: dict[int, list[np.ndarray]] = {}
+    for ctype, data in cells:
+        base = ctype.rstrip("0123456789") if ctype not in _CELL_FACES else ctype
+        n = _CELL_CORNERS[ctype]
+        conn = np.asarray(data, dtype=np.int64)[:, :n]
+        centroid = points[conn].mean(axis=1)
+        for local in _CELL_FACES[base]:
+            polys.setdefault(len(local), []).append(conn[:, list(local)])
+            owners.setdefault(len(local), []).append(centroid)
+    tris = []
+    for k, blocks in polys.items():
+        faces = np.concatenate(blocks)
+        cent = np.concatenate(owners[k])
+        key = np.sort(faces, axis=1)
+        _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        once = counts[inv.reshape(-1)] == 1
+        faces, cent = faces[once], cent[once]
+        pts = points[faces]  # (F, k, 3)
+        # Newell normal of the polygon, then point it away from the owning cell
+        normal = np.cross(pts, np.roll(pts, -1, axis=1)).sum(axis=1)
+        outward = np.einsum("ij,ij->i", normal, pts.mean(axis=1) - cent) >= 0
+        faces = np.where(outward[:, None], faces, faces[:, ::-1])
+        tris.append(_triangulate([faces]))
+    if not tris:
+        return np.zeros((0, 3), dtype=np.int64)
+    out = np.concatenate(tris)
+    if len(out) and _signed_volume(points, out) < 0:  # inverted cells everywhere: flip all
+        out = out[:, ::-1].copy()
+    return out
+
+
+def _signed_volume(points: np.ndarray, faces: np.ndarray) -> float:
+    v = points[faces]
+    return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0)
+
+
+def _triangulate(blocks: list[np.ndarray]) -> np.ndarray:
+    """Fan-triangulate polygons (each block: (F, k) corner indices)."""
+    tris = []
+    for b in blocks:
+        b = np.asarray(b, dtype=np.int64)
+        if b.ndim != 2 or b.shape[1] < 3:
+            continue
+        for j in range(1, b.shape[1] - 1):
+            tris.append(b[:, [0, j, j + 1]])
+    if not tris:
+        return np.zeros((0, 3), dtype=np.int64)
+    if len(blocks) == 1 and len(tris) == 2:  # quads: keep each quad's two triangles adjacent
+        return np.stack(tris, axis=1).reshape(-1, 3)
+    return np.concatenate(tris)
+
+
+# ---------------------------------------------------------------------------------------
+# writing
+
+
+def write_mesh(mesh: Mesh, path: str | os.PathLike, *, vertex_colors=None, face_colors=None,
+               attributes: bool = True, binary: bool = True) -> Path:
+    """Write ``mesh`` atomically; PLY keeps every attribute (see module docstring).
+
+    ``vertex_colors`` / ``face_colors``: optional (N, 3|4) colours in [0, 1] (or uint8) that
+    override the mesh's ``color`` attributes.
+    """
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in WRITE_FORMATS:
+        raise MeshError(f"cannot write format '{p.suffix}' (writable: {', '.join(WRITE_FORMATS)})", file=str(p))
+    if ext == ".ply":
+        vattr = dict(mesh.vertex_attributes) if attributes else {}
+        fattr = dict(mesh.face_attributes) if attributes else {}
+        if vertex_colors is not None:
+            vattr["color"] = np.asarray(vertex_colors)
+        if face_colors is not None:
+            fattr["color"] = np.asarray(face_colors)
+        data = ply_bytes(mesh.vertices, mesh.faces, vattr, fattr, binary=binary)
+        with atomic_open(p, "wb") as fh:
+            fh.write(data)
+        return p
+    tm = mesh.to_trimesh()
+    with atomic_path(p) as tmp:
+        tm.export(str(tmp), file_type=ext[1:])
+    return p
+
+
+def _ply_columns(attrs: dict[str, np.ndarray], n: int) -> list[tuple[str, np.ndarray]]:
+    cols: list[tuple[str, np.ndarray]] = []
+    for name, arr in attrs.items():
+        arr = np.asarray(arr)
+        if len(arr) != n:
+            raise MeshError(f"attribute has {len(arr)} rows for {n} elements", field=name)
+        if name == "color":
+            if arr.dtype.kind == "f":
+                arr = np.clip(np.round(arr * 255), 0, 255)
+            arr = arr.astype(np.uint8).reshape(n, -1)
+            for k in range(arr.shape[1]):
+                cols.append((_COLOR_PROPS[k], arr[:, k]))
+            continue
+        if arr.dtype.kind == "b":
+            arr = arr.astype(np.uint8)
+        elif arr.dtype.kind in "iu" and arr.dtype.itemsize == 8:
+            arr = arr.astype(np.int32 if arr.dtype.kind == "i" else np.uint32)
+        elif arr.dtype.kind not in "iuf":
+            continue  # strings and objects have no PLY type
+        if arr.ndim == 1:
+            cols.append((name, arr))
+        else:
+            arr = arr.reshape(n, -1)
+            cols.extend((f"{name}_{k}", arr[:, k]) for k in range(arr.shape[1]))
+    return cols
+
+
+_PLY_TYPES = {"u1": "uchar", "i1": "char", "u2": "ushort", "i2": "short", "u4": "uint", "i4": "int",
+              "f4": "float", "f8": "double"}
+
+
+def ply_bytes(vertices, faces, vertex_attributes=None, face_attributes=None, binary: bool = True) -> bytes:
+    """A PLY file (double coordinates, attributes as properties) as bytes."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    vcols = [("x", vertices[:, 0]), ("y", vertices[:, 1]), ("z", vertices[:, 2])]
+    vcols += _ply_columns(vertex_attributes or {}, len(vertices))
+    fcols = _ply_columns(face_attributes or {}, len(faces))
+    endian = "<"
+
+    def dtype_of(cols):
+        return [(n, endian + np.asarray(a).dtype.str[1:]) for n, a in cols]
+
+    vdt = dtype_of(vcols)
+    fdt = [("count", "u1"), ("vertex_indices", endian + "i4", (3,))] + dtype_of(fcols)
+    header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
+              "comment written by relupipe", f"element vertex {len(vertices)}"]
+    header += [f"property {_PLY_TYPES[t[1:]]} {n}" for n, t in vdt]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
+    header += [f"property {_PLY_TYPES[t[1:]]} {n}" for n, t in dtype_of(fcols)]
+    header.append("end_header")
+    head = ("\n".join(header) + "\n").encode("ascii")
+    va = np.empty(len(vertices), dtype=vdt)
+    for n, a in vcols:
+        va[n] = a
+    fa = np.empty(len(faces), dtype=fdt)
+    fa["count"] = 3
+    fa["vertex_indices"] = faces
+    for n, a in fcols:
+        fa[n] = a
+    if binary:
+        return head + va.tobytes() + fa.tobytes()
+    lines = [" ".join(_fmt(row[n]) for n, _ in vdt) for row in va]
+    flines = ["3 " + " ".join(str(int(i)) for i in row["vertex_indices"]) +
+              "".join(" " + _fmt(row[n]) for n, _ in dtype_of(fcols)) for row in fa]
+    return head + ("\n".join(lines + flines) + "\n").encode("ascii")
+
+
+def _fmt(x) -> str:
+    return repr(float(x)) if isinstance(x, np.floating) else str(x)
