@@ -1,0 +1,351 @@
+"""``repair``: make a per-face polycube labeling valid by local relabeling operators.
+
+Works on ``state.labels`` (one label per face of ``state.mesh``), whatever produced them
+(graph cut, the argmax of a field). The field can then be re-optimized from the repaired
+labeling with the ``labels`` initializer.
+
+Validity (as the field uses it: Evocube ``labeling_individual.h``, validity-first
+``labeling_graph.cpp``), on face charts = connected same-label face sets:
+
+* no boundary between opposite labels (+X next to -X);
+* every chart has at least 4 neighbouring charts;
+* every corner (a vertex where three or more charts meet) joins exactly three charts of
+  three different axes (validity-first's XXYY valence-4 corners are not accepted here).
+
+Operators, applied in rounds until valid (each round recomputes the chart graph, which is
+a few vectorized numpy/scipy calls):
+
+1. **Tiny charts** (area below ``tiny_area`` of the total) and **charts with fewer than 4
+   neighbours** whose area is below ``max_merge_area``: the chart takes the label of one of
+   its neighbours: the one whose axis fits its normals best (area-weighted n . axis), with
+   the shared boundary length as a tie-breaker. Like validity-first's
+   ``remove_surrounded_charts`` but for any small chart, not only fully surrounded ones.
+2. **Opposite-label boundaries**: as validity-first's ``fix_an_invalid_boundary``, a strip
+   of a new label orthogonal to both sides (the one closest to the faces' mean normal) is
+   inserted along the boundary, on the side whose normals fit the new label better; its
+   width is ``strip_rings`` face rings.
+3. **Invalid corners**: as validity-first's fix for cone-like corners, the faces around the
+   corner vertex take the label closest to the vertex normal (among the labels present
+   around it when ``corner_keep_labels``).
+4. Large charts with fewer than 4 neighbours (a band around a cylinder, say) are split: the
+   faces of the chart whose second-best label fits nearly as well as its own
+   (n . a2 > ``split_threshold`` (n . a1)) are relabeled to that second-best label.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from relupipe.stage import Stage, StageConfig
+
+
+# ---------------------------------------------------------------------------------------
+# Chart graph of a per-face labeling
+
+
+class FaceChartGraph:
+    """Charts, chart adjacency, corners and validity of a per-face labeling (numpy only).
+
+    Attributes: ``chart`` (M,) chart id per face, ``n_charts``, ``chart_label``,
+    ``chart_area``, ``pairs`` (K, 2) adjacent chart pairs (a < b) with ``pair_length``,
+    ``n_neighbours`` per chart, ``corner_vertices`` (vertices where >= 3 charts meet),
+    ``invalid_pairs`` (pairs with opposite labels), ``invalid_charts`` (fewer than 4
+    neighbours), ``invalid_corners`` (vertex ids), ``valid``.
+    """
+
+    def __init__(self, mesh, labels: np.ndarray) -> None:
+        import scipy.sparse as sp
+        from scipy.sparse.csgraph import connected_components
+
+        labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+        self.labels = labels
+        M = mesh.n_faces
+        ef = mesh.edge_faces
+        inner = ef[:, 1] >= 0
+        fa = ef[inner]
+        edges = mesh.edges[inner]
+        same = labels[fa[:, 0]] == labels[fa[:, 1]]
+        g = sp.coo_matrix((np.ones(int(same.sum())), (fa[same, 0], fa[same, 1])), shape=(M, M))
+        self.n_charts, self.chart = connected_components(g, directed=False)
+        self.chart = self.chart.astype(np.int64)
+        C = self.n_charts
+        self.chart_label = np.zeros(C, dtype=np.int64)
+        self.chart_label[self.chart] = labels
+        self.chart_area = np.bincount(self.chart, weights=mesh.face_areas, minlength=C)
+        self.chart_faces = np.bincount(self.chart, minlength=C)
+
+        cut = ~same
+        ca, cb = self.chart[fa[cut, 0]], self.chart[fa[cut, 1]]
+        lengths = np.linalg.norm(mesh.vertices[edges[cut, 0]] - mesh.vertices[edges[cut, 1]], axis=1)
+        lo, hi = np.minimum(ca, cb), np.maximum(ca, cb)
+        key = lo * C + hi
+        ukey, inv = np.unique(key, return_inverse=True)
+        self.pairs = np.stack([ukey // C, ukey % C], axis=1) if len(ukey) else np.zeros((0, 2), np.int64)
+        self.pair_length = np.bincount(inv, weights=lengths, minlength=len(ukey))
+        self.cut_face_pairs = fa[cut]  # face pairs across chart boundaries
+        self.n_neighbours = np.bincount(self.pairs.ravel(), minlength=C)
+        la = self.chart_label[self.pairs[:, 0]]
+        lb = self.chart_label[self.pairs[:, 1]]
+        self.invalid_pairs = self.pairs[(la ^ 1) == lb]
+
+        # corners: vertices touched by >= 3 charts
+        vc = np.stack([mesh.faces.ravel(), np.repeat(self.chart, 3)], axis=1)
+        vc = np.unique(vc, axis=0)
+        counts = np.bincount(vc[:, 0], minlength=mesh.n_vertices)
+        self.vertex_chart_count = counts
+        self.corner_vertices = np.flatnonzero(counts >= 3)
+        three = np.flatnonzero(counts == 3)
+        bad = np.flatnonzero(counts > 3)
+        if len(three):
+            # rows of vc are sorted by vertex: the rows of vertex v start at start[v]
+            start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            rows = start[three][:, None] + np.arange(3)[None, :]
+            axes = np.sort(self.chart_label[vc[rows, 1]] // 2, axis=1)
+            ok = (axes[:, 0] != axes[:, 1]) & (axes[:, 1] != axes[:, 2])
+            bad = np.concatenate([bad, three[~ok]])
+        self.invalid_corners = np.sort(bad)
+        self.invalid_charts = np.flatnonzero(self.n_neighbours < 4)
+
+    @property
+    def valid(self) -> bool:
+        return len(self.invalid_pairs) == 0 and len(self.invalid_charts) == 0 and len(self.invalid_corners) == 0
+
+    def report(self) -> dict:
+        return {
+            "charts": int(self.n_charts),
+            "invalid_boundaries": int(len(self.invalid_pairs)),
+            "invalid_charts": int(len(self.invalid_charts)),
+            "invalid_corners": int(len(self.invalid_corners)),
+            "valid": bool(self.valid),
+        }
+
+
+def _badness(graph: FaceChartGraph) -> int:
+    return int(len(graph.invalid_pairs) + len(graph.invalid_charts) + len(graph.invalid_corners))
+
+
+def _fit(normals: np.ndarray, areas: np.ndarray, faces: np.ndarray, label: int) -> float:
+    from relupipe.state import LABEL_AXES
+
+    return float((areas[faces] * (normals[faces] @ LABEL_AXES[label])).sum())
+
+
+def _ring_grow(mesh, seed_faces: np.ndarray, allowed: np.ndarray, rings: int) -> np.ndarray:
+    """Faces reachable from ``seed_faces`` within ``rings`` vertex-rings, restricted to ``allowed``."""
+    F = mesh.faces
+    sel = np.zeros(mesh.n_faces, dtype=bool)
+    sel[seed_faces] = True
+    sel &= allowed
+    for _ in range(max(0, rings - 1)):
+        vmark = np.zeros(mesh.n_vertices, dtype=bool)
+        vmark[F[sel].ravel()] = True
+        sel = (sel | vmark[F].any(axis=1)) & allowed
+    return np.flatnonzero(sel)
+
+
+# ---------------------------------------------------------------------------------------
+# Operators
+
+
+def relabel_small_charts(mesh, labels, graph: FaceChartGraph, *, tiny_area: float, max_merge_area: float,
+                         min_faces: int = 0) -> tuple[np.ndarray, int]:
+    """Give tiny charts and small charts with < 4 neighbours the best-fitting neighbour label.
+
+    Charts are processed from the smallest; a chart whose neighbour was already changed this
+    round is left for the next round.
+    """
+    total = float(mesh.face_areas.sum())
+    frac = graph.chart_area / max(total, 1e-300)
+    small = (frac < tiny_area) | (graph.chart_faces < min_faces) | (
+        (graph.n_neighbours < 4) & (frac < max_merge_area))
+    cands = np.flatnonzero(small)
+    if len(cands) == 0:
+        return labels, 0
+    cands = cands[np.argsort(graph.chart_area[cands], kind="stable")]
+    normals, areas = mesh.face_normals, mesh.face_areas
+    order = np.argsort(graph.chart, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(graph.chart_faces)])
+    changed = np.zeros(graph.n_charts, dtype=bool)
+    new = labels.copy()
+    n = 0
+    for c in cands:
+        rows = (graph.pairs[:, 0] == c) | (graph.pairs[:, 1] == c)
+        nb = np.where(graph.pairs[rows, 0] == c, graph.pairs[rows, 1], graph.pairs[rows, 0])
+        if len(nb) == 0 or changed[nb].any():
+            continue  # a neighbour changed this round: decide on a fresh chart graph
+        faces = order[starts[c]:starts[c + 1]]
+        length = graph.pair_length[rows]
+        nb_labels = graph.chart_label[nb]
+        options = np.unique(nb_labels)
+        # a label whose opposite is also around would create an opposite-label boundary
+        safe = options[~np.isin(options ^ 1, nb_labels)]
+        best, best_score = None, -np.inf
+        for lab in (safe if len(safe) else options):
+            score = _fit(normals, areas, faces, int(lab)) + 1e-6 * length[nb_labels == lab].sum()
+            if score > best_score:
+                best, best_score = int(lab), score
+        new[faces] = best
+        changed[c] = True
+        n += 1
+    return new, n
+
+
+def fix_opposite_boundaries(mesh, labels, graph: FaceChartGraph, *, strip_rings: int = 1) -> tuple[np.ndarray, int]:
+    """Insert a strip of an orthogonal label along each boundary between opposite labels."""
+    from relupipe.state import LABEL_AXES
+
+    if len(graph.invalid_pairs) == 0:
+        return labels, 0
+    normals, areas = mesh.face_normals, mesh.face_areas
+    fp = graph.cut_face_pairs
+    ca, cb = graph.chart[fp[:, 0]], graph.chart[fp[:, 1]]
+    new = labels.copy()
+    touched = np.zeros(graph.n_charts, dtype=bool)
+    n = 0
+    for a, b in graph.invalid_pairs:
+        if touched[a] or touched[b]:
+            continue
+        rows = ((ca == a) & (cb == b)) | ((ca == b) & (cb == a))
+        side_faces = {a: np.unique(np.where(ca[rows] == a, fp[rows, 0], fp[rows, 1])),
+                      b: np.unique(np.where(ca[rows] == b, fp[rows, 0], fp[rows, 1]))}
+        both = np.concatenate([side_faces[a], side_faces[b]])
+        mean_n = (areas[both, None] * normals[both]).sum(0)
+        la = int(graph.chart_label[a])
+        cand = np.array([lab for lab in range(6) if lab // 2 != la // 2])
+        new_label = int(cand[np.argmax(LABEL_AXES[cand] @ mean_n)])
+        best_side, best_faces, best_score = None, None, -np.inf
+        for side in (a, b):
+            grown = _ring_grow(mesh, side_faces[side], graph.chart == side, strip_rings)
+            score = float((areas[grown] * (normals[grown] @ LABEL_AXES[new_label])).sum() / max(areas[grown].sum(), 1e-300))
+            if score > best_score:
+                best_side, best_faces, best_score = side, grown, score
+        new[best_faces] = new_label
+        touched[[a, b]] = True
+        n += 1
+    return new, n
+
+
+def fix_corners(mesh, labels, graph: FaceChartGraph, *, keep_labels: bool = True) -> tuple[np.ndarray, int]:
+    """Relabel the one-ring of every invalid corner by the label closest to its vertex normal."""
+    from relupipe.state import LABEL_AXES
+
+    corners = graph.invalid_corners
+    if len(corners) == 0:
+        return labels, 0
+    F = mesh.faces
+    new = labels.copy()
+    vn = mesh.vertex_normals[corners] @ LABEL_AXES.T  # (K, 6)
+    mark = np.full(mesh.n_vertices, -1, dtype=np.int64)
+    mark[corners] = np.arange(len(corners))
+    inc = mark[F]  # (M, 3) corner index of each face corner, -1 if none
+    fi, ki = np.nonzero(inc >= 0)
+    ci = inc[fi, ki]
+    if keep_labels:
+        present = np.zeros((len(corners), 6), dtype=bool)
+        present[ci, labels[fi]] = True
+        vn = np.where(present, vn, -np.inf)
+    target = np.argmax(vn, axis=1)
+    new[fi] = target[ci]  # a face touching two corners takes one of them: fine for a repair step
+    return new, len(corners)
+
+
+def split_large_charts(mesh, labels, graph: FaceChartGraph, *, threshold: float) -> tuple[np.ndarray, int]:
+    """Split charts with < 4 neighbours: faces whose second-best label nearly fits take it."""
+    from relupipe.state import LABEL_AXES
+
+    bad = graph.invalid_charts
+    if len(bad) == 0:
+        return labels, 0
+    dots = mesh.face_normals @ LABEL_AXES.T
+    own = np.take_along_axis(dots, labels[:, None], axis=1)[:, 0]
+    masked = dots.copy()
+    masked[np.arange(len(labels)), labels] = -np.inf
+    masked[np.arange(len(labels)), labels ^ 1] = -np.inf
+    second = np.argmax(masked, axis=1)
+    sdot = masked[np.arange(len(labels)), second]
+    in_bad = np.isin(graph.chart, bad)
+    pick = in_bad & (sdot > threshold * own)
+    new = labels.copy()
+    new[pick] = second[pick]
+    return new, int(np.count_nonzero(pick))
+
+
+def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.002, max_merge_area: float = 0.05,
+                  min_faces: int = 0, strip_rings: int = 1, corner_keep_labels: bool = True,
+                  split_threshold: float | None = None) -> tuple[np.ndarray, dict]:
+    """Apply the repair operators in rounds until the labeling is valid or nothing changes.
+
+    Returns the repaired labels and a report (validity before/after, operator counts, rounds).
+    """
+    labels = np.asarray(labels, dtype=np.int64).copy()
+    graph = FaceChartGraph(mesh, labels)
+    before = graph.report()
+    ops = {"small_charts": 0, "opposite_boundaries": 0, "corners": 0, "splits": 0}
+    rounds = 0
+    seen = {labels.tobytes()}
+    for rounds in range(1, max_rounds + 1):
+        if graph.valid:
+            rounds -= 1
+            break
+        steps = (
+            ("small_charts", lambda g, l: relabel_small_charts(mesh, l, g, tiny_area=tiny_area,
+                                                               max_merge_area=max_merge_area, min_faces=min_faces)),
+            ("opposite_boundaries", lambda g, l: fix_opposite_boundaries(mesh, l, g, strip_rings=strip_rings)),
+            ("corners", lambda g, l: fix_corners(mesh, l, g, keep_labels=corner_keep_labels)),
+            ("splits", lambda g, l: split_large_charts(mesh, l, g, threshold=split_threshold)),
+        )
+        changed = False
+        score = _badness(graph)
+        for name, op in steps:
+            if name == "splits" and split_threshold is None:
+                continue
+            new, count = op(graph, labels)
+            if not count or np.array_equal(new, labels):
+                continue
+            new_graph = FaceChartGraph(mesh, new)
+            # accept a step that lowers the invalidity count, or keeps it while removing charts
+            # (merges make progress the count does not always show)
+            if _badness(new_graph) < score or (_badness(new_graph) == score and new_graph.n_charts < graph.n_charts):
+                ops[name] += count
+                labels, graph = new, new_graph
+                changed = True
+                break  # one operator per round, on a fresh chart graph
+        key = labels.tobytes()
+        if not changed or key in seen:  # nothing to do, or a cycle
+            break
+        seen.add(key)
+    after = graph.report()
+    return labels, {"before": before, "after": after, "operators": ops, "rounds": rounds}
+
+
+class RepairConfig(StageConfig):
+    max_rounds: int = Field(100, ge=0, description="at most this many operator applications")
+    tiny_area: float = Field(0.002, ge=0, le=1, description="charts below this fraction of the total area are merged")
+    max_merge_area: float = Field(
+        0.05, ge=0, le=1, description="charts with < 4 neighbours below this area fraction take a neighbour's label")
+    min_faces: int = Field(0, ge=0, description="charts with fewer faces are merged too")
+    strip_rings: int = Field(1, ge=1, description="width in face rings of the strip inserted along an opposite-label boundary")
+    corner_keep_labels: bool = Field(True, description="an invalid corner's new label is one already present around it")
+    split_threshold: float | None = Field(
+        None, ge=0, le=1, description="(off by default) large charts with < 4 neighbours: faces with n.a2 > t n.a1 take their second label a2")
+
+
+class Repair(Stage):
+    """Make a per-face labeling valid: remove opposite-label boundaries, small charts, bad corners."""
+
+    Config = RepairConfig
+    reads = ("mesh", "labels")
+    writes = ("labels",)
+
+    def run(self, state) -> None:
+        mesh, labels = state.require("mesh", "labels")
+        c = self.config
+        new, report = repair_labels(mesh, labels, max_rounds=c.max_rounds, tiny_area=c.tiny_area,
+                                    max_merge_area=c.max_merge_area, min_faces=c.min_faces,
+                                    strip_rings=c.strip_rings, corner_keep_labels=c.corner_keep_labels,
+                                    split_threshold=c.split_threshold)
+        state.labels = new
+        # the field (if any) no longer matches the labels: stages downstream that need a field
+        # must re-optimize it from the labels (labels initializer)
+        state.metrics.setdefault("repair", {}).update(report)

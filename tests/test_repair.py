@@ -1,0 +1,101 @@
+"""Validity repair of per-face labelings (plugins/stages/repair.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relupipe.mesh import Mesh
+from relupipe.state import LABEL_AXES, State
+from plugins.stages.repair import FaceChartGraph, Repair, fix_opposite_boundaries, repair_labels
+
+
+@pytest.fixture(scope="module")
+def sphere() -> Mesh:
+    import trimesh
+
+    return Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=3))
+
+
+def centroid_labels(m: Mesh) -> np.ndarray:
+    c = m.vertices[m.faces].mean(axis=1)
+    return np.argmax(c @ LABEL_AXES.T, axis=1)
+
+
+def cap(m: Mesh, direction, cos_min: float) -> np.ndarray:
+    c = m.vertices[m.faces].mean(axis=1)
+    c /= np.linalg.norm(c, axis=1, keepdims=True)
+    return np.flatnonzero(c @ np.asarray(direction, float) > cos_min)
+
+
+def test_graph_of_a_valid_labeling(sphere):
+    g = FaceChartGraph(sphere, centroid_labels(sphere))
+    assert g.n_charts == 6 and g.valid
+    assert len(g.pairs) == 12 and np.all(g.n_neighbours == 4)
+    assert len(g.corner_vertices) == 8
+
+
+def test_valid_labeling_is_left_alone(sphere):
+    labels = centroid_labels(sphere)
+    new, report = repair_labels(sphere, labels)
+    assert np.array_equal(new, labels) and report["rounds"] == 0
+
+
+def test_opposite_island_is_removed(sphere):
+    labels = centroid_labels(sphere)
+    bad = labels.copy()
+    bad[cap(sphere, [0, 0, 1], 0.97)] = 5  # a -Z island inside +Z: opposite boundary, 1 neighbour
+    g = FaceChartGraph(sphere, bad)
+    assert len(g.invalid_pairs) == 1 and not g.valid
+    new, report = repair_labels(sphere, bad)
+    assert report["after"]["valid"] and np.array_equal(new, labels)
+
+
+def test_chart_with_three_neighbours_is_merged(sphere):
+    labels = centroid_labels(sphere)
+    bad = labels.copy()
+    # a small +X patch at the corner of -X, +Y and +Z touches three charts
+    corner = np.array([-1.0, 1.0, 1.0]) / np.sqrt(3)
+    patch = cap(sphere, corner, 0.985)
+    bad[patch] = 0  # +X next to -X: also an opposite boundary
+    g = FaceChartGraph(sphere, bad)
+    assert not g.valid
+    assert g.n_neighbours[g.chart[patch[0]]] == 3
+    new, report = repair_labels(sphere, bad)
+    assert report["after"]["valid"] and report["after"]["charts"] == 6
+
+
+def test_tiny_chart_is_merged(sphere):
+    labels = centroid_labels(sphere)
+    bad = labels.copy()
+    f = np.argmax(sphere.vertices[sphere.faces].mean(axis=1)[:, 0])  # one face of +X relabeled +Y
+    bad[f] = 2
+    assert FaceChartGraph(sphere, bad).n_charts == 7
+    new, report = repair_labels(sphere, bad)
+    assert report["after"]["valid"] and np.array_equal(new, labels)
+    assert report["operators"]["small_charts"] >= 1
+
+
+def test_opposite_boundary_gets_an_orthogonal_strip(sphere):
+    # two hemispheres +X / -X: one long boundary between opposite labels
+    c = sphere.vertices[sphere.faces].mean(axis=1)
+    labels = np.where(c[:, 0] > 0, 0, 1)
+    g = FaceChartGraph(sphere, labels)
+    assert len(g.invalid_pairs) == 1
+    new, n = fix_opposite_boundaries(sphere, labels, g)
+    assert n == 1
+    g2 = FaceChartGraph(sphere, new)
+    assert len(g2.invalid_pairs) == 0
+    strip = new != labels
+    assert strip.any() and np.all(new[strip] // 2 != 0)  # strip label is a Y or Z label
+
+
+def test_stage(tmp_path, sphere):
+    state = State(out_dir=tmp_path)
+    state.mesh = sphere
+    labels = centroid_labels(sphere)
+    labels[cap(sphere, [0, 0, 1], 0.97)] = 5
+    state.labels = labels
+    Repair().run(state)
+    assert state.metrics["repair"]["after"]["valid"]
+    assert not state.metrics["repair"]["before"]["valid"]
