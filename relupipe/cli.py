@@ -176,5 +176,46 @@ def stages(name):
                 click.echo(f"      {row['help']}")
 
 
+@main.command()
+@click.argument("input_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--pipeline", "-p", "pipeline_file", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Pipeline YAML applied to every mesh (${input} is set to each mesh).")
+@click.option("--out", "-o", type=click.Path(file_okay=False, path_type=Path), default=Path("runs"),
+              show_default=True, help="Output root: OUT/<mesh name>/ per mesh, summary.csv/json, report.html.")
+@click.option("--workers", "-j", type=click.IntRange(min=1), default=None,
+              help="Parallel meshes (default: CPU cores; Ray: its CPU slots).")
+@click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: spawn worker processes; ray: Ray tasks (pip install 'relupipe[ray]').")
+@click.option("--address", default=None, help="Ray cluster to join (ray: only); default starts Ray locally.")
+@click.option("--resume", is_flag=True, help="Skip meshes whose run folder is complete; redo the others.")
+@click.option("--timeout", type=click.FloatRange(min=0), default=None, metavar="SECONDS",
+              help="Per-mesh time limit; a mesh running longer is killed and reported failed.")
+@click.option("--pattern", default=None, metavar="GLOB",
+              help="Only files whose name or relative path matches GLOB (e.g. '*.mesh', 'hex/*').")
+@set_option
+@var_option
+@click.option("--device", default="cpu", show_default=True, help="Torch device: cpu, cuda, cuda:1 ...")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed (runs are deterministic).")
+@click.option("--gpus-per-task", type=click.FloatRange(min=0), default=None,
+              help="Ray GPUs per mesh (default 1 with --device cuda, else 0).")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@guarded
+def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeout, pattern, sets, var,
+          device, seed, gpus_per_task, quiet):
+    """Run a pipeline on every mesh file below INPUT_DIR (recursively)."""
+    from .batch import run_batch
+
+    check_device(device)
+    result = run_batch(input_dir, pipeline_file, out, workers=workers, engine=engine, address=address,
+                       resume=resume, timeout=timeout, pattern=pattern, sets=_assignments(sets, "--set"),
+                       variables=dict(_assignments(var, "--var")), device=device, seed=seed,
+                       gpus_per_task=gpus_per_task, progress=not quiet)
+    c = result.counts
+    click.echo(f"{c['ok']} ok, {c['failed']} failed, {c['skipped']} skipped"
+               + (f", {c['pending'] + c['interrupted']} not done (interrupted)" if result.interrupted else "")
+               + f"; summary: {result.out / 'summary.csv'}, report: {result.out / 'report.html'}")
+    sys.exit(result.exit_code)
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
