@@ -150,6 +150,7 @@ class Graphcut(Stage):
             pair_sigma=c.pair_sigma, n_iter=c.n_iter, count_pairs_twice=c.count_pairs_twice,
             edge_length_weighting=c.edge_length_weighting, scale=c.scale)
         state.labels = labels
+        state.extras["labels"] = labels  # for the labels initializer of the field
         state.metrics.setdefault("graphcut", {}).update(
             {"seconds": time.perf_counter() - t0, "faces": int(mesh.n_faces),
              "label_counts": np.bincount(labels, minlength=6).tolist()})

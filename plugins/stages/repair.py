@@ -346,6 +346,7 @@ class Repair(Stage):
                                     strip_rings=c.strip_rings, corner_keep_labels=c.corner_keep_labels,
                                     split_threshold=c.split_threshold)
         state.labels = new
+        state.extras["labels"] = new  # for the labels initializer of the field
         # the field (if any) no longer matches the labels: stages downstream that need a field
         # must re-optimize it from the labels (labels initializer)
         state.metrics.setdefault("repair", {}).update(report)

@@ -1,0 +1,54 @@
+"""``feature_smoothness``: field smoothness that is cheap to cut across sharp edges.
+
+    L = sum_e w_e ||F_i - F_j||^2 / sum_e w_e,   w_e = max(floor, exp(-0.5 ((n_p . n_q - 1) / sigma)^2))
+
+over mesh edges (i, j) with faces p and q on their two sides: the PolyCut / Evocube
+neighbour weight (sigma 0.25), 1 on flat regions and about exp(-8) across a right-angle
+edge, so the field may change there and boundaries settle on sharp features. Boundary edges
+get weight 1. Dividing by the weight sum keeps the value independent of the resolution's
+edge count; the field's own scale (values of order 1) makes it independent of the mesh size.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from relupipe.loss import Loss
+from relupipe.stage import StageConfig
+
+
+class FeatureSmoothnessConfig(StageConfig):
+    sigma: float = Field(0.25, gt=0, description="width of the Gaussian weight in n_p.n_q - 1")
+    floor: float = Field(0.0, ge=0, le=1, description="smallest edge weight")
+
+
+def edge_weights(mt, sigma: float = 0.25, floor: float = 0.0):
+    """(E,) PolyCut/Evocube weight of every mesh edge from its two faces' normals."""
+    import torch
+
+    ef = mt.edge_faces
+    inner = ef[:, 1] >= 0
+    n = mt.face_normals
+    dots = torch.ones(len(ef), dtype=n.dtype, device=n.device)
+    a, b = ef[inner, 0], ef[inner, 1]
+    dots[inner] = (n[a] * n[b]).sum(-1)
+    w = torch.exp(-0.5 * ((dots - 1.0) / sigma) ** 2)
+    return torch.clamp(w, min=floor)
+
+
+class FeatureSmoothness(Loss):
+    """Edge-weighted ||F_i - F_j||^2 with weights that vanish across sharp dihedral edges."""
+
+    Config = FeatureSmoothnessConfig
+
+    def __call__(self, field, ctx):
+        mt = ctx.mesh
+        key = ("feature_smoothness_w", self.config.sigma, self.config.floor)
+        w = mt.cache.get(key)
+        if w is None:
+            w = edge_weights(mt, self.config.sigma, self.config.floor)
+            w = w / w.sum().clamp_min(1e-30)
+            mt.cache[key] = w
+        e = mt.edges
+        d = field[e[:, 0]] - field[e[:, 1]]
+        return (w.to(d.dtype) * (d * d).sum(-1)).sum()
