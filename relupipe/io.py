@@ -21,6 +21,8 @@ per-vertex and per-face arrays become PLY properties (a 2D attribute ``a`` of wi
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import re
 from pathlib import Path
@@ -75,13 +77,25 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
             mesh = _read_surface(p, ext)
     except MeshError as exc:
         raise exc.located(file=file)
+    except IndexError as exc:  # parsers index vertex arrays with the file's face indices
+        raise MeshError(f"faces index vertices that do not exist ({' '.join(str(exc).split())})",
+                        file=file, field="faces") from exc
     except Exception as exc:  # library parsers raise anything on garbage
         msg = " ".join(str(exc).split())[:200] or type(exc).__name__
-        raise MeshError(f"cannot read {ext[1:].upper()} file ({type(exc).__name__}: {msg})", file=file) from exc
+        field = "faces" if "face index" in msg.lower() else None
+        raise MeshError(f"cannot read {ext[1:].upper()} file ({type(exc).__name__}: {msg})",
+                        file=file, field=field) from exc
     mesh.name = p.stem
+    if mesh.n_faces == 0 and mesh.n_vertices == 0 and ext == ".obj" and _obj_has_vertices(p):
+        raise MeshError("mesh has no faces (the file lists vertices only)", file=file, field="faces")
     if mesh.n_vertices == 0 and mesh.n_faces == 0:
         raise MeshError(f"no mesh data found (not a valid {ext[1:].upper()} file?)", file=file)
     return mesh.validate(file)
+
+
+def _obj_has_vertices(p: Path) -> bool:
+    with open(p, "rb") as fh:
+        return re.search(rb"^\s*v\s", fh.read(), re.M) is not None
 
 
 def _read_surface(p: Path, ext: str) -> Mesh:
@@ -106,10 +120,10 @@ def _read_surface(p: Path, ext: str) -> Mesh:
         raw = loaded.metadata.get("_ply_raw", {})
         vraw = raw.get("vertex", {}).get("data")
         fraw = raw.get("face", {}).get("data")
-        if vraw is not None and len(vraw) == len(vertices):
+        if vraw is not None and _rows(vraw) == len(vertices):
             vertices = np.column_stack([np.asarray(vraw[c], dtype=np.float64) for c in "xyz"])
             vattr = _ply_attributes(vraw, skip={"x", "y", "z"})
-        if fraw is not None and len(fraw) == len(faces):
+        if fraw is not None and _rows(fraw) == len(faces):
             fattr = _ply_attributes(fraw, skip={"vertex_indices", "vertex_index"})
     elif ext == ".stl":
         vertices, inverse = np.unique(vertices, axis=0, return_inverse=True)
@@ -117,13 +131,27 @@ def _read_surface(p: Path, ext: str) -> Mesh:
     return Mesh(vertices, faces, vattr, fattr)
 
 
+def _rows(data) -> int:
+    """Row count of trimesh's raw PLY element: a structured array or a dict of arrays."""
+    if hasattr(data, "dtype"):
+        return len(data)
+    return len(next(iter(data.values()))) if len(data) else 0
+
+
 def _ply_attributes(data, skip: set[str]) -> dict[str, np.ndarray]:
-    names = [n for n in data.dtype.names if n not in skip]
+    # binary PLY: a structured array; ASCII PLY: a dict of arrays
+    fields = list(data.dtype.names) if hasattr(data, "dtype") else list(data)
+    names = [n for n in fields if n not in skip]
     out: dict[str, np.ndarray] = {}
+
+    def col(n):
+        a = np.asarray(data[n])
+        return a[:, 0] if a.ndim == 2 and a.shape[1] == 1 else a
+
     colors = [c for c in _COLOR_PROPS if c in names]
     if {"red", "green", "blue"} <= set(colors):
-        col = np.column_stack([np.asarray(data[c], dtype=np.float64) for c in colors])
-        out["color"] = col / 255.0 if np.issubdtype(data.dtype["red"], np.integer) else col
+        rgb = np.column_stack([np.asarray(col(c), dtype=np.float64) for c in colors])
+        out["color"] = rgb / 255.0 if np.issubdtype(col("red").dtype, np.integer) else rgb
         names = [n for n in names if n not in colors]
     groups: dict[str, list[tuple[int, str]]] = {}
     for n in names:
@@ -133,10 +161,10 @@ def _ply_attributes(data, skip: set[str]) -> dict[str, np.ndarray]:
     for base, parts in groups.items():
         parts.sort()
         if [k for k, _ in parts] == list(range(len(parts))) and base not in names:
-            out[base] = np.column_stack([np.asarray(data[n]) for _, n in parts])
+            out[base] = np.column_stack([col(n) for _, n in parts])
             names = [n for n in names if n not in {x for _, x in parts}]
     for n in names:
-        arr = np.asarray(data[n])
+        arr = col(n)
         if arr.dtype.kind in "iufb" and arr.ndim == 1:
             out[n] = arr.copy()
     return out
@@ -145,8 +173,13 @@ def _ply_attributes(data, skip: set[str]) -> dict[str, np.ndarray]:
 def _read_volume(p: Path) -> Mesh:
     import meshio
 
+    fmt = {".mesh": "medit", ".vtk": "vtk", ".vtu": "vtu"}[p.suffix.lower()]
     try:
-        m = meshio.read(str(p))
+        # an explicit format: without one meshio prints and calls sys.exit() on a bad file
+        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+            m = meshio.read(str(p), file_format=fmt)
+    except SystemExit as exc:
+        raise MeshError(f"cannot read {p.suffix[1:].upper()} file") from exc
     except meshio.ReadError as exc:
         raise MeshError(f"cannot read {p.suffix[1:].upper()} file: {' '.join(str(exc).split())}") from exc
     points = np.asarray(m.points, dtype=np.float64)

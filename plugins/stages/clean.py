@@ -22,7 +22,8 @@ class Clean(Stage):
     """Repair the mesh with pymeshlab: merge close vertices, drop bad faces, orient outward.
 
     In order: merge duplicate / close vertices, remove duplicate faces, remove null (zero-area)
-    faces, remove unreferenced vertices, repair non-manifold edges (removing faces) and
+    faces, remove unreferenced vertices, remove faces that hang off a non-manifold edge with a
+    boundary edge of their own (fins), repair remaining non-manifold edges (removing faces) and
     vertices (splitting them), orient faces coherently, then flip every closed component whose
     signed volume is negative. ``metrics["clean"]`` lists the vertex and face counts before and
     after each operation and what changed. When nothing changed the mesh (and its attributes)
@@ -71,9 +72,17 @@ def clean_mesh(mesh, config: CleanConfig | None = None):
     step("remove_null_faces", "meshing_remove_null_faces")
     step("remove_unreferenced_vertices", "meshing_remove_unreferenced_vertices")
     if config.repair_non_manifold:
+        before = counts()
+        cur = Mesh.from_pymeshlab(ms.current_mesh())
+        keep = _not_dangling(cur)
+        if not keep.all():
+            ms.clear()
+            ms.add_mesh(pymeshlab.Mesh(vertex_matrix=cur.vertices, face_matrix=cur.faces[keep].astype(np.int32)))
+        steps.append({"operation": "remove_dangling_faces", "vertices": [before[0], before[0]],
+                      "faces": [before[1], int(keep.sum())]})
         step("repair_non_manifold_edges", "meshing_repair_non_manifold_edges", method="Remove Faces")
         step("repair_non_manifold_vertices", "meshing_repair_non_manifold_vertices", vertdispratio=0)
-        step("remove_unreferenced_vertices_2", "meshing_remove_unreferenced_vertices")
+        step("remove_unreferenced_vertices_after_repair", "meshing_remove_unreferenced_vertices")
     m = ms.current_mesh()
     V = np.asarray(m.vertex_matrix(), dtype=np.float64)
     F = np.asarray(m.face_matrix(), dtype=np.int64)
@@ -111,6 +120,19 @@ def clean_mesh(mesh, config: CleanConfig | None = None):
     return out, report
 
 
+def _not_dangling(mesh):
+    """Mask of faces to keep: drops faces on a non-manifold edge that also have a boundary
+    edge (fins and flaps hanging off a closed surface), which pymeshlab's 'Remove Faces'
+    repair does not prefer over faces of the surface itself."""
+    import numpy as np
+
+    if mesh.n_faces == 0:
+        return np.ones(0, dtype=bool)
+    counts = mesh.edge_counts[mesh.face_edges]  # (M, 3)
+    dangling = np.any(counts > 2, axis=1) & np.any(counts == 1, axis=1)
+    return ~dangling
+
+
 def _changes(steps) -> dict:
     """What each operation changed, leaving out those that changed nothing."""
     out = {}
@@ -119,12 +141,8 @@ def _changes(steps) -> dict:
             if s["faces_flipped"]:
                 out[s["operation"]] = {"faces_flipped": s["faces_flipped"]}
             continue
-        dv = s["vertices"][0] - s["vertices"][1]
-        df = s["faces"][0] - s["faces"][1]
-        if dv or df:
-            prev = out.setdefault(s["operation"].removesuffix("_2"), {"vertices_removed": 0, "faces_removed": 0})
-            prev["vertices_removed"] += dv
-            prev["faces_removed"] += df
+        if s["vertices"][0] != s["vertices"][1] or s["faces"][0] != s["faces"][1]:
+            out[s["operation"]] = {"vertices": list(s["vertices"]), "faces": list(s["faces"])}
     return out
 
 
