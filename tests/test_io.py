@@ -41,8 +41,11 @@ def test_tet_mambo_b0_boundary():
     assert m.n_vertices == np.unique(m.faces).size == 498
     lo, hi = m.vertices.min(0), m.vertices.max(0)
     np.testing.assert_allclose(hi - lo, [10, 5, 5])
-    # a closed box of 10 x 5 x 5 has volume 250 at most; the tet mesh's boundary is a box
-    assert m.signed_volume == pytest.approx(m.signed_volume)  # finite
+    # the boundary encloses exactly the tets' total volume
+    vol = meshio.read(shared_mesh("tet_mambo_B0.mesh"))
+    p = vol.points[vol.cells_dict["tetra"]]
+    tets = np.abs(np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))) / 6
+    assert m.signed_volume == pytest.approx(tets.sum(), rel=1e-9)
 
 
 def test_hex_block_out_boundary():

@@ -1,0 +1,317 @@
+"""The command line through click's runner: run, validate, stages, bad input, --debug, plugins."""
+
+from __future__ import annotations
+
+import json
+import re
+import textwrap
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest import PIPELINES, ROOT, shared_mesh
+from relupipe.cli import main
+
+
+@pytest.fixture
+def runner(monkeypatch):
+    monkeypatch.chdir(ROOT)  # pipelines name samples/ relative to the repository root
+    return CliRunner()
+
+
+def invoke(runner, *args):
+    return runner.invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def write(path, text):
+    path.write_text(textwrap.dedent(text).lstrip())
+    return path
+
+
+def error_lines(result) -> list[str]:
+    """stderr without the progress lines ("[1/3] load")."""
+    return [line for line in result.stderr.splitlines()
+            if line.strip() and not re.match(r"\[\d+/\d+\] ", line)]
+
+
+def assert_one_line_error(result, *needles):
+    assert result.exit_code != 0
+    lines = error_lines(result)
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: ")
+    assert "Traceback" not in result.output
+    for n in needles:
+        assert str(n) in lines[0], lines[0]
+    return lines[0]
+
+
+def assert_nothing_written(out_root):
+    """No run folder, no partial folder: a failed run leaves the output root as it was."""
+    if out_root.exists():
+        assert [p.name for p in out_root.iterdir()] == []
+
+
+# --- good runs ------------------------------------------------------------------------------
+
+
+def test_run_default_pipeline(runner, tmp_path):
+    out = tmp_path / "runs"
+    r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--out", out)
+    assert r.exit_code == 0, r.output
+    assert r.stdout.strip() == f"results: {out / 'lblock'}"
+    run_dir = out / "lblock"
+    assert {"surface.ply", "metrics.json", "run.json"} <= {p.name for p in run_dir.iterdir()}
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["input"]["faces"] == 1792 and metrics["clean"]["changed"] is False
+    assert [p.name for p in out.iterdir()] == ["lblock"]  # no partial folder left behind
+
+
+def test_run_volume_mesh_with_input_and_set(runner, tmp_path):
+    out = tmp_path / "runs"
+    spec = write(tmp_path / "p.yaml", """
+        vars: {input: samples/lblock.obj}
+        stages:
+          - type: load
+          - type: remesh
+            edge_percent: 10
+            iterations: 2
+          - type: export
+    """)
+    r = invoke(runner, "--debug", "run", spec, "--input", shared_mesh("tet_mambo_B0.mesh"), "--out", out,
+               "--set", "remesh.edge_percent=8", "-q")
+    assert r.exit_code == 0, r.output
+    m = json.loads((out / "tet_mambo_B0" / "metrics.json").read_text())
+    assert m["input"]["faces"] == 992
+    assert m["remesh"]["target_edge_length"] == pytest.approx(0.08 * m["input"]["bbox_diagonal"])
+
+
+def test_icosphere_pipeline(runner, tmp_path):
+    spec = write(tmp_path / "sphere.yaml", """
+        name: sphere
+        stages:
+          - type: icosphere
+            vertices: 5000
+          - type: subdivide
+            method: midpoint
+          - type: export
+            filename: sphere.obj
+    """)
+    r = invoke(runner, "run", spec, "--out", tmp_path / "o")
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "o" / "sphere" / "metrics.json").read_text())
+    assert m["input"]["vertices"] == 2562 and m["subdivide"]["faces"] == [5120, 20480]
+
+
+# --- validate and stages --------------------------------------------------------------------
+
+
+def test_validate_reports_every_problem_with_lines(runner, tmp_path):
+    spec = write(tmp_path / "bad.yaml", """
+        vars: {input: samples/lblock.obj}
+        stages:
+          - type: load
+          - type: claen
+          - type: remesh
+            edge_procent: 2
+          - type: subdivide
+            iterations: many
+          - type: export
+    """)
+    r = invoke(runner, "validate", spec)
+    assert r.exit_code != 0
+    lines = error_lines(r)
+    assert len(lines) == 3, r.stderr
+    assert f"{spec}:4" in lines[0] and "claen" in lines[0] and "did you mean 'clean'" in lines[0]
+    assert f"{spec}:6" in lines[1] and "edge_procent" in lines[1] and "did you mean 'edge_percent'" in lines[1]
+    assert f"{spec}:8" in lines[2] and "iterations" in lines[2] and "many" in lines[2]
+    assert "Traceback" not in r.output
+
+
+def test_validate_ok(runner):
+    r = invoke(runner, "validate", PIPELINES / "polycube.yaml")
+    assert r.exit_code == 0 and "ok" in r.stdout
+
+
+def test_stages_lists_preparation_stages(runner):
+    r = invoke(runner, "stages")
+    assert r.exit_code == 0, r.output
+    listed = {line.split()[0] for line in r.stdout.splitlines() if line.startswith("  ")}
+    assert {"load", "icosphere", "clean", "remesh", "subdivide", "export"} <= listed
+    assert "Repair the mesh with pymeshlab" in r.stdout
+
+
+def test_stages_clean_shows_options(runner):
+    r = invoke(runner, "stages", "clean")
+    assert r.exit_code == 0, r.output
+    out = r.stdout
+    assert "merge_tolerance: float = 1e-06" in out
+    assert "repair_non_manifold: bool = True" in out
+    assert "fraction of the bounding-box" in out
+    assert "reads: mesh" in out
+
+
+def test_stages_remesh_options(runner):
+    out = invoke(runner, "stages", "remesh").stdout
+    for opt in ("edge_length", "edge_percent", "feature_angle", "iterations"):
+        assert f"{opt}:" in out
+
+
+# --- bad input ------------------------------------------------------------------------------
+
+TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\n"
+BAD_MESHES = {
+    "empty": ("m.obj", b"", "empty"),
+    "garbage": ("m.ply", b"\x00\xffnot a mesh\x13" * 30, "cannot read PLY"),
+    "garbage_obj": ("m.obj", b"\x00\xffnot a mesh\x13" * 30, "binary data"),
+    "garbage_mesh": ("m.mesh", b"\x00\xffnot a mesh\x13" * 30, "cannot read MESH"),
+    "nan": ("m.obj", (TRI.replace("v 1 0 0", "v 1 nan 0") + "f 1 2 3\n").encode(), "field 'vertices'"),
+    "bad_index": ("m.off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 3\n", "field 'faces'"),
+    "no_faces": ("m.obj", TRI.encode(), "no faces"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_MESHES))
+def test_bad_mesh_one_line_error_and_earlier_result_kept(runner, tmp_path, case):
+    name, data, needle = BAD_MESHES[case]
+    out = tmp_path / "runs"
+    mesh = tmp_path / name
+    good = read_sample_as(mesh)
+    r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--input", mesh, "--out", out)
+    assert r.exit_code == 0, r.output
+    before = {p.name: p.read_bytes() for p in (out / "m").iterdir()}
+    assert good and "surface.ply" in before
+
+    mesh.write_bytes(data)
+    r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--input", mesh, "--out", out)
+    assert_one_line_error(r, mesh, "stage 'load'", needle)
+    # the earlier result is intact and nothing else (no partial folder) was written
+    assert [p.name for p in out.iterdir()] == ["m"]
+    assert {p.name: p.read_bytes() for p in (out / "m").iterdir()} == before
+
+
+def read_sample_as(path):
+    """Write the L-block sample in ``path``'s format (the earlier, good result)."""
+    from relupipe.generators import lblock
+    from relupipe.io import write_mesh
+
+    if path.suffix == ".mesh":  # a volume: one tet
+        import meshio
+
+        pts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
+        meshio.write(str(path), meshio.Mesh(pts, [("tetra", np.array([[0, 1, 2, 3]]))]))
+        return True
+    write_mesh(lblock(n=1), path)
+    return True
+
+
+def test_missing_mesh(runner, tmp_path):
+    out = tmp_path / "runs"
+    r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--input", tmp_path / "nope.obj", "--out", out)
+    assert_one_line_error(r, "nope.obj", "not found")
+    assert_nothing_written(out)
+
+
+def test_missing_pipeline(runner, tmp_path):
+    r = invoke(runner, "run", tmp_path / "nope.yaml", "--out", tmp_path / "runs")
+    assert_one_line_error(r, "nope.yaml", "not found")
+
+
+SPEC_ERRORS = {
+    "unknown_stage": ("stages:\n  - type: load\n  - type: remesch\n", ["remesch", "did you mean 'remesh'", ":3"]),
+    "misspelt_option": ("stages:\n  - type: load\n  - type: clean\n    merge_tolerence: 0.1\n",
+                        ["merge_tolerence", "did you mean 'merge_tolerance'", ":4", "stage 'clean'"]),
+    "wrong_type": ("stages:\n  - type: load\n  - type: subdivide\n    iterations: lots\n",
+                   ["iterations", "lots", ":4", "stage 'subdivide'"]),
+    "wrong_literal": ("stages:\n  - type: load\n  - type: subdivide\n    method: butterfly\n",
+                      ["method", "butterfly", ":4"]),
+    "yaml_syntax": ("stages:\n  - type: load\n  - type: [clean\n", ["YAML", ":4"]),
+    "yaml_indent": ("stages:\n  - type: load\n   path: x\n", ["YAML", ":3"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SPEC_ERRORS))
+def test_bad_spec_one_line_error(runner, tmp_path, case):
+    text, needles = SPEC_ERRORS[case]
+    spec = tmp_path / "p.yaml"
+    spec.write_text("vars: {input: samples/lblock.obj}\n" + text)
+    out = tmp_path / "runs"
+    line = assert_one_line_error(invoke(runner, "run", spec, "--out", out), spec)
+    for n in needles:
+        n = n.replace(":", f"{spec}:", 1) if n.startswith(":") else n
+        if n.startswith(str(spec)):  # line numbers count the vars line prepended above
+            n = f"{spec}:{int(n.rsplit(':', 1)[1]) + 1}"
+        assert n in line, line
+    assert_nothing_written(out)
+
+
+def test_bad_set_option(runner, tmp_path):
+    r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--out", tmp_path / "runs",
+               "--set", "clean.merge_tolerance=-1")
+    assert_one_line_error(r, "stage 'clean'", "merge_tolerance")
+    assert_nothing_written(tmp_path / "runs")
+
+
+def test_debug_shows_traceback(runner, tmp_path):
+    bad = tmp_path / "m.obj"
+    bad.write_bytes(b"")
+    args = ["run", PIPELINES / "polycube.yaml", "--input", bad, "--out", tmp_path / "runs"]
+    plain = invoke(runner, *args)
+    assert plain.exit_code != 0 and "Traceback" not in plain.output
+    debug = invoke(runner, "--debug", *args)
+    assert debug.exit_code != 0 and "Traceback" in debug.stderr and "MeshError" in debug.stderr
+
+
+# --- out-of-tree plugin ---------------------------------------------------------------------
+
+PLUGIN = '''
+"""A third-party stage, found by module:Class."""
+from pydantic import Field
+from relupipe.stage import Stage, StageConfig
+
+
+class Scale(Stage):
+    """Scale the mesh about the origin."""
+
+    class Config(StageConfig):
+        factor: float = Field(2.0, gt=0, description="scale factor")
+
+    reads = ("mesh",)
+    writes = ("mesh", "metrics")
+
+    def run(self, state):
+        mesh = state.require("mesh")
+        state.mesh = mesh.copy(vertices=mesh.vertices * self.config.factor)
+        state.metrics["scale"] = {"factor": self.config.factor, "volume": state.mesh.signed_volume}
+'''
+
+
+def test_out_of_tree_plugin(runner, tmp_path, monkeypatch):
+    (tmp_path / "rp_cli_plugin.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = write(tmp_path / "p.yaml", """
+        vars: {input: samples/lblock.obj}
+        stages:
+          - type: load
+          - type: rp_cli_plugin:Scale
+            name: grow
+            factor: 3
+          - type: export
+    """)
+    out = tmp_path / "runs"
+    r = invoke(runner, "run", spec, "--out", out, "--set", "grow.factor=2")
+    assert r.exit_code == 0, r.output
+    m = json.loads((out / "lblock" / "metrics.json").read_text())
+    assert m["scale"] == {"factor": 2.0, "volume": pytest.approx(3.0 * 8)}
+    help_ = invoke(runner, "stages", "rp_cli_plugin:Scale")
+    assert help_.exit_code == 0 and "factor: float = 2.0" in help_.stdout and "scale factor" in help_.stdout
+    bad = invoke(runner, "validate", spec, "--set", "grow.factr=2")
+    assert bad.exit_code != 0 and "did you mean 'factor'" in bad.stderr
+
+
+def test_unimportable_plugin(runner, tmp_path):
+    spec = write(tmp_path / "p.yaml", """
+        stages:
+          - type: no_such_module_xyz:Stage
+    """)
+    assert_one_line_error(invoke(runner, "run", spec, "--out", tmp_path / "runs"), "no_such_module_xyz", f"{spec}:2")
