@@ -1,13 +1,16 @@
 """Meshes relupipe makes itself: icospheres and CAD-like blocks.
 
 * ``icosphere``: a subdivided icosahedron. Subdivision level k has exactly 10 * 4**k + 2
-  vertices (12, 42, 162, 642, 2562, 10242, ...); ``target_vertices`` picks the level whose
-  count is closest (ties go to the finer level). Counts between levels are not made: every
-  vertex of a subdivided icosahedron has the same valence and the triangles are nearly
-  equal, which a decimated or remeshed sphere would lose. The thesis's "5,000-vertex" sphere
-  is therefore level 5 (10,242 vertices) when asked for 5,000 with ``round="up"``, or level 4
-  (2,562) by closeness: |5000 - 2562| = 2438 < |5000 - 10242| = 5242, so the default picks
-  2,562. Say ``subdivisions=`` to choose a level explicitly.
+  vertices (12, 42, 162, 642, 2562, 10242, ...), and counts between levels are not made:
+  every vertex of a subdivided icosahedron has valence 5 or 6 and the triangles are nearly
+  equal, which a decimated or remeshed sphere would lose. ``target_vertices`` picks a level:
+  by default (``round="up"``) the coarsest level with at least the target, which is what the
+  thesis's generator does (it subdivides until the target is reached); ``round="nearest"``
+  takes the level with the closest count, ``round="down"`` the finest one not above it. The
+  thesis's "5,000-vertex" sphere is thus level 5, 10,242 vertices (the sphere MISSION.md's
+  reference figures use); by closeness it would be level 4, 2,562 vertices
+  (|5000 - 2562| = 2438 < 5242), though on a log scale the two are equally far (x1.95 and
+  x2.05). Say ``subdivisions=`` to choose a level explicitly.
 * ``block_from_cells``: the closed, outward surface of a union of unit cubes on a grid, every
   cube face split into n x n squares of two triangles each (uniform triangles, exactly welded
   integer lattice vertices). ``lblock`` and ``stepblock`` are two such CAD-like samples.
@@ -24,11 +27,12 @@ def icosphere_vertex_count(subdivisions: int) -> int:
     return 10 * 4 ** int(subdivisions) + 2
 
 
-def icosphere_level(target_vertices: int, round: str = "nearest") -> int:
-    """Subdivision level whose vertex count is closest to ``target_vertices``.
+def icosphere_level(target_vertices: int, round: str = "up") -> int:
+    """Subdivision level for ``target_vertices`` (levels 0..10).
 
-    ``round``: "nearest" (ties to the finer level), "up" (smallest level with at least the
-    target) or "down" (largest level with at most the target, at least 0).
+    ``round``: "up" (coarsest level with at least the target; the default), "nearest"
+    (closest count, ties to the finer level) or "down" (finest level with at most the
+    target, at least 0).
     """
     if target_vertices < 1:
         raise ValueError("target_vertices must be positive")
@@ -46,12 +50,12 @@ def icosphere_level(target_vertices: int, round: str = "nearest") -> int:
 
 
 def icosphere(target_vertices: int | None = None, subdivisions: int | None = None,
-              radius: float = 1.0, round: str = "nearest") -> Mesh:
-    """Subdivided icosahedron, outward, by level or by closest vertex count (see module doc)."""
+              radius: float = 1.0, round: str = "up") -> Mesh:
+    """Subdivided icosahedron, outward, by level or by target vertex count (see module doc)."""
     import trimesh
 
     if subdivisions is None:
-        subdivisions = icosphere_level(target_vertices if target_vertices is not None else 2562, round)
+        subdivisions = icosphere_level(target_vertices if target_vertices is not None else 5000, round)
     if not 0 <= subdivisions <= 8:
         raise ValueError(f"subdivisions must be in 0..8, got {subdivisions}")
     tm = trimesh.creation.icosphere(subdivisions=int(subdivisions), radius=float(radius))

@@ -3,7 +3,11 @@
 ``read_mesh(path)`` returns one triangle ``Mesh`` for every format relupipe accepts:
 
 * surfaces: OBJ, OFF, PLY, STL (trimesh, never processed, so vertex order is the file's;
-  STL vertices are welded by exact coordinates since STL stores three corners per facet);
+  STL vertices are welded by exact coordinates since STL stores three corners per facet).
+  trimesh rather than open3d: open3d splits OBJ vertices at texture seams (org_spot.obj:
+  3,225 vertices instead of the file's 2,930, so the surface is no longer closed), cannot
+  read PLY face properties, and, like trimesh, returns an empty mesh instead of raising on
+  a bad file, which is checked here;
 * volumes: tetrahedral VTK / VTU / Medit ``.mesh`` and hexahedral ``.mesh`` / VTK (HexaLab's
   formats), read with meshio and reduced to their boundary surface: the cell faces used by
   exactly one cell, each oriented away from its cell's centroid (so outward), quads split into

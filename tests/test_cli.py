@@ -91,7 +91,7 @@ def test_icosphere_pipeline(runner, tmp_path):
         name: sphere
         stages:
           - type: icosphere
-            vertices: 5000
+            vertices: 2000
           - type: subdivide
             method: midpoint
           - type: export

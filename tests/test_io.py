@@ -76,8 +76,8 @@ def test_inverted_tets_still_give_outward_boundary(tmp_path):
         assert m.n_faces == 4 and m.signed_volume == pytest.approx(1 / 6)
 
 
-def test_hex_vtu_two_cells(tmp_path):
-    """Two hexes sharing a face: 10 boundary quads -> 20 outward triangles (VTU)."""
+def test_hex_two_cells(tmp_path):
+    """Two hexes sharing a face: 10 boundary quads -> 20 outward triangles (VTU, VTK, Medit)."""
     grid = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1, 2)], dtype=float)
     idx = {tuple(p): i for i, p in enumerate(grid.astype(int))}
 
@@ -85,11 +85,12 @@ def test_hex_vtu_two_cells(tmp_path):
         c = [(x0, 0, 0), (x0 + 1, 0, 0), (x0 + 1, 1, 0), (x0, 1, 0)]
         return [idx[p] for p in c] + [idx[(p[0], p[1], 1)] for p in c]
 
-    path = tmp_path / "hex.vtu"
-    meshio.write(str(path), meshio.Mesh(grid, [("hexahedron", np.array([hexa(0), hexa(1)]))]))
-    m = read_mesh(path)
-    assert m.n_faces == 20 and m.n_vertices == 12
-    assert m.is_closed and coherent(m) and m.signed_volume == pytest.approx(2.0)
+    for ext in (".vtu", ".vtk", ".mesh"):
+        path = tmp_path / f"hex{ext}"
+        meshio.write(str(path), meshio.Mesh(grid, [("hexahedron", np.array([hexa(0), hexa(1)]))]))
+        m = read_mesh(path)
+        assert m.n_faces == 20 and m.n_vertices == 12
+        assert m.is_closed and coherent(m) and m.signed_volume == pytest.approx(2.0)
 
 
 def test_volume_boundary_interior_faces_dropped():
@@ -228,11 +229,12 @@ def test_missing_file(tmp_path):
 
 def test_icosphere_levels():
     assert [icosphere_vertex_count(k) for k in range(6)] == [12, 42, 162, 642, 2562, 10242]
-    assert icosphere_level(5000) == 4  # |5000-2562| < |5000-10242|
-    assert icosphere_level(5000, round="up") == 5
+    assert icosphere_level(5000) == 5  # at least the target, as the thesis's generator
+    assert icosphere_level(5000, round="nearest") == 4  # |5000-2562| < |5000-10242|
     assert icosphere_level(5000, round="down") == 4
+    assert icosphere_level(2562) == icosphere_level(2562, round="nearest") == 4
     assert icosphere_level(12) == 0 and icosphere_level(1) == 0
-    m = icosphere(5000, radius=2.0)
+    m = icosphere(5000, radius=2.0, round="nearest")
     assert m.n_vertices == 2562 and m.n_faces == 5120 and m.is_closed and coherent(m)
     np.testing.assert_allclose(np.linalg.norm(m.vertices, axis=1), 2.0)
     assert m.signed_volume > 0

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import SAMPLES, shared_mesh, shared_mesh_names
 from plugins.stages.clean import Clean, CleanConfig, clean_mesh
-from plugins.stages.export import Export, ExportConfig, transfer_face_labels
+from plugins.stages.export import Export, ExportConfig, transfer_face_labels, vertex_labels
 from plugins.stages.icosphere import Icosphere, IcosphereConfig
 from plugins.stages.load import Load, LoadConfig
 from plugins.stages.remesh import Remesh, RemeshConfig
@@ -65,9 +65,9 @@ def test_load_without_any_path(tmp_path):
 
 
 @pytest.mark.parametrize("options, n_vertices", [
-    ({}, 2562),
-    ({"vertices": 5000}, 2562),
-    ({"vertices": 5000, "round": "up"}, 10242),
+    ({}, 10242),  # the thesis's 5,000-vertex sphere
+    ({"vertices": 5000, "round": "nearest"}, 2562),
+    ({"vertices": 600}, 642),
     ({"subdivisions": 3, "vertices": 5000}, 642),
 ])
 def test_icosphere_stage(tmp_path, options, n_vertices):
@@ -219,6 +219,16 @@ def test_export_with_labels(tmp_path):
     np.testing.assert_array_equal(ply.faces, mesh.faces)
     np.testing.assert_array_equal(ply.face_attributes["label"], st.labels)
     np.testing.assert_allclose(ply.face_attributes["color"][:, :3], LABEL_COLORS[st.labels], atol=1 / 255)
+    # vertex colours (for open3d): the dominant label around each vertex
+    vl = vertex_labels(mesh, st.labels)
+    lo = np.full(mesh.n_vertices, 9)
+    hi = np.full(mesh.n_vertices, -1)
+    for c in range(3):
+        np.minimum.at(lo, mesh.faces[:, c], st.labels)
+        np.maximum.at(hi, mesh.faces[:, c], st.labels)
+    np.testing.assert_array_equal(vl[lo == hi], lo[lo == hi])  # one label around: that label
+    assert np.all((vl >= lo) & (vl <= hi))
+    np.testing.assert_allclose(ply.vertex_attributes["color"][:, :3], LABEL_COLORS[vl], atol=1 / 255)
     lines = (tmp_path / "labels.txt").read_text().splitlines()
     assert [int(x) for x in lines] == st.labels.tolist()
     assert st.metrics["export"]["label_counts"] == np.bincount(st.labels, minlength=6).tolist()

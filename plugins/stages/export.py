@@ -17,6 +17,8 @@ class ExportConfig(StageConfig):
                                         "written when the mesh was cleaned or remeshed and labels exist ('' to skip).")
     input_filename: str = Field("", description="Also write the input mesh (coloured by the transferred labels) "
                                                 "under this name, e.g. input.ply ('' to skip).")
+    vertex_colors: bool = Field(True, description="Also colour vertices (by the label with the largest incident "
+                                                  "area), for viewers such as open3d that ignore face colours.")
     samples_per_face: int = Field(4, ge=1, le=16, description="Points per input face voted over when "
                                                               "transferring labels (1: the centroid only).")
 
@@ -26,7 +28,8 @@ class Export(Stage):
 
     ``surface.ply`` holds ``state.mesh`` with every vertex / face attribute, plus per-face
     properties ``label`` and ``red green blue alpha`` (palette ``relupipe.colors.LABEL_COLORS``)
-    when ``state.labels`` is set. ``labels.txt`` has one label per face. When the mesh differs
+    when ``state.labels`` is set, and vertex colours by the dominant label around each vertex
+    (open3d and other viewers read vertex colours only). ``labels.txt`` has one label per face. When the mesh differs
     from the input mesh (cleaned, remeshed), each input face gets the label found by closest
     point on the labelled mesh, voted over a few points of the face: ``input_labels.txt``.
     """
@@ -55,6 +58,8 @@ class Export(Stage):
                 raise StageError(f"labels has {len(labels)} entries for {mesh.n_faces} faces", field="labels")
             out.face_attributes["label"] = labels
             face_colors = label_colors_u8(labels)
+            if cfg.vertex_colors:
+                out.vertex_attributes["color"] = label_colors_u8(vertex_labels(mesh, labels))
             info["label_counts"] = np.bincount(labels[labels >= 0], minlength=6).tolist()
         write_mesh(out, state.path(cfg.filename), face_colors=face_colors)
         if labels is not None and cfg.labels_file:
@@ -77,6 +82,20 @@ class Export(Stage):
                 write_mesh(im, state.path(cfg.input_filename), face_colors=colors)
                 info["input_file"] = cfg.input_filename
         state.metrics["export"] = info
+
+
+def vertex_labels(mesh, labels):
+    """Per-vertex label: the label covering the largest area of the faces around the vertex."""
+    import numpy as np
+
+    labels = np.asarray(labels, dtype=np.int64)
+    k = max(int(labels.max()) + 1, 1) if len(labels) else 1
+    acc = np.zeros((mesh.n_vertices, k + 1))
+    lab = np.where(labels >= 0, labels, k)
+    for c in range(3):
+        np.add.at(acc, (mesh.faces[:, c], lab), mesh.face_areas + 1e-300)
+    out = acc.argmax(axis=1)
+    return np.where(out == k, -1, out)
 
 
 def _differs(a, b) -> bool:

@@ -10,21 +10,23 @@ from relupipe.stage import Stage, StageConfig
 
 
 class IcosphereConfig(StageConfig):
-    vertices: int | None = Field(
-        None, ge=12, description="Target vertex count: the subdivision level with the closest count "
-                                 "10*4^k+2 is used (5000 -> 2562; 'round: up' -> 10242).")
+    vertices: int = Field(
+        5000, ge=1, description="Target vertex count; levels have 10*4^k+2 vertices, so 'round' picks "
+                                "one (5000 -> 10242 with 'up', 2562 with 'nearest').")
     subdivisions: int | None = Field(
         None, ge=0, le=8, description="Exact subdivision level k (10*4^k+2 vertices); overrides 'vertices'.")
-    round: Literal["nearest", "up", "down"] = Field(
-        "nearest", description="How 'vertices' picks a level: closest count, or the next level up / down.")
+    round: Literal["up", "nearest", "down"] = Field(
+        "up", description="How 'vertices' picks a level: up = coarsest with at least the target (as the "
+                          "thesis's generator), nearest = closest count, down = finest not above it.")
     radius: float = Field(1.0, gt=0, description="Sphere radius.")
 
 
 class Icosphere(Stage):
     """Make a subdivided icosahedron as the input mesh (no file needed).
 
-    Level k has exactly 10*4^k+2 vertices and 20*4^k faces; a target count picks the level
-    with the closest count (default 2,562 vertices). Sets ``input_mesh`` and a copy in ``mesh``.
+    Level k has exactly 10*4^k+2 vertices and 20*4^k faces. By default the thesis's
+    5,000-vertex sphere: the coarsest level with at least 5,000 vertices, 10,242 (level 5).
+    Sets ``input_mesh`` and a copy in ``mesh``.
     """
 
     Config = IcosphereConfig
@@ -37,7 +39,7 @@ class Icosphere(Stage):
         cfg = self.config
         level = cfg.subdivisions
         if level is None:
-            level = icosphere_level(cfg.vertices if cfg.vertices is not None else 2562, cfg.round)
+            level = icosphere_level(cfg.vertices, cfg.round)
         mesh = icosphere(subdivisions=level, radius=cfg.radius)
         state.input_mesh = mesh
         state.mesh = mesh.copy()
