@@ -75,6 +75,11 @@ class Boundaries:
         return np.concatenate([v, v[:1]]) if self.closed[b] else v
 
     @property
+    def polylines(self) -> list[np.ndarray]:
+        """Every boundary as an (n, 3) point array (closed ones repeat their first point)."""
+        return [self.polyline(b) for b in range(len(self))]
+
+    @property
     def boundary_of_point(self) -> np.ndarray:
         return np.repeat(np.arange(len(self)), np.diff(self.offsets))
 

@@ -1,0 +1,128 @@
+"""The ``boundaries`` stage: exact argmax boundaries and the conforming cut mesh."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from relupipe.stage import Stage, StageConfig
+
+
+class BoundariesConfig(StageConfig):
+    source: Literal["auto", "field", "labels"] = Field(
+        "auto", description="What to cut along: 'field' (exact iso-lines f_i = f_j inside triangles), "
+                            "'labels' (a per-face labeling: boundaries on mesh edges), or 'auto' "
+                            "(the field when there is one, else the labels).")
+    tie_break: float = Field(1e-9, ge=0, le=1e-3, description="Relative per-channel offset resolving exact "
+                                                              "ties in favour of the lower channel (0: none).")
+    retries: int = Field(3, ge=1, le=10, description="Tie-break patterns tried when a cut is not conforming.")
+    write: bool = Field(True, description="Write cut.ply, cut_labels.txt, boundaries.obj and boundaries.json.")
+
+
+class Boundaries(Stage):
+    """Cut the mesh along the exact argmax boundaries of the field (or along a face labeling).
+
+    With a field (N, C): every triangle is split into the argmax regions of the interpolated
+    field (half-plane clipping ``f_l >= f_k``, ``relupipe.cut.cut_by_field``); split points are
+    shared by the triangles on both sides, so a closed mesh gives a closed cut mesh of the same
+    area. With labels only, the cut mesh is the mesh and boundaries follow its edges.
+
+    Writes ``cut_mesh`` (face attributes ``label`` and ``parent``, vertex attribute ``kind``:
+    0 mesh vertex, 1 edge point, 2 triple point), ``boundaries``
+    (``relupipe.charts.Boundaries``: one polyline per boundary component between two charts)
+    and ``labels`` (per face of ``mesh``: the label covering most of its area).
+    """
+
+    Config = BoundariesConfig
+    reads = ("mesh", "field", "labels")
+    writes = ("cut_mesh", "boundaries", "labels", "metrics", "files")
+
+    def run(self, state) -> None:
+        import numpy as np
+
+        from relupipe.charts import chart_graph
+        from relupipe.cut import cut_by_field, cut_by_labels
+        from relupipe.errors import StageError
+
+        cfg = self.config
+        mesh = state.require("mesh")
+        source = cfg.source
+        if source == "auto":
+            source = "field" if state.field is not None else "labels"
+        if source == "field":
+            field = np.asarray(state.require("field"), dtype=np.float64)
+            if field.ndim != 2 or field.shape[0] != mesh.n_vertices:
+                raise StageError(f"field has shape {field.shape}, expected ({mesh.n_vertices}, C)",
+                                 stage=state.current_stage, field="field")
+            if field.shape[1] != 6:
+                raise StageError(f"field has {field.shape[1]} channels; polycube labels need 6 "
+                                 "(+X -X +Y -Y +Z -Z)", stage=state.current_stage, field="field")
+            res = cut_by_field(mesh, field, tie_break=cfg.tie_break, retries=cfg.retries)
+        else:
+            if state.labels is None:
+                raise StageError("needs a 'field' or 'labels', which no earlier stage produced",
+                                 stage=state.current_stage, field="labels")
+            labels = np.asarray(state.labels, dtype=np.int64).reshape(-1)
+            if len(labels) != mesh.n_faces or labels.min() < 0 or labels.max() > 5:
+                raise StageError(f"labels must be {mesh.n_faces} integers in 0..5",
+                                 stage=state.current_stage, field="labels")
+            res = cut_by_labels(mesh, labels)
+        cut = res.mesh
+        graph = chart_graph(cut, cut.face_attributes["label"])
+        state.cut_mesh = cut
+        state.boundaries = graph.boundaries
+        state.labels = res.face_labels
+        state.extras["chart_graph"] = graph
+        kinds = np.bincount(res.vertex_kind, minlength=3)
+        info = {
+            "source": source,
+            "cut_vertices": cut.n_vertices,
+            "cut_faces": cut.n_faces,
+            "edge_points": int(kinds[1]),
+            "triple_points": int(kinds[2]),
+            "n_boundaries": len(graph.boundaries),
+            "n_boundary_segments": int(len(graph.boundaries.edges)),
+            "cut_closed": bool(cut.is_closed),
+            "input_closed": bool(mesh.is_closed),
+            "cut_area_rel_error": float(abs(cut.area - mesh.area) / mesh.area) if mesh.area > 0 else 0.0,
+            "cut_nonconforming_edges": int(res.nonconforming_edges),
+            "tie_break_attempts": int(res.attempts),
+            "zero_area_subfaces": int(np.count_nonzero(cut.face_areas <= 1e-14 * max(mesh.area, 1e-300))),
+        }
+        if cfg.write:
+            info["files"] = write_cut(state, cut, graph.boundaries)
+        state.metrics["boundaries"] = info
+
+
+def write_cut(state, cut, boundaries) -> list[str]:
+    """cut.ply (label colours), cut_labels.txt, boundaries.obj and boundaries.json."""
+    from relupipe.atomic import write_json, write_lines
+    from relupipe.colors import label_colors_u8
+    from relupipe.io import write_mesh
+
+    labels = cut.face_attributes["label"]
+    write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))
+    write_lines(state.path("cut_labels.txt"), labels)
+    write_boundaries_obj(state.path("boundaries.obj"), boundaries)
+    write_json(state.path("boundaries.json"), boundaries.to_json())
+    return ["cut.ply", "cut_labels.txt", "boundaries.obj", "boundaries.json"]
+
+
+def write_boundaries_obj(path, boundaries) -> None:
+    """Boundaries as OBJ polylines: one object ``boundary_<id>_<label>_<label>`` with an ``l``
+    line each (closed boundaries repeat their first vertex)."""
+    from relupipe.atomic import write_text
+    from relupipe.state import LABEL_NAMES
+
+    lines = ["# relupipe boundaries: one polyline per boundary component between two charts"]
+    lines += [f"v {p[0]:.17g} {p[1]:.17g} {p[2]:.17g}" for p in boundaries.points]
+    for b in range(len(boundaries)):
+        lo, hi = int(boundaries.offsets[b]), int(boundaries.offsets[b + 1])
+        idx = list(range(lo + 1, hi + 1))
+        if boundaries.closed[b]:
+            idx.append(lo + 1)
+        la, lb = (LABEL_NAMES[int(x)] for x in boundaries.labels[b])
+        lines.append(f"o boundary_{b}_{la}_{lb}")
+        lines.append("l " + " ".join(map(str, idx)))
+    write_text(path, "\n".join(lines) + "\n")

@@ -1,0 +1,75 @@
+"""The ``charts`` stage: chart graph, polycube validity and labeling metrics."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from relupipe.stage import Stage, StageConfig
+
+
+class ChartsConfig(StageConfig):
+    corner_rule: Literal["validity_first", "strict"] = Field(
+        "validity_first", description="Valid corners: 'validity_first' (axis counts all even or all odd: "
+                                      "XYZ valence 3, XXYY valence 4) or 'strict' (exactly 3 charts of 3 axes).")
+    tiny_chart_fraction: float = Field(1e-3, ge=0, le=1, description="Charts with less than this fraction of "
+                                                                     "the total area count as tiny.")
+    write: bool = Field(True, description="Write charts.json (and cut.ply again, with a 'chart' face property).")
+
+
+class Charts(Stage):
+    """Charts, boundaries, corners and validity of the labeling, with its metrics.
+
+    Works on ``cut_mesh`` (its ``label`` face attribute) when there is one, else on ``mesh`` +
+    ``labels`` (``relupipe.charts.chart_graph``). Writes ``cut_mesh.face_attributes['chart']``
+    (or a cut mesh equal to the mesh), ``charts`` (``relupipe.charts.ChartGraph``) and
+    ``metrics['charts']``: fidelity (area-weighted mean of n . axis; Evocube's and
+    validity-first's unweighted forms), chart / tiny chart / boundary / corner counts,
+    validity counts and ``valid``, boundary planarity RMS per boundary component over the
+    bounding-box diagonal, area fraction per label. ``metrics['valid']`` repeats the flag.
+    """
+
+    Config = ChartsConfig
+    reads = ("cut_mesh", "mesh", "labels")
+    writes = ("cut_mesh", "charts", "boundaries", "metrics", "files")
+
+    def run(self, state) -> None:
+        import numpy as np
+
+        from relupipe.charts import chart_graph, labeling_metrics
+        from relupipe.cut import cut_by_labels
+        from relupipe.errors import StageError
+
+        cfg = self.config
+        cut = state.cut_mesh
+        if cut is None:
+            mesh, labels = state.require("mesh", "labels")
+            labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+            if len(labels) != mesh.n_faces:
+                raise StageError(f"labels has {len(labels)} entries for {mesh.n_faces} faces",
+                                 stage=state.current_stage, field="labels")
+            cut = cut_by_labels(mesh, labels).mesh
+            state.cut_mesh = cut
+        if "label" not in cut.face_attributes:
+            raise StageError("cut_mesh has no 'label' face attribute", stage=state.current_stage, field="cut_mesh")
+        labels = np.asarray(cut.face_attributes["label"], dtype=np.int64)
+        graph = chart_graph(cut, labels, corner_rule=cfg.corner_rule)
+        cut.face_attributes["chart"] = graph.face_chart
+        state.charts = graph
+        state.boundaries = graph.boundaries
+        field_mesh, field_labels = state.mesh, state.labels
+        if field_mesh is None or field_labels is None or len(field_labels) != field_mesh.n_faces:
+            field_mesh, field_labels = cut, labels
+        metrics = labeling_metrics(cut, labels, graph, field_mesh=field_mesh, field_labels=field_labels,
+                                   tiny_chart_fraction=cfg.tiny_chart_fraction)
+        if cfg.write:
+            from relupipe.atomic import write_json
+            from relupipe.colors import label_colors_u8
+            from relupipe.io import write_mesh
+
+            write_json(state.path("charts.json"), graph.to_json(cut))
+            write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))
+            metrics["files"] = ["charts.json", "cut.ply"]
+        state.metrics["charts"] = metrics
+        state.metrics["valid"] = metrics["valid"]

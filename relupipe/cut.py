@@ -1,0 +1,316 @@
+"""Conforming cut of a triangle mesh along the argmax boundaries of a per-vertex field.
+
+``cut_by_field(mesh, field)`` splits every triangle into the exact argmax regions of the
+linearly interpolated field: region ``l`` of a triangle is the triangle clipped by the
+half-planes ``f_l >= f_k`` (k != l), a convex polygon, fan-triangulated. All triangles and
+regions are clipped at once (vectorized Sutherland-Hodgman over fixed-size polygon arrays:
+C - 1 clips of at most C + 2 vertices).
+
+Conformity. Every polygon vertex carries a symbolic key, and vertices are merged by key:
+
+* ``(0, v)``: mesh vertex ``v`` (keeps its index in the cut mesh);
+* ``(1, e, i, j)``: the point of mesh edge ``e`` where ``f_i = f_j`` (i < j);
+* ``(2, f, i, j, k)``: the triple point of face ``f`` where ``f_i = f_j = f_k``.
+
+Edge points and their field values are computed from the edge alone, with the edge's
+endpoints in sorted order, so both faces of an edge compute bitwise the same point and run
+the same sign tests on it: they split the edge identically, and a closed input gives a closed
+cut mesh whose area equals the input's.
+
+Degenerate cases (exact ties, e.g. pinned vertices, quantized or hand-made fields): tie-breaking
+by channel index, in two layers.
+
+1. The field is perturbed by a constant per channel, ``f_l - o_l * tie_break * max|f|``
+   with increasing, non-arithmetic offsets ``o_l`` (``tie_offsets``)
+   (``tie_break`` = 1e-9 by default), so exact ties (a vertex on a boundary, ``f_i = f_j`` at
+   a vertex or on a whole edge, three channels equal at a vertex) become regular
+   configurations a relative 1e-9 away, resolved in favour of the lower channel as
+   ``argmax`` does. A constant shift keeps every bisector ``f_i = f_j`` of a linear field a
+   plane (a parallel one), so planarity is untouched.
+2. Any remaining exact zero ``f_l - f_k = 0`` in a sign test counts as inside for the lower
+   channel. Edge parameters are clamped to [0, 1]; triple points that fall outside their
+   triangle through round-off are recomputed on the polygon edge that produced them.
+
+Consistency across faces holds by construction (edge data are canonical). Inside a face,
+regions are clipped independently, so a configuration degenerate *after* the perturbation
+(closer than ~1e-16 relative) could still leave a non-conforming sub-edge; the ``boundaries``
+stage counts such edges (metric ``cut_nonmanifold_edges``) rather than hide them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mesh import Mesh
+
+KIND_VERTEX, KIND_EDGE, KIND_TRIPLE = 0, 1, 2
+
+
+@dataclass
+class CutResult:
+    mesh: Mesh  # the cut mesh, face attributes 'label' and 'parent'
+    vertex_kind: np.ndarray  # (N',) 0 mesh vertex, 1 edge point, 2 triple point
+    vertex_key: np.ndarray  # (N', 5) (kind, id, i, j, k) symbolic key of each cut vertex
+    face_labels: np.ndarray  # (M,) label covering most of each input face's area
+    region_area: np.ndarray  # (M, C) area of each region in each input face
+    attempts: int = 1  # tie-break patterns tried (cut_by_field)
+    nonconforming_edges: int = 0  # cut edges not shared by exactly 2 faces (closed input)
+
+
+def _inside(d: np.ndarray, l: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """f_l >= f_k with ties won by the lower channel index."""
+    return (d > 0) | ((d == 0) & (l < k))
+
+
+def tie_offsets(c: int, attempt: int = 0) -> np.ndarray:
+    """Increasing, non-arithmetic per-channel offsets (an arithmetic progression keeps some
+    integer-valued triple points concurrent); ``attempt`` picks another generic pattern."""
+    ll = np.arange(c, dtype=np.float64)
+    golden = (np.sqrt(5.0) - 1.0) / 2.0
+    return ll + ((attempt + 1) * golden * ll * ll / (c * c)) % 0.5
+
+
+def cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float = 1e-9, retries: int = 3) -> CutResult:
+    """Split every face of ``mesh`` along the argmax regions of ``field`` (N, C).
+
+    ``tie_break``: channel ``l`` is lowered by ``tie_break * max|field| * tie_offsets(C)[l]``
+    before cutting (module docstring); 0 keeps the field as is. When the cut of a closed
+    region of the input is not closed (a configuration still degenerate after the
+    perturbation), the cut is redone with another offset pattern, up to ``retries`` times;
+    ``result.attempts`` says how many were used and ``result.nonconforming_edges`` what is left.
+    """
+    res = None
+    for attempt in range(max(1, retries)):
+        res = _cut_by_field(mesh, field, tie_break, attempt)
+        res.attempts = attempt + 1
+        res.nonconforming_edges = _nonconforming(mesh, res.mesh)
+        if res.nonconforming_edges == 0 or tie_break <= 0:
+            break
+    return res
+
+
+def _nonconforming(mesh: Mesh, cut: Mesh) -> int:
+    """Cut edges not shared by exactly two faces (closed input), or by more than two (open)."""
+    counts = cut.edge_counts
+    if mesh.is_closed:
+        return int(np.count_nonzero(counts != 2))
+    return int(np.count_nonzero(counts > 2))
+
+
+def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int) -> CutResult:
+    V = mesh.vertices
+    Fc = mesh.faces
+    F = np.asarray(field, dtype=np.float64)
+    if F.ndim == 1:
+        raise ValueError("field must be (N, C) with C >= 2 channels")
+    n, c = F.shape
+    if n != mesh.n_vertices:
+        raise ValueError(f"field has {n} rows for {mesh.n_vertices} vertices")
+    if tie_break > 0 and F.size:
+        scale = float(np.abs(F).max()) or 1.0
+        F = F - (tie_break * scale) * tie_offsets(c, attempt)[None, :]
+    m = mesh.n_faces
+    fe = mesh.face_edges
+    E = mesh.edges
+    K = c + 2  # max polygon size after c - 1 clips of a triangle
+
+    # --- candidate (face, region) polygons: region l may be non-empty only if, for every k,
+    # some corner is on l's side (a polygon with all corners outside a half-plane is empty)
+    fv = F[Fc]  # (M, 3, C)
+    ll = np.arange(c)
+    d_all = fv[:, :, :, None] - fv[:, :, None, :]  # (M, 3, l, k)
+    ins = _inside(d_all, ll[:, None], ll[None, :])
+    possible = np.all(np.any(ins, axis=1) | np.eye(c, dtype=bool)[None], axis=2)  # (M, C)
+    pf, pl = np.nonzero(possible)
+    B = len(pf)
+
+    # --- polygon arrays ---------------------------------------------------------------------
+    kind = np.zeros((B, K), dtype=np.int64)
+    kid = np.zeros((B, K), dtype=np.int64)
+    ch = np.full((B, K, 3), -1, dtype=np.int64)
+    lin = np.zeros((B, K, 2), dtype=np.int64)  # (line of previous edge, line of next edge)
+    val = np.zeros((B, K, c))
+    pos = np.zeros((B, K, 3))
+    cnt = np.full(B, 3, dtype=np.int64)
+    corners = Fc[pf]  # (B, 3)
+    kid[:, :3] = corners
+    lin[:, :3, 0] = np.array([2, 0, 1])
+    lin[:, :3, 1] = np.array([0, 1, 2])
+    val[:, :3] = F[corners]
+    pos[:, :3] = V[corners]
+
+    for step in range(c - 1):
+        kk = np.where(step < pl, step, step + 1)  # clip channel of each polygon
+        slot = np.arange(K)[None, :]
+        valid = slot < cnt[:, None]
+        d = np.take_along_axis(val, pl[:, None, None], 2)[:, :, 0] - \
+            np.take_along_axis(val, kk[:, None, None], 2)[:, :, 0]
+        inside = _inside(d, pl[:, None], kk[:, None]) & valid
+        nxt = (slot + 1) % np.maximum(cnt[:, None], 1)
+        nxt_in = np.take_along_axis(inside, nxt, 1)
+        d_n = np.take_along_axis(d, nxt, 1)
+        cross = valid & (inside != nxt_in)
+        # --- intersection points on every crossing polygon edge
+        e_line = lin[:, :, 1]  # line carrying edge (i -> i+1)
+        bi, si = np.nonzero(cross)
+        n_x = len(bi)
+        x_kind = np.zeros(n_x, dtype=np.int64)
+        x_kid = np.zeros(n_x, dtype=np.int64)
+        x_ch = np.full((n_x, 3), -1, dtype=np.int64)
+        x_val = np.zeros((n_x, c))
+        x_pos = np.zeros((n_x, 3))
+        line = e_line[bi, si]
+        l_x, k_x, f_x = pl[bi], kk[bi], pf[bi]
+        on_edge = line < 3
+        # edge points: canonical (sorted endpoints, sorted channels) so both faces agree bitwise
+        ie = np.flatnonzero(on_edge)
+        if len(ie):
+            eid = fe[f_x[ie], line[ie]]
+            a, b = E[eid, 0], E[eid, 1]
+            lo, hi = np.minimum(l_x[ie], k_x[ie]), np.maximum(l_x[ie], k_x[ie])
+            da = F[a, lo] - F[a, hi]
+            db = F[b, lo] - F[b, hi]
+            den = da - db
+            t = np.divide(da, den, out=np.full(len(ie), 0.5), where=den != 0)
+            t = np.clip(t, 0.0, 1.0)
+            x_kind[ie] = KIND_EDGE
+            x_kid[ie] = eid
+            x_ch[ie, 0], x_ch[ie, 1] = lo, hi
+            x_val[ie] = (1 - t)[:, None] * F[a] + t[:, None] * F[b]
+            x_pos[ie] = (1 - t)[:, None] * V[a] + t[:, None] * V[b]
+        # triple points: barycentric solve in the face (lambda ~ u x w), fallback on the edge
+        it = np.flatnonzero(~on_edge)
+        if len(it):
+            k1 = line[it] - 3
+            fl, fk = l_x[it], k_x[it]
+            fvv = fv[f_x[it]]  # (T, 3, C)
+            r = np.arange(len(it))
+            u = fvv[r, :, fl] - fvv[r, :, k1]
+            w = fvv[r, :, fl] - fvv[r, :, fk]
+            lam = np.cross(u, w)
+            s = lam.sum(axis=1)
+            scale = np.abs(lam).sum(axis=1)
+            good = np.abs(s) > 1e-12 * np.maximum(scale, 1e-300)
+            lam = np.divide(lam, s[:, None], out=np.zeros_like(lam), where=good[:, None])
+            good &= np.all(lam >= -1e-9, axis=1)
+            lam = np.clip(lam, 0.0, None)
+            lam /= np.maximum(lam.sum(axis=1, keepdims=True), 1e-300)
+            p_tri = np.einsum("tj,tjd->td", lam, V[Fc[f_x[it]]])
+            v_tri = np.einsum("tj,tjc->tc", lam, fvv)
+            # fallback: along the polygon edge
+            b_i, s_i = bi[it], si[it]
+            s_n = nxt[b_i, s_i]
+            d0, d1 = d[b_i, s_i], d_n[b_i, s_i]
+            den = d0 - d1
+            tt = np.clip(np.divide(d0, den, out=np.full(len(it), 0.5), where=den != 0), 0, 1)
+            p_fb = (1 - tt)[:, None] * pos[b_i, s_i] + tt[:, None] * pos[b_i, s_n]
+            v_fb = (1 - tt)[:, None] * val[b_i, s_i] + tt[:, None] * val[b_i, s_n]
+            x_pos[it] = np.where(good[:, None], p_tri, p_fb)
+            x_val[it] = np.where(good[:, None], v_tri, v_fb)
+            x_kind[it] = KIND_TRIPLE
+            x_kid[it] = f_x[it]
+            x_ch[it] = np.sort(np.stack([fl, k1, fk], axis=1), axis=1)
+        # --- assemble output: 2 slots per input edge i
+        OK = 2 * K
+        o_valid = np.zeros((B, OK), dtype=bool)
+        o_src = np.zeros((B, OK), dtype=np.int64)  # >= 0: copy of vertex slot; < 0: -(1 + x index)
+        o_lin = np.zeros((B, OK, 2), dtype=np.int64)
+        x_index = np.full((B, K), -1, dtype=np.int64)
+        x_index[bi, si] = np.arange(n_x)
+        keep_both = valid & inside & nxt_in
+        leave = valid & inside & ~nxt_in
+        enter = valid & ~inside & nxt_in
+        H = 3 + kk[:, None]
+        # in -> in: next vertex
+        o_valid[:, 0::2] = keep_both | enter
+        o_src[:, 0::2] = np.where(keep_both, nxt, -(1 + x_index))
+        o_lin[:, 0::2] = np.where(keep_both[:, :, None], np.take_along_axis(lin, nxt[:, :, None], 1),
+                                  np.stack([np.broadcast_to(H, e_line.shape), e_line], axis=2))
+        # in -> out: intersection (prev line e_i, next line H)
+        o_valid[:, 0::2] |= leave
+        o_src[:, 0::2] = np.where(leave, -(1 + x_index), o_src[:, 0::2])
+        o_lin[:, 0::2] = np.where(leave[:, :, None],
+                                  np.stack([e_line, np.broadcast_to(H, e_line.shape)], axis=2),
+                                  o_lin[:, 0::2])
+        # out -> in: intersection (prev H, next e_i) then next vertex
+        o_valid[:, 1::2] = enter
+        o_src[:, 1::2] = nxt
+        o_lin[:, 1::2] = np.take_along_axis(lin, nxt[:, :, None], 1)
+        # fix the line of the vertex after an entering intersection: its previous edge is e_i
+        # (unchanged) -- already right, since that vertex keeps its own (prev, next) lines.
+        order = np.argsort(~o_valid, axis=1, kind="stable")[:, :K]
+        new_cnt = o_valid.sum(axis=1)
+        src = np.take_along_axis(o_src, order, 1)
+        nl = np.take_along_axis(o_lin, order[:, :, None], 1)
+        is_x = src < 0
+        xs = np.where(is_x, -src - 1, 0)
+        vs = np.where(is_x, 0, src)
+        g = lambda arr: np.take_along_axis(arr, vs.reshape(B, K, *([1] * (arr.ndim - 2))), 1)  # noqa: E731
+        kind = np.where(is_x, x_kind[xs] if n_x else 0, g(kind))
+        kid = np.where(is_x, x_kid[xs] if n_x else 0, g(kid))
+        ch = np.where(is_x[:, :, None], x_ch[xs] if n_x else -1, g(ch))
+        val = np.where(is_x[:, :, None], x_val[xs] if n_x else 0.0, g(val))
+        pos = np.where(is_x[:, :, None], x_pos[xs] if n_x else 0.0, g(pos))
+        lin = nl
+        cnt = new_cnt
+
+    # --- merge vertices by key ----------------------------------------------------------------
+    slot = np.arange(K)[None, :]
+    used = slot < cnt[:, None]
+    keys = np.concatenate([kind[:, :, None], kid[:, :, None], ch], axis=2)[used]  # (U, 5)
+    upos = pos[used]
+    vid_used = np.empty(len(keys), dtype=np.int64)
+    is_v = keys[:, 0] == KIND_VERTEX
+    vid_used[is_v] = keys[is_v, 1]
+    other = np.flatnonzero(~is_v)
+    if len(other):
+        uk, first, inv = np.unique(keys[other], axis=0, return_index=True, return_inverse=True)
+        vid_used[other] = n + inv.reshape(-1)
+        new_pos = upos[other[first]]
+    else:
+        uk = np.zeros((0, 5), dtype=np.int64)
+        new_pos = np.zeros((0, 3))
+    vid = np.full((B, K), -1, dtype=np.int64)
+    vid[used] = vid_used
+    verts = np.concatenate([V, new_pos], axis=0)
+    vkey = np.concatenate([np.stack([np.zeros(n, np.int64), np.arange(n), -np.ones(n, np.int64),
+                                     -np.ones(n, np.int64), -np.ones(n, np.int64)], axis=1), uk])
+
+    # --- fan triangulation of every polygon ----------------------------------------------------
+    tris, tl, tp = [], [], []
+    for j in range(1, K - 1):
+        sel = cnt > j + 1
+        tris.append(np.stack([vid[sel, 0], vid[sel, j], vid[sel, j + 1]], axis=1))
+        tl.append(pl[sel])
+        tp.append(pf[sel])
+    faces = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+    flab = np.concatenate(tl) if tl else np.zeros(0, np.int64)
+    fpar = np.concatenate(tp) if tp else np.zeros(0, np.int64)
+    # order sub-faces by parent face, then region (stable: fan order inside a region)
+    o = np.lexsort((flab, fpar))
+    faces, flab, fpar = faces[o], flab[o], fpar[o]
+    cut = Mesh(verts, faces, vertex_attributes={"kind": vkey[:, 0].copy()},
+               face_attributes={"label": flab, "parent": fpar}, name=f"{mesh.name}_cut")
+    region_area = np.bincount(fpar * c + flab, weights=cut.face_areas, minlength=m * c).reshape(m, c)
+    face_labels = np.argmax(region_area, axis=1)
+    return CutResult(mesh=cut, vertex_kind=vkey[:, 0], vertex_key=vkey, face_labels=face_labels,
+                     region_area=region_area)
+
+
+def cut_by_labels(mesh: Mesh, labels: np.ndarray) -> CutResult:
+    """The trivial cut of a per-face labeling: the mesh itself, boundaries on its edges."""
+    labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+    if len(labels) != mesh.n_faces:
+        raise ValueError(f"{len(labels)} labels for {mesh.n_faces} faces")
+    n = mesh.n_vertices
+    cut = Mesh(mesh.vertices.copy(), mesh.faces.copy(), vertex_attributes={"kind": np.zeros(n, np.int64)},
+               face_attributes={"label": labels.copy(), "parent": np.arange(mesh.n_faces)},
+               name=f"{mesh.name}_cut")
+    c = max(6, int(labels.max()) + 1) if len(labels) else 6
+    region_area = np.zeros((mesh.n_faces, c))
+    region_area[np.arange(mesh.n_faces), labels] = mesh.face_areas
+    vkey = np.stack([np.zeros(n, np.int64), np.arange(n)] + [-np.ones(n, np.int64)] * 3, axis=1)
+    return CutResult(mesh=cut, vertex_kind=vkey[:, 0], vertex_key=vkey, face_labels=labels.copy(),
+                     region_area=region_area)
