@@ -34,6 +34,7 @@ from __future__ import annotations
 import csv
 import fnmatch
 import html
+import importlib
 import io
 import json
 import os
@@ -55,9 +56,16 @@ DEFAULT_EXTENSIONS = (".obj", ".ply", ".off", ".stl", ".mesh", ".vtk", ".vtu")
 
 SUMMARY_FIELDS = ("input", "run", "status", "error", "seconds")
 
+#: Modules a worker imports before it takes its first mesh, so that a mesh's time (and its
+#: ``--timeout``) measures its own work, not the worker's imports; a fresh worker that replaces
+#: a killed one would otherwise pay them inside the next mesh's time limit.
+DEFAULT_PRELOAD = ("numpy", "scipy.sparse", "trimesh", "meshio", "pymeshlab", "torch")
+
 #: Leaf names (or parts of them) of metrics worth a summary column.
 METRIC_TOKENS = ("valid", "fidelity", "n_charts", "planarity", "distortion", "isometric",
                  "flipped", "n_faces", "n_vertices", "genus")
+#: Columns always kept when present (the load stage's input size).
+METRIC_ALWAYS = ("input.vertices", "input.faces")
 #: Top-level metrics sections that are bookkeeping, not results.
 METRIC_SKIP = ("run", "timing_s", "files")
 
@@ -68,7 +76,7 @@ def supported_extensions() -> tuple[str, ...]:
         from . import io as mesh_io  # the I/O engineer's module, when present
     except Exception:  # absent or broken: a batch still runs on the default list
         return DEFAULT_EXTENSIONS
-    for attr in ("SUPPORTED_EXTENSIONS", "EXTENSIONS", "READ_EXTENSIONS", "supported_extensions"):
+    for attr in ("READ_FORMATS", "SUPPORTED_EXTENSIONS", "EXTENSIONS", "supported_extensions"):
         value = getattr(mesh_io, attr, None)
         if callable(value):
             try:
@@ -176,7 +184,12 @@ _PREPARED: dict[str, Any] = {}
 
 
 def _prepare_worker(options: dict) -> None:
-    """Once per worker process: import path, thread counts (BLAS and torch)."""
+    """Per worker process: import path, thread counts (BLAS/OpenMP and torch), preloads.
+
+    The thread variables are set before anything imports numpy or torch (torch also sizes its
+    pool from ``OMP_NUM_THREADS``, which covers a torch first imported by a stage), then the
+    ``preload`` modules are imported and ``torch.set_num_threads(threads)`` is called.
+    """
     for entry in reversed(options.get("sys_path") or []):
         if entry not in sys.path:
             sys.path.insert(0, entry)
@@ -184,13 +197,16 @@ def _prepare_worker(options: dict) -> None:
     if threads and _PREPARED.get("threads") != threads:
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
             os.environ[var] = str(threads)
-        try:
-            import torch
-
-            torch.set_num_threads(threads)
-        except ImportError:  # pragma: no cover - torch is a dependency
-            pass
         _PREPARED["threads"] = threads
+    for name in options.get("preload") or ():
+        if name not in sys.modules and name not in _PREPARED.setdefault("failed", set()):
+            try:
+                importlib.import_module(name)
+            except Exception:  # noqa: BLE001 - optional; the stage that needs it will say so
+                _PREPARED["failed"].add(name)
+    torch = sys.modules.get("torch")
+    if threads and torch is not None and torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
 
 
 def _with_run_name(pipeline, run_name: str):
@@ -341,13 +357,14 @@ class _Worker:
 
 def run_local(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Callable[[Task, dict], None],
               *, workers: int, timeout: float | None, threads: int, sys_path: list[str],
-              out: Path, max_tasks_per_worker: int = 50, on_start: Callable[[Task], None] | None = None) -> None:
+              out: Path, max_tasks_per_worker: int = 50, on_start: Callable[[Task], None] | None = None,
+              preload: tuple[str, ...] = DEFAULT_PRELOAD) -> None:
     """Run ``tasks`` on ``workers`` spawn processes; call ``on_result`` for each (any order)."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
 
     ctx = mp.get_context("spawn")
-    init = {"threads": threads, "sys_path": sys_path}
+    init = {"threads": threads, "sys_path": sys_path, "preload": tuple(preload)}
     queue = deque(tasks)
     pool: list[_Worker] = []
     try:
@@ -539,6 +556,7 @@ def _ray_process_one(path: str, pipeline_file: str, options: dict) -> dict:
 
     The marker lives in the output folder, which every worker must reach anyway.
     """
+    _prepare_worker(options)
     try:
         marks = _marker_dir(Path(options["out"]))
         (marks / options["run_name"]).write_text(str(os.getpid()))
@@ -611,8 +629,10 @@ def flatten_metrics(metrics: dict) -> dict[str, Any]:
             out[str(key)] = value
         elif isinstance(value, dict):
             for sub, v in value.items():
-                if scalar(v) and (wanted(str(sub)) or wanted(str(key)) and isinstance(v, (bool, int, float))):
-                    out[f"{key}.{sub}"] = v
+                name = f"{key}.{sub}"
+                if scalar(v) and (name in METRIC_ALWAYS or wanted(str(sub))
+                                  or wanted(str(key)) and isinstance(v, (bool, int, float))):
+                    out[name] = v
     return out
 
 
@@ -765,6 +785,7 @@ def run_batch(
     seed: int = 0,
     gpus_per_task: float | None = None,
     progress: bool = True,
+    preload: tuple[str, ...] | list[str] = DEFAULT_PRELOAD,
     max_tasks_per_worker: int = 50,
     summary_every_s: float = 2.0,
 ) -> BatchResult:
@@ -797,7 +818,7 @@ def run_batch(
         gpus_per_task = 1.0 if device.startswith("cuda") else 0.0
     sys_path = [p for p in sys.path if p and os.path.isdir(p)]
     base_options = {"out": str(out), "vars": variables, "sets": sets, "device": device, "seed": seed,
-                    "threads": threads, "sys_path": sys_path}
+                    "threads": threads, "sys_path": sys_path, "preload": tuple(preload)}
 
     previous = _previous_rows(out)
     rows: dict[str, dict] = {}
@@ -881,7 +902,7 @@ def run_batch(
             if engine == "local":
                 run_local(todo, payload, on_result, workers=min(n_workers, len(todo)), timeout=timeout,
                           threads=threads, sys_path=sys_path, out=out, max_tasks_per_worker=max_tasks_per_worker,
-                          on_start=on_start)
+                          on_start=on_start, preload=tuple(preload))
             else:
                 run_ray(todo, payload, on_result, workers=workers, timeout=timeout, address=address,
                         gpus_per_task=gpus_per_task, out=out, on_start=on_start)

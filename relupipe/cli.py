@@ -198,18 +198,22 @@ def stages(name):
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed (runs are deterministic).")
 @click.option("--gpus-per-task", type=click.FloatRange(min=0), default=None,
               help="Ray GPUs per mesh (default 1 with --device cuda, else 0).")
+@click.option("--preload", default=None, metavar="MODULES",
+              help="Comma-separated modules each worker imports before its first mesh, outside the "
+                   "--timeout clock ('' for none; default: numpy, scipy.sparse, trimesh, meshio, pymeshlab, torch).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @guarded
 def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeout, pattern, sets, var,
-          device, seed, gpus_per_task, quiet):
+          device, seed, gpus_per_task, preload, quiet):
     """Run a pipeline on every mesh file below INPUT_DIR (recursively)."""
-    from .batch import run_batch
+    from .batch import DEFAULT_PRELOAD, run_batch
 
+    preload = DEFAULT_PRELOAD if preload is None else tuple(m.strip() for m in preload.split(",") if m.strip())
     check_device(device)
     result = run_batch(input_dir, pipeline_file, out, workers=workers, engine=engine, address=address,
                        resume=resume, timeout=timeout, pattern=pattern, sets=_assignments(sets, "--set"),
                        variables=dict(_assignments(var, "--var")), device=device, seed=seed,
-                       gpus_per_task=gpus_per_task, progress=not quiet)
+                       gpus_per_task=gpus_per_task, preload=preload, progress=not quiet)
     c = result.counts
     click.echo(f"{c['ok']} ok, {c['failed']} failed, {c['skipped']} skipped"
                + (f", {c['pending'] + c['interrupted']} not done (interrupted)" if result.interrupted else "")
