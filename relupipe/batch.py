@@ -875,6 +875,7 @@ def run_batch(
             row["traceback"] = result["traceback"]
         if row["status"] == "ok" and not _is_complete(out / task.name):
             row["status"], row["error"] = "failed", "run finished but its run folder is not complete"
+        row["finished_at"] = round(time.time(), 3)
         rows[task.name] = row
         if row["status"] == "ok":
             stats["ok"] += 1
