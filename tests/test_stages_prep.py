@@ -7,7 +7,8 @@ import pytest
 
 from conftest import SAMPLES, shared_mesh, shared_mesh_names
 from plugins.stages.clean import Clean, CleanConfig, clean_mesh
-from plugins.stages.export import Export, ExportConfig, transfer_face_labels, vertex_labels
+from plugins.stages.export import (Export, ExportConfig, closest_faces, point_triangle_distance2,
+                                   transfer_face_labels, vertex_labels)
 from plugins.stages.icosphere import Icosphere, IcosphereConfig
 from plugins.stages.load import Load, LoadConfig
 from plugins.stages.remesh import Remesh, RemeshConfig
@@ -271,3 +272,23 @@ def test_export_rejects_wrong_label_count(tmp_path):
     st.labels = np.zeros(3, dtype=int)
     with pytest.raises(StageError, match="labels"):
         Export(ExportConfig()).run(st)
+
+
+def test_point_triangle_distance_matches_trimesh():
+    trimesh = pytest.importorskip("trimesh")
+    rng = np.random.default_rng(3)
+    tri = rng.normal(size=(500, 3, 3))
+    tri[:50, 2] = tri[:50, 0]  # degenerate (segments)
+    pts = rng.normal(size=(500, 3)) * 2
+    ref = np.linalg.norm(trimesh.triangles.closest_point(tri, pts) - pts, axis=1)
+    np.testing.assert_allclose(np.sqrt(point_triangle_distance2(pts, tri)), ref, atol=1e-12)
+
+
+def test_closest_faces_is_exact():
+    """Against brute force over every face (trimesh's own query misses a few near ties)."""
+    mesh = read_mesh(shared_mesh("org_decimated_knight.off"))
+    rng = np.random.default_rng(0)
+    pts = mesh.vertices[rng.integers(0, mesh.n_vertices, 400)] + rng.normal(scale=0.01, size=(400, 3))
+    got = closest_faces(mesh.vertices, mesh.faces, pts)
+    all_d = point_triangle_distance2(pts[:, None], np.broadcast_to(mesh.vertices[mesh.faces], (400, mesh.n_faces, 3, 3)))
+    np.testing.assert_allclose(all_d[np.arange(400), got], all_d.min(axis=1), rtol=0, atol=1e-18)
