@@ -1,0 +1,70 @@
+"""Area balance (thesis 4.3.2): softmax at barycentric samples, area weighted, L1 to 1/C.
+
+``L = sum_c | A_c / A - target_c |`` with ``A_c = sum_t A_t mean_s softmax(beta f(t, s))_c``
+over the samples ``s`` of face ``t`` (4: centroid and the three edge midpoints; 1: centroid).
+The edge midpoints are shared by two faces, so the softmax is evaluated once per edge
+midpoint and once per centroid (2.5 M instead of 4 M samples), with the same value.
+For C = 1 the two regions are ``f >= 0`` and ``f < 0`` (sigmoid instead of softmax).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from relupipe.loss import Loss
+from relupipe.stage import StageConfig
+
+
+class AreaBalanceConfig(StageConfig):
+    samples: Literal[1, 4] = Field(4, description="barycentric samples per face: 4 (centroid + edge midpoints) or 1")
+    norm: Literal["l1", "l2"] = Field("l1", description="distance of the fractions from the target: l1 | l2 (squared)")
+    target: list[float] | None = Field(None, description="target fraction per channel (default 1/C each)")
+
+
+class AreaBalance(Loss):
+    """Softmax area fractions at 4 barycentric samples per face, L1 distance from 1/C."""
+
+    Config = AreaBalanceConfig
+
+    def setup(self, ctx) -> None:
+        import torch
+
+        mt = ctx.mesh
+        a = mt.face_areas / mt.face_areas.sum()
+        if self.config.samples == 4:
+            # each face: 1/4 at the centroid, 1/4 at each edge midpoint
+            ew = torch.zeros(len(mt.edges), dtype=mt.dtype, device=mt.device)
+            ew.index_add_(0, mt.face_edges.reshape(-1), (a[:, None] / 4).expand(-1, 3).reshape(-1))
+            self._cw, self._ew = a / 4, ew
+        else:
+            self._cw, self._ew = a, None
+
+    def _probs(self, values, beta):
+        import torch
+
+        if values.shape[-1] == 1:
+            p = torch.sigmoid(beta * values)
+            return torch.cat([p, 1 - p], dim=-1)
+        return torch.softmax(beta * values, dim=-1)
+
+    def __call__(self, field, ctx):
+        import torch
+
+        mt = ctx.mesh
+        f = field.to(mt.dtype) if field.dtype != mt.dtype else field
+        fc = (f[mt.F[:, 0]] + f[mt.F[:, 1]] + f[mt.F[:, 2]]) / 3
+        frac = self._cw @ self._probs(fc, ctx.beta)
+        if self._ew is not None:
+            fe = 0.5 * (f[mt.edges[:, 0]] + f[mt.edges[:, 1]])
+            frac = frac + self._ew @ self._probs(fe, ctx.beta)
+        c = frac.shape[0]
+        if self.config.target is not None:
+            if len(self.config.target) != c:
+                raise ValueError(f"area_balance target has {len(self.config.target)} values for {c} regions")
+            target = torch.as_tensor(self.config.target, dtype=frac.dtype, device=frac.device)
+        else:
+            target = torch.full((c,), 1.0 / c, dtype=frac.dtype, device=frac.device)
+        d = frac - target
+        return d.abs().sum() if self.config.norm == "l1" else (d * d).sum()
