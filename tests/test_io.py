@@ -258,3 +258,20 @@ def test_committed_samples_match_generator(name, make):
     np.testing.assert_array_equal(committed.faces, made.faces)
     assert committed.is_closed and committed.signed_volume > 0
     assert 1000 <= committed.n_faces <= 3000
+
+
+CUBE_V = ["0 0 0", "1 0 0", "1 1 0", "0 1 0", "0 0 1", "1 0 1", "1 1 1", "0 1 1"]
+CUBE_Q = [(0, 3, 2, 1), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)]
+
+
+@pytest.mark.parametrize("ext", [".off", ".obj"])
+def test_quad_surface_split_into_triangles(tmp_path, ext):
+    if ext == ".off":
+        text = "OFF\n8 6 0\n" + "\n".join(CUBE_V) + "\n" + "".join(f"4 {a} {b} {c} {d}\n" for a, b, c, d in CUBE_Q)
+    else:
+        text = "".join(f"v {v}\n" for v in CUBE_V) + "".join(
+            f"f {a + 1} {b + 1} {c + 1} {d + 1}\n" for a, b, c, d in CUBE_Q)
+    path = tmp_path / f"cube{ext}"
+    path.write_text(text)
+    m = read_mesh(path)
+    assert (m.n_vertices, m.n_faces) == (8, 12) and m.is_closed and m.signed_volume == pytest.approx(1.0)
