@@ -29,9 +29,10 @@ class Export(Stage):
     ``surface.ply`` holds ``state.mesh`` with every vertex / face attribute, plus per-face
     properties ``label`` and ``red green blue alpha`` (palette ``relupipe.colors.LABEL_COLORS``)
     when ``state.labels`` is set, and vertex colours by the dominant label around each vertex
-    (open3d and other viewers read vertex colours only). ``labels.txt`` has one label per face. When the mesh differs
-    from the input mesh (cleaned, remeshed), each input face gets the label found by closest
-    point on the labelled mesh, voted over a few points of the face: ``input_labels.txt``.
+    (open3d and other viewers read vertex colours only). ``labels.txt`` has one label per
+    face. When the mesh differs from the input mesh (cleaned, remeshed), each input face gets
+    the label of the closest face of the labelled mesh (exact closest point), voted over a few
+    points of the face: ``input_labels.txt``.
     """
 
     Config = ExportConfig
