@@ -1,0 +1,403 @@
+"""``render``: PNG pictures of the labelled mesh and of the polycube.
+
+``render_labels.png``: three views side by side of the labelled mesh (the cut mesh when there
+is one), faces in the label colours of ``relupipe.colors``, boundaries as black lines, pins as
+small dark spheres. ``render_polycube.png``: the same three views of the polycube with its
+chart boundaries.
+
+Pictures come from open3d's offscreen renderer (Filament; on a machine without a GPU it runs
+on Mesa's CPU Vulkan driver) with the unlit shader and post-processing off, so every face
+shows its label colour exactly. Filament can abort the whole process when it cannot start,
+so it runs in a child process; when that fails once, this process remembers it and draws
+with matplotlib (``mpl_toolkits.mplot3d``) instead, which is slower but needs no graphics
+stack. ``backend`` forces one or the other.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from relupipe.stage import Stage, StageConfig
+
+#: View directions (from the centre towards the camera) of the three panels.
+VIEW_DIRECTIONS = np.array([[1.0, -1.3, 0.9], [-1.0, 1.3, 0.9], [0.35, 0.5, -1.0]])
+BACKGROUND = (1.0, 1.0, 1.0)
+LINE_COLOR = (0.0, 0.0, 0.0)
+PIN_COLOR = (0.15, 0.15, 0.15)
+
+_OPEN3D_FAILED: str | None = None  # reason the offscreen renderer failed in this process
+
+
+# ----------------------------------------------------------------------------------------------
+# scene description (plain arrays, so it can be handed to a child process)
+# ----------------------------------------------------------------------------------------------
+def label_edges(mesh, labels: np.ndarray) -> np.ndarray:
+    """(K, 2, 3) segments of the mesh edges whose two faces carry different labels."""
+    ef = mesh.edge_faces
+    inner = ef[:, 1] >= 0
+    diff = np.zeros(len(ef), dtype=bool)
+    diff[inner] = labels[ef[inner, 0]] != labels[ef[inner, 1]]
+    e = mesh.edges[diff]
+    return mesh.vertices[e]
+
+
+def polylines_to_segments(polylines) -> np.ndarray:
+    """(K, 2, 3) segments of a list of (n_i, 3) polylines."""
+    segs = [np.stack([p[:-1], p[1:]], axis=1) for p in (np.asarray(q, float) for q in polylines) if len(p) > 1]
+    return np.concatenate(segs) if segs else np.zeros((0, 2, 3))
+
+
+def boundary_polylines(boundaries) -> list[np.ndarray] | None:
+    """The polylines (n_i, 3) of ``state.boundaries``, whatever container holds them."""
+    if boundaries is None:
+        return None
+    for key in ("polylines", "curves", "lines"):
+        obj = getattr(boundaries, key, None)
+        if obj is None and isinstance(boundaries, dict):
+            obj = boundaries.get(key)
+        if obj is not None:
+            return _as_point_lists(obj)
+    if isinstance(boundaries, (list, tuple)):
+        return _as_point_lists(boundaries)
+    return None
+
+
+def _as_point_lists(items) -> list[np.ndarray] | None:
+    out = []
+    for item in items:
+        if isinstance(item, dict):
+            item = item.get("points", item.get("vertices"))
+        else:
+            item = getattr(item, "points", item)
+        try:
+            arr = np.asarray(item, dtype=np.float64)
+        except (TypeError, ValueError):
+            return None
+        if arr.ndim != 2 or arr.shape[1] != 3:
+            return None
+        out.append(arr)
+    return out
+
+
+def scene_arrays(vertices, faces, labels, segments=None, pins=None) -> dict[str, np.ndarray]:
+    """Arrays describing one picture: mesh, per-face labels, line segments, pin points."""
+    return {
+        "vertices": np.asarray(vertices, dtype=np.float64),
+        "faces": np.asarray(faces, dtype=np.int64),
+        "labels": np.asarray(labels, dtype=np.int64),
+        "segments": np.zeros((0, 2, 3)) if segments is None else np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3),
+        "pins": np.zeros((0, 3)) if pins is None else np.asarray(pins, dtype=np.float64).reshape(-1, 3),
+    }
+
+
+def lift_segments(V: np.ndarray, F: np.ndarray, segments: np.ndarray, offset: float) -> np.ndarray:
+    """Segments moved ``offset`` along the normal of the nearest vertex, so they are drawn
+    above the surface they lie on instead of fighting with it for depth."""
+    from scipy.spatial import cKDTree
+
+    from relupipe.mesh import Mesh
+
+    if len(segments) == 0:
+        return segments
+    normals = Mesh(V, F).vertex_normals
+    pts = segments.reshape(-1, 3)
+    _, idx = cKDTree(V).query(pts)
+    return (pts + offset * normals[idx]).reshape(segments.shape)
+
+
+def front_segments(V: np.ndarray, F: np.ndarray, segments: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Segments with a face facing ``direction`` among the faces nearest their midpoint
+    (matplotlib has no depth test for lines, so the back ones would show through)."""
+    from scipy.spatial import cKDTree
+
+    from relupipe.mesh import Mesh
+
+    if len(segments) == 0:
+        return segments
+    normals = Mesh(V, F).face_normals
+    k = min(6, len(F))
+    _, idx = cKDTree(V[F].mean(axis=1)).query(segments.mean(axis=1), k=k)
+    idx = np.asarray(idx).reshape(len(segments), k)
+    return segments[(normals[idx] @ direction > 1e-6).any(axis=1)]
+
+
+def _camera(V: np.ndarray, direction: np.ndarray, fov_deg: float):
+    lo, hi = V.min(0), V.max(0)
+    center = 0.5 * (lo + hi)
+    radius = 0.5 * float(np.linalg.norm(hi - lo)) or 1.0
+    d = direction / np.linalg.norm(direction)
+    dist = 1.08 * radius / np.sin(np.radians(fov_deg) / 2)
+    up = np.array([0.0, 0.0, 1.0])
+    if abs(d @ up) > 0.95:
+        up = np.array([0.0, 1.0, 0.0])
+    return center, center + d * dist, up, radius
+
+
+# ----------------------------------------------------------------------------------------------
+# open3d (Filament) renderer: runs in a child process
+# ----------------------------------------------------------------------------------------------
+def _render_open3d_inprocess(scenes: list[dict], width: int, height: int, line_width: float,
+                             pin_radius: float, fov: float = 30.0) -> list[np.ndarray]:
+    """One (H, 3W, 3) uint8 image per scene (three views side by side). Call in a child."""
+    import open3d as o3d
+    from open3d.visualization import rendering
+
+    from relupipe.colors import label_colors
+
+    r = rendering.OffscreenRenderer(width, height)
+    r.scene.set_background([*BACKGROUND, 1.0])
+    r.scene.view.set_post_processing(False)
+    unlit = rendering.MaterialRecord()
+    unlit.shader = "defaultUnlit"
+    line_mat = rendering.MaterialRecord()
+    line_mat.shader = "unlitLine"
+    line_mat.line_width = float(line_width)
+    out = []
+    for i, sc in enumerate(scenes):
+        V, F, segs, pins = sc["vertices"], sc["faces"], sc["segments"], sc["pins"]
+        _, _, _, radius = _camera(V, VIEW_DIRECTIONS[0], fov)
+        # one triangle soup (per-face colours need vertices per face) holding the pins too:
+        # Filament on llvmpipe has hung when several unlit geometries shared the scene
+        pts = [V[F].reshape(-1, 3)]
+        cols = [np.repeat(label_colors(sc["labels"]), 3, axis=0)]
+        if len(pins):
+            ball = o3d.geometry.TriangleMesh.create_sphere(radius=pin_radius * radius, resolution=10)
+            bv, bf = np.asarray(ball.vertices), np.asarray(ball.triangles)
+            soup = (bv[bf].reshape(1, -1, 3) + pins[:, None, :]).reshape(-1, 3)
+            pts.append(soup)
+            cols.append(np.tile(PIN_COLOR, (len(soup), 1)))
+        pts = np.concatenate(pts)
+        tri = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(pts),
+            o3d.utility.Vector3iVector(np.arange(len(pts), dtype=np.int32).reshape(-1, 3)))
+        tri.vertex_colors = o3d.utility.Vector3dVector(np.concatenate(cols))
+        if i:
+            r.scene.clear_geometry()
+        r.scene.add_geometry("mesh", tri, unlit)
+        if len(segs):
+            lp = lift_segments(V, F, segs, 3e-3 * radius).reshape(-1, 3)
+            ls = o3d.geometry.LineSet(o3d.utility.Vector3dVector(lp),
+                                      o3d.utility.Vector2iVector(np.arange(len(lp), dtype=np.int32).reshape(-1, 2)))
+            ls.paint_uniform_color(LINE_COLOR)
+            r.scene.add_geometry("lines", ls, line_mat)
+        panels = []
+        for direction in VIEW_DIRECTIONS:
+            center, eye, up, _ = _camera(V, direction, fov)
+            r.setup_camera(fov, center, eye, up)
+            panels.append(np.asarray(r.render_to_image())[..., :3].copy())
+        out.append(np.concatenate(panels, axis=1))
+    return out
+
+
+def _worker(npz_path: str, out_prefix: str) -> None:
+    """Child-process entry: render the scenes of ``npz_path`` into ``out_prefix<i>.npy``."""
+    data = np.load(npz_path, allow_pickle=False)
+    n = int(data["n_scenes"])
+    scenes = [{k: data[f"{i}_{k}"] for k in ("vertices", "faces", "labels", "segments", "pins")} for i in range(n)]
+    imgs = _render_open3d_inprocess(scenes, int(data["width"]), int(data["height"]),
+                                    float(data["line_width"]), float(data["pin_radius"]))
+    for i, img in enumerate(imgs):
+        np.save(f"{out_prefix}{i}.npy", img)
+
+
+def render_open3d(scenes: list[dict], width: int = 600, height: int = 600, line_width: float = 2.0,
+                  pin_radius: float = 0.02, timeout: float = 120.0) -> list[np.ndarray]:
+    """Render ``scenes`` with open3d's offscreen renderer, one child process per scene.
+
+    (Filament on llvmpipe has hung when one renderer drew a second scene after
+    ``clear_geometry``, so each scene gets a fresh process.) Raises ``RuntimeError`` with the
+    child's last words when the renderer cannot start or hangs; the failure is remembered, so
+    later calls in this process fail at once.
+    """
+    return [_render_open3d_child(sc, width, height, line_width, pin_radius, timeout) for sc in scenes]
+
+
+def _render_open3d_child(scene: dict, width, height, line_width, pin_radius, timeout) -> np.ndarray:
+    global _OPEN3D_FAILED
+    if _OPEN3D_FAILED is not None:
+        raise RuntimeError(_OPEN3D_FAILED)
+    with tempfile.TemporaryDirectory(prefix="relupipe-render-") as tmp:
+        arrays = {"n_scenes": 1, "width": width, "height": height,
+                  "line_width": line_width, "pin_radius": pin_radius}
+        arrays.update({f"0_{k}": v for k, v in scene.items()})
+        npz = os.path.join(tmp, "scene.npz")
+        np.savez(npz, **arrays)
+        prefix = os.path.join(tmp, "img")
+        code = f"from plugins.stages.render import _worker; _worker({npz!r}, {prefix!r})"
+        root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        try:
+            proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                  timeout=timeout, env=env)
+        except subprocess.TimeoutExpired:
+            _OPEN3D_FAILED = f"open3d offscreen renderer did not finish in {timeout:.0f} s"
+            raise RuntimeError(_OPEN3D_FAILED) from None
+        out = f"{prefix}0.npy"
+        if proc.returncode != 0 or not os.path.exists(out):
+            tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-1:] or ["no output"]
+            _OPEN3D_FAILED = f"open3d offscreen renderer failed (exit {proc.returncode}): {tail[0]}"
+            raise RuntimeError(_OPEN3D_FAILED)
+        return np.load(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# matplotlib fallback
+# ----------------------------------------------------------------------------------------------
+def render_matplotlib(scenes: list[dict], width: int = 600, height: int = 600, line_width: float = 2.0,
+                      pin_radius: float = 0.02) -> list[np.ndarray]:
+    """The same pictures with mpl_toolkits.mplot3d (painter's algorithm; no graphics stack)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+
+    from relupipe.colors import label_colors
+
+    dpi = 100
+    out = []
+    for sc in scenes:
+        V, F = sc["vertices"], sc["faces"]
+        fig = plt.figure(figsize=(3 * width / dpi, height / dpi), dpi=dpi)
+        fig.patch.set_facecolor(BACKGROUND)
+        colors = label_colors(sc["labels"])
+        lo, hi = V.min(0), V.max(0)
+        center, ext = 0.5 * (lo + hi), (hi - lo)
+        half = 0.5 * float(np.max(ext)) or 1.0
+        for k, direction in enumerate(VIEW_DIRECTIONS):
+            ax = fig.add_axes([k / 3, 0, 1 / 3, 1], projection="3d")
+            ax.set_facecolor(BACKGROUND)
+            d = direction / np.linalg.norm(direction)
+            elev = np.degrees(np.arcsin(d[2]))
+            azim = np.degrees(np.arctan2(d[1], d[0]))
+            ax.view_init(elev=elev, azim=azim)
+            ax.set_proj_type("ortho")
+            # back faces last-drawn problems: sort faces far-to-near along the view direction
+            depth = V[F].mean(1) @ d
+            order = np.argsort(depth)
+            ax.add_collection3d(Poly3DCollection(V[F][order], facecolors=colors[order],
+                                                 edgecolors=colors[order], linewidths=0.2))
+            segs = front_segments(V, F, sc["segments"], d)
+            if len(segs):
+                lifted = segs + d * 2e-3 * half
+                ax.add_collection3d(Line3DCollection(lifted, colors=[LINE_COLOR], linewidths=line_width))
+            if len(sc["pins"]):
+                p = sc["pins"] + d * 0.01 * half
+                ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=(pin_radius * 400) ** 2, c=[PIN_COLOR], depthshade=False)
+            ax.set_xlim(center[0] - half, center[0] + half)
+            ax.set_ylim(center[1] - half, center[1] + half)
+            ax.set_zlim(center[2] - half, center[2] + half)
+            ax.set_box_aspect((1, 1, 1))
+            ax.set_axis_off()
+        fig.canvas.draw()
+        img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+        plt.close(fig)
+        out.append(img)
+    return out
+
+
+def render_scenes(scenes: list[dict], backend: str = "auto", **kwargs) -> tuple[list[np.ndarray], str, str | None]:
+    """Render with ``backend`` ('auto': open3d, else matplotlib); returns (images, used, why)."""
+    why = None
+    if backend in ("auto", "open3d"):
+        try:
+            return render_open3d(scenes, **kwargs), "open3d", None
+        except RuntimeError as exc:
+            if backend == "open3d":
+                from relupipe.errors import StageError
+
+                raise StageError(str(exc), field="backend") from None
+            why = str(exc)
+    return render_matplotlib(scenes, **kwargs), "matplotlib", why
+
+
+def write_png(path, image: np.ndarray) -> None:
+    """Write an (H, W, 3) uint8 image as PNG, atomically."""
+    from PIL import Image
+
+    from relupipe.atomic import atomic_open
+
+    with atomic_open(path, "wb") as fh:
+        Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(fh, format="PNG")
+
+
+# ----------------------------------------------------------------------------------------------
+# the stage
+# ----------------------------------------------------------------------------------------------
+def labelled_mesh(state):
+    """(mesh, per-face labels) to draw: the cut mesh, else the mesh with its labels."""
+    if state.cut_mesh is not None and "label" in state.cut_mesh.face_attributes:
+        return state.cut_mesh, np.asarray(state.cut_mesh.face_attributes["label"], dtype=np.int64)
+    if state.mesh is not None and state.labels is not None:
+        return state.mesh, np.asarray(state.labels, dtype=np.int64)
+    return None, None
+
+
+def pin_points(state) -> np.ndarray | None:
+    if state.pins is None or state.mesh is None or len(state.pins.vertices) == 0:
+        return None
+    return state.mesh.vertices[state.pins.vertices]
+
+
+class Render(Stage):
+    """PNG renders: the labelled mesh (boundaries, pins; three views) and the polycube.
+
+    Writes ``render_labels.png`` when labels exist (cut mesh, or mesh + labels) and
+    ``render_polycube.png`` when a polycube exists; each holds three views side by side.
+    open3d's offscreen renderer (unlit: exact label colours) when it starts, matplotlib else;
+    ``metrics['render']`` records which one drew.
+    """
+
+    class Config(StageConfig):
+        width: int = Field(600, ge=16, le=4096, description="Width of one view in pixels (the PNG holds three side by side).")
+        height: int = Field(600, ge=16, le=4096, description="Height of the PNG in pixels.")
+        backend: Literal["auto", "open3d", "matplotlib"] = Field("auto", description="auto: open3d's offscreen renderer, matplotlib when it cannot start.")
+        line_width: float = Field(2.0, gt=0, description="Boundary line width in pixels.")
+        pin_radius: float = Field(0.02, ge=0, description="Pin sphere radius as a fraction of half the bbox diagonal (0: no pins).")
+        labels_file: str = Field("render_labels.png", description="PNG of the labelled mesh ('' to skip).")
+        polycube_file: str = Field("render_polycube.png", description="PNG of the polycube ('' to skip).")
+
+    reads = ("cut_mesh", "mesh", "labels", "boundaries", "pins", "polycube")
+    writes = ("metrics",)
+
+    def run(self, state) -> None:
+        from relupipe.errors import StageError
+
+        cfg = self.config
+        jobs = []
+        mesh, labels = labelled_mesh(state)
+        if cfg.labels_file and mesh is not None:
+            polylines = boundary_polylines(state.boundaries)
+            segs = polylines_to_segments(polylines) if polylines is not None else label_edges(mesh, labels)
+            pins = pin_points(state) if cfg.pin_radius > 0 else None
+            jobs.append((cfg.labels_file, scene_arrays(mesh.vertices, mesh.faces, labels, segs, pins)))
+        poly = state.polycube
+        if cfg.polycube_file and poly is not None:
+            plabels = poly.face_attributes.get("label")
+            if plabels is None and mesh is not None and mesh.n_faces == poly.n_faces:
+                plabels = labels
+            if plabels is not None:
+                plabels = np.asarray(plabels, dtype=np.int64)
+                jobs.append((cfg.polycube_file, scene_arrays(poly.vertices, poly.faces, plabels,
+                                                             label_edges(poly, plabels))))
+        if not jobs:
+            raise StageError("nothing to render: no labels (cut_mesh, or mesh + labels) and no polycube",
+                             stage=state.current_stage, field="labels")
+        images, used, why = render_scenes([j[1] for j in jobs], cfg.backend, width=cfg.width,
+                                          height=cfg.height, line_width=cfg.line_width,
+                                          pin_radius=cfg.pin_radius)
+        for (name, _), img in zip(jobs, images):
+            write_png(state.path(name), img)
+        info = {"backend": used, "files": [j[0] for j in jobs]}
+        if why:
+            info["fallback_reason"] = why
+        state.metrics["render"] = info
