@@ -46,6 +46,23 @@ def assert_one_line_error(result, *needles):
     return lines[0]
 
 
+PREP = """
+vars: {input: samples/lblock.obj}
+stages:
+  - type: load
+  - type: clean
+  - type: export
+"""
+
+
+def prep(tmp_path):
+    """load -> clean -> export, independent of how pipelines/polycube.yaml grows."""
+    path = tmp_path / "prep.yaml"
+    if not path.exists():
+        path.write_text(PREP.lstrip())
+    return path
+
+
 def assert_nothing_written(out_root):
     """No run folder, no partial folder: a failed run leaves the output root as it was."""
     if out_root.exists():
@@ -56,15 +73,26 @@ def assert_nothing_written(out_root):
 
 
 def test_run_default_pipeline(runner, tmp_path):
+    """The README's quick start: pipelines/polycube.yaml on the bundled L-block."""
     out = tmp_path / "runs"
     r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--out", out)
     assert r.exit_code == 0, r.output
-    assert r.stdout.strip() == f"results: {out / 'lblock'}"
+    assert r.stdout.strip().splitlines()[-1] == f"results: {out / 'lblock'}"
     run_dir = out / "lblock"
     assert {"surface.ply", "metrics.json", "run.json"} <= {p.name for p in run_dir.iterdir()}
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    assert metrics["input"]["faces"] == 1792 and metrics["clean"]["changed"] is False
+    assert metrics["input"]["faces"] == 1792
     assert [p.name for p in out.iterdir()] == ["lblock"]  # no partial folder left behind
+
+
+def test_run_prep_pipeline(runner, tmp_path):
+    out = tmp_path / "runs"
+    r = invoke(runner, "run", prep(tmp_path), "--out", out)
+    assert r.exit_code == 0, r.output
+    assert r.stdout.strip() == f"results: {out / 'lblock'}"
+    metrics = json.loads((out / "lblock" / "metrics.json").read_text())
+    assert metrics["clean"]["changed"] is False and metrics["export"]["faces"] == 1792
+    assert sorted(p.name for p in (out / "lblock").iterdir()) == ["metrics.json", "run.json", "surface.ply"]
 
 
 def test_run_volume_mesh_with_input_and_set(runner, tmp_path):
@@ -177,13 +205,13 @@ def test_bad_mesh_one_line_error_and_earlier_result_kept(runner, tmp_path, case)
     out = tmp_path / "runs"
     mesh = tmp_path / name
     good = read_sample_as(mesh)
-    r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--input", mesh, "--out", out)
+    r = invoke(runner, "run", prep(tmp_path), "--input", mesh, "--out", out)
     assert r.exit_code == 0, r.output
     before = {p.name: p.read_bytes() for p in (out / "m").iterdir()}
     assert good and "surface.ply" in before
 
     mesh.write_bytes(data)
-    r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--input", mesh, "--out", out)
+    r = invoke(runner, "run", prep(tmp_path), "--input", mesh, "--out", out)
     assert_one_line_error(r, mesh, "stage 'load'", needle)
     # the earlier result is intact and nothing else (no partial folder) was written
     assert [p.name for p in out.iterdir()] == ["m"]
@@ -207,7 +235,7 @@ def read_sample_as(path):
 
 def test_missing_mesh(runner, tmp_path):
     out = tmp_path / "runs"
-    r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--input", tmp_path / "nope.obj", "--out", out)
+    r = invoke(runner, "run", prep(tmp_path), "--input", tmp_path / "nope.obj", "--out", out)
     assert_one_line_error(r, "nope.obj", "not found")
     assert_nothing_written(out)
 
@@ -246,7 +274,7 @@ def test_bad_spec_one_line_error(runner, tmp_path, case):
 
 
 def test_bad_set_option(runner, tmp_path):
-    r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--out", tmp_path / "runs",
+    r = invoke(runner, "run", prep(tmp_path), "--out", tmp_path / "runs",
                "--set", "clean.merge_tolerance=-1")
     assert_one_line_error(r, "stage 'clean'", "merge_tolerance")
     assert_nothing_written(tmp_path / "runs")
@@ -255,7 +283,7 @@ def test_bad_set_option(runner, tmp_path):
 def test_debug_shows_traceback(runner, tmp_path):
     bad = tmp_path / "m.obj"
     bad.write_bytes(b"")
-    args = ["run", PIPELINES / "polycube.yaml", "--input", bad, "--out", tmp_path / "runs"]
+    args = ["run", prep(tmp_path), "--input", bad, "--out", tmp_path / "runs"]
     plain = invoke(runner, *args)
     assert plain.exit_code != 0 and "Traceback" not in plain.output
     debug = invoke(runner, "--debug", *args)
