@@ -31,6 +31,11 @@ by channel index, in two layers.
    channel. Edge parameters are clamped to [0, 1]; triple points that fall outside their
    triangle through round-off are recomputed on the polygon edge that produced them.
 
+3. Edge points within ``snap`` (1e-6 of the edge) of an edge end are snapped onto that
+   vertex (decided from the edge alone, so both faces agree); repeated vertices are then
+   dropped from the region polygons, so a boundary through a vertex (e.g. a vertex normal
+   exactly between two axes) leaves no sliver sub-faces.
+
 Consistency across faces holds by construction (edge data are canonical). Inside a face,
 regions are clipped independently, so a configuration degenerate *after* the perturbation
 (closer than ~1e-16 relative) could still leave a non-conforming sub-edge; the ``boundaries``
@@ -72,7 +77,8 @@ def tie_offsets(c: int, attempt: int = 0) -> np.ndarray:
     return ll + ((attempt + 1) * golden * ll * ll / (c * c)) % 0.5
 
 
-def cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float = 1e-9, retries: int = 3) -> CutResult:
+def cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float = 1e-9, retries: int = 3,
+                 snap: float = 1e-6) -> CutResult:
     """Split every face of ``mesh`` along the argmax regions of ``field`` (N, C).
 
     ``tie_break``: channel ``l`` is lowered by ``tie_break * max|field| * tie_offsets(C)[l]``
@@ -80,10 +86,12 @@ def cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float = 1e-9, retries
     region of the input is not closed (a configuration still degenerate after the
     perturbation), the cut is redone with another offset pattern, up to ``retries`` times;
     ``result.attempts`` says how many were used and ``result.nonconforming_edges`` what is left.
+    ``snap``: an edge point closer than ``snap`` (fraction of the edge) to an end of its edge
+    becomes that vertex, so boundaries through a vertex leave no sliver sub-faces.
     """
     res = None
     for attempt in range(max(1, retries)):
-        res = _cut_by_field(mesh, field, tie_break, attempt)
+        res = _cut_by_field(mesh, field, tie_break, attempt, snap)
         res.attempts = attempt + 1
         res.nonconforming_edges = _nonconforming(mesh, res.mesh)
         if res.nonconforming_edges == 0 or tie_break <= 0:
@@ -99,7 +107,7 @@ def _nonconforming(mesh: Mesh, cut: Mesh) -> int:
     return int(np.count_nonzero(counts > 2))
 
 
-def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int) -> CutResult:
+def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int, snap: float) -> CutResult:
     V = mesh.vertices
     Fc = mesh.faces
     F = np.asarray(field, dtype=np.float64)
@@ -129,6 +137,7 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int)
     # --- polygon arrays ---------------------------------------------------------------------
     kind = np.zeros((B, K), dtype=np.int64)
     kid = np.zeros((B, K), dtype=np.int64)
+    snapv = np.full((B, K), -1, dtype=np.int64)  # edge points snapped onto a mesh vertex
     ch = np.full((B, K, 3), -1, dtype=np.int64)
     lin = np.zeros((B, K, 2), dtype=np.int64)  # (line of previous edge, line of next edge)
     val = np.zeros((B, K, c))
@@ -140,6 +149,13 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int)
     lin[:, :3, 1] = np.array([0, 1, 2])
     val[:, :3] = F[corners]
     pos[:, :3] = V[corners]
+
+    # faces with a single possible region are that region whole: clip only the others
+    n_possible = possible.sum(axis=1)
+    sel = np.flatnonzero(n_possible[pf] > 1)
+    full = (kind, kid, snapv, ch, lin, val, pos, cnt, pf, pl, B)
+    kind, kid, snapv, ch, lin, val, pos, cnt = (x[sel] for x in (kind, kid, snapv, ch, lin, val, pos, cnt))
+    pf, pl, B = pf[sel], pl[sel], len(sel)
 
     for step in range(c - 1):
         kk = np.where(step < pl, step, step + 1)  # clip channel of each polygon
@@ -158,6 +174,7 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int)
         n_x = len(bi)
         x_kind = np.zeros(n_x, dtype=np.int64)
         x_kid = np.zeros(n_x, dtype=np.int64)
+        x_snap = np.full(n_x, -1, dtype=np.int64)
         x_ch = np.full((n_x, 3), -1, dtype=np.int64)
         x_val = np.zeros((n_x, c))
         x_pos = np.zeros((n_x, 3))
@@ -177,6 +194,7 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int)
             t = np.clip(t, 0.0, 1.0)
             x_kind[ie] = KIND_EDGE
             x_kid[ie] = eid
+            x_snap[ie] = np.where(t <= snap, a, np.where(t >= 1.0 - snap, b, -1))
             x_ch[ie, 0], x_ch[ie, 1] = lo, hi
             x_val[ie] = (1 - t)[:, None] * F[a] + t[:, None] * F[b]
             x_pos[ie] = (1 - t)[:, None] * V[a] + t[:, None] * V[b]
@@ -250,15 +268,25 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int)
         g = lambda arr: np.take_along_axis(arr, vs.reshape(B, K, *([1] * (arr.ndim - 2))), 1)  # noqa: E731
         kind = np.where(is_x, x_kind[xs] if n_x else 0, g(kind))
         kid = np.where(is_x, x_kid[xs] if n_x else 0, g(kid))
+        snapv = np.where(is_x, x_snap[xs] if n_x else -1, g(snapv))
         ch = np.where(is_x[:, :, None], x_ch[xs] if n_x else -1, g(ch))
         val = np.where(is_x[:, :, None], x_val[xs] if n_x else 0.0, g(val))
         pos = np.where(is_x[:, :, None], x_pos[xs] if n_x else 0.0, g(pos))
         lin = nl
         cnt = new_cnt
 
+    part = (kind, kid, snapv, ch, lin, val, pos, cnt)
+    kind, kid, snapv, ch, lin, val, pos, cnt, pf, pl, B = full
+    for whole, clipped in zip((kind, kid, snapv, ch, lin, val, pos, cnt), part):
+        whole[sel] = clipped
+
     # --- merge vertices by key ----------------------------------------------------------------
     slot = np.arange(K)[None, :]
     used = slot < cnt[:, None]
+    snapped = snapv >= 0
+    kind = np.where(snapped, KIND_VERTEX, kind)
+    kid = np.where(snapped, snapv, kid)
+    ch = np.where(snapped[:, :, None], -1, ch)
     keys = np.concatenate([kind[:, :, None], kid[:, :, None], ch], axis=2)[used]  # (U, 5)
     upos = pos[used]
     vid_used = np.empty(len(keys), dtype=np.int64)
@@ -278,7 +306,24 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int)
     vkey = np.concatenate([np.stack([np.zeros(n, np.int64), np.arange(n), -np.ones(n, np.int64),
                                      -np.ones(n, np.int64), -np.ones(n, np.int64)], axis=1), uk])
 
-    # --- fan triangulation of every polygon ----------------------------------------------------
+    # --- drop repeated consecutive vertices (snapped points), then fan-triangulate ------------
+    prev = np.where(slot == 0, np.maximum(cnt[:, None] - 1, 0), slot - 1)
+    dup = used & (vid == np.take_along_axis(vid, prev, 1)) & (cnt[:, None] > 1)
+    keep = used & ~dup
+    o = np.argsort(~keep, axis=1, kind="stable")
+    vid = np.take_along_axis(vid, o, 1)
+    cnt = keep.sum(axis=1)
+    # fan apex. Region polygons are convex, so any apex works -- until a vertex lies (to
+    # round-off, or after snapping) on the chord of two mesh vertices: a diagonal between two
+    # mesh vertices of a face is a mesh edge, and a fan through it would overlap the region
+    # across it. So the apex is the vertex with the fewest mesh-vertex-to-mesh-vertex
+    # diagonals, then the largest smallest fan triangle.
+    apex = np.zeros(len(vid), dtype=np.int64)
+    sub = np.flatnonzero(cnt >= 4)  # triangles have no diagonal
+    apex[sub] = _fan_apex(verts, vid[sub], cnt[sub], n, K)
+    cm = np.maximum(cnt, 1)[:, None]
+    rot = (apex[:, None] + slot) % cm
+    vid = np.where(slot < cnt[:, None], np.take_along_axis(vid, rot, 1), -1)
     tris, tl, tp = [], [], []
     for j in range(1, K - 1):
         sel = cnt > j + 1
@@ -288,6 +333,8 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int)
     faces = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
     flab = np.concatenate(tl) if tl else np.zeros(0, np.int64)
     fpar = np.concatenate(tp) if tp else np.zeros(0, np.int64)
+    ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    faces, flab, fpar = faces[ok], flab[ok], fpar[ok]
     # order sub-faces by parent face, then region (stable: fan order inside a region)
     o = np.lexsort((flab, fpar))
     faces, flab, fpar = faces[o], flab[o], fpar[o]
@@ -297,6 +344,35 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int)
     face_labels = np.argmax(region_area, axis=1)
     return CutResult(mesh=cut, vertex_kind=vkey[:, 0], vertex_key=vkey, face_labels=face_labels,
                      region_area=region_area)
+
+
+def _fan_apex(verts, vid, cnt, n, K):
+    """Fan apex of each polygon (see the comment at the call)."""
+    P = verts[np.maximum(vid, 0)]  # (B, K, 3)
+    orig = (vid >= 0) & (vid < n)
+    n_b = len(vid)
+    best = np.full(n_b, -np.inf)
+    apex = np.zeros(n_b, dtype=np.int64)
+    cm = np.maximum(cnt, 1)[:, None]
+    for a0 in range(K):
+        mins = np.full(n_b, np.inf)
+        bad = np.zeros(n_b)
+        p0 = P[:, a0]
+        for j in range(1, K - 1):
+            i1 = (a0 + j) % cm
+            i2 = (a0 + j + 1) % cm
+            p1 = np.take_along_axis(P, i1[:, :, None], 1)[:, 0]
+            p2 = np.take_along_axis(P, i2[:, :, None], 1)[:, 0]
+            ar = np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
+            mins = np.where(cnt > j + 1, np.minimum(mins, ar), mins)
+            if j >= 2:  # a0 -> a0 + j is a diagonal when j <= cnt - 2
+                bad += orig[:, a0] & np.take_along_axis(orig, i1, 1)[:, 0] & (cnt > j + 1)
+        finite = np.where(np.isfinite(mins), mins, 0.0)
+        score = finite / (1.0 + finite.max(initial=0.0)) - bad
+        better = (a0 < cnt) & (score > best)
+        best = np.where(better, score, best)
+        apex = np.where(better, a0, apex)
+    return apex
 
 
 def cut_by_labels(mesh: Mesh, labels: np.ndarray) -> CutResult:
