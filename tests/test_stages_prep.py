@@ -292,3 +292,21 @@ def test_closest_faces_is_exact():
     got = closest_faces(mesh.vertices, mesh.faces, pts)
     all_d = point_triangle_distance2(pts[:, None], np.broadcast_to(mesh.vertices[mesh.faces], (400, mesh.n_faces, 3, 3)))
     np.testing.assert_allclose(all_d[np.arange(400), got], all_d.min(axis=1), rtol=0, atol=1e-18)
+
+
+def test_clean_orients_nested_shells():
+    """A hollow ball: the outer shell faces out, the inner (cavity) shell faces into the cavity."""
+    outer, inner = icosphere(subdivisions=2, radius=2.0), icosphere(subdivisions=1, radius=1.0)
+    far = icosphere(subdivisions=1, radius=1.0)
+    far.vertices = far.vertices + [10.0, 0, 0]
+    parts = [outer, inner, far]
+    for flips in [(False, False, False), (True, True, True), (True, False, True)]:
+        V, F, off = [], [], 0
+        for part, flip in zip(parts, flips):
+            V.append(part.vertices)
+            F.append((part.faces[:, ::-1] if flip else part.faces) + off)
+            off += part.n_vertices
+        out, _ = clean_mesh(Mesh(np.vstack(V), np.vstack(F)))
+        n0, n1 = outer.n_faces, outer.n_faces + inner.n_faces
+        vols = [Mesh(out.vertices, f).signed_volume for f in (out.faces[:n0], out.faces[n0:n1], out.faces[n1:])]
+        assert vols[0] > 0 and vols[1] < 0 and vols[2] > 0, (flips, vols)
