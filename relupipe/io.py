@@ -17,10 +17,11 @@
 Every problem (missing, empty or unreadable file, NaN coordinates, faces indexing missing
 vertices, no faces, unsupported extension) raises a one-line ``MeshError`` naming the file.
 
-``write_mesh(mesh, path)`` writes OBJ / OFF / STL (trimesh) and PLY with every attribute:
+``write_mesh(mesh, path)`` writes OBJ / OFF / STL (trimesh: geometry only, OBJ with 8 and
+OFF with 10 decimals, STL in float32) and PLY with every attribute and exact doubles:
 per-vertex and per-face arrays become PLY properties (a 2D attribute ``a`` of width k becomes
 ``a_0 .. a_{k-1}``), an attribute named ``color`` (RGB or RGBA in [0, 1]) becomes
-``red green blue alpha``. Vertex coordinates are written as doubles. All writes are atomic.
+``red green blue alpha``. All writes are atomic.
 """
 
 from __future__ import annotations
