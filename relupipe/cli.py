@@ -152,7 +152,11 @@ def stages(name):
             click.echo(f"{title}:")
             width = max((len(n) for n in names), default=0)
             for n in names:
-                click.echo(f"  {n.ljust(width)}  {registry.summary(kind, n)}")
+                try:
+                    doc = registry.summary(kind, n)
+                except RelupipeError as exc:  # one broken plugin must not hide the others
+                    doc = click.style(f"(broken: {exc.message})", fg="red")
+                click.echo(f"  {n.ljust(width)}  {doc}")
         return
     kinds = [k for k in ("stage", "loss", "initializer") if name in registry.names(k)] or (["stage"] if ":" in name else [])
     if not kinds:
@@ -219,6 +223,16 @@ def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeo
                + (f", {c['pending'] + c['interrupted']} not done (interrupted)" if result.interrupted else "")
                + f"; summary: {result.out / 'summary.csv'}, report: {result.out / 'report.html'}")
     sys.exit(result.exit_code)
+
+
+@main.command()
+@click.argument("run_dir", metavar="RUN_DIR", type=click.Path(path_type=Path))
+@guarded
+def show(run_dir):
+    """Open a run's result (labelled mesh, boundaries, pins, polycube) in Open3D's viewer."""
+    from .viewer import show as show_run
+
+    show_run(run_dir)
 
 
 if __name__ == "__main__":  # pragma: no cover
