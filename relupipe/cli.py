@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 from functools import wraps
@@ -29,6 +30,9 @@ def guarded(fn):
             return fn(*args, **kwargs)
         except KeyboardInterrupt:
             _fail("interrupted", 130)
+        except BrokenPipeError:  # output piped into `head` and friends
+            sys.stderr.close()
+            os._exit(0)
         except RelupipeError as exc:
             if debug:
                 traceback.print_exc()
