@@ -1,0 +1,149 @@
+"""PNG renders (open3d offscreen and the matplotlib fallback) and ``relupipe show``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from click.testing import CliRunner
+
+from plugins.stages import render as R
+from relupipe.colors import LABEL_COLORS
+from relupipe.mesh import Mesh
+from relupipe.state import LABEL_AXES, State
+
+W, H = 160, 120
+
+
+def sphere_scene(level: int = 2):
+    m = Mesh.from_trimesh(trimesh.creation.icosphere(level))
+    labels = np.argmax(m.face_normals @ LABEL_AXES.T, axis=1)
+    return m, labels, R.scene_arrays(m.vertices, m.faces, labels, R.label_edges(m, labels), m.vertices[:6])
+
+
+def colours_present(img: np.ndarray, tol: int = 3, min_pixels: int = 20) -> int:
+    """Number of label colours covering at least ``min_pixels`` pixels (to ``tol`` per channel)."""
+    ref = np.round(LABEL_COLORS * 255).astype(int)
+    px = img.reshape(-1, 3).astype(int)
+    return sum(int((np.abs(px - c).max(axis=1) <= tol).sum() >= min_pixels) for c in ref)
+
+
+def assert_picture(img: np.ndarray, min_colours: int):
+    assert img.shape == (H, 3 * W, 3) and img.dtype == np.uint8
+    assert img.reshape(-1, 3).std(axis=0).max() > 10  # not blank
+    assert colours_present(img) >= min_colours
+    black = (img.reshape(-1, 3).max(axis=1) < 60).sum()
+    assert black > 0  # boundary lines / pins drawn
+
+
+def test_label_edges_of_a_cube():
+    tm = trimesh.creation.box()
+    m = Mesh(tm.vertices, tm.faces)
+    labels = np.argmax(m.face_normals @ LABEL_AXES.T, axis=1)
+    segs = R.label_edges(m, labels)
+    assert segs.shape == (12, 2, 3)  # the cube's 12 edges; diagonals inside a side are not boundaries
+
+
+def test_boundary_polylines_reads_the_boundaries_structure():
+    class B:
+        polylines = [np.zeros((3, 3)), np.ones((2, 3))]
+
+    lines = R.boundary_polylines(B())
+    assert [len(p) for p in lines] == [3, 2]
+    assert R.polylines_to_segments(lines).shape == (3, 2, 3)
+    assert R.boundary_polylines(None) is None
+
+
+def test_matplotlib_fallback_draws_the_labels():
+    _, _, sc = sphere_scene()
+    (img,) = R.render_matplotlib([sc], width=W, height=H)
+    assert_picture(img, 6)  # three views of a sphere show all six labels
+
+
+def test_open3d_offscreen_draws_exact_label_colours():
+    _, _, sc = sphere_scene()
+    try:
+        (img,) = R.render_open3d([sc], width=W, height=H, timeout=90)
+    except RuntimeError as exc:
+        pytest.skip(f"open3d offscreen renderer cannot start here: {exc}")
+    assert_picture(img, 6)
+    # unlit + no post-processing: the label colours appear exactly
+    assert colours_present(img, tol=0, min_pixels=50) == 6
+
+
+def test_render_stage_writes_both_pngs(tmp_path):
+    from PIL import Image
+
+    from plugins.stages.polycube import Polycube
+
+    m, labels, _ = sphere_scene()
+    state = State(out_dir=tmp_path)
+    state.mesh, state.labels = m, labels
+    Polycube(Polycube.Config(filename="", max_iterations=2)).run(state)
+    R.Render(R.Render.Config(width=W, height=H, backend="matplotlib")).run(state)
+    for name in ("render_labels.png", "render_polycube.png"):
+        img = np.asarray(Image.open(tmp_path / name).convert("RGB"))
+        assert_picture(img, 3)
+        assert name in state.files
+    assert state.metrics["render"]["backend"] == "matplotlib"
+
+
+def test_render_stage_needs_something_to_draw(tmp_path):
+    from relupipe.errors import StageError
+
+    with pytest.raises(StageError, match="nothing to render"):
+        R.Render().run(State(out_dir=tmp_path))
+
+
+def test_auto_backend_falls_back_when_open3d_failed(monkeypatch):
+    _, _, sc = sphere_scene(1)
+    monkeypatch.setattr(R, "_OPEN3D_FAILED", "simulated failure")
+    imgs, used, why = R.render_scenes([sc], "auto", width=W, height=H)
+    assert used == "matplotlib" and "simulated" in why and imgs[0].shape == (H, 3 * W, 3)
+
+
+# --- relupipe show ----------------------------------------------------------------------------
+def make_run(tmp_path):
+    from plugins.stages.polycube import Polycube, write_obj
+    from relupipe.atomic import write_json, write_lines
+    from relupipe.io import write_mesh
+
+    m, labels, _ = sphere_scene(1)
+    write_mesh(m, tmp_path / "surface.ply")
+    write_lines(tmp_path / "labels.txt", labels)
+    state = State(out_dir=tmp_path)
+    state.mesh, state.labels = m, labels
+    Polycube(Polycube.Config(max_iterations=1)).run(state)
+    write_json(tmp_path / "metrics.json", {"pins": {"positions": m.vertices[:6].tolist()}})
+    return m, labels
+
+
+def test_show_without_display_says_so(tmp_path, monkeypatch):
+    from relupipe.cli import main
+
+    make_run(tmp_path)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    result = CliRunner().invoke(main, ["show", str(tmp_path)])
+    assert result.exit_code != 0
+    assert "no display" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_show_reports_a_missing_run_folder(tmp_path):
+    from relupipe.cli import main
+
+    result = CliRunner().invoke(main, ["show", str(tmp_path / "nope")])
+    assert result.exit_code != 0 and "run folder not found" in result.output
+
+
+def test_viewer_loads_what_it_shows(tmp_path):
+    from relupipe.viewer import geometries, load_run
+
+    m, labels = make_run(tmp_path)
+    view = load_run(tmp_path)
+    assert view.mesh.n_faces == m.n_faces and view.polycube.n_faces == m.n_faces
+    np.testing.assert_array_equal(view.polycube_labels, labels)
+    assert len(view.segments) == len(R.label_edges(m, labels)) and view.pins.shape == (6, 3)
+    geoms = geometries(view)
+    assert len(geoms) == 2 + 6 + 1  # mesh, lines, six pins, polycube
