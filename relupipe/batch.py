@@ -31,6 +31,7 @@ Exit code: 0 when every input succeeded (or was skipped as already complete), 1 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import fnmatch
 import html
@@ -55,6 +56,8 @@ from .errors import PipelineError, RelupipeError
 DEFAULT_EXTENSIONS = (".obj", ".ply", ".off", ".stl", ".mesh", ".vtk", ".vtu")
 
 SUMMARY_FIELDS = ("input", "run", "status", "error", "seconds")
+#: Folder in OUT for per-mesh logs (a mesh's stdout/stderr; kept when not empty or failed).
+LOG_DIR = "batch_logs"
 
 #: Modules a worker imports before it takes its first mesh, so that a mesh's time (and its
 #: ``--timeout``) measures its own work, not the worker's imports; a fresh worker that replaces
@@ -163,7 +166,7 @@ def unique_run_names(rels: list[str]) -> list[str]:
             n = n + "_" + Path(rel).suffix.lstrip(".").lower()
         out.append(n)
     # Last resort (e.g. "a_obj.obj" next to "a.obj" and "a.OBJ"): number them.
-    seen: dict[str, int] = {}
+    seen: dict[str, int] = {LOG_DIR.lower(): 1}
     final = []
     for n in out:
         k = key(n)
@@ -232,7 +235,9 @@ def process_one(path: str, pipeline_file: str, options: dict) -> dict:
     """Run the pipeline on one mesh file; return its summary row (never raises).
 
     ``options``: ``out`` (output root), ``run_name``, ``vars``, ``sets`` (list of
-    ``(STAGE.OPTION, value)``), ``device``, ``seed``, ``threads``, ``sys_path``.
+    ``(STAGE.OPTION, value)``), ``device``, ``seed``, ``threads``, ``sys_path``, ``preload``,
+    ``log_dir`` (when set, the run's stdout/stderr, C libraries' included, go to
+    ``log_dir/<run_name>.log``, kept when not empty or when the run failed).
     The row has ``input``, ``run``, ``status`` ("ok" or "failed"), ``error``, ``seconds``,
     ``traceback`` (failures only) and ``pid``.
     """
@@ -240,34 +245,81 @@ def process_one(path: str, pipeline_file: str, options: dict) -> dict:
     run_name = options.get("run_name") or Path(path).stem
     row: dict[str, Any] = {"input": str(path), "run": run_name, "status": "failed", "error": "",
                            "seconds": 0.0, "pid": os.getpid()}
-    try:
-        _prepare_worker(options)
-        from .errors import MeshError
-        from .pipeline import read_spec, run
+    log_path = Path(options["log_dir"]) / f"{run_name}.log" if options.get("log_dir") else None
+    with _captured_output(log_path) as log:
+        try:
+            _prepare_worker(options)
+            from .errors import MeshError
+            from .pipeline import read_spec, run
 
-        p = Path(path)
-        if not p.is_file():
-            raise MeshError("input file not found", file=str(path))
-        if p.stat().st_size == 0:
-            raise MeshError("empty file (0 bytes)", file=str(path))
-        out = options["out"]
-        variables = {**(options.get("vars") or {}), "input": str(path), "out": str(out)}
-        pipeline, problems = read_spec(pipeline_file, variables, [tuple(s) for s in options.get("sets") or []])
-        if problems:
-            raise problems[0]
-        pipeline = _with_run_name(pipeline, run_name)
-        run(pipeline, out, device=options.get("device", "cpu"), seed=int(options.get("seed", 0)))
-        row["status"] = "ok"
-    except RelupipeError as exc:
-        row["error"] = one_line(str(exc))
-        row["traceback"] = traceback.format_exc(limit=-8)
-    except (KeyboardInterrupt, SystemExit) as exc:
-        row["error"] = f"interrupted ({type(exc).__name__})"
-    except BaseException as exc:  # noqa: BLE001 - a worker must report, not die
-        row["error"] = one_line(f"{type(exc).__name__}: {exc}")
-        row["traceback"] = traceback.format_exc(limit=-8)
+            p = Path(path)
+            if not p.is_file():
+                raise MeshError("input file not found", file=str(path))
+            if p.stat().st_size == 0:
+                raise MeshError("empty file (0 bytes)", file=str(path))
+            out = options["out"]
+            variables = {**(options.get("vars") or {}), "input": str(path), "out": str(out)}
+            pipeline, problems = read_spec(pipeline_file, variables,
+                                           [tuple(s) for s in options.get("sets") or []])
+            if problems:
+                raise problems[0]
+            pipeline = _with_run_name(pipeline, run_name)
+            run(pipeline, out, device=options.get("device", "cpu"), seed=int(options.get("seed", 0)))
+            row["status"] = "ok"
+        except RelupipeError as exc:
+            row["error"] = one_line(str(exc))
+            row["traceback"] = traceback.format_exc(limit=-8)
+        except (KeyboardInterrupt, SystemExit) as exc:
+            row["error"] = f"interrupted ({type(exc).__name__})"
+        except BaseException as exc:  # noqa: BLE001 - a worker must report, not die
+            row["error"] = one_line(f"{type(exc).__name__}: {exc}")
+            row["traceback"] = traceback.format_exc(limit=-8)
+        if log is not None and row["status"] != "ok":
+            log.write(f"relupipe batch: {path}: {row['error']}\n{row.get('traceback', '')}")
+    if log_path is not None:
+        try:
+            if row["status"] == "ok" and log_path.stat().st_size == 0:
+                log_path.unlink()
+        except OSError:
+            pass
     row["seconds"] = round(time.perf_counter() - t0, 3)
     return row
+
+
+@contextlib.contextmanager
+def _captured_output(log_path: Path | None):
+    """Send fds 1 and 2 (Python's and C libraries' output) to ``log_path`` for the block.
+
+    A worker that dies inside the block (segfault: faulthandler's traceback) leaves its last
+    words in the log. Yields a text stream onto the log, or None without a log path.
+    """
+    if log_path is None:
+        yield None
+        return
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001
+            pass
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    saved = [os.dup(1), os.dup(2)]
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    stream = os.fdopen(os.dup(fd), "w", buffering=1, encoding="utf-8", errors="replace")
+    try:
+        yield stream
+    finally:
+        for s in (sys.stdout, sys.stderr, stream):
+            try:
+                s.flush()
+            except Exception:  # noqa: BLE001
+                pass
+        stream.close()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for f in saved + [fd]:
+            os.close(f)
 
 
 # ---------------------------------------------------------------------------------------
@@ -277,6 +329,9 @@ def process_one(path: str, pipeline_file: str, options: dict) -> dict:
 def _worker_main(conn, options: dict) -> None:
     """Worker loop: receive (path, pipeline_file, options), send back the row."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and kills us
+    import faulthandler
+
+    faulthandler.enable(all_threads=False)  # a segfault prints a traceback into the mesh's log
     parent = os.getppid()
 
     def watchdog() -> None:  # exit when the parent dies (SIGKILL leaves no one to tell us)
@@ -690,7 +745,7 @@ th{background:#f3f3f3;position:sticky;top:0}tr:nth-child(even){background:#fafaf
 td.num{text-align:right;font-variant-numeric:tabular-nums}
 .ok{color:#17703a;font-weight:600}.failed{color:#b3261e;font-weight:600}.skipped{color:#555}
 .pending,.interrupted{color:#a66300}
-img{max-width:160px;max-height:120px;display:block}.err{max-width:40em;font-family:monospace;font-size:90%}
+img{max-width:300px;max-height:100px;display:block}.err{max-width:40em;font-family:monospace;font-size:90%}
 """
 
 
@@ -720,9 +775,10 @@ def render_report(rows: list[dict], metric_cols: list[str], meta: dict, counts: 
         link = (f'<a href="{esc(href)}">{esc(r.get("input", ""))}</a>' if r.get("complete")
                 else esc(r.get("input", "")))
         status = esc(r.get("status", ""))
+        log = f' <a href="{esc(quote(r["log"]))}">log</a>' if r.get("log") else ""
         m = r.get("metrics", {})
         body.append("<tr>" + f"<td>{img}</td><td>{link}</td><td class=\"{status}\">{status}</td>"
-                    + cell(r.get("seconds", "")) + f'<td class="err">{esc(r.get("error", ""))}</td>'
+                    + cell(r.get("seconds", "")) + f'<td class="err">{esc(r.get("error", ""))}{log}</td>'
                     + "".join(cell(m[c]) if c in m else "<td></td>" for c in metric_cols) + "</tr>")
     summary = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
     info = " &middot; ".join(esc(f"{k}: {meta[k]}") for k in ("pipeline", "input_dir", "engine", "workers",
@@ -818,7 +874,8 @@ def run_batch(
         gpus_per_task = 1.0 if device.startswith("cuda") else 0.0
     sys_path = [p for p in sys.path if p and os.path.isdir(p)]
     base_options = {"out": str(out), "vars": variables, "sets": sets, "device": device, "seed": seed,
-                    "threads": threads, "sys_path": sys_path, "preload": tuple(preload)}
+                    "threads": threads, "sys_path": sys_path, "preload": tuple(preload),
+                    "log_dir": str(out / LOG_DIR)}
 
     previous = _previous_rows(out)
     rows: dict[str, dict] = {}
@@ -876,6 +933,8 @@ def run_batch(
         if row["status"] == "ok" and not _is_complete(out / task.name):
             row["status"], row["error"] = "failed", "run finished but its run folder is not complete"
         row["finished_at"] = round(time.time(), 3)
+        if (out / LOG_DIR / f"{task.name}.log").is_file():
+            row["log"] = f"{LOG_DIR}/{task.name}.log"
         rows[task.name] = row
         if row["status"] == "ok":
             stats["ok"] += 1

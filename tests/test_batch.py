@@ -60,13 +60,19 @@ class Thumb(Stage):
 
 
 class Crash(Stage):
-    """Kill the worker process (as a segfault would) when the input's name contains ``when``."""
+    """Kill the worker: os._exit(3) when the input's name contains ``when``, a real
+    segmentation fault when it contains ``segv_when``."""
     class Config(StageConfig):
         when: str = Field("crash", description="substring of the input file name")
+        segv_when: str = Field("segfault", description="substring of the input file name")
 
     def run(self, state):
         if self.config.when in state.input_path.name:
             os._exit(3)
+        if self.config.segv_when in state.input_path.name:
+            import ctypes
+            print("about to dereference NULL", flush=True)
+            ctypes.string_at(0)
 
 
 class Sleep(Stage):
@@ -198,6 +204,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
     cube = shared_meshes_dir / "cad_unit_cube.stl"
     shutil.copy(cube, src / "more" / "cad_unit_cube.stl")  # same stem in a subfolder
     shutil.copy(cube, src / "more" / "crash_me.stl")  # the worker dies (os._exit(3))
+    shutil.copy(cube, src / "more" / "segfault.stl")  # the worker dies (SIGSEGV)
     shutil.copy(cube, src / "0_slow_one.stl")  # sleeps 60 s, killed after --timeout (sorted first)
     shutil.copy(cube, src / "odd <name> & co.stl")  # HTML escaping
     out = tmp_path / "out"
@@ -206,7 +213,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
     result = batch.run_batch(src, pipeline, out, workers=2, timeout=15, progress=False,
                              variables={"torch_threads": True}, preload=LIGHT_PRELOAD + ("torch",))
     rows = {r["input"]: r for r in result.rows}
-    n_inputs = len(real) + 3 + 4
+    n_inputs = len(real) + 3 + 5
     assert len(rows) == n_inputs and result.exit_code == 1
 
     for name in real + ["more/cad_unit_cube.stl", "odd <name> & co.stl"]:
@@ -226,6 +233,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
         "garbage.obj": "garbage.obj",
         "truncated.mesh": "truncated.mesh",
         "more/crash_me.stl": r"worker crashed \(exit code 3\)",
+        "more/segfault.stl": r"worker crashed \(exit code -11, killed by SIGSEGV\)",
         "0_slow_one.stl": r"timed out after 15 s",
     }
     import re
@@ -236,6 +244,11 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
         assert "\n" not in r["error"] and not (out / r["run"]).exists()
     assert "stage 'load'" in rows["garbage.obj"]["error"] and "stage 'load'" in rows["truncated.mesh"]["error"]
     assert not list(out.glob(".*partial*")), "killed workers' partial folders are cleaned up"
+    # each failure's log: the worker's own output (C level included) and the error
+    segv_log = (out / rows["more/segfault.stl"]["log"]).read_text()
+    assert "about to dereference NULL" in segv_log and "Segmentation fault" in segv_log
+    assert "cannot read MESH file" in (out / rows["truncated.mesh"]["log"]).read_text()
+    assert "log" not in rows["cad_unit_cube.stl"]  # quiet successes leave no log
 
     # summary.csv / summary.json: one row per input
     with open(out / "summary.csv", newline="") as fh:
@@ -246,7 +259,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
     assert by_input["more/crash_me.stl"]["status"] == "failed"
     assert int(by_input["cad_fandisk.obj"]["input.faces"]) == 12946  # MANIFEST: 12946 faces
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["counts"]["ok"] == len(real) + 2 and summary["counts"]["failed"] == 5
+    assert summary["counts"]["ok"] == len(real) + 2 and summary["counts"]["failed"] == 6
     assert len(summary["rows"]) == n_inputs and summary["interrupted"] is False
 
     # report.html: escaped text, relative thumbnail links that resolve from the output folder
