@@ -75,6 +75,8 @@ class OptimizeConfig(StageConfig):
     dtype: Literal["float32", "float64"] = Field("float32", description="dtype of the field while optimizing")
     mixed_precision: bool = Field(True, description="autocast the losses on CUDA (ignored on CPU)")
     amp_dtype: Literal["bfloat16", "float16"] = Field("bfloat16", description="autocast dtype on CUDA (float16 uses a GradScaler)")
+    flush_denormal: bool = Field(True, description="flush denormal floats to zero on CPU while optimizing "
+                                                    "(sigmoid(-beta x) tails are denormal; 2x faster)")
     threads: int | None = Field(None, ge=1, description="torch intra-op CPU threads while optimizing (null: torch's default)")
     log_every: int = Field(1, ge=1, description="record the loss terms every this many steps")
     progress: bool = Field(True, description="show a progress bar on stderr when it is a terminal")
@@ -148,10 +150,13 @@ class Optimize(Stage):
         old_threads = torch.get_num_threads()
         if cfg.threads is not None:
             torch.set_num_threads(cfg.threads)
+        flushed = cfg.flush_denormal and torch.set_flush_denormal(True)
         try:
             self._run(state, cfg, mesh, pins, device, dtype)
         finally:
             torch.set_num_threads(old_threads)
+            if flushed:
+                torch.set_flush_denormal(False)
 
     def _run(self, state, cfg, mesh, pins, device, dtype) -> None:
         import torch

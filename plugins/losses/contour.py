@@ -1,0 +1,86 @@
+"""Contour alignment (thesis 4.3.1): boundary points of every channel pair on one plane.
+
+For every edge and channel pair i < j a soft crossing (weight ``sigmoid(-beta d_a d_b)``,
+``d = f_i - f_j``, point by linear interpolation); for every face and channel triple the triple
+point by Cramer's rule (eq. 4.13-4.23), weighted by softmax probabilities and soft
+inside-the-triangle tests (eq. 4.25) and counted for the triple's three pairs; per pair a plane
+through the weighted mean with the normal of the smallest eigenvalue of the weighted
+covariance (``torch.linalg.eigh`` on the batched 3 x 3 matrices); the loss is the sum over pairs
+of the weighted mean squared distance to the plane (eq. 4.28).
+
+The normal is taken without gradient (eigenvector gradients blow up at near-equal
+eigenvalues, the "numerical instability in SVD" of thesis 4.7.4); the gradient is the same by
+the envelope theorem, since the plane minimizes the weighted squared distance. Distances are in
+bounding-box diagonals from the centroid (``normalize``), so weights do not depend on scale.
+See ``plugins/losses/_contour.py`` for the visibility gate and the exact active set.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field, model_validator
+
+from relupipe.loss import Loss
+
+from . import _contour as K
+
+
+class ContourConfig(K.ContourOptions):
+    triples: bool = Field(True, description="include triple points of channel triples inside triangles")
+    triple_beta: float | None = Field(
+        None, gt=0, description="softmax sharpness of the triple weights (null: the schedule's beta; 1: thesis eq. 4.24)")
+    inside_sharpness: float = Field(20.0, gt=0, description="k of the soft inside-triangle test sigmoid(k x)")
+    symmetric_triples: bool = Field(True, description="sum the corner-channel assignment over all 6 orders "
+                                                      "(false: the thesis's corner-ordered product)")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.active_set and not self.visible:
+            raise ValueError("active_set needs visible: true (raw thesis weights are large far from the boundaries)")
+        return self
+
+
+class Contour(Loss):
+    """Thesis contour alignment: edge crossings + triple points, weighted plane fit per channel pair."""
+
+    Config = ContourConfig
+
+    def setup(self, ctx) -> None:
+        self.active = K.ActiveSet(self.config) if self.config.active_set else None
+        self._idx = None
+
+    def _index(self, c, device):
+        if self._idx is None or self._idx[0] != c:
+            pairs = K.pair_index(c, device)
+            trip, tp = K.triple_index(c, device)
+            self._idx = (c, pairs, trip, tp)
+        return self._idx[1:]
+
+    def __call__(self, field, ctx):
+        import torch
+
+        cfg = self.config
+        with torch.autocast(device_type=field.device.type, enabled=False):
+            f = K.prepare(field)
+            c = f.shape[1]
+            mt = ctx.mesh
+            V = K.positions(mt, cfg.normalize)
+            geo = K.edge_geometry(mt, V)
+            pairs, trip, tp = self._index(c, f.device)
+            beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
+            use_triples = cfg.triples and c >= 3
+            om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
+            eidx, edges, faces = K.select_edges(self.active, f, mt, ctx, pairs, om, beta_t, use_triples)
+            w, alpha = K.edge_crossings(f, edges, pairs, ctx.beta, cfg.visible, om)
+            W, S1, S2 = K.edge_moments(w, alpha, geo, eidx)
+            if use_triples:
+                wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
+                W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
+            mu, cov = K.covariance(W, S1, S2)
+            n = K.plane_normals(cov)
+            r = K.edge_residuals(alpha, geo, eidx, n, mu)  # (E, P) signed distance n.p + d
+            num = (w * r * r).sum(dim=0)
+            if use_triples:
+                rt = ((qt[:, :, None, :] - mu[tp][None]) * n[tp][None]).sum(-1)  # (M, T, 3)
+                num = num.index_add(0, tp.reshape(-1), (wt[..., None] * rt * rt).sum(dim=0).reshape(-1))
+            per_pair = num / (W + K.EPS)
+            return K.reduce_pairs(per_pair, cfg.reduction)

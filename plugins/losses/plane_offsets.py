@@ -1,0 +1,115 @@
+"""Contour alignment with fixed axis normals and learnable plane offsets (thesis 4.7.1).
+
+``L = sum_pairs sum_e w_e (n . p_e + o)^2 / sum_e w_e`` over the soft edge crossings, with the
+normals fixed from the pins' channel axes (``extras["channel_axes"]``, else the label axes) and
+the offsets ``o`` an ``nn.Parameter`` returned by ``parameters()``, so the optimize stage steps
+them with the field. Normals:
+
+* ``bisector`` (default): one plane per channel pair, normal ``normalize(a_i - a_j)``; a
+  boundary between the +X and +Y charts of a box (the line x = a, y = b) and of a sphere (the
+  arc x = y) both lie in such a plane;
+* ``channel``: the thesis's literal form, one plane per channel (normal ``a_c``, offset
+  ``o_c``); a crossing of pair (i, j) is measured against the planes of i and j.
+
+The offsets start at the weighted means of the first call. Options as for ``contour``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from relupipe.errors import StageError
+from relupipe.loss import Loss
+from relupipe.state import LABEL_AXES
+
+from . import _contour as K
+
+
+class PlaneOffsetsConfig(K.ContourOptions):
+    normals: Literal["bisector", "channel"] = Field("bisector", description="bisector (per pair) | channel (per channel)")
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.active_set and not self.visible:
+            raise ValueError("active_set needs visible: true")
+        return self
+
+
+class PlaneOffsets(Loss):
+    """Fixed axis normals, learnable plane offsets (an nn.Parameter optimized with the field)."""
+
+    Config = PlaneOffsetsConfig
+
+    def setup(self, ctx) -> None:
+        import torch
+
+        mt = ctx.mesh
+        c = ctx.pins.n_channels if ctx.pins is not None else len(LABEL_AXES)
+        axes = ctx.extras.get("channel_axes") if ctx.extras else None
+        if axes is None:
+            if c != len(LABEL_AXES):
+                raise StageError("plane_offsets needs extras['channel_axes'] (run the pins stage) for C != 6",
+                                 field="losses")
+            axes = LABEL_AXES
+        axes = torch.as_tensor(np.asarray(axes, dtype=np.float32), device=mt.device)
+        self.pairs = K.pair_index(c, mt.device)
+        if self.config.normals == "bisector":
+            n = axes[self.pairs[:, 0]] - axes[self.pairs[:, 1]]
+            n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        else:
+            n = axes / axes.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        self.n = n
+        self.offsets = torch.nn.Parameter(torch.zeros(len(n), device=mt.device))
+        self.active = K.ActiveSet(self.config) if self.config.active_set else None
+        self._initialized = False
+
+    def parameters(self) -> list:
+        return [self.offsets]
+
+    def report(self) -> dict:
+        return {"normals": self.config.normals, "offsets": [round(float(x), 6) for x in self.offsets.detach().cpu()]}
+
+    def __call__(self, field, ctx):
+        import torch
+
+        cfg = self.config
+        with torch.autocast(device_type=field.device.type, enabled=False):
+            f = K.prepare(field)
+            mt = ctx.mesh
+            V = K.positions(mt, cfg.normalize)
+            geo = K.edge_geometry(mt, V)
+            om = K.other_max(f, self.pairs) if cfg.visible and f.shape[1] > 2 else None
+            eidx, edges, _ = K.select_edges(self.active, f, mt, ctx, self.pairs, om)
+            w, alpha = K.edge_crossings(f, edges, self.pairs, ctx.beta, cfg.visible, om)
+            va, dv, _ = geo
+            if eidx is not None:
+                va, dv = va[eidx], dv[eidx]
+            W = w.sum(dim=0)
+            if cfg.normals == "bisector":
+                proj = va @ self.n.T + alpha * (dv @ self.n.T)  # (E, P): n_p . p
+                if not self._initialized:
+                    with torch.no_grad():
+                        self.offsets.copy_(-(w * proj).sum(0) / (W + K.EPS))
+                    self._initialized = True
+                r = proj + self.offsets[None]
+                per_pair = (w * r * r).sum(dim=0) / (W + K.EPS)
+            else:
+                i, j = self.pairs[:, 0], self.pairs[:, 1]
+                a_va, a_dv = va @ self.n.T, dv @ self.n.T  # (E, C): axis_c . v
+                pi = a_va[:, i] + alpha * a_dv[:, i]
+                pj = a_va[:, j] + alpha * a_dv[:, j]
+                if not self._initialized:
+                    with torch.no_grad():
+                        c = len(self.n)
+                        num = torch.zeros(c, device=f.device).index_add(0, i, (w * pi).sum(0))
+                        num = num.index_add(0, j, (w * pj).sum(0))
+                        den = torch.zeros(c, device=f.device).index_add(0, i, W).index_add(0, j, W)
+                        self.offsets.copy_(-num / (den + K.EPS))
+                    self._initialized = True
+                ri = pi + self.offsets[i][None]
+                rj = pj + self.offsets[j][None]
+                per_pair = (w * 0.5 * (ri * ri + rj * rj)).sum(dim=0) / (W + K.EPS)
+            return K.reduce_pairs(per_pair, cfg.reduction)

@@ -1,0 +1,180 @@
+"""3D field losses: hand-computed values on tiny meshes, finite gradients, active set == dense."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from relupipe.generators import icosphere
+from relupipe.loss import LossContext, LossSpec
+from relupipe.mesh import Mesh
+from relupipe.state import LABEL_AXES, Pins
+from relupipe.tensors import MeshTensors
+
+# octahedron: vertices +x -x +y -y +z -z
+OCTA_V = np.array([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
+OCTA_F = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+# d = f0 - f1 at the vertices: positive on +-x, +-z, negative on +-y -> 8 crossed edges
+OCTA_D = np.array([1.0, 2.0, -1.0, -2.0, 1.0, 3.0])
+
+
+def _ctx(mesh, beta, c, axes=None, step=0):
+    pins = Pins(np.arange(c), -np.ones((c, c)) + 2 * np.eye(c))
+    extras = {"channel_axes": axes} if axes is not None else {}
+    return LossContext(mesh=MeshTensors(mesh, dtype=torch.float32), beta=beta, pins=pins, extras=extras, step=step)
+
+
+def _loss(type_, ctx, **options):
+    loss = LossSpec(type=type_, options=options).build()
+    loss.setup(ctx)
+    return loss
+
+
+def _octa_points():
+    """The eight crossing points of d = 0 on the octahedron's edges, by eq. 4.7-4.8."""
+    pts = []
+    for p in (0, 1, 4, 5):
+        for n in (2, 3):
+            a = abs(OCTA_D[p]) / (abs(OCTA_D[p]) + abs(OCTA_D[n]))
+            pts.append(OCTA_V[p] + a * (OCTA_V[n] - OCTA_V[p]))
+    return np.array(pts)
+
+
+def test_contour_losses_equal_smallest_covariance_eigenvalue_on_octahedron():
+    mesh = Mesh(OCTA_V, OCTA_F)
+    field = torch.tensor(np.stack([OCTA_D, np.zeros(6)], axis=1), dtype=torch.float32)
+    pts = _octa_points()
+    expected = np.linalg.eigvalsh(np.cov(pts.T, bias=True))[0]  # mean squared distance to the best plane
+    assert expected > 1e-4
+    ctx = _ctx(mesh, beta=50.0, c=2)
+    for type_ in ("contour", "contour_compact"):
+        value = float(_loss(type_, ctx, normalize=False, active_set=False)(field, ctx))
+        assert value == pytest.approx(expected, rel=1e-4), type_
+
+
+def test_plane_offsets_is_variance_along_the_fixed_normal():
+    mesh = Mesh(OCTA_V, OCTA_F)
+    field = torch.tensor(np.stack([OCTA_D, np.zeros(6)], axis=1), dtype=torch.float32)
+    axes = np.array([[1.0, 0, 0], [-1.0, 0, 0]])  # bisector normal of the pair: +x
+    ctx = _ctx(mesh, beta=50.0, c=2, axes=axes)
+    loss = _loss("plane_offsets", ctx, normalize=False, active_set=False)
+    value = float(loss(field, ctx).detach())  # offsets start at the weighted mean
+    x = _octa_points()[:, 0]
+    assert value == pytest.approx(np.var(x), rel=1e-4)
+    assert loss.parameters()[0].item() == pytest.approx(-x.mean(), rel=1e-5)
+    # an offset off the mean adds its squared distance
+    with torch.no_grad():
+        loss.offsets += 0.1
+    assert float(loss(field, ctx).detach()) == pytest.approx(np.var(x) + 0.01, rel=1e-4)
+
+
+def test_adjacency_direction_on_two_triangles():
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    mesh = Mesh(v, np.array([[0, 1, 2], [0, 2, 3]]))
+    d = np.array([-1.0, 1.0, 1.0, 0.0])  # gradients (2, 0) and (1, 1): unit directions differ
+    field = torch.tensor(np.stack([d, np.zeros(4)], axis=1), dtype=torch.float32, requires_grad=True)
+    ctx = _ctx(mesh, beta=50.0, c=2)
+    value = _loss("adjacency_direction", ctx, normalize=False, active_set=False)(field, ctx)
+    assert float(value) == pytest.approx(2 - math.sqrt(2), rel=1e-4)
+    value.backward()
+    assert torch.isfinite(field.grad).all()
+    # a linear field has the same gradient on both sides: zero
+    lin = torch.tensor(np.stack([-1 + 2 * v[:, 0], np.zeros(4)], axis=1), dtype=torch.float32)
+    assert float(_loss("adjacency_direction", ctx, active_set=False)(lin, ctx)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_triple_point_by_cramer_rule_at_the_centroid():
+    from plugins.losses import _contour as K
+
+    v = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    faces = torch.tensor([[0, 1, 2]])
+    field = torch.eye(3)  # channel k is 1 at corner k: all three equal at the centroid
+    trip, _ = K.triple_index(3, "cpu")
+    beta, k = 2.0, 20.0
+    w, q = K.triple_crossings(field, v, faces, trip, beta, k, symmetric=True)
+    assert torch.allclose(q[0, 0], torch.tensor([1 / 3, 1 / 3, 0]), atol=1e-6)
+    p = math.exp(beta) / (math.exp(beta) + 2)
+    r = 1 / (math.exp(beta) + 2)
+    inside = (1 / (1 + math.exp(-k / 3))) ** 3
+    assert float(w[0, 0]) == pytest.approx((p ** 3 + 3 * p * r * r + 2 * r ** 3) * inside, rel=1e-5)
+    w_ord, _ = K.triple_crossings(field, v, faces, trip, beta, k, symmetric=False)
+    assert float(w_ord[0, 0]) == pytest.approx(p ** 3 * inside, rel=1e-5)
+
+
+def test_area_balance_on_one_triangle():
+    mesh = Mesh(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
+    field = torch.tensor([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    ctx = _ctx(mesh, beta=1.0, c=2)
+    sig = lambda x: 1 / (1 + math.exp(-x))  # noqa: E731
+    # samples: centroid (1/3), midpoints of the edges at corner 0 (1/2, 1/2) and opposite (0)
+    frac0 = (sig(1 / 3) + sig(0.5) + sig(0.5) + sig(0.0)) / 4
+    expected = 2 * abs(frac0 - 0.5)
+    assert float(_loss("area_balance", ctx)(field, ctx)) == pytest.approx(expected, rel=1e-6)
+    assert float(_loss("area_balance", ctx, samples=1)(field, ctx)) == pytest.approx(2 * abs(sig(1 / 3) - 0.5), rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def sphere_field():
+    mesh = icosphere(subdivisions=3)
+    rng = np.random.default_rng(0)
+    f = mesh.vertex_normals @ LABEL_AXES.T + rng.normal(0, 0.05, (mesh.n_vertices, 6))
+    return mesh, f
+
+
+LOSSES_3D = ["contour", "contour_compact", "plane_offsets", "adjacency_direction"]
+
+
+@pytest.mark.parametrize("type_", LOSSES_3D + ["area_balance"])
+def test_gradients_finite_random_and_degenerate(type_, sphere_field):
+    mesh, f = sphere_field
+    ctx = _ctx(mesh, beta=40.0, c=6, axes=LABEL_AXES)
+    for values in (f, np.zeros_like(f), np.tile([1.0, -1, -1, -1, -1, -1], (len(f), 1))):
+        field = torch.tensor(values, dtype=torch.float32, requires_grad=True)
+        loss = _loss(type_, ctx)
+        value = loss(field, ctx)
+        value.backward()
+        assert torch.isfinite(value), type_
+        assert torch.isfinite(field.grad).all(), type_
+
+
+@pytest.mark.parametrize("type_", LOSSES_3D)
+@pytest.mark.parametrize("beta", [40.0, 400.0])
+def test_active_set_matches_dense(type_, beta, sphere_field):
+    mesh, f = sphere_field
+    ctx = _ctx(mesh, beta=beta, c=6, axes=LABEL_AXES)
+    out = []
+    for active in (False, True):
+        field = torch.tensor(f, dtype=torch.float32, requires_grad=True)
+        loss = _loss(type_, ctx, active_set=active)
+        value = loss(field, ctx)
+        value.backward()
+        out.append((float(value), field.grad.clone(), loss))
+    (dense, g_dense, _), (sparse, g_sparse, loss) = out
+    assert sparse == pytest.approx(dense, rel=1e-4, abs=1e-7)
+    assert torch.allclose(g_sparse, g_dense, rtol=1e-3, atol=1e-3 * float(g_dense.abs().max()))
+    if beta >= 400:  # sharp: only a band around the boundaries is computed
+        assert len(loss.active.edges) < 0.6 * len(mesh.edges)
+
+
+def test_active_set_refreshed_every_few_steps_stays_close(sphere_field):
+    mesh, f = sphere_field
+    dense_ctx = _ctx(mesh, beta=100.0, c=6, axes=LABEL_AXES)
+    dense = _loss("contour", dense_ctx, active_set=False)
+    sparse = _loss("contour", dense_ctx, active_set=True, active_every=5, active_slack=0.05)
+    rng = np.random.default_rng(1)
+    g = f.copy()
+    for step in range(5):  # the set from step 0 is reused for steps 1-4 while the field drifts
+        dense_ctx.step = step
+        field = torch.tensor(g, dtype=torch.float32)
+        assert float(sparse(field, dense_ctx)) == pytest.approx(float(dense(field, dense_ctx)), rel=1e-3)
+        g = g + rng.uniform(-0.01, 0.01, g.shape)
+    assert sparse.active.step == 0
+
+
+def test_contour_rejects_active_set_with_raw_weights():
+    with pytest.raises(Exception, match="visible"):
+        LossSpec(type="contour", options={"visible": False, "active_set": True})
+    LossSpec(type="contour", options={"visible": False, "active_set": False})
