@@ -541,7 +541,7 @@ def run_ray(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Call
         if address:
             ray.init(address=address, **kwargs)
         else:
-            ray.init(num_cpus=workers or os.cpu_count() or 1, object_store_memory=200 * 1024 ** 2, **kwargs)
+            ray.init(num_cpus=workers or available_cores(), object_store_memory=200 * 1024 ** 2, **kwargs)
         started_here = True
     try:
         slots = workers
@@ -848,6 +848,8 @@ def run_batch(
     """Apply the pipeline to every mesh below ``input_dir``; see the module docstring."""
     if engine not in ("local", "ray"):
         raise RelupipeError(f"unknown engine '{engine}' (local or ray)")
+    if address and engine != "ray":
+        raise RelupipeError("--address joins a Ray cluster: use it with --engine ray")
     if timeout is not None and timeout <= 0:
         timeout = None
     if workers is not None and workers < 1:
@@ -867,16 +869,6 @@ def run_batch(
         _import_ray()
     out.mkdir(parents=True, exist_ok=True)
 
-    cores = os.cpu_count() or 1
-    n_workers = workers or (cores if engine == "local" else None)
-    threads = max(1, cores // n_workers) if engine == "local" else 1
-    if gpus_per_task is None:
-        gpus_per_task = 1.0 if device.startswith("cuda") else 0.0
-    sys_path = [p for p in sys.path if p and os.path.isdir(p)]
-    base_options = {"out": str(out), "vars": variables, "sets": sets, "device": device, "seed": seed,
-                    "threads": threads, "sys_path": sys_path, "preload": tuple(preload),
-                    "log_dir": str(out / LOG_DIR)}
-
     previous = _previous_rows(out)
     rows: dict[str, dict] = {}
     todo: list[Task] = []
@@ -894,6 +886,16 @@ def run_batch(
             rows[t.name] = _row(t, "pending")
             todo.append(t)
 
+    cores = available_cores()
+    n_workers = workers or (cores if engine == "local" else None)
+    # torch/BLAS threads per mesh: the cores divided between the workers that will run
+    threads = max(1, cores // max(1, min(n_workers, len(todo)))) if engine == "local" else 1
+    if gpus_per_task is None:
+        gpus_per_task = 1.0 if device.startswith("cuda") else 0.0
+    sys_path = [p for p in sys.path if p and os.path.isdir(p)]
+    base_options = {"out": str(out), "vars": variables, "sets": sets, "device": device, "seed": seed,
+                    "threads": threads, "sys_path": sys_path, "preload": tuple(preload),
+                    "log_dir": str(out / LOG_DIR)}
     meta = {"pipeline": str(pipeline_file), "input_dir": str(Path(input_dir).resolve()), "out": str(out),
             "engine": engine, "workers": n_workers, "timeout_s": timeout, "device": device, "seed": seed,
             "started": _now(), "finished": None, "interrupted": False}
@@ -987,6 +989,14 @@ def run_batch(
     result.counts = {s: sum(1 for r in result.rows if r["status"] == s)
                      for s in ("ok", "failed", "skipped", "pending", "interrupted")}
     return result
+
+
+def available_cores() -> int:
+    """CPU cores this process may use (its affinity mask, e.g. a container's limit)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _is_complete(run_dir: Path) -> bool:

@@ -194,7 +194,7 @@ def stages(name):
               help="Parallel meshes (default: CPU cores; Ray: its CPU slots).")
 @click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="local: spawn worker processes; ray: Ray tasks (pip install 'relupipe[ray]').")
-@click.option("--address", default=None, help="Ray cluster to join (ray: only); default starts Ray locally.")
+@click.option("--address", default=None, help="Ray cluster to join (with --engine ray); default: start Ray here.")
 @click.option("--resume", is_flag=True, help="Skip meshes whose run folder is complete; redo the others.")
 @click.option("--timeout", type=click.FloatRange(min=0), default=None, metavar="SECONDS",
               help="Per-mesh time limit; a mesh running longer is killed and reported failed.")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, SHARED_MESHES, shared_mesh, shared_mesh_names
+from conftest import ROOT, shared_mesh, shared_mesh_names
 from relupipe import batch
 from relupipe.errors import PipelineError, RelupipeError
 
@@ -224,7 +224,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
         assert r["metrics"]["input.faces"] > 0 and r["metrics"]["quality.valid"] is True
         assert r["thumbnail"] == "render.png"
         metrics = json.loads((run_dir / "metrics.json").read_text())
-        assert metrics["worker"]["torch_threads"] == max(1, (os.cpu_count() or 1) // 2)  # cores / workers
+        assert metrics["worker"]["torch_threads"] == max(1, batch.available_cores() // 2)  # cores / workers
     assert rows["more/cad_unit_cube.stl"]["run"] == "more__cad_unit_cube"
     assert rows["cad_unit_cube.stl"]["run"] == "cad_unit_cube"
 
