@@ -5,7 +5,8 @@ is written into the shared folder), then runs ``relupipe.batch.run_batch`` over 
 per configuration, each into its own output folder, and prints a table.
 
     python benchmarks/bench_batch.py [--pipeline pipelines/polycube.yaml] [--meshes DIR]
-        [--configs local1 local2 ray2] [--pattern GLOB] [--timeout S] [--json results.json]
+        [--configs local1 local2 ray2] [--pattern GLOB] [--timeout S] [--set STAGE.OPTION=V]
+        [--json results.json]
 
 Wall time counts everything a user waits for inside the batch: worker start-up and
 ``--preload`` imports, every mesh, summaries. Ray's own start-up (``ray.init``) is timed
@@ -41,10 +42,15 @@ def main(argv=None) -> int:
     ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     ap.add_argument("--pattern", default=None, help="only meshes matching this glob")
     ap.add_argument("--timeout", type=float, default=None, help="per-mesh time limit (s)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.OPTION=VALUE",
+                    help="stage option override, as relupipe batch --set (repeatable)")
     ap.add_argument("--keep", action="store_true", help="keep the temporary folder and print it")
     ap.add_argument("--json", default=None, help="also write the table as JSON here")
     args = ap.parse_args(argv)
 
+    from relupipe.pipeline import parse_assignment
+
+    sets = [parse_assignment(v, "--set") for v in args.sets]
     src = Path(args.meshes)
     if not src.is_dir():
         print(f"no mesh folder at {src}", file=sys.stderr)
@@ -71,7 +77,7 @@ def main(argv=None) -> int:
             try:
                 t0 = time.perf_counter()
                 res = run_batch(inp, args.pipeline, tmp / f"out_{cfg}", workers=workers, engine=engine,
-                                timeout=args.timeout, pattern=args.pattern, progress=False,
+                                timeout=args.timeout, pattern=args.pattern, progress=False, sets=sets,
                                 preload=DEFAULT_PRELOAD)
                 wall = time.perf_counter() - t0
             finally:

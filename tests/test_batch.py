@@ -210,7 +210,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
     out = tmp_path / "out"
     pipeline = write_pipeline(tmp_path / "p.yaml")
 
-    result = batch.run_batch(src, pipeline, out, workers=2, timeout=15, progress=False,
+    result = batch.run_batch(src, pipeline, out, workers=2, timeout=10, progress=False,
                              variables={"torch_threads": True}, preload=LIGHT_PRELOAD + ("torch",))
     rows = {r["input"]: r for r in result.rows}
     n_inputs = len(real) + 3 + 5
@@ -234,7 +234,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
         "truncated.mesh": "truncated.mesh",
         "more/crash_me.stl": r"worker crashed \(exit code 3\)",
         "more/segfault.stl": r"worker crashed \(exit code -11, killed by SIGSEGV\)",
-        "0_slow_one.stl": r"timed out after 15 s",
+        "0_slow_one.stl": r"timed out after 10 s",
     }
     import re
 
