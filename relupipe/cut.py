@@ -31,8 +31,9 @@ by channel index, in two layers.
    channel. Edge parameters are clamped to [0, 1]; triple points that fall outside their
    triangle through round-off are recomputed on the polygon edge that produced them.
 
-3. Edge points within ``snap`` (1e-6 of the edge) of an edge end are snapped onto that
-   vertex (decided from the edge alone, so both faces agree); repeated vertices are then
+3. Edge points within ``snap`` (1e-6 of the edge) of an edge end, or whose end vertex has
+   ``|f_i - f_j| <= snap_value * max|f|`` (1e-6: on the boundary to float32 precision), are
+   snapped onto that vertex (decided from the edge alone, so both faces agree); repeated vertices are then
    dropped from the region polygons, so a boundary through a vertex (e.g. a vertex normal
    exactly between two axes) leaves no sliver sub-faces.
 
@@ -78,7 +79,7 @@ def tie_offsets(c: int, attempt: int = 0) -> np.ndarray:
 
 
 def cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float = 1e-9, retries: int = 3,
-                 snap: float = 1e-6) -> CutResult:
+                 snap: float = 1e-6, snap_value: float = 1e-6) -> CutResult:
     """Split every face of ``mesh`` along the argmax regions of ``field`` (N, C).
 
     ``tie_break``: channel ``l`` is lowered by ``tie_break * max|field| * tie_offsets(C)[l]``
@@ -87,11 +88,13 @@ def cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float = 1e-9, retries
     perturbation), the cut is redone with another offset pattern, up to ``retries`` times;
     ``result.attempts`` says how many were used and ``result.nonconforming_edges`` what is left.
     ``snap``: an edge point closer than ``snap`` (fraction of the edge) to an end of its edge
-    becomes that vertex, so boundaries through a vertex leave no sliver sub-faces.
+    becomes that vertex, so boundaries through a vertex leave no sliver sub-faces; so does one
+    whose vertex has ``|f_i - f_j| <= snap_value * max|field|`` (a vertex on the boundary to
+    the field's precision: float32 fields from the optimizer are only good to ~1e-7).
     """
     res = None
     for attempt in range(max(1, retries)):
-        res = _cut_by_field(mesh, field, tie_break, attempt, snap)
+        res = _cut_by_field(mesh, field, tie_break, attempt, snap, snap_value)
         res.attempts = attempt + 1
         res.nonconforming_edges = _nonconforming(mesh, res.mesh)
         if res.nonconforming_edges == 0 or tie_break <= 0:
@@ -107,7 +110,8 @@ def _nonconforming(mesh: Mesh, cut: Mesh) -> int:
     return int(np.count_nonzero(counts > 2))
 
 
-def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int, snap: float) -> CutResult:
+def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int, snap: float,
+                  snap_value: float) -> CutResult:
     V = mesh.vertices
     Fc = mesh.faces
     F = np.asarray(field, dtype=np.float64)
@@ -116,8 +120,9 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int,
     n, c = F.shape
     if n != mesh.n_vertices:
         raise ValueError(f"field has {n} rows for {mesh.n_vertices} vertices")
+    scale = (float(np.abs(F).max()) or 1.0) if F.size else 1.0
+    snap_tol = snap_value * scale
     if tie_break > 0 and F.size:
-        scale = float(np.abs(F).max()) or 1.0
         F = F - (tie_break * scale) * tie_offsets(c, attempt)[None, :]
     m = mesh.n_faces
     fe = mesh.face_edges
@@ -194,7 +199,9 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int,
             t = np.clip(t, 0.0, 1.0)
             x_kind[ie] = KIND_EDGE
             x_kid[ie] = eid
-            x_snap[ie] = np.where(t <= snap, a, np.where(t >= 1.0 - snap, b, -1))
+            near_a = (t <= snap) | (np.abs(da) <= snap_tol)
+            near_b = (t >= 1.0 - snap) | (np.abs(db) <= snap_tol)
+            x_snap[ie] = np.where(near_a & (~near_b | (t < 0.5)), a, np.where(near_b, b, -1))
             x_ch[ie, 0], x_ch[ie, 1] = lo, hi
             x_val[ie] = (1 - t)[:, None] * F[a] + t[:, None] * F[b]
             x_pos[ie] = (1 - t)[:, None] * V[a] + t[:, None] * V[b]

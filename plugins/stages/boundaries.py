@@ -18,6 +18,8 @@ class BoundariesConfig(StageConfig):
                                                               "ties in favour of the lower channel (0: none).")
     snap: float = Field(1e-6, ge=0, le=0.1, description="Edge points closer than this fraction of their edge "
                                                        "to a vertex become that vertex (no sliver sub-faces).")
+    snap_value: float = Field(1e-6, ge=0, le=0.1, description="Edge points next to a vertex with |f_i - f_j| "
+                                                             "below this times max|field| become that vertex.")
     retries: int = Field(3, ge=1, le=10, description="Tie-break patterns tried when a cut is not conforming.")
     write: bool = Field(True, description="Write cut.ply, cut_labels.txt, boundaries.obj and boundaries.json.")
 
@@ -60,7 +62,8 @@ class Boundaries(Stage):
             if field.shape[1] != 6:
                 raise StageError(f"field has {field.shape[1]} channels; polycube labels need 6 "
                                  "(+X -X +Y -Y +Z -Z)", stage=state.current_stage, field="field")
-            res = cut_by_field(mesh, field, tie_break=cfg.tie_break, retries=cfg.retries, snap=cfg.snap)
+            res = cut_by_field(mesh, field, tie_break=cfg.tie_break, retries=cfg.retries, snap=cfg.snap,
+                               snap_value=cfg.snap_value)
         else:
             if state.labels is None:
                 raise StageError("needs a 'field' or 'labels', which no earlier stage produced",
