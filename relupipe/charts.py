@@ -61,6 +61,8 @@ class Boundaries:
     closed: np.ndarray  # (B,) bool
     edges: np.ndarray  # (S, 2) int: every boundary segment (mesh vertex ids)
     edge_boundary: np.ndarray  # (S,) int: boundary id of each segment
+    corners: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (Q,) corner vertex ids
+    corner_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (Q, 3): triple points & co
 
     def __len__(self) -> int:
         return len(self.offsets) - 1
@@ -86,6 +88,8 @@ class Boundaries:
     def to_json(self) -> dict[str, Any]:
         return {
             "count": len(self),
+            "corners": self.corners.tolist(),
+            "corner_points": self.corner_points.tolist(),
             "boundaries": [
                 {
                     "id": b,
@@ -388,6 +392,8 @@ def chart_graph(mesh, labels, corner_rule: str = "validity_first") -> ChartGraph
         closed=closed.astype(bool),
         edges=np.stack([start, end], axis=1) if nb else np.zeros((0, 2), dtype=np.int64),
         edge_boundary=bid.astype(np.int64),
+        corners=corner_vertices,
+        corner_points=mesh.vertices[corner_vertices],
     )
 
     # --- chart adjacency -------------------------------------------------------------------

@@ -100,6 +100,9 @@ def test_polylines_follow_cut_edges_and_end_at_corners(tmp_path):
     edges = {tuple(e) for e in cut.edges.tolist()}
     corners = set(g.corner_vertices.tolist())
     assert len(b) == 12 and not b.closed.any()
+    assert np.array_equal(b.corners, g.corner_vertices) and b.corner_points.shape == (8, 3)
+    a = np.abs(b.corner_points)
+    assert np.max(np.abs(a - a[:, :1])) < 1e-8  # triple points on the cube diagonals (tie-break: 1e-9)
     for k in range(len(b)):
         pv = b.polyline_vertices(k)
         assert all(tuple(sorted(e)) in edges for e in zip(pv[:-1].tolist(), pv[1:].tolist()))
