@@ -197,3 +197,15 @@ def test_exports(tmp_path):
     cj = json.loads((tmp_path / "charts.json").read_text())
     assert len(cj["charts"]) == 6 and len(cj["corners"]) == 8 and cj["validity"]["valid"] is True
     assert all(len(c["neighbors"]) == 4 for c in cj["charts"])
+
+
+def test_region_areas_match_relupipe_field():
+    """Two independent clippers agree: the cut's region areas and relupipe.field's."""
+    from relupipe.field import argmax_region_areas
+
+    mesh = icosphere(subdivisions=2)
+    rng = np.random.default_rng(11)
+    field = np.sin(mesh.vertices @ rng.normal(scale=3.0, size=(3, 6)) + rng.uniform(0, 6, 6))
+    res = cut_by_field(mesh, field, tie_break=0, snap=0, snap_value=0)
+    ref = argmax_region_areas(mesh.vertices, mesh.faces, field)
+    np.testing.assert_allclose(res.region_area, ref, atol=1e-12 * mesh.area)
