@@ -148,6 +148,38 @@ def _ring_grow(mesh, seed_faces: np.ndarray, allowed: np.ndarray, rings: int) ->
 # Operators
 
 
+
+def graphcut_relabel(mesh, labels, graph: FaceChartGraph, *, tiny_area: float, max_merge_area: float,
+                     rings: int = 2, **gc_options) -> tuple[np.ndarray, int]:
+    """Re-run the graph cut on the invalid places only, their current labels forbidden.
+
+    Invalid places: faces of small charts (below ``tiny_area``, or below ``max_merge_area``
+    with fewer than 4 neighbours) and the faces on both sides of opposite-label boundaries.
+    Each such face may not keep its label; faces farther than ``rings`` vertex rings from
+    them are locked; one alpha-expansion over the mesh (Evocube's costs) relabels the rest,
+    so the replacement labels trade normal fidelity against compactness as graph cut does.
+    """
+    from plugins.stages.graphcut import graphcut_labels
+
+    total = float(mesh.face_areas.sum())
+    frac = graph.chart_area / max(total, 1e-300)
+    bad_chart = (frac < tiny_area) | ((graph.n_neighbours < 4) & (frac < max_merge_area))
+    target = bad_chart[graph.chart]
+    if len(graph.invalid_pairs):
+        fp = graph.cut_face_pairs
+        la, lb = labels[fp[:, 0]], labels[fp[:, 1]]
+        opp = (la ^ 1) == lb
+        target[fp[opp].ravel()] = True
+    if not target.any():
+        return labels, 0
+    free = np.zeros(mesh.n_faces, dtype=bool)
+    free[_ring_grow(mesh, np.flatnonzero(target), np.ones(mesh.n_faces, dtype=bool), rings + 1)] = True
+    locked = np.where(free, -1, labels)
+    forbidden = np.where(target, labels, -1)
+    new = graphcut_labels(mesh, locked=locked, forbidden=forbidden, init_labels=labels, **gc_options)
+    return new, int(np.count_nonzero(bad_chart)) + int(len(graph.invalid_pairs))
+
+
 def relabel_small_charts(mesh, labels, graph: FaceChartGraph, *, tiny_area: float, max_merge_area: float,
                          min_faces: int = 0) -> tuple[np.ndarray, int]:
     """Give tiny charts and small charts with < 4 neighbours the best-fitting neighbour label.
@@ -216,7 +248,9 @@ def fix_opposite_boundaries(mesh, labels, graph: FaceChartGraph, *, strip_rings:
         new_label = int(cand[np.argmax(LABEL_AXES[cand] @ mean_n)])
         best_side, best_faces, best_score = None, None, -np.inf
         for side in (a, b):
-            grown = _ring_grow(mesh, side_faces[side], graph.chart == side, strip_rings)
+            # faces of that side sharing a vertex with the boundary (validity-first's distance 0 or 1),
+            # so that the strip is edge-connected, then ``strip_rings - 1`` more vertex rings
+            grown = _ring_grow(mesh, side_faces[side], graph.chart == side, strip_rings + 1)
             score = float((areas[grown] * (normals[grown] @ LABEL_AXES[new_label])).sum() / max(areas[grown].sum(), 1e-300))
             if score > best_score:
                 best_side, best_faces, best_score = side, grown, score
@@ -273,7 +307,8 @@ def split_large_charts(mesh, labels, graph: FaceChartGraph, *, threshold: float)
 
 def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.002, max_merge_area: float = 0.05,
                   min_faces: int = 0, strip_rings: int = 1, corner_keep_labels: bool = True,
-                  split_threshold: float | None = None) -> tuple[np.ndarray, dict]:
+                  split_threshold: float | None = None, merge_always: bool = False,
+                  graphcut_rings: int = 2, use_graphcut: bool = False) -> tuple[np.ndarray, dict]:
     """Apply the repair operators in rounds until the labeling is valid or nothing changes.
 
     Returns the repaired labels and a report (validity before/after, operator counts, rounds).
@@ -281,7 +316,7 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
     labels = np.asarray(labels, dtype=np.int64).copy()
     graph = FaceChartGraph(mesh, labels)
     before = graph.report()
-    ops = {"small_charts": 0, "opposite_boundaries": 0, "corners": 0, "splits": 0}
+    ops = {"graphcut": 0, "small_charts": 0, "opposite_boundaries": 0, "corners": 0, "splits": 0}
     rounds = 0
     seen = {labels.tobytes()}
     for rounds in range(1, max_rounds + 1):
@@ -289,6 +324,8 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
             rounds -= 1
             break
         steps = (
+            ("graphcut", lambda g, l: graphcut_relabel(mesh, l, g, tiny_area=tiny_area, max_merge_area=max_merge_area,
+                                                       rings=graphcut_rings)),
             ("small_charts", lambda g, l: relabel_small_charts(mesh, l, g, tiny_area=tiny_area,
                                                                max_merge_area=max_merge_area, min_faces=min_faces)),
             ("opposite_boundaries", lambda g, l: fix_opposite_boundaries(mesh, l, g, strip_rings=strip_rings)),
@@ -298,7 +335,7 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
         changed = False
         score = _badness(graph)
         for name, op in steps:
-            if name == "splits" and split_threshold is None:
+            if (name == "splits" and split_threshold is None) or (name == "graphcut" and not use_graphcut):
                 continue
             new, count = op(graph, labels)
             if not count or np.array_equal(new, labels):
@@ -306,7 +343,9 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
             new_graph = FaceChartGraph(mesh, new)
             # accept a step that lowers the invalidity count, or keeps it while removing charts
             # (merges make progress the count does not always show)
-            if _badness(new_graph) < score or (_badness(new_graph) == score and new_graph.n_charts < graph.n_charts):
+            merges = name == "small_charts" and merge_always
+            if merges or _badness(new_graph) < score or (
+                    _badness(new_graph) == score and new_graph.n_charts < graph.n_charts):
                 ops[name] += count
                 labels, graph = new, new_graph
                 changed = True
@@ -330,6 +369,11 @@ class RepairConfig(StageConfig):
     split_threshold: float | None = Field(
         None, ge=0, le=1, description="(off by default) large charts with < 4 neighbours: faces with n.a2 > t n.a1 take their second label a2")
 
+    use_graphcut: bool = Field(
+        False, description="first try re-running the graph cut on the invalid places with their labels forbidden")
+    graphcut_rings: int = Field(2, ge=0, description="graph-cut repair: free face rings around the invalid places")
+    merge_always: bool = Field(False, description="accept chart merges even when the invalidity count does not drop")
+
 
 class Repair(Stage):
     """Make a per-face labeling valid: remove opposite-label boundaries, small charts, bad corners."""
@@ -344,7 +388,8 @@ class Repair(Stage):
         new, report = repair_labels(mesh, labels, max_rounds=c.max_rounds, tiny_area=c.tiny_area,
                                     max_merge_area=c.max_merge_area, min_faces=c.min_faces,
                                     strip_rings=c.strip_rings, corner_keep_labels=c.corner_keep_labels,
-                                    split_threshold=c.split_threshold)
+                                    split_threshold=c.split_threshold, use_graphcut=c.use_graphcut,
+                                    graphcut_rings=c.graphcut_rings, merge_always=c.merge_always)
         state.labels = new
         state.extras["labels"] = new  # for the labels initializer of the field
         # the field (if any) no longer matches the labels: stages downstream that need a field
