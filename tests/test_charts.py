@@ -127,3 +127,19 @@ def test_strict_rule_option(tmp_path):
     assert state.charts.corner_rule == "strict"
     assert state.metrics["charts"]["invalid_corners"] == state.metrics["charts"]["invalid_corners_strict"]
     assert not (tmp_path / "charts.json").exists()
+
+
+def test_labels_changed_after_the_cut_are_charted(tmp_path):
+    from plugins.stages.boundaries import Boundaries
+
+    mesh = icosphere(subdivisions=2)
+    X = mesh.vertices
+    state = State(out_dir=tmp_path)
+    state.mesh = mesh
+    state.field = np.stack([X[:, 0], -X[:, 0], X[:, 1], -X[:, 1], X[:, 2], -X[:, 2]], axis=1)
+    Boundaries(Boundaries.Config(write=False)).run(state)
+    state.labels = normal_labels(mesh) * 0 + 4  # a "repair" relabels everything +Z
+    Charts(Charts.Config(write=False)).run(state)
+    m = state.metrics["charts"]
+    assert m["source"] == "labels (changed after the cut)" and m["n_charts"] == 1
+    assert state.cut_mesh.n_faces == mesh.n_faces

@@ -79,6 +79,7 @@ class Boundaries(Stage):
         state.boundaries = graph.boundaries
         state.labels = res.face_labels
         state.extras["chart_graph"] = graph
+        state.extras["cut_face_labels"] = res.face_labels.copy()  # charts: were labels changed since?
         kinds = np.bincount(res.vertex_kind, minlength=3)
         info = {
             "source": source,

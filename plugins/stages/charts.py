@@ -22,7 +22,8 @@ class Charts(Stage):
     """Charts, boundaries, corners and validity of the labeling, with its metrics.
 
     Works on ``cut_mesh`` (its ``label`` face attribute) when there is one, else on ``mesh`` +
-    ``labels`` (``relupipe.charts.chart_graph``). Writes ``cut_mesh.face_attributes['chart']``
+    ``labels`` (``relupipe.charts.chart_graph``); also on ``mesh`` + ``labels`` when a stage
+    changed ``labels`` after the cut (a repair after ``boundaries``), the cut being stale then. Writes ``cut_mesh.face_attributes['chart']``
     (or a cut mesh equal to the mesh), ``charts`` (``relupipe.charts.ChartGraph``) and
     ``metrics['charts']``: fidelity (area-weighted mean of n . axis; Evocube's and
     validity-first's unweighted forms), chart / tiny chart / boundary / corner counts,
@@ -43,7 +44,15 @@ class Charts(Stage):
 
         cfg = self.config
         cut = state.cut_mesh
+        source = "cut_mesh"
+        seen = state.extras.get("cut_face_labels")
+        if cut is not None and seen is not None and state.labels is not None and state.mesh is not None \
+                and len(state.labels) == len(seen) and not np.array_equal(np.asarray(state.labels), seen):
+            cut = None  # labels changed after the cut (e.g. a repair stage): chart the new labels
+            source = "labels (changed after the cut)"
         if cut is None:
+            if source == "cut_mesh":
+                source = "labels"
             mesh, labels = state.require("mesh", "labels")
             labels = np.asarray(labels, dtype=np.int64).reshape(-1)
             if len(labels) != mesh.n_faces:
@@ -63,6 +72,7 @@ class Charts(Stage):
             field_mesh, field_labels = cut, labels
         metrics = labeling_metrics(cut, labels, graph, field_mesh=field_mesh, field_labels=field_labels,
                                    tiny_chart_fraction=cfg.tiny_chart_fraction)
+        metrics["source"] = source
         if cfg.write:
             from relupipe.atomic import write_json
             from relupipe.colors import label_colors_u8
