@@ -1,0 +1,148 @@
+"""Polycube labelings side by side: field pipelines vs the graph-cut baseline.
+
+Runs each pipeline (default ``pipelines/polycube.yaml``, ``pipelines/graphcut.yaml`` and,
+when present, ``pipelines/polycube_robust.yaml``) over every mesh of a folder (default
+``../shared/meshes``) with the ``relupipe run`` CLI, one subprocess per run, and prints per
+mesh and pipeline: valid, fidelity (area-weighted n . axis), charts, planarity (mean RMS per
+boundary over the bbox diagonal), area distortion of the polycube map, and seconds (total of
+the run's stages, renders excluded).
+
+Metrics come from each run's ``metrics.json`` (the ``charts`` stage's numbers when the
+pipeline has one); when a pipeline has no charts stage, they are computed here from the
+run's ``surface.ply`` + ``labels.txt`` with ``relupipe.charts.labeling_metrics`` (marked
+``*``: face-labeling planarity, along mesh edges).
+
+    python benchmarks/bench_labeling.py [--meshes DIR] [--pipelines a.yaml b.yaml] [--out DIR]
+        [--timeout 300] [--only NAME_SUBSTRING] [--json results.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MESH_EXT = {".obj", ".off", ".stl", ".ply", ".mesh", ".vtk", ".vtu"}
+
+
+def _find(metrics: dict, *paths, default=None):
+    for path in paths:
+        cur = metrics
+        ok = True
+        for key in path.split("."):
+            if isinstance(cur, dict) and key in cur:
+                cur = cur[key]
+            else:
+                ok = False
+                break
+        if ok and cur is not None:
+            return cur
+    return default
+
+
+def summarize(run_dir: Path) -> dict:
+    """valid, fidelity, charts, planarity, distortion, seconds of one finished run."""
+    m = json.loads((run_dir / "metrics.json").read_text())
+    timing = m.get("timing_s", {})
+    seconds = sum(v for k, v in timing.items() if k != "total" and not k.startswith("render"))
+    row = {
+        "valid": _find(m, "charts.valid", "metrics.valid", "valid"),
+        "fidelity": _find(m, "charts.fidelity", "metrics.fidelity", "fidelity"),
+        "charts": _find(m, "charts.n_charts", "metrics.n_charts", "n_charts"),
+        "planarity": _find(m, "charts.planarity_rms_mean", "metrics.planarity_rms_mean", "planarity_rms_mean"),
+        "distortion": _find(m, "polycube.area_distortion", "polycube.distortion.area"),
+        "seconds": seconds,
+        "computed_here": False,
+    }
+    if row["valid"] is None and (run_dir / "labels.txt").exists() and (run_dir / "surface.ply").exists():
+        import numpy as np
+
+        from relupipe.charts import labeling_metrics
+        from relupipe.io import read_mesh
+
+        mesh = read_mesh(run_dir / "surface.ply")
+        labels = np.loadtxt(run_dir / "labels.txt", dtype=np.int64).reshape(-1)
+        lm = labeling_metrics(mesh, labels)
+        row.update(valid=lm["valid"], fidelity=lm["fidelity"], charts=lm["n_charts"],
+                   planarity=lm["planarity_rms_mean"], computed_here=True)
+    return row
+
+
+#: Per-pipeline overrides the benchmark applies: polycube.yaml's default pins are the
+#: bundled L-block's face centres, so other shapes get the PCA extremes.
+OVERRIDES = {"polycube": ["pins.method=pca"]}
+
+
+def run_one(pipeline: Path, mesh: Path, out: Path, timeout: float) -> tuple[dict | None, str]:
+    cmd = [sys.executable, "-m", "relupipe.cli", "run", str(pipeline), "--input", str(mesh),
+           "--out", str(out), "--quiet"]
+    for item in OVERRIDES.get(pipeline.stem, []):
+        cmd += ["--set", item]
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return None, f"timeout after {timeout:.0f} s"
+    wall = time.perf_counter() - t0
+    run_dir = out / mesh.stem
+    if proc.returncode != 0 or not (run_dir / "metrics.json").exists():
+        msg = (proc.stderr or proc.stdout).strip().splitlines()
+        return None, msg[-1] if msg else f"exit {proc.returncode}"
+    row = summarize(run_dir)
+    row["wall"] = wall
+    return row, ""
+
+
+def fmt(row: dict | None, err: str) -> str:
+    if row is None:
+        return f"FAILED: {err[:60]}"
+    def f(x, spec):
+        return format(x, spec) if isinstance(x, (int, float)) and not isinstance(x, bool) else "-"
+    star = "*" if row.get("computed_here") else " "
+    valid = "yes" if row["valid"] else ("no" if row["valid"] is not None else "-")
+    return (f"{valid:>3} {f(row['fidelity'], '.3f'):>6} {f(row['charts'], 'd'):>4} "
+            f"{f(row['planarity'], '.2e'):>9}{star} {f(row['distortion'], '.3f'):>6} {f(row['seconds'], '.1f'):>5}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--meshes", type=Path, default=ROOT.parent / "shared" / "meshes")
+    ap.add_argument("--pipelines", nargs="*", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "out")
+    ap.add_argument("--timeout", type=float, default=300.0)
+    ap.add_argument("--only", default=None, help="run only meshes whose name contains this")
+    ap.add_argument("--json", type=Path, default=None, help="also write all rows here")
+    args = ap.parse_args(argv)
+
+    pipelines = args.pipelines or [p for p in (ROOT / "pipelines" / "polycube.yaml", ROOT / "pipelines" / "graphcut.yaml",
+                                               ROOT / "pipelines" / "polycube_robust.yaml") if p.exists()]
+    meshes = sorted(p for p in args.meshes.iterdir() if p.suffix.lower() in MESH_EXT)
+    if args.only:
+        meshes = [p for p in meshes if args.only in p.name]
+    names = [p.stem for p in pipelines]
+    head = "valid   fid  cha  planarity   dist     s"
+    print(f"{'mesh':30s} " + " | ".join(f"{n:^44s}" for n in names))
+    print(f"{'':30s} " + " | ".join(f"{head:44s}" for _ in names))
+    results: dict = {}
+    for mesh in meshes:
+        cells = []
+        for pipe in pipelines:
+            row, err = run_one(pipe, mesh, args.out / pipe.stem, args.timeout)
+            results.setdefault(mesh.name, {})[pipe.stem] = row if row is not None else {"error": err}
+            cells.append(f"{fmt(row, err):44s}")
+        print(f"{mesh.name[:30]:30s} " + " | ".join(cells), flush=True)
+    for pipe in names:
+        rows = [r[pipe] for r in results.values() if "error" not in r[pipe]]
+        n_valid = sum(bool(r["valid"]) for r in rows)
+        print(f"{pipe}: valid on {n_valid} of {len(results)}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

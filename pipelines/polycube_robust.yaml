@@ -1,0 +1,45 @@
+name: polycube_robust
+description: >
+  Robust field pipeline for real shapes (CAD and organic). The mesh is remeshed isotropically
+  (2% of the bbox diagonal, feature edges kept) so that labels have room; a graph cut with
+  Evocube's costs, repaired to validity (repair stage), initializes the 6-channel field
+  (labels initializer); a short optimization with the surface-aware losses (normal fidelity,
+  feature-aware smoothness, per-component boundary planarity) moves the boundaries inside
+  triangles; the exact argmax boundaries cut the mesh; a last repair fixes the labeling if
+  the optimization broke validity (the charts are then those of the face labels). Every
+  option is scale-free (bbox diagonal, edge-weight sums), none is tuned per mesh.
+vars:
+  input: samples/lblock.obj
+stages:
+  - type: load
+    path: ${input}
+  - type: clean
+  - type: remesh
+    edge_percent: 2.0
+  - type: graphcut
+  - type: repair
+  - type: pins
+    method: pca
+  - type: optimize
+    iterations: 40
+    initializer: labels
+    init_options: {smooth: 2}
+    lr: 0.01
+    schedule: constant
+    beta_start: 20.0
+    beta_end: 20.0
+    progress: false
+    plot: false
+    evaluate: false
+    losses:
+      - {type: normal_fidelity, weight: 1.0}
+      - {type: feature_smoothness, weight: 0.5}
+      - {type: component_planarity, weight: 50.0, options: {refresh: 10}}
+  - type: boundaries
+  - type: repair
+    name: repair_final
+  - type: charts
+  - type: polycube
+  - type: render
+    backend: matplotlib
+  - type: export
