@@ -92,6 +92,9 @@ def main(argv=None) -> int:
                             "startup_s": round(startup, 2), "mesh_s_sum": round(busy, 2),
                             "meshes_per_min": round(60.0 * n / wall, 1), "steady_per_min": round(steady, 1)})
             print(f"{cfg}: {n} meshes in {wall:.1f} s", file=sys.stderr)
+            for r in res.rows:
+                if r["status"] != "ok":
+                    print(f"  {cfg}: {r['input']}: {r['status']}: {r['error']}", file=sys.stderr)
     finally:
         if args.keep:
             print(f"kept {tmp}", file=sys.stderr)

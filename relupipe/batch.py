@@ -442,6 +442,7 @@ def run_local(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Ca
             for w in busy:
                 task, row = w.task, None
                 if w.conn in ready or w.proc.sentinel in ready:
+                    eof = False
                     try:
                         while w.conn.poll():
                             row = w.conn.recv()
@@ -450,10 +451,10 @@ def run_local(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Ca
                                 continue
                             break
                     except (EOFError, OSError):
-                        row = None
-                    if row is None and w.proc.is_alive():
+                        row, eof = None, True
+                    if row is None and not eof and w.proc.is_alive():
                         continue  # only the "started" message
-                    if row is None:  # the worker died without answering
+                    if row is None:  # the worker died (or hung up) without answering
                         w.proc.join(timeout=5)
                         code = w.proc.exitcode
                         w.kill()
