@@ -23,7 +23,7 @@ stages:
   - type: optimize
     iterations: 40
     initializer: labels
-    init_options: {smooth: 2}
+    init_options: {smooth: 0}
     lr: 0.01
     schedule: constant
     beta_start: 20.0

@@ -121,7 +121,10 @@ class FaceChartGraph:
         }
 
 
-def _badness(graph: FaceChartGraph) -> int:
+def _badness(graph: FaceChartGraph, lexicographic: bool = False):
+    """Invalidity count; lexicographic: (opposite boundaries, bad charts, bad corners, charts)."""
+    if lexicographic:
+        return (len(graph.invalid_pairs), len(graph.invalid_charts), len(graph.invalid_corners), graph.n_charts)
     return int(len(graph.invalid_pairs) + len(graph.invalid_charts) + len(graph.invalid_corners))
 
 
@@ -308,7 +311,8 @@ def split_large_charts(mesh, labels, graph: FaceChartGraph, *, threshold: float)
 def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.002, max_merge_area: float = 0.05,
                   min_faces: int = 0, strip_rings: int = 1, corner_keep_labels: bool = True,
                   split_threshold: float | None = None, merge_always: bool = False,
-                  graphcut_rings: int = 2, use_graphcut: bool = False) -> tuple[np.ndarray, dict]:
+                  graphcut_rings: int = 2, use_graphcut: bool = False,
+                  lexicographic: bool = False) -> tuple[np.ndarray, dict]:
     """Apply the repair operators in rounds until the labeling is valid or nothing changes.
 
     Returns the repaired labels and a report (validity before/after, operator counts, rounds).
@@ -333,7 +337,7 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
             ("splits", lambda g, l: split_large_charts(mesh, l, g, threshold=split_threshold)),
         )
         changed = False
-        score = _badness(graph)
+        score = _badness(graph, lexicographic)
         for name, op in steps:
             if (name == "splits" and split_threshold is None) or (name == "graphcut" and not use_graphcut):
                 continue
@@ -344,8 +348,9 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
             # accept a step that lowers the invalidity count, or keeps it while removing charts
             # (merges make progress the count does not always show)
             merges = name == "small_charts" and merge_always
-            if merges or _badness(new_graph) < score or (
-                    _badness(new_graph) == score and new_graph.n_charts < graph.n_charts):
+            new_score = _badness(new_graph, lexicographic)
+            if merges or new_score < score or (
+                    not lexicographic and new_score == score and new_graph.n_charts < graph.n_charts):
                 ops[name] += count
                 labels, graph = new, new_graph
                 changed = True
