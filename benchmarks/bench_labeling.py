@@ -119,6 +119,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     pipelines = args.pipelines or [p for p in (ROOT / "pipelines" / "polycube.yaml", ROOT / "pipelines" / "graphcut.yaml",
+                                               ROOT / "pipelines" / "graphcut_repair.yaml",
                                                ROOT / "pipelines" / "polycube_robust.yaml") if p.exists()]
     meshes = sorted(p for p in args.meshes.iterdir() if p.suffix.lower() in MESH_EXT)
     if args.only:

@@ -21,7 +21,7 @@ stages:
   - type: pins
     method: pca
   - type: optimize
-    iterations: 40
+    iterations: 25
     initializer: labels
     init_options: {smooth: 0}
     lr: 0.01

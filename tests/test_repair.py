@@ -99,3 +99,22 @@ def test_stage(tmp_path, sphere):
     Repair().run(state)
     assert state.metrics["repair"]["after"]["valid"]
     assert not state.metrics["repair"]["before"]["valid"]
+
+
+def test_schedule_tries_merge_areas_in_turn(sphere):
+    from plugins.stages.repair import repair_with_schedule
+
+    labels = centroid_labels(sphere)
+    bad = labels.copy()
+    bad[cap(sphere, [0, 0, 1], 0.97)] = 5
+    new, report = repair_with_schedule(sphere, bad, merge_areas=(0.0, 0.05))
+    assert report["after"]["valid"] and np.array_equal(new, labels)
+    assert report["tries"] >= 1
+
+
+def test_stage_options_validate():
+    from plugins.stages.repair import RepairConfig
+
+    assert RepairConfig().max_merge_area == [0.01, 0.02, 0.05]
+    with pytest.raises(Exception):
+        RepairConfig(max_merge_area=[])

@@ -363,11 +363,34 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
     return labels, {"before": before, "after": after, "operators": ops, "rounds": rounds}
 
 
+def repair_with_schedule(mesh, labels, merge_areas=(0.01, 0.02, 0.05), **options) -> tuple[np.ndarray, dict]:
+    """``repair_labels`` with each ``max_merge_area`` in turn; the first valid result wins.
+
+    Small merge areas keep fidelity (knight: 0.835 at 0.01 against 0.68 at 0.05) but leave
+    some shapes invalid (octopus needs 0.05); trying them from the smallest costs a few
+    sub-second repairs. When none is valid, the least invalid result is returned.
+    """
+    best = None
+    for k, area in enumerate(merge_areas):
+        new, report = repair_labels(mesh, labels, max_merge_area=float(area), **options)
+        report["max_merge_area"] = float(area)
+        report["tries"] = k + 1
+        a = report["after"]
+        bad = a["invalid_boundaries"] + a["invalid_charts"] + a["invalid_corners"]
+        if best is None or bad < best[0]:
+            best = (bad, new, report)
+        if a["valid"]:
+            break
+    return best[1], best[2]
+
+
 class RepairConfig(StageConfig):
     max_rounds: int = Field(100, ge=0, description="at most this many operator applications")
     tiny_area: float = Field(0.002, ge=0, le=1, description="charts below this fraction of the total area are merged")
-    max_merge_area: float = Field(
-        0.05, ge=0, le=1, description="charts with < 4 neighbours below this area fraction take a neighbour's label")
+    max_merge_area: list[float] = Field(
+        [0.01, 0.02, 0.05], min_length=1,
+        description="charts with < 4 neighbours below this area fraction take a neighbour's label; "
+                    "several values are tried in turn until the labeling is valid")
     min_faces: int = Field(0, ge=0, description="charts with fewer faces are merged too")
     strip_rings: int = Field(1, ge=1, description="width in face rings of the strip inserted along an opposite-label boundary")
     corner_keep_labels: bool = Field(True, description="an invalid corner's new label is one already present around it")
@@ -390,11 +413,11 @@ class Repair(Stage):
     def run(self, state) -> None:
         mesh, labels = state.require("mesh", "labels")
         c = self.config
-        new, report = repair_labels(mesh, labels, max_rounds=c.max_rounds, tiny_area=c.tiny_area,
-                                    max_merge_area=c.max_merge_area, min_faces=c.min_faces,
-                                    strip_rings=c.strip_rings, corner_keep_labels=c.corner_keep_labels,
-                                    split_threshold=c.split_threshold, use_graphcut=c.use_graphcut,
-                                    graphcut_rings=c.graphcut_rings, merge_always=c.merge_always)
+        new, report = repair_with_schedule(
+            mesh, labels, merge_areas=c.max_merge_area, max_rounds=c.max_rounds, tiny_area=c.tiny_area,
+            min_faces=c.min_faces, strip_rings=c.strip_rings, corner_keep_labels=c.corner_keep_labels,
+            split_threshold=c.split_threshold, use_graphcut=c.use_graphcut, graphcut_rings=c.graphcut_rings,
+            merge_always=c.merge_always)
         state.labels = new
         state.extras["labels"] = new  # for the labels initializer of the field
         # the field (if any) no longer matches the labels: stages downstream that need a field

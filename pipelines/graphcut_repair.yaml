@@ -1,0 +1,23 @@
+name: graphcut_repair
+description: >
+  Face labeling without a field, made valid: isotropic remeshing (2% of the bbox diagonal,
+  feature edges kept) gives the labels room, graph cut with Evocube's costs labels the faces,
+  the repair stage removes opposite-label boundaries, small / under-connected charts and bad
+  corners; then charts, polycube, renders and exports. The fast, valid baseline that
+  polycube_robust.yaml refines with the field.
+vars:
+  input: samples/lblock.obj
+stages:
+  - type: load
+    path: ${input}
+  - type: clean
+  - type: remesh
+    edge_percent: 2.0
+  - type: graphcut
+  - type: repair
+  - type: boundaries
+  - type: charts
+  - type: polycube
+  - type: render
+    backend: matplotlib
+  - type: export
