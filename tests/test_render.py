@@ -60,12 +60,44 @@ def test_matplotlib_fallback_draws_the_labels():
     assert_picture(img, 6)  # three views of a sphere show all six labels
 
 
+def test_raycast_draws_exact_label_colours_lines_and_pins():
+    _, _, sc = sphere_scene()
+    (img,) = R.render_raycast([sc], width=W, height=H)
+    assert_picture(img, 6)
+    assert colours_present(img, tol=0, min_pixels=50) == 6
+    pin = np.round(np.asarray(R.PIN_COLOR) * 255).astype(np.uint8)
+    assert (img.reshape(-1, 3) == pin).all(axis=1).sum() > 0
+    # without lines and pins, only label colours and the background remain
+    bare = dict(sc, segments=np.zeros((0, 2, 3)), pins=np.zeros((0, 3)))
+    (img2,) = R.render_raycast([bare], width=W, height=H)
+    allowed = np.vstack([np.round(LABEL_COLORS * 255), [[255, 255, 255]]]).astype(np.uint8)
+    px = np.unique(img2.reshape(-1, 3), axis=0)
+    assert all((allowed == p).all(axis=1).any() for p in px)
+
+
+def test_raycast_hides_lines_behind_the_surface():
+    m, labels, _ = sphere_scene()
+    back = np.array([[[-0.3, -0.3, -1.5], [0.3, 0.3, -1.5]]])  # far behind the sphere, seen from +z
+    front = np.array([[[-0.3, -0.3, 1.5], [0.3, 0.3, 1.5]]])
+    dirs = R.VIEW_DIRECTIONS
+    try:
+        R.VIEW_DIRECTIONS = np.array([[0.0, 0.01, 1.0]] * 3)
+        dark = []
+        for segs in (back, front):
+            sc = R.scene_arrays(m.vertices, m.faces, labels, segs)
+            (img,) = R.render_raycast([sc], width=W, height=H)
+            dark.append(int((img.reshape(-1, 3).max(axis=1) < 60).sum()))
+    finally:
+        R.VIEW_DIRECTIONS = dirs
+    assert dark[0] == 0 and dark[1] > 0
+
+
 def test_open3d_offscreen_draws_exact_label_colours():
     _, _, sc = sphere_scene()
     try:
-        (img,) = R.render_open3d([sc], width=W, height=H, timeout=90)
+        (img,) = R.render_open3d([sc], width=W, height=H, timeout=20)
     except RuntimeError as exc:
-        pytest.skip(f"open3d offscreen renderer cannot start here: {exc}")
+        pytest.skip(f"open3d offscreen renderer cannot run here: {exc}")
     assert_picture(img, 6)
     # unlit + no post-processing: the label colours appear exactly
     assert colours_present(img, tol=0, min_pixels=50) == 6
@@ -80,12 +112,13 @@ def test_render_stage_writes_both_pngs(tmp_path):
     state = State(out_dir=tmp_path)
     state.mesh, state.labels = m, labels
     Polycube(Polycube.Config(filename="", max_iterations=2)).run(state)
-    R.Render(R.Render.Config(width=W, height=H, backend="matplotlib")).run(state)
-    for name in ("render_labels.png", "render_polycube.png"):
-        img = np.asarray(Image.open(tmp_path / name).convert("RGB"))
-        assert_picture(img, 3)
-        assert name in state.files
-    assert state.metrics["render"]["backend"] == "matplotlib"
+    for backend in ("raycast", "matplotlib"):
+        R.Render(R.Render.Config(width=W, height=H, backend=backend)).run(state)
+        for name in ("render_labels.png", "render_polycube.png"):
+            img = np.asarray(Image.open(tmp_path / name).convert("RGB"))
+            assert_picture(img, 3)
+            assert name in state.files
+        assert state.metrics["render"]["backend"] == backend
 
 
 def test_render_stage_needs_something_to_draw(tmp_path):
@@ -95,11 +128,28 @@ def test_render_stage_needs_something_to_draw(tmp_path):
         R.Render().run(State(out_dir=tmp_path))
 
 
-def test_auto_backend_falls_back_when_open3d_failed(monkeypatch):
+def test_auto_backend_falls_back_in_order(monkeypatch):
     _, _, sc = sphere_scene(1)
-    monkeypatch.setattr(R, "_OPEN3D_FAILED", "simulated failure")
     imgs, used, why = R.render_scenes([sc], "auto", width=W, height=H)
-    assert used == "matplotlib" and "simulated" in why and imgs[0].shape == (H, 3 * W, 3)
+    assert used == "raycast" and why is None
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("simulated ray-casting failure")
+
+    monkeypatch.setattr(R, "render_raycast", broken)
+    monkeypatch.setattr(R, "_OPEN3D_FAILED", "simulated offscreen failure")
+    imgs, used, why = R.render_scenes([sc], "auto", width=W, height=H)
+    assert used == "matplotlib" and "simulated ray-casting" in why and "simulated offscreen" in why
+    assert imgs[0].shape == (H, 3 * W, 3)
+
+
+def test_named_backend_failure_is_a_stage_error(monkeypatch):
+    from relupipe.errors import StageError
+
+    _, _, sc = sphere_scene(1)
+    monkeypatch.setattr(R, "_OPEN3D_FAILED", "simulated offscreen failure")
+    with pytest.raises(StageError, match="open3d renderer failed"):
+        R.render_scenes([sc], "open3d", width=W, height=H)
 
 
 # --- relupipe show ----------------------------------------------------------------------------

@@ -5,12 +5,21 @@ is one), faces in the label colours of ``relupipe.colors``, boundaries as black 
 small dark spheres. ``render_polycube.png``: the same three views of the polycube with its
 chart boundaries.
 
-Pictures come from open3d's offscreen renderer (Filament; on a machine without a GPU it runs
-on Mesa's CPU Vulkan driver) with the unlit shader and post-processing off, so every face
-shows its label colour exactly. Filament can abort the whole process when it cannot start,
-so it runs in a child process; when that fails once, this process remembers it and draws
-with matplotlib (``mpl_toolkits.mplot3d``) instead, which is slower but needs no graphics
-stack. ``backend`` forces one or the other.
+Backends (``backend``; 'auto' takes the first that works, in this order):
+
+``raycast``
+    open3d's ``RaycastingScene`` (Embree, CPU): one ray per pixel, each pixel the exact
+    colour of the face it hits (flat, unlit); boundary lines are sampled densely, projected
+    and depth-tested against the ray-cast depth. Deterministic, needs no graphics stack.
+``open3d``
+    open3d's offscreen renderer (Filament; here on Mesa's CPU Vulkan driver, llvmpipe) with
+    the unlit shader and post-processing off, so label colours are exact too, with
+    antialiased lines. Filament can abort the process when it cannot start, and on llvmpipe
+    under load ``render_to_image`` has been seen to hang for good (also when one renderer
+    draws a second scene), so every scene renders in a fresh child process with a
+    time-out; a failure is remembered for the rest of the process.
+``matplotlib``
+    ``mpl_toolkits.mplot3d``, painter's algorithm: slower, approximate occlusion of lines.
 """
 
 from __future__ import annotations
@@ -132,9 +141,10 @@ def front_segments(V: np.ndarray, F: np.ndarray, segments: np.ndarray, direction
 def _camera(V: np.ndarray, direction: np.ndarray, fov_deg: float):
     lo, hi = V.min(0), V.max(0)
     center = 0.5 * (lo + hi)
-    radius = 0.5 * float(np.linalg.norm(hi - lo)) or 1.0
+    radius = float(np.linalg.norm(V - center, axis=1).max()) if len(V) else 1.0  # bounding sphere
+    radius = radius or 1.0
     d = direction / np.linalg.norm(direction)
-    dist = 1.08 * radius / np.sin(np.radians(fov_deg) / 2)
+    dist = 1.15 * radius / np.sin(np.radians(fov_deg) / 2)
     up = np.array([0.0, 0.0, 1.0])
     if abs(d @ up) > 0.95:
         up = np.array([0.0, 1.0, 0.0])
@@ -250,6 +260,115 @@ def _render_open3d_child(scene: dict, width, height, line_width, pin_radius, tim
 
 
 # ----------------------------------------------------------------------------------------------
+# open3d ray casting (Embree on the CPU): deterministic, no graphics stack
+# ----------------------------------------------------------------------------------------------
+def _pinhole(center, eye, up, fov_deg, width, height):
+    """Camera basis and the (H, W, 6) rays of a pinhole camera (vertical field of view)."""
+    f = (center - eye) / np.linalg.norm(center - eye)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    t = np.tan(np.radians(fov_deg) / 2)
+    aspect = width / height
+    xs = ((np.arange(width) + 0.5) / width * 2 - 1) * t * aspect
+    ys = (1 - (np.arange(height) + 0.5) / height * 2) * t
+    d = f[None, None] + xs[None, :, None] * r[None, None] + ys[:, None, None] * u[None, None]
+    d /= np.linalg.norm(d, axis=2, keepdims=True)
+    rays = np.concatenate([np.broadcast_to(eye, d.shape), d], axis=2).astype(np.float32)
+    return (f, r, u, t, aspect), rays
+
+
+def _draw_segments(img, depth, segs, eye, basis, width, height, line_width):
+    """Paint the visible parts of ``segs`` (depth-tested against the ray-cast ``depth``)."""
+    f, r, u, t, aspect = basis
+    if len(segs) == 0:
+        return
+    a, b = segs[:, 0], segs[:, 1]
+
+    def project(p):
+        q = p - eye
+        z = q @ f
+        x = (q @ r) / (z * t * aspect)
+        y = (q @ u) / (z * t)
+        return np.stack([(x + 1) / 2 * width - 0.5, (1 - y) / 2 * height - 0.5], axis=-1), np.linalg.norm(q, axis=-1)
+
+    pa, _ = project(a)
+    pb, _ = project(b)
+    n = np.clip(np.ceil(np.linalg.norm(pb - pa, axis=1) * 2).astype(int) + 1, 2, 4 * max(width, height))
+    seg_id = np.repeat(np.arange(len(segs)), n)
+    start = np.cumsum(n) - n
+    s = (np.arange(n.sum()) - np.repeat(start, n)) / np.repeat(n - 1, n)
+    pts = a[seg_id] + s[:, None] * (b[seg_id] - a[seg_id])
+    pix, dist = project(pts)
+    j = np.round(pix[:, 0]).astype(int)
+    i = np.round(pix[:, 1]).astype(int)
+    inside = (i >= 0) & (i < height) & (j >= 0) & (j < width)
+    i, j, dist = i[inside], j[inside], dist[inside]
+    # visible when not behind the surface seen at that pixel (or its neighbours: lines lie on it)
+    tol = 2e-3 * float(np.nanmax(np.where(np.isfinite(depth), depth, np.nan))) if np.isfinite(depth).any() else 0.0
+    finite = np.where(np.isfinite(depth), depth, -np.inf)
+    best = finite.copy()
+    for di, dj in ((-1, 0), (1, 0), (0, -1), (0, 1)):  # background neighbours do not count
+        best = np.maximum(best, np.roll(np.roll(finite, di, 0), dj, 1))
+    best[~np.isfinite(depth)] = np.inf  # nothing in front of a background pixel
+    visible = ~(dist > best[i, j] + tol)
+    i, j = i[visible], j[visible]
+    rad = max(0.0, line_width / 2)
+    k = int(np.ceil(rad))
+    for di in range(-k, k + 1):
+        for dj in range(-k, k + 1):
+            if di * di + dj * dj > rad * rad + 0.26:
+                continue
+            ii, jj = np.clip(i + di, 0, height - 1), np.clip(j + dj, 0, width - 1)
+            img[ii, jj] = np.round(np.asarray(LINE_COLOR) * 255).astype(np.uint8)
+
+
+def render_raycast(scenes: list[dict], width: int = 600, height: int = 600, line_width: float = 2.0,
+                   pin_radius: float = 0.02, fov: float = 30.0) -> list[np.ndarray]:
+    """The pictures by ray casting with open3d's ``RaycastingScene`` (one ray per pixel):
+    each pixel takes the exact colour of the face it hits; lines are depth-tested samples."""
+    import open3d as o3d
+
+    from relupipe.colors import label_colors
+
+    bg = np.round(np.asarray(BACKGROUND) * 255).astype(np.uint8)
+    pin_c = np.round(np.asarray(PIN_COLOR) * 255).astype(np.uint8)
+    out = []
+    for sc in scenes:
+        V, F, segs, pins = sc["vertices"], sc["faces"], sc["segments"], sc["pins"]
+        colors = np.round(label_colors(sc["labels"]) * 255).astype(np.uint8)
+        _, _, _, radius = _camera(V, VIEW_DIRECTIONS[0], fov)
+        scene = o3d.t.geometry.RaycastingScene()
+        mesh_id = scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)),
+                                      o3d.core.Tensor(F.astype(np.uint32)))
+        if len(pins):
+            ball = o3d.geometry.TriangleMesh.create_sphere(radius=pin_radius * radius, resolution=10)
+            bv, bf = np.asarray(ball.vertices), np.asarray(ball.triangles)
+            pv = (bv[None] + pins[:, None]).reshape(-1, 3)
+            pf = (bf[None] + (np.arange(len(pins)) * len(bv))[:, None, None]).reshape(-1, 3)
+            scene.add_triangles(o3d.core.Tensor(pv.astype(np.float32)), o3d.core.Tensor(pf.astype(np.uint32)))
+        panels = []
+        for direction in VIEW_DIRECTIONS:
+            center, eye, up, _ = _camera(V, direction, fov)
+            basis, rays = _pinhole(center, eye, up, fov, width, height)
+            hit = scene.cast_rays(o3d.core.Tensor(rays))
+            t_hit = hit["t_hit"].numpy().astype(np.float64)
+            gid = hit["geometry_ids"].numpy()
+            pid = hit["primitive_ids"].numpy()
+            img = np.empty((height, width, 3), dtype=np.uint8)
+            img[:] = bg
+            on_mesh = np.isfinite(t_hit) & (gid == mesh_id)
+            img[on_mesh] = colors[pid[on_mesh]]
+            on_pin = np.isfinite(t_hit) & (gid != mesh_id)
+            _draw_segments(img, np.where(np.isfinite(t_hit), t_hit, np.inf), segs, eye, basis,
+                           width, height, line_width)
+            img[on_pin] = pin_c  # pins above the lines
+            panels.append(img)
+        out.append(np.concatenate(panels, axis=1))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
 # matplotlib fallback
 # ----------------------------------------------------------------------------------------------
 def render_matplotlib(scenes: list[dict], width: int = 600, height: int = 600, line_width: float = 2.0,
@@ -305,19 +424,34 @@ def render_matplotlib(scenes: list[dict], width: int = 600, height: int = 600, l
     return out
 
 
-def render_scenes(scenes: list[dict], backend: str = "auto", **kwargs) -> tuple[list[np.ndarray], str, str | None]:
-    """Render with ``backend`` ('auto': open3d, else matplotlib); returns (images, used, why)."""
-    why = None
-    if backend in ("auto", "open3d"):
-        try:
-            return render_open3d(scenes, **kwargs), "open3d", None
-        except RuntimeError as exc:
-            if backend == "open3d":
-                from relupipe.errors import StageError
+BACKENDS = ("auto", "raycast", "open3d", "matplotlib")
 
-                raise StageError(str(exc), field="backend") from None
-            why = str(exc)
-    return render_matplotlib(scenes, **kwargs), "matplotlib", why
+
+def render_scenes(scenes: list[dict], backend: str = "auto", timeout: float = 60.0,
+                  **kwargs) -> tuple[list[np.ndarray], str, str | None]:
+    """Render with ``backend``; returns (images, backend used, why the first choice was not).
+
+    'auto' tries open3d's ray caster, then open3d's offscreen renderer (Filament, in a child
+    process, ``timeout`` s per scene), then matplotlib; a named backend is used or fails.
+    """
+    from relupipe.errors import StageError
+
+    order = ("raycast", "open3d", "matplotlib") if backend == "auto" else (backend,)
+    why = []
+    for name in order:
+        try:
+            if name == "raycast":
+                images = render_raycast(scenes, **kwargs)
+            elif name == "open3d":
+                images = render_open3d(scenes, timeout=timeout, **kwargs)
+            else:
+                images = render_matplotlib(scenes, **kwargs)
+            return images, name, "; ".join(why) or None
+        except Exception as exc:  # a broken graphics stack: try the next backend
+            if backend != "auto" or name == "matplotlib":
+                raise StageError(f"{name} renderer failed: {exc}", field="backend") from None
+            why.append(f"{name}: {exc}")
+    raise AssertionError("unreachable")
 
 
 def write_png(path, image: np.ndarray) -> None:
@@ -352,15 +486,16 @@ class Render(Stage):
     """PNG renders: the labelled mesh (boundaries, pins; three views) and the polycube.
 
     Writes ``render_labels.png`` when labels exist (cut mesh, or mesh + labels) and
-    ``render_polycube.png`` when a polycube exists; each holds three views side by side.
-    open3d's offscreen renderer (unlit: exact label colours) when it starts, matplotlib else;
-    ``metrics['render']`` records which one drew.
+    ``render_polycube.png`` when a polycube exists; each holds three views side by side,
+    in exact label colours. ``metrics['render']`` records which backend drew (and why an
+    earlier one in 'auto' order did not).
     """
 
     class Config(StageConfig):
         width: int = Field(600, ge=16, le=4096, description="Width of one view in pixels (the PNG holds three side by side).")
         height: int = Field(600, ge=16, le=4096, description="Height of the PNG in pixels.")
-        backend: Literal["auto", "open3d", "matplotlib"] = Field("auto", description="auto: open3d's offscreen renderer, matplotlib when it cannot start.")
+        backend: Literal["auto", "raycast", "open3d", "matplotlib"] = Field("auto", description="raycast: open3d's CPU ray caster (exact colours, deterministic); open3d: its offscreen renderer (Filament, CPU Vulkan here; a child process with a time-out); matplotlib: mplot3d; auto: the first of these that works.")
+        timeout: float = Field(60.0, gt=0, description="Seconds the offscreen renderer may take per picture before it counts as failed.")
         line_width: float = Field(2.0, gt=0, description="Boundary line width in pixels.")
         pin_radius: float = Field(0.02, ge=0, description="Pin sphere radius as a fraction of half the bbox diagonal (0: no pins).")
         labels_file: str = Field("render_labels.png", description="PNG of the labelled mesh ('' to skip).")
@@ -392,7 +527,7 @@ class Render(Stage):
         if not jobs:
             raise StageError("nothing to render: no labels (cut_mesh, or mesh + labels) and no polycube",
                              stage=state.current_stage, field="labels")
-        images, used, why = render_scenes([j[1] for j in jobs], cfg.backend, width=cfg.width,
+        images, used, why = render_scenes([j[1] for j in jobs], cfg.backend, timeout=cfg.timeout, width=cfg.width,
                                           height=cfg.height, line_width=cfg.line_width,
                                           pin_radius=cfg.pin_radius)
         for (name, _), img in zip(jobs, images):
