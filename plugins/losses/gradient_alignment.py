@@ -23,7 +23,11 @@ class GradientAlignment(Loss):
       ``w = sigmoid(beta max f) * sigmoid(-beta min f)`` (``relupipe.field.face_crossing_weight``),
       which also lets the optimizer move the crossing set.
 
-    ``reduction: mean`` divides by the number (or total weight) of pairs.
+    ``reduction: mean`` divides by the number (or total weight) of pairs. ``start`` switches the
+    term on only after that fraction of the run: on a nearly flat field (pins + noise) the
+    normalized gradients are noise and aligning them freezes many small straight zero
+    curves, so the 2D pipeline lets smoothness and area settle a single curve first, then
+    straightens it.
     """
 
     class Config(StageConfig):
@@ -32,6 +36,7 @@ class GradientAlignment(Loss):
         reduction: Literal["sum", "mean"] = Field("sum", description="sum over pairs (thesis) or mean")
         eps: float = Field(1e-12, gt=0, description="guards the normalization of vanishing gradients")
         channel: int = Field(0, ge=0, description="channel of the field")
+        start: float = Field(0.0, ge=0, lt=1, description="fraction of the run before which the term is off (0 at those steps)")
 
     def setup(self, ctx: LossContext) -> None:
         from relupipe.field import face_gradient_operator
@@ -46,6 +51,8 @@ class GradientAlignment(Loss):
         from relupipe.field import face_crossing_weight, face_crossings, face_gradients
 
         m = ctx.mesh
+        if ctx.progress < self.config.start:
+            return field.sum() * 0.0
         if "face_gradient_operator" not in m.cache:
             self.setup(ctx)
         f = field if field.ndim == 1 else field[:, self.config.channel]
