@@ -4,7 +4,7 @@ Copies the mesh folder (default ``../shared/meshes``) into a temporary folder fi
 is written into the shared folder), then runs ``relupipe.batch.run_batch`` over the copy once
 per configuration, each into its own output folder, and prints a table.
 
-    python benchmarks/bench_batch.py [--pipeline pipelines/polycube.yaml] [--meshes DIR]
+    python benchmarks/bench_batch.py [--pipeline pipelines/polycube.yaml | prep] [--meshes DIR]
         [--configs local1 local2 ray2] [--pattern GLOB] [--timeout S] [--set STAGE.OPTION=V]
         [--json results.json]
 
@@ -32,12 +32,15 @@ sys.path.insert(0, str(ROOT))
 
 from relupipe.batch import DEFAULT_PRELOAD, run_batch, supported_extensions  # noqa: E402
 
+PREP = "name: prep\nstages:\n  - type: load\n  - type: clean\n  - type: export\n"
+
 CONFIGS = {"local1": ("local", 1), "local2": ("local", 2), "ray2": ("ray", 2)}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--pipeline", default=str(ROOT / "pipelines" / "polycube.yaml"))
+    ap.add_argument("--pipeline", default=str(ROOT / "pipelines" / "polycube.yaml"),
+                    help="pipeline YAML; 'prep' = load -> clean -> export only (measures the batch's own cost)")
     ap.add_argument("--meshes", default=str(ROOT.parent / "shared" / "meshes"))
     ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     ap.add_argument("--pattern", default=None, help="only meshes matching this glob")
@@ -60,6 +63,9 @@ def main(argv=None) -> int:
     try:
         inp = tmp / "meshes"
         inp.mkdir()
+        if args.pipeline == "prep":
+            args.pipeline = str(tmp / "prep.yaml")
+            Path(args.pipeline).write_text(PREP)
         exts = set(supported_extensions())
         for p in sorted(src.iterdir()):
             if p.is_file() and p.suffix.lower() in exts:
@@ -101,7 +107,8 @@ def main(argv=None) -> int:
         else:
             shutil.rmtree(tmp, ignore_errors=True)
 
-    print(f"\npipeline: {os.path.relpath(args.pipeline, ROOT)}   meshes: {src}   cores: {os.cpu_count()}\n")
+    shown = "prep (load, clean, export)" if args.pipeline.endswith("prep.yaml") else os.path.relpath(args.pipeline, ROOT)
+    print(f"\npipeline: {shown}   meshes: {src}   cores: {os.cpu_count()}\n")
     head = ["config", "meshes", "ok", "failed", "wall s", "startup s", "sum of mesh s", "meshes/min",
             "first->last meshes/min"]
     keys = ["config", "meshes", "ok", "failed", "wall_s", "startup_s", "mesh_s_sum", "meshes_per_min",

@@ -869,127 +869,157 @@ def run_batch(
     if engine == "ray":
         _import_ray()
     out.mkdir(parents=True, exist_ok=True)
-
-    previous = _previous_rows(out)
-    rows: dict[str, dict] = {}
-    todo: list[Task] = []
-    for t in tasks:
-        _remove_partials(out, t.name)  # leftovers of a killed earlier batch
-        run_dir = out / t.name
-        if resume and _is_complete(run_dir):
-            prev = previous.get(t.name, {})
-            seconds = prev.get("seconds") if prev.get("status") in ("ok", "skipped") else None
-            if seconds is None:
-                seconds = (read_metrics(run_dir).get("timing_s") or {}).get("total", "")
-            rows[t.name] = _row(t, "skipped", seconds=seconds)
-            _attach_results(rows[t.name], out)
-        else:
-            rows[t.name] = _row(t, "pending")
-            todo.append(t)
-
-    cores = available_cores()
-    n_workers = workers or (cores if engine == "local" else None)
-    # torch/BLAS threads per mesh: the cores divided between the workers that will run
-    threads = max(1, cores // max(1, min(n_workers, len(todo)))) if engine == "local" else 1
-    if gpus_per_task is None:
-        gpus_per_task = 1.0 if device.startswith("cuda") else 0.0
-    sys_path = [p for p in sys.path if p and os.path.isdir(p)]
-    base_options = {"out": str(out), "vars": variables, "sets": sets, "device": device, "seed": seed,
-                    "threads": threads, "sys_path": sys_path, "preload": tuple(preload),
-                    "log_dir": str(out / LOG_DIR)}
-    meta = {"pipeline": str(pipeline_file), "input_dir": str(Path(input_dir).resolve()), "out": str(out),
-            "engine": engine, "workers": n_workers, "timeout_s": timeout, "device": device, "seed": seed,
-            "started": _now(), "finished": None, "interrupted": False}
-
-    def ordered() -> list[dict]:
-        return [rows[t.name] for t in tasks]
-
-    last_write = [0.0]
-
-    def flush(force: bool = False) -> None:
-        now = time.monotonic()
-        if force or now - last_write[0] >= summary_every_s:
-            write_summary(out, ordered(), meta)
-            last_write[0] = now
-
-    from tqdm import tqdm
-
-    n_skipped = len(tasks) - len(todo)
-    bar = tqdm(total=len(tasks), initial=n_skipped, unit="mesh", file=sys.stderr, disable=not progress,
-               dynamic_ncols=True, desc="batch", smoothing=0.1)
-    stats = {"ok": 0, "failed": 0}
-
-    def postfix() -> None:
-        bar.set_postfix_str(f"ok={stats['ok']} failed={stats['failed']} skipped={n_skipped} "
-                            f"left={len(tasks) - n_skipped - stats['ok'] - stats['failed']}", refresh=False)
-
-    postfix()
-
-    def on_start(task: Task) -> None:
-        rows[task.name]["status"] = "running"
-
-    def on_result(task: Task, result: dict) -> None:
-        row = _row(task, result.get("status", "failed"), error=result.get("error", ""),
-                   seconds=result.get("seconds", ""))
-        if result.get("traceback") and row["status"] == "failed":
-            row["traceback"] = result["traceback"]
-        if row["status"] == "ok" and not _is_complete(out / task.name):
-            row["status"], row["error"] = "failed", "run finished but its run folder is not complete"
-        row["finished_at"] = round(time.time(), 3)
-        if (out / LOG_DIR / f"{task.name}.log").is_file():
-            row["log"] = f"{LOG_DIR}/{task.name}.log"
-        rows[task.name] = row
-        if row["status"] == "ok":
-            stats["ok"] += 1
-            _attach_results(row, out)
-        else:
-            stats["failed"] += 1
-            if progress:
-                bar.write(f"failed: {task.rel}: {row['error']}", file=sys.stderr)
-        postfix()
-        bar.update(1)
-        flush()
-
-    def payload(task: Task) -> tuple:
-        return (str(task.path), str(pipeline_file), {**base_options, "run_name": task.name})
-
-    interrupted = False
-    old_term = None
-    if threading.current_thread() is threading.main_thread():
-        def on_term(signum, frame):
-            raise _Interrupt()
-        old_term = signal.signal(signal.SIGTERM, on_term)
-    try:
-        flush(force=True)
-        if todo:
-            if engine == "local":
-                run_local(todo, payload, on_result, workers=min(n_workers, len(todo)), timeout=timeout,
-                          threads=threads, sys_path=sys_path, out=out, max_tasks_per_worker=max_tasks_per_worker,
-                          on_start=on_start, preload=tuple(preload))
+    with _output_lock(out):
+        previous = _previous_rows(out)
+        rows: dict[str, dict] = {}
+        todo: list[Task] = []
+        for t in tasks:
+            _remove_partials(out, t.name)  # leftovers of a killed earlier batch
+            run_dir = out / t.name
+            if resume and _is_complete(run_dir):
+                prev = previous.get(t.name, {})
+                seconds = prev.get("seconds") if prev.get("status") in ("ok", "skipped") else None
+                if seconds is None:
+                    seconds = (read_metrics(run_dir).get("timing_s") or {}).get("total", "")
+                rows[t.name] = _row(t, "skipped", seconds=seconds)
+                _attach_results(rows[t.name], out)
             else:
-                run_ray(todo, payload, on_result, workers=workers, timeout=timeout, address=address,
-                        gpus_per_task=gpus_per_task, out=out, on_start=on_start)
-    except (KeyboardInterrupt, _Interrupt):
-        interrupted = True
+                rows[t.name] = _row(t, "pending")
+                todo.append(t)
+
+        cores = available_cores()
+        n_workers = workers or (cores if engine == "local" else None)
+        # torch/BLAS threads per mesh: the cores divided between the workers that will run
+        threads = max(1, cores // max(1, min(n_workers, len(todo)))) if engine == "local" else 1
+        if gpus_per_task is None:
+            gpus_per_task = 1.0 if device.startswith("cuda") else 0.0
+        sys_path = [p for p in sys.path if p and os.path.isdir(p)]
+        base_options = {"out": str(out), "vars": variables, "sets": sets, "device": device, "seed": seed,
+                        "threads": threads, "sys_path": sys_path, "preload": tuple(preload),
+                        "log_dir": str(out / LOG_DIR)}
+        meta = {"pipeline": str(pipeline_file), "input_dir": str(Path(input_dir).resolve()), "out": str(out),
+                "engine": engine, "workers": n_workers, "timeout_s": timeout, "device": device, "seed": seed,
+                "started": _now(), "finished": None, "interrupted": False}
+
+        def ordered() -> list[dict]:
+            return [rows[t.name] for t in tasks]
+
+        last_write = [0.0]
+
+        def flush(force: bool = False) -> None:
+            now = time.monotonic()
+            if force or now - last_write[0] >= summary_every_s:
+                write_summary(out, ordered(), meta)
+                last_write[0] = now
+
+        from tqdm import tqdm
+
+        n_skipped = len(tasks) - len(todo)
+        bar = tqdm(total=len(tasks), initial=n_skipped, unit="mesh", file=sys.stderr, disable=not progress,
+                   dynamic_ncols=True, desc="batch", smoothing=0.1)
+        stats = {"ok": 0, "failed": 0}
+
+        def postfix() -> None:
+            bar.set_postfix_str(f"ok={stats['ok']} failed={stats['failed']} skipped={n_skipped} "
+                                f"left={len(tasks) - n_skipped - stats['ok'] - stats['failed']}", refresh=False)
+
+        postfix()
+
+        def on_start(task: Task) -> None:
+            rows[task.name]["status"] = "running"
+
+        def on_result(task: Task, result: dict) -> None:
+            row = _row(task, result.get("status", "failed"), error=result.get("error", ""),
+                       seconds=result.get("seconds", ""))
+            if result.get("traceback") and row["status"] == "failed":
+                row["traceback"] = result["traceback"]
+            if row["status"] == "ok" and not _is_complete(out / task.name):
+                row["status"], row["error"] = "failed", "run finished but its run folder is not complete"
+            row["finished_at"] = round(time.time(), 3)
+            if (out / LOG_DIR / f"{task.name}.log").is_file():
+                row["log"] = f"{LOG_DIR}/{task.name}.log"
+            rows[task.name] = row
+            if row["status"] == "ok":
+                stats["ok"] += 1
+                _attach_results(row, out)
+            else:
+                stats["failed"] += 1
+                if progress:
+                    bar.write(f"failed: {task.rel}: {row['error']}", file=sys.stderr)
+            postfix()
+            bar.update(1)
+            flush()
+
+        def payload(task: Task) -> tuple:
+            return (str(task.path), str(pipeline_file), {**base_options, "run_name": task.name})
+
+        interrupted = False
+        old_term = None
+        if threading.current_thread() is threading.main_thread():
+            def on_term(signum, frame):
+                raise _Interrupt()
+            old_term = signal.signal(signal.SIGTERM, on_term)
+        try:
+            flush(force=True)
+            if todo:
+                if engine == "local":
+                    run_local(todo, payload, on_result, workers=min(n_workers, len(todo)), timeout=timeout,
+                              threads=threads, sys_path=sys_path, out=out, max_tasks_per_worker=max_tasks_per_worker,
+                              on_start=on_start, preload=tuple(preload))
+                else:
+                    run_ray(todo, payload, on_result, workers=workers, timeout=timeout, address=address,
+                            gpus_per_task=gpus_per_task, out=out, on_start=on_start)
+        except (KeyboardInterrupt, _Interrupt):
+            interrupted = True
+        finally:
+            if old_term is not None:
+                signal.signal(signal.SIGTERM, old_term)
+            bar.close()
+            for t in todo:  # partial folders of killed or cancelled workers
+                _remove_partials(out, t.name)
+            for r in rows.values():
+                if r["status"] == "running":
+                    r["status"], r["error"] = ("interrupted", "batch interrupted while this mesh ran") \
+                        if interrupted else ("failed", "no result came back")
+                elif r["status"] == "pending" and interrupted:
+                    r["error"] = "not run: batch interrupted"
+            meta["finished"] = _now()
+            meta["interrupted"] = interrupted
+            write_summary(out, ordered(), meta)
+        result = BatchResult(rows=ordered(), out=out, interrupted=interrupted)
+        result.counts = {s: sum(1 for r in result.rows if r["status"] == s)
+                         for s in ("ok", "failed", "skipped", "pending", "interrupted")}
+        return result
+
+
+@contextlib.contextmanager
+def _output_lock(out: Path):
+    """Hold ``OUT/.batch.lock`` (flock) for the batch: two batches never share an output folder.
+
+    The kernel drops the lock when the process dies, so a killed batch never blocks a resume.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: no lock
+        yield
+        return
+    path = out / ".batch.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            try:
+                holder = os.pread(fd, 32, 0).decode().strip() or "?"
+            except OSError:
+                holder = "?"
+            raise RelupipeError(f"another batch (pid {holder}) is writing to this output folder; "
+                                "wait for it or choose another --out", file=str(out)) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        yield
     finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
-        bar.close()
-        for t in todo:  # partial folders of killed or cancelled workers
-            _remove_partials(out, t.name)
-        for r in rows.values():
-            if r["status"] == "running":
-                r["status"], r["error"] = ("interrupted", "batch interrupted while this mesh ran") \
-                    if interrupted else ("failed", "no result came back")
-            elif r["status"] == "pending" and interrupted:
-                r["error"] = "not run: batch interrupted"
-        meta["finished"] = _now()
-        meta["interrupted"] = interrupted
-        write_summary(out, ordered(), meta)
-    result = BatchResult(rows=ordered(), out=out, interrupted=interrupted)
-    result.counts = {s: sum(1 for r in result.rows if r["status"] == s)
-                     for s in ("ok", "failed", "skipped", "pending", "interrupted")}
-    return result
+        os.close(fd)
 
 
 def available_cores() -> int:

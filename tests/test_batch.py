@@ -54,9 +54,7 @@ class Thumb(Stage):
         with atomic_open(state.path("render.png"), "wb") as fh:
             fh.write(_png(8, 6, (40, 120, 200)))
         state.metrics["quality"] = {"valid": True, "n_charts": 6, "fidelity": 0.5, "planarity_rms_max": 0.0}
-        if state.vars.get("torch_threads"):
-            import torch
-            state.metrics["worker"] = {"torch_threads": torch.get_num_threads()}
+        state.metrics["worker"] = {"omp_threads": os.environ.get("OMP_NUM_THREADS")}
 
 
 class Crash(Stage):
@@ -189,6 +187,39 @@ def test_bad_pipeline_fails_before_any_mesh(tmp_path, stages_dir):
         batch.run_batch(tmp_path / "in", bad, tmp_path / "out", pattern="*.obj", progress=False)
 
 
+def _worker_threads(options):
+    batch._prepare_worker(options)
+    import torch
+
+    return torch.get_num_threads(), os.environ["OMP_NUM_THREADS"]
+
+
+def test_worker_preparation_sets_torch_threads_in_a_spawned_process():
+    import concurrent.futures
+    import multiprocessing
+
+    cores = batch.available_cores()
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as ex:
+        got = ex.submit(_worker_threads, {"threads": cores + 1, "preload": ("torch",)}).result(timeout=120)
+    assert got == (cores + 1, str(cores + 1))
+
+
+def test_two_batches_never_share_an_output_folder(tmp_path, stages_dir):
+    import fcntl
+
+    (tmp_path / "in").mkdir()
+    shutil.copy(shared_mesh("cad_unit_cube.stl"), tmp_path / "in")
+    out = tmp_path / "out"
+    out.mkdir()
+    with open(out / ".batch.lock", "a+") as fh:  # another batch holds the folder
+        fh.write("4242")
+        fh.flush()
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        with pytest.raises(RelupipeError, match=r"another batch \(pid 4242\) is writing to this output folder"):
+            batch.run_batch(tmp_path / "in", write_pipeline(tmp_path / "p.yaml"), out, progress=False)
+    assert list(out.iterdir()) == [out / ".batch.lock"]
+
+
 # ---------------------------------------------------------------------------------------
 # The real thing: every shared mesh, three bad files, a crash and a time-out
 
@@ -210,8 +241,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
     out = tmp_path / "out"
     pipeline = write_pipeline(tmp_path / "p.yaml")
 
-    result = batch.run_batch(src, pipeline, out, workers=2, timeout=10, progress=False,
-                             variables={"torch_threads": True}, preload=LIGHT_PRELOAD + ("torch",))
+    result = batch.run_batch(src, pipeline, out, workers=2, timeout=10, progress=False, preload=LIGHT_PRELOAD)
     rows = {r["input"]: r for r in result.rows}
     n_inputs = len(real) + 3 + 5
     assert len(rows) == n_inputs and result.exit_code == 1
@@ -224,7 +254,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
         assert r["metrics"]["input.faces"] > 0 and r["metrics"]["quality.valid"] is True
         assert r["thumbnail"] == "render.png"
         metrics = json.loads((run_dir / "metrics.json").read_text())
-        assert metrics["worker"]["torch_threads"] == max(1, batch.available_cores() // 2)  # cores / workers
+        assert metrics["worker"]["omp_threads"] == str(max(1, batch.available_cores() // 2))  # cores / workers
     assert rows["more/cad_unit_cube.stl"]["run"] == "more__cad_unit_cube"
     assert rows["cad_unit_cube.stl"]["run"] == "cad_unit_cube"
 
