@@ -181,9 +181,18 @@ def test_partition2d_pipeline_meets_the_thesis_goals(tmp_path, domain, one_threa
     assert ga["before"]["mean"] >= 10 * ga["after"]["mean"]
     field = np.load(out / "field.npy")
     assert field.shape == (1000, 1)
+    # evaluate2d's 'before' is optimize's initial field: its smoothness is losses.csv's first row
+    from plugins.initializers.thesis import ThesisInit
     from relupipe.io import read_mesh
 
     surf = read_mesh(out / "surface.ply")
+    pins = type("P", (), {"vertices": np.array([p["vertex"] for p in e["pins"].values()]),
+                          "values": np.array([[1.0], [-1.0], [0.0]]), "n_channels": 1})()
+    f0 = ThesisInit()(surf, pins, rng=np.random.default_rng([0, 4]), extras={})
+    rows = (out / "losses.csv").read_text().splitlines()
+    first = dict(zip(rows[0].split(","), map(float, rows[1].split(","))))
+    E = surf.edges
+    assert abs(first["smoothness"] - ((f0[E[:, 0], 0] - f0[E[:, 1], 0]) ** 2).sum()) < 1e-6 * first["smoothness"]
     assert surf.n_vertices == 1000 and np.allclose(surf.vertex_attributes["field"], field[:, 0])
     for png in ("field.png", "heaviside.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
