@@ -264,6 +264,63 @@ def triple_crossings(field, V, faces, triples, beta_t: float, sharpness: float, 
     return w, pts
 
 
+def top_triples(field, faces, c: int):
+    """(M,) id (into ``triple_index``) of each face's most likely triple: its 3 channels with the
+    largest corner maximum."""
+    key = ("lut", c, str(field.device))
+    lut = _LUT.get(key)
+    if lut is None:
+        lut = torch.full((c, c, c), -1, dtype=torch.long, device=field.device)
+        for t, (a, b, d) in enumerate(combinations(range(c), 3)):
+            lut[a, b, d] = t
+        _LUT[key] = lut
+    score = field.detach()[faces].amax(dim=1)  # (M, C)
+    top = score.topk(3, dim=1).indices.sort(dim=1).values
+    return lut[top[:, 0], top[:, 1], top[:, 2]]
+
+
+_LUT: dict = {}
+
+
+def triple_crossings_top(field, V, faces, triples, tid, beta_t: float, sharpness: float, symmetric: bool):
+    """Like ``triple_crossings`` with one triple per face (``tid`` (M,)): weights and points (M, 1[, 3])."""
+    fv = field[faces]  # (M, 3, C)
+    ch = triples[tid]  # (M, 3)
+    sel = fv.gather(2, ch[:, None, :].expand(-1, 3, -1))  # (M, 3 corners, 3 channels)
+    h1 = sel[:, :, 0] - sel[:, :, 1]  # (M, 3)
+    h2 = sel[:, :, 0] - sel[:, :, 2]
+    axy, bxy, xxy = h1[:, 0] - h1[:, 2], h1[:, 1] - h1[:, 2], -h1[:, 2]
+    axz, bxz, xxz = h2[:, 0] - h2[:, 2], h2[:, 1] - h2[:, 2], -h2[:, 2]
+    det = axy * bxz - bxy * axz
+    det = det + torch.where(det >= 0, EPS, -EPS)
+    a = (xxy * bxz - bxy * xxz) / det
+    b = (axy * xxz - xxy * axz) / det
+    g = 1 - a - b
+    inside = torch.sigmoid(sharpness * a) * torch.sigmoid(sharpness * b) * torch.sigmoid(sharpness * g)
+    pi = torch.softmax(beta_t * fv, dim=-1).gather(2, ch[:, None, :].expand(-1, 3, -1))  # (M, 3, 3)
+    if symmetric:
+        perms = torch.tensor(_PERMS, device=field.device)
+        prob = (pi[:, 0][:, perms[:, 0]] * pi[:, 1][:, perms[:, 1]] * pi[:, 2][:, perms[:, 2]]).sum(-1)
+    else:
+        prob = pi[:, 0, 0] * pi[:, 1, 1] * pi[:, 2, 2]
+    w = prob * inside
+    ac, bc = a.clamp(-1.0, 2.0), b.clamp(-1.0, 2.0)
+    gc = 1 - ac - bc
+    vf = V[faces]
+    pts = ac[:, None] * vf[:, 0] + bc[:, None] * vf[:, 1] + gc[:, None] * vf[:, 2]
+    return w[:, None], pts[:, None, :]
+
+
+def add_triple_moments_top(W, S1, S2, wt, qt, tp_face):
+    """Scatter one-triple-per-face moments into the triple's three pairs (``tp_face`` (M, 3))."""
+    w, q = wt[:, 0], qt[:, 0]
+    idx = tp_face.reshape(-1)
+    W = W.index_add(0, idx, w.repeat_interleave(3))
+    S1 = S1.index_add(0, idx, (w[:, None] * q).repeat_interleave(3, dim=0))
+    S2 = S2.index_add(0, idx, (w[:, None, None] * q[:, :, None] * q[:, None, :]).repeat_interleave(3, dim=0))
+    return W, S1, S2
+
+
 def add_triple_moments(W, S1, S2, wt, qt, tp):
     """Scatter triple-point moments (per triple) into the three pairs of each triple."""
     Wt = wt.sum(dim=0)  # (T,)

@@ -1,8 +1,9 @@
 """Contour alignment (thesis 4.3.1): boundary points of every channel pair on one plane.
 
 For every edge and channel pair i < j a soft crossing (weight ``sigmoid(-beta d_a d_b)``,
-``d = f_i - f_j``, point by linear interpolation); for every face and channel triple the triple
-point by Cramer's rule (eq. 4.13-4.23), weighted by softmax probabilities and soft
+``d = f_i - f_j``, point by linear interpolation); for every face and channel triple (``triples:
+all``; by default ``top``, only the face's three leading channels, 20x cheaper and the same
+where triple points matter) the triple point by Cramer's rule (eq. 4.13-4.23), weighted by softmax probabilities and soft
 inside-the-triangle tests (eq. 4.25) and counted for the triple's three pairs; per pair a plane
 through the weighted mean with the normal of the smallest eigenvalue of the weighted
 covariance (``torch.linalg.eigh`` on the batched 3 x 3 matrices); the loss is the sum over pairs
@@ -25,7 +26,9 @@ from . import _contour as K
 
 
 class ContourConfig(K.ContourOptions):
-    triples: bool = Field(True, description="include triple points of channel triples inside triangles")
+    triples: str = Field("top", pattern="^(all|top|none)$",
+                         description="triple points inside triangles: all C(C,3) triples per face (thesis), "
+                                     "top = the face's 3 leading channels only (20x cheaper), none")
     triple_beta: float | None = Field(
         None, gt=0, description="softmax sharpness of the triple weights (null: the schedule's beta; 1: thesis eq. 4.24)")
     inside_sharpness: float = Field(20.0, gt=0, description="k of the soft inside-triangle test sigmoid(k x)")
@@ -67,19 +70,28 @@ class Contour(Loss):
             geo = K.edge_geometry(mt, V)
             pairs, trip, tp = self._index(c, f.device)
             beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
-            use_triples = cfg.triples and c >= 3
+            use_triples = cfg.triples != "none" and c >= 3
             om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
             eidx, edges, faces = K.select_edges(self.active, f, mt, ctx, pairs, om, beta_t, use_triples)
             w, alpha = K.edge_crossings(f, edges, pairs, ctx.beta, cfg.visible, om)
             W, S1, S2 = K.edge_moments(w, alpha, geo, eidx)
-            if use_triples:
+            if use_triples and cfg.triples == "top":
+                tid = K.top_triples(f, faces, c)
+                tpf = tp[tid]  # (M, 3) the pairs of each face's triple
+                wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
+                                                cfg.symmetric_triples)
+                W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, tpf)
+            elif use_triples:
                 wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
                 W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
             mu, cov = K.covariance(W, S1, S2)
             n = K.plane_normals(cov)
             r = K.edge_residuals(alpha, geo, eidx, n, mu)  # (E, P) signed distance n.p + d
             num = (w * r * r).sum(dim=0)
-            if use_triples:
+            if use_triples and cfg.triples == "top":
+                rt = ((qt[:, 0, None, :] - mu[tpf]) * n[tpf]).sum(-1)  # (M, 3)
+                num = num.index_add(0, tpf.reshape(-1), (wt * rt * rt).reshape(-1))
+            elif use_triples:
                 rt = ((qt[:, :, None, :] - mu[tp][None]) * n[tp][None]).sum(-1)  # (M, T, 3)
                 num = num.index_add(0, tp.reshape(-1), (wt[..., None] * rt * rt).sum(dim=0).reshape(-1))
             per_pair = num / (W + K.EPS)

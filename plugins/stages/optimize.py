@@ -38,9 +38,11 @@ from relupipe.stage import Stage, StageConfig
 
 
 def _default_losses() -> list[dict[str, Any]]:
+    """The thesis's objective (eq. 4.48): contour and area ramped over the first 20%, smoothness."""
     return [
+        {"type": "contour", "weight": 1.0, "ramp": 0.2},
         {"type": "area_balance", "weight": 1.0, "ramp": 0.2},
-        {"type": "smoothness", "weight": 1e-3},
+        {"type": "smoothness", "weight": 0.01},
     ]
 
 

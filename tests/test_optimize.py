@@ -1,0 +1,144 @@
+"""optimize stage: schedules, pins, determinism, swapping losses by YAML, the sphere result."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from relupipe.pipeline import parse_spec, read_spec, run
+from relupipe.state import Pins, State
+
+from conftest import PIPELINES
+from plugins.stages.optimize import Optimize, OptimizeConfig, beta_at, lr_factor
+
+
+def _pipeline(text, tmp_path, **kw):
+    pipeline, problems = parse_spec(text)
+    assert not problems, problems
+    return run(pipeline, tmp_path / "out", **kw)
+
+
+SMALL = """
+name: small
+stages:
+  - type: icosphere
+    subdivisions: 2
+  - type: pins
+  - type: optimize
+    iterations: {iterations}
+    initializer: {init}
+    progress: false
+    losses:
+      - {{type: {contour}, weight: 1.0, ramp: 0.2}}
+      - {{type: area_balance, weight: 1.0, ramp: 0.2}}
+      - {{type: smoothness, weight: 0.01}}
+"""
+
+
+def test_schedules():
+    cfg = OptimizeConfig(schedule="onecycle", iterations=101)
+    assert lr_factor(cfg, 0, 101) == pytest.approx(1 / 25)
+    assert lr_factor(cfg, 30, 101) == pytest.approx(1.0)
+    assert lr_factor(cfg, 100, 101) == pytest.approx(1 / 25 / 1e4)
+    mp = OptimizeConfig(schedule="multiphase", phases=2, phase_decay=0.5)
+    vals = [lr_factor(mp, t, 101) for t in range(101)]
+    assert max(vals[:50]) == pytest.approx(1.0, abs=1e-3)
+    assert max(vals[51:]) == pytest.approx(0.5, abs=1e-3)
+    assert lr_factor(OptimizeConfig(schedule="constant"), 7, 100) == 1.0
+    assert beta_at(cfg, 0.0) == 1.0 and beta_at(cfg, 1.0) == 40.0 and beta_at(cfg, 0.5) == 20.5
+
+
+def test_outputs_pins_exact_and_metrics(tmp_path):
+    out = _pipeline(SMALL.format(iterations=15, init="thesis", contour="contour"), tmp_path)
+    field = np.load(out / "field.npy")
+    metrics = json.loads((out / "metrics.json").read_text())
+    pins = metrics["pins"]["vertices"]
+    expected = -np.ones((6, 6)) + 2 * np.eye(6)
+    assert np.array_equal(field[pins], expected)  # exactly, after every step
+    m = metrics["optimize"]
+    assert m["iterations"] == 15 and m["stop_reason"] == "iterations" and not m["stopped_early"]
+    assert set(m["final_losses"]) == {"contour", "area_balance", "smoothness"}
+    assert all(np.isfinite(v) for v in m["final_losses"].values())
+    ev = m["evaluation"]
+    assert sum(ev["area_fractions"].values()) == pytest.approx(1.0, abs=1e-5)
+    assert {"boundary", "field", "components"} <= set(ev)
+    lines = (out / "losses.csv").read_text().splitlines()
+    assert lines[0].startswith("step,total,beta,lr,contour,area_balance,smoothness")
+    assert len(lines) == 16
+    assert (out / "losses.png").stat().st_size > 1000
+
+
+def test_deterministic_under_seed(tmp_path):
+    text = SMALL.format(iterations=10, init="thesis", contour="contour")
+    a = np.load(_pipeline(text, tmp_path / "a", seed=3) / "field.npy")
+    b = np.load(_pipeline(text, tmp_path / "b", seed=3) / "field.npy")
+    c = np.load(_pipeline(text, tmp_path / "c", seed=4) / "field.npy")
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("contour", ["contour_compact", "plane_offsets", "adjacency_direction"])
+def test_swap_contour_loss_by_yaml(contour, tmp_path):
+    out = _pipeline(SMALL.format(iterations=5, init="normals", contour=contour), tmp_path)
+    m = json.loads((out / "metrics.json").read_text())["optimize"]
+    assert m["iterations"] == 5 and contour in m["final_losses"]
+    if contour == "plane_offsets":
+        assert len(m["loss_reports"]["plane_offsets"]["offsets"]) == 15
+
+
+@pytest.mark.parametrize("name", ["sphere", "sphere_plane_offsets", "sphere_adjacency_direction",
+                                  "sphere_contour_compact"])
+def test_shipped_sphere_pipelines_validate(name):
+    pipeline, problems = read_spec(PIPELINES / f"{name}.yaml")
+    assert not problems
+    assert [e.type for e in pipeline.stages] == ["icosphere", "pins", "optimize"]
+
+
+def test_sphere_six_connected_charts_equal_areas(tmp_path):
+    pipeline, problems = read_spec(PIPELINES / "sphere.yaml", overrides=[("icosphere.subdivisions", 3)])
+    assert not problems
+    m = json.loads((run(pipeline, tmp_path) / "metrics.json").read_text())["optimize"]
+    ev = m["evaluation"]
+    assert ev["all_regions_connected"] and set(ev["components"].values()) == {1}
+    assert ev["max_area_deviation"] <= 0.005
+    assert m["iterations"] <= 1000 and m["stop_reason"] == "converged"
+
+
+def test_thesis_init_reaches_six_charts_on_small_sphere(tmp_path):
+    pipeline, problems = read_spec(PIPELINES / "sphere.yaml", overrides=[
+        ("icosphere.subdivisions", 2), ("optimize.initializer", "thesis"), ("optimize.stop_area_tol", 0.01)])
+    assert not problems
+    m = json.loads((run(pipeline, tmp_path) / "metrics.json").read_text())["optimize"]
+    assert m["stop_reason"] == "converged" and 0 < m["iterations"] <= 1000
+    assert m["evaluation"]["max_area_deviation"] <= 0.01
+
+
+def test_one_channel_field_and_patience(tmp_path):
+    from scipy.spatial import Delaunay
+
+    from relupipe.mesh import Mesh
+
+    rng = np.random.default_rng(0)
+    p = rng.random((150, 2))
+    mesh = Mesh(p, Delaunay(p).simplices)
+    state = State(out_dir=tmp_path)
+    state.mesh = mesh
+    state.pins = Pins([int(p[:, 0].argmin()), int(p[:, 0].argmax())], [[1.0], [-1.0]])
+    cfg = Optimize.Config.model_validate({
+        "iterations": 500, "initializer": "laplace", "schedule": "constant", "lr": 1e-3, "patience": 5,
+        "progress": False, "plot": False,
+        "losses": [{"type": "smoothness"}, {"type": "sigmoid_area_balance"}]})
+    Optimize(cfg, name="optimize").run(state)
+    assert state.field.shape == (150, 1) and state.labels.shape == (len(mesh.faces),)
+    m = state.metrics["optimize"]
+    assert m["stop_reason"] == "patience" and m["iterations"] < 500
+    assert state.field[state.pins.vertices, 0].tolist() == [1.0, -1.0]
+
+
+def test_unknown_initializer_and_bad_loss_rejected():
+    with pytest.raises(Exception, match="nonexistent"):
+        Optimize.Config.model_validate({"losses": [{"type": "nonexistent_loss"}]})
+    _, problems = parse_spec("stages:\n  - type: optimize\n    losses: [{type: contour, options: {bogus: 1}}]\n")
+    assert problems
