@@ -7,7 +7,8 @@
   located in its triangle (matplotlib's ``TriFinder``), the field is interpolated there with
   its barycentric coordinates (``relupipe.field.barycentric_coordinates`` and
   ``interpolate``) and ``H(f)`` decides the colour: red where f >= 0, blue where f < 0,
-  white outside the domain. The pins are marked on it too.
+  white outside the domain. The pins are marked on it too;
+* ``partition.png``: both side by side, as thesis fig. 3.2 shows them.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ class Plot2DConfig(StageConfig):
     show_mesh: bool = Field(False, description="draw the triangle edges on field.png")
     field_file: str = Field("field.png", description="name of the field picture")
     heaviside_file: str = Field("heaviside.png", description="name of the rasterized Heaviside picture")
+    combined_file: str | None = Field("partition.png", description="both side by side, as thesis fig. 3.2 (null: skip)")
 
 
 _MARKERS = {"A": ("^", "A = {v:g}"), "B": ("s", "B = {v:g}"), "C": ("o", "C = {v:g}")}
@@ -101,35 +103,38 @@ class Plot2D(Stage):
         tri = mtri.Triangulation(V[:, 0], V[:, 1], mesh.faces)
         frac = state.metrics.get("evaluate2d", {}).get("positive_area_fraction")
 
-        # --- field with its exact zero set
-        fig, ax = plt.subplots(figsize=(6.4, 5.6), dpi=cfg.dpi)
-        vmax = max(float(np.abs(f).max()), 1e-12)
-        tpc = ax.tripcolor(tri, f, shading="gouraud", cmap="coolwarm", norm=TwoSlopeNorm(0.0, -vmax, vmax))
-        if cfg.show_mesh:
-            ax.triplot(tri, color="k", lw=0.2, alpha=0.35)
         seg = zero_segments(V, mesh.faces, f)
-        ax.add_collection(LineCollection(seg.points, colors="black", linewidths=1.8, zorder=4))
-        _pins(ax, mesh, state)
-        fig.colorbar(tpc, ax=ax, label="f", shrink=0.85)
-        ax.set_aspect("equal")
-        _frame(ax, V)
-        title = "interpolated field f, zero set in black"
-        ax.set_title(title + (f"\narea(f >= 0) = {frac:.4f}" if frac is not None else ""), fontsize=10)
-        fig.tight_layout()
-        with atomic_path(state.path(cfg.field_file)) as tmp:
-            fig.savefig(tmp)
-        plt.close(fig)
-
-        # --- Heaviside-activated field, rasterized per pixel
         img, extent = rasterize_heaviside(mesh, f, cfg.resolution)
-        fig, ax = plt.subplots(figsize=(6.0, 5.6), dpi=cfg.dpi)
-        cmap = ListedColormap(["#3b6fd4", "#d43b3b"]).with_extremes(bad="white")
-        ax.imshow(np.ma.masked_invalid(img), origin="lower", extent=extent, cmap=cmap, vmin=0, vmax=1,
-                  interpolation="nearest")
-        _pins(ax, mesh, state)
-        _frame(ax, V)
-        ax.set_title(f"H(f) per pixel ({img.shape[1]} x {img.shape[0]}): red f >= 0, blue f < 0", fontsize=10)
-        fig.tight_layout()
-        with atomic_path(state.path(cfg.heaviside_file)) as tmp:
-            fig.savefig(tmp)
-        plt.close(fig)
+
+        def draw_field(fig, ax):
+            vmax = max(float(np.abs(f).max()), 1e-12)
+            tpc = ax.tripcolor(tri, f, shading="gouraud", cmap="coolwarm", norm=TwoSlopeNorm(0.0, -vmax, vmax))
+            if cfg.show_mesh:
+                ax.triplot(tri, color="k", lw=0.2, alpha=0.35)
+            ax.add_collection(LineCollection(seg.points, colors="black", linewidths=1.8, zorder=4))
+            _pins(ax, mesh, state)
+            fig.colorbar(tpc, ax=ax, label="f", shrink=0.85)
+            _frame(ax, V)
+            title = "interpolated field f, zero set in black"
+            ax.set_title(title + (f"\narea(f >= 0) = {frac:.4f}" if frac is not None else ""), fontsize=10)
+
+        def draw_heaviside(fig, ax):
+            cmap = ListedColormap(["#3b6fd4", "#d43b3b"]).with_extremes(bad="white")
+            ax.imshow(np.ma.masked_invalid(img), origin="lower", extent=extent, cmap=cmap, vmin=0, vmax=1,
+                      interpolation="nearest")
+            _pins(ax, mesh, state)
+            _frame(ax, V)
+            ax.set_title(f"H(f) per pixel ({img.shape[1]} x {img.shape[0]})\nred: f >= 0, blue: f < 0",
+                         fontsize=10)
+
+        jobs = [(cfg.field_file, (6.4, 5.6), [draw_field]), (cfg.heaviside_file, (6.0, 5.6), [draw_heaviside])]
+        if cfg.combined_file:
+            jobs.append((cfg.combined_file, (12.4, 5.6), [draw_field, draw_heaviside]))
+        for name, size, painters in jobs:
+            fig, axes = plt.subplots(1, len(painters), figsize=size, dpi=cfg.dpi, squeeze=False)
+            for ax, paint in zip(axes[0], painters):
+                paint(fig, ax)
+            fig.tight_layout()
+            with atomic_path(state.path(name)) as tmp:
+                fig.savefig(tmp)
+            plt.close(fig)
