@@ -413,7 +413,7 @@ class _Worker:
 def run_local(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Callable[[Task, dict], None],
               *, workers: int, timeout: float | None, threads: int, sys_path: list[str],
               out: Path, max_tasks_per_worker: int = 50, on_start: Callable[[Task], None] | None = None,
-              preload: tuple[str, ...] = DEFAULT_PRELOAD) -> None:
+              preload: tuple[str, ...] = DEFAULT_PRELOAD, check: Callable[[], None] = lambda: None) -> None:
     """Run ``tasks`` on ``workers`` spawn processes; call ``on_result`` for each (any order)."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
@@ -424,6 +424,7 @@ def run_local(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Ca
     pool: list[_Worker] = []
     try:
         while queue or any(w.task for w in pool):
+            check()
             # Keep every slot busy.
             for w in [w for w in pool if w.task is None]:
                 if queue:
@@ -438,6 +439,7 @@ def run_local(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Ca
             if timeout:
                 wait_s = max(0.0, min([wait_s] + [w.started + timeout - now for w in busy]))
             ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=wait_s))
+            check()
             now = time.monotonic()
             for w in busy:
                 task, row = w.task, None
@@ -525,7 +527,8 @@ def _import_ray():
 
 def run_ray(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Callable[[Task, dict], None],
             *, workers: int | None, timeout: float | None, address: str | None, gpus_per_task: float,
-            out: Path, on_start: Callable[[Task], None] | None = None) -> None:
+            out: Path, on_start: Callable[[Task], None] | None = None,
+            check: Callable[[], None] = lambda: None) -> None:
     """Run ``tasks`` as Ray tasks; joins ``address`` or starts a local Ray with ``workers`` CPUs.
 
     A Ray already initialized in this process (tests, notebooks) is used as it is.
@@ -537,6 +540,11 @@ def run_ray(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Call
     if not ray.is_initialized():
         import logging
 
+        # ray.init installs its own (C++) SIGTERM handler, which ends the driver without letting
+        # the batch write its summary; the batch's handlers go back in place right after.
+        main_thread = threading.current_thread() is threading.main_thread()
+        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
+
         kwargs: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False,
                                       logging_level=logging.ERROR, configure_logging=True)
         if address:
@@ -544,6 +552,9 @@ def run_ray(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Call
         else:
             ray.init(num_cpus=workers or available_cores(), object_store_memory=200 * 1024 ** 2, **kwargs)
         started_here = True
+        for sig, handler in handlers.items():
+            if handler is not None:
+                signal.signal(sig, handler)
     try:
         slots = workers
         if not slots:
@@ -555,6 +566,7 @@ def run_ray(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Call
         inflight: dict[Any, list] = {}
         try:
             while queue or inflight:
+                check()
                 while queue and len(inflight) < slots:
                     t = queue.popleft()
                     if on_start:
@@ -570,6 +582,7 @@ def run_ray(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Call
                     wait_s = 0.5 if any(e[2] is None for e in inflight.values()) else wait_s
                     wait_s = max(0.0, min([wait_s] + [_deadline(e, timeout) - now for e in inflight.values()]))
                 done, _ = ray.wait(list(inflight), num_returns=1, timeout=wait_s)
+                check()
                 now = time.monotonic()
                 for ref in done:
                     task, t0, t1 = inflight.pop(ref)
@@ -813,6 +826,43 @@ class _Interrupt(Exception):
     pass
 
 
+class _StopRequest:
+    """SIGINT / SIGTERM ask the batch to stop: the engine loops notice within a second.
+
+    The handlers only set a flag (an exception raised inside Ray's or multiprocessing's C code
+    comes out mangled); the loops call :meth:`check`, which raises ``_Interrupt``. A second
+    Ctrl-C raises ``KeyboardInterrupt`` at once. An ignored signal (a background job's SIGINT)
+    stays ignored.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.saved: dict[int, Any] = {}
+
+    def _handler(self, signum, frame) -> None:
+        if self.signum is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def install(self) -> "_StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                current = signal.getsignal(sig)
+                if current is not signal.SIG_IGN:
+                    self.saved[sig] = current
+                    signal.signal(sig, self._handler)
+        return self
+
+    def restore(self) -> None:
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        self.saved.clear()
+
+    def check(self) -> None:
+        if self.signum is not None:
+            raise _Interrupt()
+
+
 def _validate(pipeline_file, variables, sets) -> None:
     from .pipeline import read_spec
 
@@ -954,26 +1004,21 @@ def run_batch(
             return (str(task.path), str(pipeline_file), {**base_options, "run_name": task.name})
 
         interrupted = False
-        old_term = None
-        if threading.current_thread() is threading.main_thread():
-            def on_term(signum, frame):
-                raise _Interrupt()
-            old_term = signal.signal(signal.SIGTERM, on_term)
+        stop = _StopRequest().install()
         try:
             flush(force=True)
             if todo:
                 if engine == "local":
                     run_local(todo, payload, on_result, workers=min(n_workers, len(todo)), timeout=timeout,
                               threads=threads, sys_path=sys_path, out=out, max_tasks_per_worker=max_tasks_per_worker,
-                              on_start=on_start, preload=tuple(preload))
+                              on_start=on_start, preload=tuple(preload), check=stop.check)
                 else:
                     run_ray(todo, payload, on_result, workers=workers, timeout=timeout, address=address,
-                            gpus_per_task=gpus_per_task, out=out, on_start=on_start)
+                            gpus_per_task=gpus_per_task, out=out, on_start=on_start, check=stop.check)
         except (KeyboardInterrupt, _Interrupt):
             interrupted = True
         finally:
-            if old_term is not None:
-                signal.signal(signal.SIGTERM, old_term)
+            stop.restore()
             bar.close()
             for t in todo:  # partial folders of killed or cancelled workers
                 _remove_partials(out, t.name)
