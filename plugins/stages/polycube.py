@@ -19,7 +19,13 @@ The solve, per axis ``d`` (x, y, z):
   (the best rotation fitting the current triangle, constrained to map the input normal onto
   the label axis) followed by the global solve again. The matrices do not change, so each
   axis is factorized once. Iterations go on past ``iterations`` while triangles are flipped,
-  up to ``max_iterations``.
+  up to ``max_iterations``; triangles still flipped get a larger weight at each of these
+  iterations (``flip_reweight``), and the iterate with the fewest bad triangles is kept.
+
+Only the labeling can make some triangles degenerate: a face whose three vertices all lie on
+one chart of another axis (a one-face "tooth" of a per-face labeling) has two coordinates
+fixed for all three vertices and collapses onto a segment. Such faces are counted as
+degenerate; a conforming cut along smooth boundaries has none.
 
 Distortion, as Evocube's ``src/distortion.cpp`` and ``app/measurement.cpp`` measure it: the
 polycube is scaled to the input's total area; per triangle, the 2x2 Jacobian between the two
@@ -310,8 +316,14 @@ def polycube_deform(
     weights: str = "cotan",
     init: str = "rotate",
     regularization: float = 1e-9,
+    flip_reweight: float = 4.0,
 ) -> tuple[np.ndarray, dict]:
     """Polycube vertex positions (N, 3) of ``mesh`` for per-face ``labels`` and ``charts``.
+
+    ``flip_reweight``: after each iteration that leaves triangles flipped, their energy weight
+    is multiplied by this factor (up to 100 in all; the axes are refactorized), so they follow
+    their rotated, correctly oriented targets more closely (1 disables). The iterate with the
+    fewest flipped + degenerate triangles is returned.
 
     Returns the positions and an info dict (``iterations`` run, flip/degenerate counts).
     """
@@ -335,10 +347,14 @@ def polycube_deform(
     n0 = mesh.face_normals
     axes = LABEL_AXES[labels]
 
-    solvers = []
-    for d in range(3):
-        var, _ = _axis_system(len(V0), F, labels, charts, d)
-        solvers.append(_AxisSolver(var, int(var.max()) + 1, I, J, w, V0[:, d], regularization))
+    variables = [_axis_system(len(V0), F, labels, charts, d)[0] for d in range(3)]
+
+    def make_solvers(w):
+        return [_AxisSolver(var, int(var.max()) + 1, I, J, w, V0[:, d], regularization)
+                for d, var in enumerate(variables)]
+
+    solvers = make_solvers(w)
+    boost = np.ones(M)
 
     if init == "rotate":
         R = _rotations_onto(n0, axes)
@@ -354,16 +370,24 @@ def polycube_deform(
     V = global_step(R)
     it = 0
     history = []
+    best = None
     while True:
         chk = orientation_check(V, F, labels, diag)
         bad = int(chk["flipped"].sum() + chk["degenerate"].sum())
         history.append(bad)
+        if best is None or bad <= best[0]:
+            best = (bad, V, chk)
         if it >= max_iterations or (it >= iterations and bad == 0):
             break
+        flipped = chk["flipped"]
+        if flip_reweight > 1 and flipped.any():
+            boost[flipped] = np.minimum(boost[flipped] * flip_reweight, 1e2)
+            solvers = make_solvers((W * boost[:, None]).ravel())
         E = V[F[:, [1, 2, 0]]] - V[F[:, [0, 1, 2]]]
         R = _fit_rotations(E0, E, W, n0, axes)
         V = global_step(R)
         it += 1
+    _, V, chk = best
     return V, {"iterations": it, "bad_history": history,
                "flipped": int(chk["flipped"].sum()), "degenerate": int(chk["degenerate"].sum())}
 
@@ -436,6 +460,7 @@ class Polycube(Stage):
         weights: Literal["cotan", "uniform"] = Field("cotan", description="Edge weights of the shape energy: per-triangle cotangents (clipped positive) or uniform.")
         init: Literal["rotate", "identity"] = Field("rotate", description="First targets: triangles rotated so their normal meets their label axis, or the input edges (plain Laplacian).")
         regularization: float = Field(1e-9, ge=0, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
+        flip_reweight: float = Field(4.0, ge=1, description="Factor on the energy weight of triangles still flipped after an iteration (at most 100 in all); 1 disables.")
         filename: str = Field("polycube.obj", description="Output file in the run folder ('' to skip the export).")
 
     reads = ("cut_mesh", "mesh", "labels")
@@ -449,7 +474,8 @@ class Polycube(Stage):
         t0 = time.perf_counter()
         V, info = polycube_deform(mesh, labels, charts, iterations=cfg.iterations,
                                   max_iterations=cfg.max_iterations, weights=cfg.weights,
-                                  init=cfg.init, regularization=cfg.regularization)
+                                  init=cfg.init, regularization=cfg.regularization,
+                                  flip_reweight=cfg.flip_reweight)
         elapsed = time.perf_counter() - t0
         poly = mesh.copy(vertices=V, name=f"{mesh.name}_polycube")
         poly.face_attributes["label"] = labels
