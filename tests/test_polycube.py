@@ -159,6 +159,9 @@ def test_icosphere_face_argmax_labeling_no_flips_degenerate_only_where_forced():
     assert chk["flipped"].sum() == 0
     np.testing.assert_array_equal(chk["degenerate"], forced)
     assert forced.sum() > 0
+    met = polycube_metrics(m.vertices, V, m.faces, labels, charts)
+    assert met["degenerate"] == forced.sum() and met["area_distortion"] > 1e3  # capped collapse
+    assert 1.0 <= met["nondegenerate_distortion"]["area"] < 1.05
 
 
 def test_unit_cube_is_its_own_polycube():

@@ -393,11 +393,20 @@ def polycube_deform(
 
 
 def polycube_metrics(V0, V, F, labels, charts) -> dict:
-    """Distortion, flips, degenerate faces and chart flatness of a polycube ``V`` of ``V0``."""
+    """Distortion, flips, degenerate faces and chart flatness of a polycube ``V`` of ``V0``.
+
+    Collapsed faces make the distortion huge (capped per face at 1e8, as Evocube caps it);
+    when there are some, ``nondegenerate_distortion`` gives the four measures over the others.
+    """
     diag = float(np.linalg.norm(V0.max(0) - V0.min(0))) or 1.0
     chk = orientation_check(V, F, labels, diag)
     d = map_distortion(V0, V, F)
     pdiag = float(np.linalg.norm(V.max(0) - V.min(0))) or 1.0
+    extra = {}
+    if chk["degenerate"].any() and not chk["degenerate"].all():
+        keep = ~chk["degenerate"]
+        dn = map_distortion(V0, V, F[keep])
+        extra["nondegenerate_distortion"] = {k: dn[k] for k in ("area", "angle", "isometric", "stretch")}
     return {
         "area_distortion": d["area"],
         "angle_distortion": d["angle"],
@@ -408,6 +417,7 @@ def polycube_metrics(V0, V, F, labels, charts) -> dict:
         "chart_flatness": chart_flatness(V, F, labels, charts) / pdiag,
         "n_charts": int(len(np.unique(charts))),
         "n_faces": int(len(F)),
+        **extra,
     }
 
 
