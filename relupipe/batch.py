@@ -15,15 +15,19 @@ Design
   ``ProcessPoolExecutor``; here each worker has its own pipe, so the parent knows which mesh
   a worker holds, kills that worker when its mesh runs past ``--timeout``, notices when it
   dies (segfault, ``os._exit``, OOM killer) and records the mesh as failed, then starts a
-  fresh worker for the rest. Workers are reused across meshes (imports are paid once per
-  worker) and recycled after ``max_tasks_per_worker`` meshes to bound leaks.
+  fresh worker for the rest. Workers are reused across meshes and import ``preload`` (torch,
+  pymeshlab ...) before their first mesh, outside its time limit, so a replacement worker
+  does not time out on imports; they are recycled after ``max_tasks_per_worker`` meshes to
+  bound leaks. Each mesh's stdout/stderr (C libraries' too, and faulthandler's traceback on a
+  segfault) go to ``OUT/batch_logs/<name>.log``, kept for failures and noisy runs.
 * **Ray engine**: the same :func:`process_one` as a Ray task
   (``num_cpus=1, num_gpus=gpus_per_task``, no retries), at most as many in flight as there
   are slots, time-outs by ``ray.wait`` + ``ray.cancel(force=True)``.
 * **Nothing lost**: the engine runner writes a hidden partial folder and swaps it into
   place with ``run.json`` (status complete) last; ``--resume`` skips inputs whose run folder
   is complete. Summaries are rewritten atomically after every result (throttled) and at
-  the end, also after Ctrl-C (exit code 130) or SIGTERM.
+  the end, also after Ctrl-C (exit code 130) or SIGTERM. ``OUT/.batch.lock`` (flock) keeps
+  a second batch out of the same output folder; the kernel drops it if the batch is killed.
 
 Exit code: 0 when every input succeeded (or was skipped as already complete), 1 otherwise,
 130 when interrupted.
@@ -531,9 +535,12 @@ def run_ray(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Call
             check: Callable[[], None] = lambda: None) -> None:
     """Run ``tasks`` as Ray tasks; joins ``address`` or starts a local Ray with ``workers`` CPUs.
 
-    A Ray already initialized in this process (tests, notebooks) is used as it is.
-    Time-outs count from submission; at most as many tasks are in flight as there are CPU
-    slots, so a task starts running shortly after it is submitted.
+    A Ray already initialized in this process (tests, notebooks) is used as it is. At most
+    ``workers`` (default: the cluster's CPUs) tasks are in flight. A task's time-out counts
+    from when it starts (it leaves a marker file in ``OUT/.batch/started`` once its worker has
+    imported the preloads), or from submission plus ``STARTUP_GRACE_S`` when no marker shows.
+    On a cluster, every node needs relupipe installed and the input and output folders at the
+    same paths (a shared file system): workers read the meshes and write the run folders.
     """
     ray = _import_ray()
     started_here = False
@@ -920,7 +927,11 @@ def run_batch(
         _import_ray()
     out.mkdir(parents=True, exist_ok=True)
     with _output_lock(out):
-        previous = _previous_rows(out)
+        previous_meta, previous = _previous_summary(out)
+        digest = settings_digest(pipeline_file, sets, variables, device, seed)
+        if resume and previous_meta.get("settings") not in (None, digest):
+            print("relupipe batch: warning: resuming with another pipeline or other options than the "
+                  "earlier batch in this folder; its complete runs are kept as they are", file=sys.stderr)
         rows: dict[str, dict] = {}
         todo: list[Task] = []
         for t in tasks:
@@ -949,7 +960,7 @@ def run_batch(
                         "log_dir": str(out / LOG_DIR)}
         meta = {"pipeline": str(pipeline_file), "input_dir": str(Path(input_dir).resolve()), "out": str(out),
                 "engine": engine, "workers": n_workers, "timeout_s": timeout, "device": device, "seed": seed,
-                "started": _now(), "finished": None, "interrupted": False}
+                "settings": digest, "started": _now(), "finished": None, "interrupted": False}
 
         def ordered() -> list[dict]:
             return [rows[t.name] for t in tasks]
@@ -1093,12 +1104,24 @@ def _attach_results(row: dict, out: Path) -> None:
     row["thumbnail"] = find_thumbnail(run_dir)
 
 
-def _previous_rows(out: Path) -> dict[str, dict]:
+def _previous_summary(out: Path) -> tuple[dict, dict[str, dict]]:
+    """The earlier batch's summary in ``out``: its metadata and its rows by run name."""
     try:
         data = json.loads((out / "summary.json").read_text(encoding="utf-8"))
-        return {r["run"]: r for r in data.get("rows", []) if isinstance(r, dict) and "run" in r}
+        rows = {r["run"]: r for r in data.get("rows", []) if isinstance(r, dict) and "run" in r}
+        return data, rows
     except (OSError, ValueError, AttributeError, TypeError):
-        return {}
+        return {}, {}
+
+
+def settings_digest(pipeline_file: Path, sets, variables, device: str, seed: int) -> str:
+    """A digest of what decides a run's results: pipeline text, overrides, variables, device, seed."""
+    import hashlib
+
+    doc = json.dumps({"pipeline": Path(pipeline_file).read_text(encoding="utf-8", errors="replace"),
+                      "sets": [list(x) for x in sets], "vars": variables, "device": device, "seed": seed},
+                     sort_keys=True, default=str)
+    return hashlib.sha256(doc.encode()).hexdigest()[:16]
 
 
 def _now() -> str:

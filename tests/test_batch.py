@@ -204,6 +204,20 @@ def test_worker_preparation_sets_torch_threads_in_a_spawned_process():
     assert got == (cores + 1, str(cores + 1))
 
 
+def test_resume_with_other_options_warns_and_keeps_complete_runs(tmp_path, stages_dir, capsys):
+    (tmp_path / "in").mkdir()
+    shutil.copy(shared_mesh("cad_unit_cube.stl"), tmp_path / "in")
+    pipeline, out = write_pipeline(tmp_path / "p.yaml"), tmp_path / "out"
+    first = batch.run_batch(tmp_path / "in", pipeline, out, progress=False, preload=())
+    assert first.exit_code == 0 and first.rows[0]["status"] == "ok"
+    again = batch.run_batch(tmp_path / "in", pipeline, out, resume=True, progress=False, preload=())
+    assert again.rows[0]["status"] == "skipped" and "warning" not in capsys.readouterr().err
+    other = batch.run_batch(tmp_path / "in", pipeline, out, resume=True, progress=False, preload=(),
+                            sets=[("clean.orient", False)])
+    assert other.rows[0]["status"] == "skipped" and other.exit_code == 0
+    assert "resuming with another pipeline or other options" in capsys.readouterr().err
+
+
 def test_two_batches_never_share_an_output_folder(tmp_path, stages_dir):
     import fcntl
 
@@ -367,6 +381,7 @@ def test_cli_killed_midway_then_resume_completes_without_redoing(tmp_path, stage
     final = complete_runs(out)
     assert set(final) == {Path(n).stem for n in names}
     assert all(final[k] == v for k, v in second.items()), "finished meshes were redone"
+    assert "warning" not in stderr  # same pipeline and options as before
     summary = json.loads((out / "summary.json").read_text())
     statuses = {r["run"]: r["status"] for r in summary["rows"]}
     assert {k for k, s in statuses.items() if s == "skipped"} == set(second)
