@@ -497,7 +497,7 @@ class Render(Stage):
         backend: Literal["auto", "raycast", "open3d", "matplotlib"] = Field("auto", description="raycast: open3d's CPU ray caster (exact colours, deterministic); open3d: its offscreen renderer (Filament, CPU Vulkan here; a child process with a time-out); matplotlib: mplot3d; auto: the first of these that works.")
         timeout: float = Field(60.0, gt=0, description="Seconds the offscreen renderer may take per picture before it counts as failed.")
         line_width: float = Field(2.0, gt=0, description="Boundary line width in pixels.")
-        pin_radius: float = Field(0.02, ge=0, description="Pin sphere radius as a fraction of half the bbox diagonal (0: no pins).")
+        pin_radius: float = Field(0.02, ge=0, description="Pin sphere radius as a fraction of the mesh's bounding-sphere radius (0: no pins).")
         labels_file: str = Field("render_labels.png", description="PNG of the labelled mesh ('' to skip).")
         polycube_file: str = Field("render_polycube.png", description="PNG of the polycube ('' to skip).")
 
