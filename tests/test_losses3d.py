@@ -51,8 +51,11 @@ def test_contour_losses_equal_smallest_covariance_eigenvalue_on_octahedron():
     assert expected > 1e-4
     ctx = _ctx(mesh, beta=50.0, c=2)
     for type_ in ("contour", "contour_compact"):
-        value = float(_loss(type_, ctx, normalize=False, active_set=False)(field, ctx))
+        value = float(_loss(type_, ctx, normalize=False, active_set=False, weight_floor=0)(field, ctx))
         assert value == pytest.approx(expected, rel=1e-4), type_
+        # the default weight floor (1 crossing) scales a pair by W / (W + 1), W = 8 crossings here
+        floored = float(_loss(type_, ctx, normalize=False, active_set=False)(field, ctx))
+        assert floored == pytest.approx(expected * 8 / 9, rel=1e-4), type_
 
 
 def test_plane_offsets_is_variance_along_the_fixed_normal():
@@ -60,7 +63,7 @@ def test_plane_offsets_is_variance_along_the_fixed_normal():
     field = torch.tensor(np.stack([OCTA_D, np.zeros(6)], axis=1), dtype=torch.float32)
     axes = np.array([[1.0, 0, 0], [-1.0, 0, 0]])  # bisector normal of the pair: +x
     ctx = _ctx(mesh, beta=50.0, c=2, axes=axes)
-    loss = _loss("plane_offsets", ctx, normalize=False, active_set=False)
+    loss = _loss("plane_offsets", ctx, normalize=False, active_set=False, weight_floor=0)
     value = float(loss(field, ctx).detach())  # offsets start at the weighted mean
     x = _octa_points()[:, 0]
     assert value == pytest.approx(np.var(x), rel=1e-4)
@@ -77,7 +80,7 @@ def test_adjacency_direction_on_two_triangles():
     d = np.array([-1.0, 1.0, 1.0, 0.0])  # gradients (2, 0) and (1, 1): unit directions differ
     field = torch.tensor(np.stack([d, np.zeros(4)], axis=1), dtype=torch.float32, requires_grad=True)
     ctx = _ctx(mesh, beta=50.0, c=2)
-    value = _loss("adjacency_direction", ctx, normalize=False, active_set=False)(field, ctx)
+    value = _loss("adjacency_direction", ctx, normalize=False, active_set=False, weight_floor=0)(field, ctx)
     assert float(value) == pytest.approx(2 - math.sqrt(2), rel=1e-4)
     value.backward()
     assert torch.isfinite(field.grad).all()

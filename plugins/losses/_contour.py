@@ -47,6 +47,10 @@ class ContourOptions(StageConfig):
     active_slack: float = Field(0.05, ge=0, description="active set: extra margin when refreshed less than every step")
     normalize: bool = Field(True, description="measure distances in units of the bounding-box diagonal, "
                                               "from the centroid")
+    weight_floor: float = Field(
+        1.0, ge=0, description="added to each pair's total crossing weight in the loss's denominator (the "
+                               "thesis's eps): a pair with less than about one crossing's weight fades out "
+                               "instead of counting as much as a real boundary")
     reduction: str = Field("sum", pattern="^(sum|mean)$", description="over channel pairs: sum (thesis) | mean")
 
 
@@ -88,6 +92,7 @@ class ActiveSet:
         self.step = None
         self.edges = None
         self.faces = None
+        self.entries = None
 
     def _top2(self, field):
         f = field.detach()
@@ -116,8 +121,12 @@ class ActiveSet:
                 # values may move by `slack` before the next refresh: d by 2 slack, g by 2 slack
                 cross = da * db <= lim + 2 * slack * (da.abs() + db.abs()) + 4 * slack * slack
                 gate = torch.maximum(g[e[:, 0]], g[e[:, 1]]) >= -(lim + 2 * slack)
-                act = (cross & gate).any(dim=1)
+                mask = cross & gate
+                act = mask.any(dim=1)
+                ent = torch.nonzero(mask)  # (K, 2): edge id, pair id
+                self.entries = (ent[:, 0].contiguous(), ent[:, 1].contiguous())
         else:
+            self.entries = None
             lab, gap = self._top2(f)
             m = edge_margin(beta, o.active_tau) + slack
             act = (lab[e[:, 0]] != lab[e[:, 1]]) | (gap[e[:, 0]] < m) | (gap[e[:, 1]] < m)
@@ -363,6 +372,90 @@ def select_edges(active, f, mt, ctx, pairs, om, triple_beta=None, want_faces=Fal
         return None, mt.edges, (mt.F if want_faces else None)
     e_idx, f_idx = active.update(f, mt, ctx.beta, ctx.step, triple_beta, want_faces, pairs, om)
     return e_idx, mt.edges[e_idx], (mt.F[f_idx] if want_faces else None)
+
+
+class Crossings:
+    """Soft edge crossings of all channel pairs, on a dense (E, P) grid or as sparse entries.
+
+    Dense (no active set, or C <= 2): ``w``, ``alpha`` are (E, P) over ``eidx`` (None: all edges)
+    and moments are GEMMs. Sparse: only the (edge, pair) entries of the active set, ``w``,
+    ``alpha`` (K,) with edge ids ``e`` and pair ids ``p``; every dropped entry has weight below
+    ``sigmoid(-tau)`` (see ``ActiveSet``), so the sums are the dense sums up to that.
+    """
+
+    def __init__(self, f, mt, geo, pairs, ctx, active, visible: bool, om, sparse: bool = True):
+        self.geo, self.P = geo, len(pairs)
+        entries = None
+        if active is not None:
+            active.update(f, mt, ctx.beta, ctx.step, None, False, pairs, om)
+            entries = active.entries if sparse else None
+            self.eidx = active.edges
+        else:
+            self.eidx = None
+        if entries is None:
+            edges = mt.edges if self.eidx is None else mt.edges[self.eidx]
+            self.w, self.alpha = edge_crossings(f, edges, pairs, ctx.beta, visible, om)
+            self.e = self.p = None
+            return
+        self.e, self.p = entries
+        c = f.shape[1]
+        a, b = mt.edges[self.e, 0], mt.edges[self.e, 1]
+        i, j = pairs[self.p, 0], pairs[self.p, 1]
+        flat = f.reshape(-1)
+        fai, faj, fbi, fbj = flat[a * c + i], flat[a * c + j], flat[b * c + i], flat[b * c + j]
+        da, db = fai - faj, fbi - fbj
+        w = torch.sigmoid(-ctx.beta * da * db)
+        ada, adb = da.abs(), db.abs()
+        alpha = ada / (ada + adb + EPS)
+        if visible and c > 2:
+            omf = om.reshape(-1)
+            ga = 0.5 * (fai + faj) - omf[a * self.P + self.p]
+            gb = 0.5 * (fbi + fbj) - omf[b * self.P + self.p]
+            w = w * torch.sigmoid(ctx.beta * (ga + alpha * (gb - ga)))
+        self.w, self.alpha = w, alpha
+
+    @property
+    def sparse(self) -> bool:
+        return self.e is not None
+
+    def per_pair(self, x):
+        """Sum of ``x`` (same shape as ``w``) per pair: (P,)."""
+        if not self.sparse:
+            return x.sum(dim=0)
+        return torch.zeros(self.P, dtype=x.dtype, device=x.device).index_add(0, self.p, x)
+
+    def moments(self):
+        if not self.sparse:
+            return edge_moments(self.w, self.alpha, self.geo, self.eidx)
+        va, dv, ABD = self.geo
+        va, dv, ABD = va[self.e], dv[self.e], ABD[self.e]
+        w = self.w
+        wa = w * self.alpha
+        wa2 = wa * self.alpha
+        W = self.per_pair(w)
+        z3 = torch.zeros(self.P, 3, dtype=w.dtype, device=w.device)
+        S1 = z3.index_add(0, self.p, w[:, None] * va + wa[:, None] * dv)
+        s6 = w[:, None] * ABD[:, 0:6] + wa[:, None] * ABD[:, 6:12] + wa2[:, None] * ABD[:, 12:18]
+        S6 = torch.zeros(self.P, 6, dtype=w.dtype, device=w.device).index_add(0, self.p, s6)
+        return W, S1, sym3(S6)
+
+    def project(self, normals):
+        """``normals[p] . point`` for every crossing; ``normals`` (P, 3), one per pair."""
+        va, dv, _ = self.geo
+        if not self.sparse:
+            if self.eidx is not None:
+                va, dv = va[self.eidx], dv[self.eidx]
+            return va @ normals.T + self.alpha * (dv @ normals.T)
+        n = normals[self.p]
+        return (va[self.e] * n).sum(-1) + self.alpha * (dv[self.e] * n).sum(-1)
+
+    def pair_values(self, x):
+        """Broadcast a per-pair (P,) tensor to the crossings' shape."""
+        return x[None, :] if not self.sparse else x[self.p]
+
+
+def denominator(W, opts):
+    return W + max(opts.weight_floor, EPS)
 
 
 def reduce_pairs(per_pair, reduction: str):

@@ -77,11 +77,12 @@ class AdjacencyDirection(Loss):
                     gp = gp / torch.sqrt((gp * gp).sum(-1, keepdim=True) + 1e-12)
                 grads.append(gp)
             dd = grads[0] - grads[1]
-            adj = (w * (dd * dd).sum(-1)).sum(dim=0) / (W + K.EPS)
+            adj = (w * (dd * dd).sum(-1)).sum(dim=0) / K.denominator(W, cfg)
             loss = K.reduce_pairs(adj, cfg.reduction)
             if cfg.plane_weight > 0:
                 W_, S1, S2 = K.edge_moments(w, alpha, geo, eid)
                 _, cov = K.covariance(W_, S1, S2)
                 lam = torch.linalg.eigvalsh(0.5 * (cov + cov.transpose(-1, -2)))[:, 0].clamp_min(0.0)
+                lam = lam * (W_ / K.denominator(W_, cfg))
                 loss = loss + cfg.plane_weight * K.reduce_pairs(lam, cfg.reduction)
             return loss

@@ -52,6 +52,12 @@ class AreaBalance(Loss):
     def __call__(self, field, ctx):
         import torch
 
+        with torch.autocast(device_type=field.device.type, enabled=False):  # fractions need fp32
+            return self._loss(field, ctx)
+
+    def _loss(self, field, ctx):
+        import torch
+
         mt = ctx.mesh
         f = field.to(mt.dtype) if field.dtype != mt.dtype else field
         fc = (f[mt.F[:, 0]] + f[mt.F[:, 1]] + f[mt.F[:, 2]]) / 3

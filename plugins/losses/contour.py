@@ -72,9 +72,12 @@ class Contour(Loss):
             beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
             use_triples = cfg.triples != "none" and c >= 3
             om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
-            eidx, edges, faces = K.select_edges(self.active, f, mt, ctx, pairs, om, beta_t, use_triples)
-            w, alpha = K.edge_crossings(f, edges, pairs, ctx.beta, cfg.visible, om)
-            W, S1, S2 = K.edge_moments(w, alpha, geo, eidx)
+            faces = mt.F
+            if self.active is not None and use_triples:
+                self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
+                faces = mt.F[self.active.faces]
+            cr = K.Crossings(f, mt, geo, pairs, ctx, self.active, cfg.visible, om)
+            W, S1, S2 = cr.moments()
             if use_triples and cfg.triples == "top":
                 tid = K.top_triples(f, faces, c)
                 tpf = tp[tid]  # (M, 3) the pairs of each face's triple
@@ -86,13 +89,13 @@ class Contour(Loss):
                 W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
             mu, cov = K.covariance(W, S1, S2)
             n = K.plane_normals(cov)
-            r = K.edge_residuals(alpha, geo, eidx, n, mu)  # (E, P) signed distance n.p + d
-            num = (w * r * r).sum(dim=0)
+            r = cr.project(n) - cr.pair_values((n * mu).sum(-1))  # signed distance n.p + d
+            num = cr.per_pair(cr.w * r * r)
             if use_triples and cfg.triples == "top":
                 rt = ((qt[:, 0, None, :] - mu[tpf]) * n[tpf]).sum(-1)  # (M, 3)
                 num = num.index_add(0, tpf.reshape(-1), (wt * rt * rt).reshape(-1))
             elif use_triples:
                 rt = ((qt[:, :, None, :] - mu[tp][None]) * n[tp][None]).sum(-1)  # (M, T, 3)
                 num = num.index_add(0, tp.reshape(-1), (wt[..., None] * rt * rt).sum(dim=0).reshape(-1))
-            per_pair = num / (W + K.EPS)
+            per_pair = num / K.denominator(W, cfg)
             return K.reduce_pairs(per_pair, cfg.reduction)

@@ -46,10 +46,8 @@ class ContourCompact(Loss):
             mt = ctx.mesh
             geo = K.edge_geometry(mt, K.positions(mt, cfg.normalize))
             om = K.other_max(f, self._pairs) if cfg.visible and c > 2 else None
-            eidx, edges, _ = K.select_edges(self.active, f, mt, ctx, self._pairs, om)
-            w, alpha = K.edge_crossings(f, edges, self._pairs, ctx.beta, cfg.visible, om)
-            W, S1, S2 = K.edge_moments(w, alpha, geo, eidx)
+            W, S1, S2 = K.Crossings(f, mt, geo, self._pairs, ctx, self.active, cfg.visible, om).moments()
             _, cov = K.covariance(W, S1, S2)
             cov = 0.5 * (cov + cov.transpose(-1, -2))
             lam = torch.linalg.eigvalsh(cov)[:, 0].clamp_min(0.0)
-            return K.reduce_pairs(lam * (W / (W + K.EPS)), cfg.reduction)
+            return K.reduce_pairs(lam * (W / K.denominator(W, cfg)), cfg.reduction)

@@ -82,34 +82,30 @@ class PlaneOffsets(Loss):
             V = K.positions(mt, cfg.normalize)
             geo = K.edge_geometry(mt, V)
             om = K.other_max(f, self.pairs) if cfg.visible and f.shape[1] > 2 else None
-            eidx, edges, _ = K.select_edges(self.active, f, mt, ctx, self.pairs, om)
-            w, alpha = K.edge_crossings(f, edges, self.pairs, ctx.beta, cfg.visible, om)
-            va, dv, _ = geo
-            if eidx is not None:
-                va, dv = va[eidx], dv[eidx]
-            W = w.sum(dim=0)
+            cr = K.Crossings(f, mt, geo, self.pairs, ctx, self.active, cfg.visible, om)
+            w = cr.w
+            W = cr.per_pair(w)
             if cfg.normals == "bisector":
-                proj = va @ self.n.T + alpha * (dv @ self.n.T)  # (E, P): n_p . p
+                proj = cr.project(self.n)  # n_p . p
                 if not self._initialized:
                     with torch.no_grad():
-                        self.offsets.copy_(-(w * proj).sum(0) / (W + K.EPS))
+                        self.offsets.copy_(-cr.per_pair(w * proj) / (W + K.EPS))
                     self._initialized = True
-                r = proj + self.offsets[None]
-                per_pair = (w * r * r).sum(dim=0) / (W + K.EPS)
+                r = proj + cr.pair_values(self.offsets)
+                per_pair = cr.per_pair(w * r * r) / K.denominator(W, cfg)
             else:
                 i, j = self.pairs[:, 0], self.pairs[:, 1]
-                a_va, a_dv = va @ self.n.T, dv @ self.n.T  # (E, C): axis_c . v
-                pi = a_va[:, i] + alpha * a_dv[:, i]
-                pj = a_va[:, j] + alpha * a_dv[:, j]
+                pi = cr.project(self.n[i])  # axis_i . p
+                pj = cr.project(self.n[j])
                 if not self._initialized:
                     with torch.no_grad():
                         c = len(self.n)
-                        num = torch.zeros(c, device=f.device).index_add(0, i, (w * pi).sum(0))
-                        num = num.index_add(0, j, (w * pj).sum(0))
+                        num = torch.zeros(c, device=f.device).index_add(0, i, cr.per_pair(w * pi))
+                        num = num.index_add(0, j, cr.per_pair(w * pj))
                         den = torch.zeros(c, device=f.device).index_add(0, i, W).index_add(0, j, W)
                         self.offsets.copy_(-num / (den + K.EPS))
                     self._initialized = True
-                ri = pi + self.offsets[i][None]
-                rj = pj + self.offsets[j][None]
-                per_pair = (w * 0.5 * (ri * ri + rj * rj)).sum(dim=0) / (W + K.EPS)
+                ri = pi + cr.pair_values(self.offsets[i])
+                rj = pj + cr.pair_values(self.offsets[j])
+                per_pair = cr.per_pair(w * 0.5 * (ri * ri + rj * rj)) / K.denominator(W, cfg)
             return K.reduce_pairs(per_pair, cfg.reduction)

@@ -417,7 +417,7 @@ def _plot(path, header, rows, names) -> None:
     ax2.set_ylabel("beta", color="gray")
     lines = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
     labels = ax.get_legend_handles_labels()[1] + ax2.get_legend_handles_labels()[1]
-    ax.legend(lines, labels, fontsize=8, loc="upper right")
+    ax.legend(lines, labels, fontsize=8, loc="best", framealpha=0.7)
     ax.set_title("optimize: loss terms")
     fig.tight_layout()
     with atomic_path(path) as tmp:
