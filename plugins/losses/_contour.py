@@ -14,13 +14,22 @@ soft test that i and j are the top two channels at the crossing point (a lower b
 weights concentrated near the boundaries, which is what makes the active set exact up to a
 bound:
 
-Active set: an edge whose endpoints share the argmax k with a top-two gap of at least ``m`` at
-both ends has, for a pair (k, j), ``d_a d_b >= m^2``, and for a pair (i, j) not holding k a
-visibility gate ``<= sigmoid(-beta m)``; so every dropped weight is at most
-``sigmoid(-tau)`` when ``m = max(sqrt(tau / beta), tau / beta)``. Likewise a triple weight has a
-factor ``<= exp(-tau)`` unless each corner's channel is within ``m_t = tau / beta_t`` of that
-corner's top, so faces with fewer than 3 such near-top channels around them are dropped. The active set is recomputed every ``active_every`` steps (a cheap top-2 of
-the field), with ``active_slack`` added to the margin for the steps in between.
+Active set (``active_set``): the (edge, pair) entries whose weight can exceed ``sigmoid(-tau)``.
+An entry's weight is the product of the crossing factor ``sigmoid(-beta d_a d_b)`` and the gate
+``sigmoid(beta g)`` with ``g <= max(g_a, g_b)``; an entry with ``d_a d_b > tau / beta`` or
+``max(g_a, g_b) < -tau / beta`` is dropped, so every dropped weight is below ``sigmoid(-tau)``
+(``tau = 16``: 1e-7). The kept entries (about 1.7 per edge at beta 40 on a partitioned
+sphere, against 15 pairs) are computed sparsely; moments are scattered per pair. The
+per-pair loss divides by ``W + weight_floor`` (about one crossing), so a pair whose total
+weight is negligible contributes negligibly, and the active loss equals the dense one up to
+the bound (checked in ``tests/test_losses3d.py``). Without visibility (C <= 2 or
+``visible: false``) the edge-level rule is used: an edge whose endpoints share the argmax k
+with a top-two gap >= m at both ends has, for pairs (k, j), ``d_a d_b >= m^2`` and otherwise a
+gate ``<= sigmoid(-beta m)``, with ``m = max(sqrt(tau / beta), tau / beta)``. A triple weight
+has a factor ``<= exp(-tau)`` unless each corner's channel is within ``tau / beta_t`` of that
+corner's top, so faces with fewer than 3 such near-top channels around them are dropped. The
+set is recomputed every ``active_every`` steps (one pass of cheap masks, no gradient), with
+``active_slack`` (how far values may move in between) added to the margins.
 """
 
 from __future__ import annotations
@@ -30,28 +39,9 @@ from itertools import combinations, permutations
 
 import torch
 
-from relupipe.stage import StageConfig
-from pydantic import Field
+from ._contour_options import ContourOptions  # noqa: F401  (re-exported)
 
 EPS = 1e-8
-
-
-class ContourOptions(StageConfig):
-    """Options shared by the contour losses."""
-
-    visible: bool = Field(True, description="weight crossings by the soft test that the pair is the top two "
-                                            "channels there (false: the thesis's raw weights)")
-    active_set: bool = Field(True, description="compute only on edges/faces near the boundaries (needs visible)")
-    active_tau: float = Field(16.0, gt=0, description="active set: dropped weights are below sigmoid(-tau)")
-    active_every: int = Field(1, ge=1, description="active set: steps between refreshes")
-    active_slack: float = Field(0.05, ge=0, description="active set: extra margin when refreshed less than every step")
-    normalize: bool = Field(True, description="measure distances in units of the bounding-box diagonal, "
-                                              "from the centroid")
-    weight_floor: float = Field(
-        1.0, ge=0, description="added to each pair's total crossing weight in the loss's denominator (the "
-                               "thesis's eps): a pair with less than about one crossing's weight fades out "
-                               "instead of counting as much as a real boundary")
-    reduction: str = Field("sum", pattern="^(sum|mean)$", description="over channel pairs: sum (thesis) | mean")
 
 
 def pair_index(c: int, device) -> torch.Tensor:

@@ -14,10 +14,10 @@ from pydantic import Field, model_validator
 
 from relupipe.loss import Loss
 
-from . import _contour as K
+from ._contour_options import ContourOptions
 
 
-class AdjacencyDirectionConfig(K.ContourOptions):
+class AdjacencyDirectionConfig(ContourOptions):
     plane_weight: float = Field(1.0, ge=0, description="weight of the plane term sum_pairs lambda_min (eq. 4.84)")
     normalize_gradients: bool = Field(True, description="compare unit gradient directions (false: raw gradients)")
 
@@ -36,6 +36,8 @@ class AdjacencyDirection(Loss):
     def setup(self, ctx) -> None:
         import torch
 
+        from . import _contour as K
+
         from relupipe.field import face_gradient_operator
 
         mt = ctx.mesh
@@ -47,6 +49,8 @@ class AdjacencyDirection(Loss):
 
     def __call__(self, field, ctx):
         import torch
+
+        from . import _contour as K
 
         cfg = self.config
         with torch.autocast(device_type=field.device.type, enabled=False):

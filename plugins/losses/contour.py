@@ -22,10 +22,10 @@ from pydantic import Field, model_validator
 
 from relupipe.loss import Loss
 
-from . import _contour as K
+from ._contour_options import ContourOptions
 
 
-class ContourConfig(K.ContourOptions):
+class ContourConfig(ContourOptions):
     triples: str = Field("top", pattern="^(all|top|none)$",
                          description="triple points inside triangles: all C(C,3) triples per face (thesis), "
                                      "top = the face's 3 leading channels only (20x cheaper), none")
@@ -48,10 +48,14 @@ class Contour(Loss):
     Config = ContourConfig
 
     def setup(self, ctx) -> None:
+        from . import _contour as K
+
         self.active = K.ActiveSet(self.config) if self.config.active_set else None
         self._idx = None
 
     def _index(self, c, device):
+        from . import _contour as K
+
         if self._idx is None or self._idx[0] != c:
             pairs = K.pair_index(c, device)
             trip, tp = K.triple_index(c, device)
@@ -60,6 +64,8 @@ class Contour(Loss):
 
     def __call__(self, field, ctx):
         import torch
+
+        from . import _contour as K
 
         cfg = self.config
         with torch.autocast(device_type=field.device.type, enabled=False):

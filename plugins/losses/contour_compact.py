@@ -14,10 +14,10 @@ from pydantic import model_validator
 
 from relupipe.loss import Loss
 
-from . import _contour as K
+from ._contour_options import ContourOptions
 
 
-class ContourCompactConfig(K.ContourOptions):
+class ContourCompactConfig(ContourOptions):
     @model_validator(mode="after")
     def _check(self):
         if self.active_set and not self.visible:
@@ -31,11 +31,15 @@ class ContourCompact(Loss):
     Config = ContourCompactConfig
 
     def setup(self, ctx) -> None:
+        from . import _contour as K
+
         self.active = K.ActiveSet(self.config) if self.config.active_set else None
         self._pairs = None
 
     def __call__(self, field, ctx):
         import torch
+
+        from . import _contour as K
 
         cfg = self.config
         with torch.autocast(device_type=field.device.type, enabled=False):

@@ -25,10 +25,10 @@ from relupipe.errors import StageError
 from relupipe.loss import Loss
 from relupipe.state import LABEL_AXES
 
-from . import _contour as K
+from ._contour_options import ContourOptions
 
 
-class PlaneOffsetsConfig(K.ContourOptions):
+class PlaneOffsetsConfig(ContourOptions):
     normals: Literal["bisector", "channel"] = Field("bisector", description="bisector (per pair) | channel (per channel)")
 
     @model_validator(mode="after")
@@ -45,6 +45,8 @@ class PlaneOffsets(Loss):
 
     def setup(self, ctx) -> None:
         import torch
+
+        from . import _contour as K
 
         mt = ctx.mesh
         c = ctx.pins.n_channels if ctx.pins is not None else len(LABEL_AXES)
@@ -74,6 +76,8 @@ class PlaneOffsets(Loss):
 
     def __call__(self, field, ctx):
         import torch
+
+        from . import _contour as K
 
         cfg = self.config
         with torch.autocast(device_type=field.device.type, enabled=False):

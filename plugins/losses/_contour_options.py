@@ -1,0 +1,25 @@
+"""Options shared by the contour losses (light module: no torch, so validating a pipeline stays fast)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from relupipe.stage import StageConfig
+
+
+class ContourOptions(StageConfig):
+    """Options shared by the contour losses."""
+
+    visible: bool = Field(True, description="weight crossings by the soft test that the pair is the top two "
+                                            "channels there (false: the thesis's raw weights)")
+    active_set: bool = Field(True, description="compute only on edges/faces near the boundaries (needs visible)")
+    active_tau: float = Field(16.0, gt=0, description="active set: dropped weights are below sigmoid(-tau)")
+    active_every: int = Field(1, ge=1, description="active set: steps between refreshes")
+    active_slack: float = Field(0.05, ge=0, description="active set: extra margin when refreshed less than every step")
+    normalize: bool = Field(True, description="measure distances in units of the bounding-box diagonal, "
+                                              "from the centroid")
+    weight_floor: float = Field(
+        1.0, ge=0, description="added to each pair's total crossing weight in the loss's denominator (the "
+                               "thesis's eps): a pair with less than about one crossing's weight fades out "
+                               "instead of counting as much as a real boundary")
+    reduction: str = Field("sum", pattern="^(sum|mean)$", description="over channel pairs: sum (thesis) | mean")
