@@ -3,7 +3,7 @@ description: >
   Robust field pipeline for real shapes (CAD and organic). The mesh is remeshed isotropically
   (2% of the bbox diagonal, feature edges kept) so that labels have room; a graph cut with
   Evocube's costs, repaired to validity (repair stage), initializes the 6-channel field
-  (labels initializer); a short optimization with the surface-aware losses (normal fidelity,
+  (labels initializer, pins inside the labeled charts: label_pins); a short optimization with the surface-aware losses (normal fidelity,
   feature-aware smoothness, per-component boundary planarity) moves the boundaries inside
   triangles; the exact argmax boundaries cut the mesh; a last repair fixes the labeling if
   the optimization broke validity (the charts are then those of the face labels). Every
@@ -18,8 +18,7 @@ stages:
     edge_percent: 2.0
   - type: graphcut
   - type: repair
-  - type: pins
-    method: pca
+  - type: label_pins
   - type: optimize
     iterations: 25
     initializer: labels

@@ -69,3 +69,21 @@ def test_organic_mesh_runs():
     labels = graphcut_labels(m)
     fid = float((m.face_areas * np.einsum("ij,ij->i", m.face_normals, LABEL_AXES[labels])).sum() / m.area)
     assert fid > 0.7
+
+
+def test_label_pins_distinct_and_inside_their_charts():
+    import trimesh
+
+    from plugins.stages.label_pins import pins_from_labels
+
+    m = Mesh.from_trimesh(trimesh.creation.box().subdivide().subdivide())
+    labels = graphcut_labels(m)
+    ids = pins_from_labels(m, labels)
+    assert len(set(ids.tolist())) == 6
+    # each pin is a vertex all of whose faces carry the pin's label (the cube face centre)
+    for c, v in enumerate(ids):
+        faces = np.flatnonzero((m.faces == v).any(axis=1))
+        assert np.all(labels[faces] == c)
+    # the 12-face cube has no interior vertex: pins fall back to distinct best-normal vertices
+    m = _load(shared_mesh("cad_unit_cube.stl"))
+    assert len(set(pins_from_labels(m, graphcut_labels(m)).tolist())) == 6

@@ -118,3 +118,15 @@ def test_stage_options_validate():
     assert RepairConfig().max_merge_area == [0.01, 0.02, 0.05]
     with pytest.raises(Exception):
         RepairConfig(max_merge_area=[])
+
+
+def test_stage_falls_back_to_last_valid_labeling(tmp_path, sphere):
+    state = State(out_dir=tmp_path)
+    state.mesh = sphere
+    good = centroid_labels(sphere)
+    state.labels = good.copy()
+    Repair().run(state)  # valid: remembered
+    c = sphere.vertices[sphere.faces].mean(axis=1)
+    state.labels = np.where(c[:, 0] > 0, 0, 1)  # hopeless with no rounds allowed
+    Repair(Repair.Config(max_rounds=0)).run(state)
+    assert state.metrics["repair"].get("fallback") and np.array_equal(state.labels, good)

@@ -401,6 +401,9 @@ class RepairConfig(StageConfig):
         False, description="first try re-running the graph cut on the invalid places with their labels forbidden")
     graphcut_rings: int = Field(2, ge=0, description="graph-cut repair: free face rings around the invalid places")
     merge_always: bool = Field(False, description="accept chart merges even when the invalidity count does not drop")
+    fallback: bool = Field(
+        True, description="when the repaired labeling is still invalid, fall back to the last valid labeling of the "
+                          "same mesh that an earlier repair stage produced (extras['valid_labels'])")
 
 
 class Repair(Stage):
@@ -418,6 +421,14 @@ class Repair(Stage):
             min_faces=c.min_faces, strip_rings=c.strip_rings, corner_keep_labels=c.corner_keep_labels,
             split_threshold=c.split_threshold, use_graphcut=c.use_graphcut, graphcut_rings=c.graphcut_rings,
             merge_always=c.merge_always)
+        if report["after"]["valid"]:
+            state.extras["valid_labels"] = new.copy()
+        else:
+            last = state.extras.get("valid_labels")
+            if c.fallback and last is not None and len(last) == len(new):
+                new = np.asarray(last, dtype=np.int64).copy()
+                report["fallback"] = "last valid labeling (earlier repair stage)"
+                report["after"] = FaceChartGraph(mesh, new).report()
         state.labels = new
         state.extras["labels"] = new  # for the labels initializer of the field
         # the field (if any) no longer matches the labels: stages downstream that need a field
