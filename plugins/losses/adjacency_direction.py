@@ -43,7 +43,6 @@ class AdjacencyDirection(Loss):
         mt = ctx.mesh
         V = K.positions(mt, self.config.normalize)
         self.G = face_gradient_operator(V, mt.F).float()  # (M, 3, 3)
-        self.interior = torch.nonzero(mt.edge_faces[:, 1] >= 0).reshape(-1)
         self.active = K.ActiveSet(self.config) if self.config.active_set else None
         self._pairs = None
 
@@ -62,29 +61,34 @@ class AdjacencyDirection(Loss):
             mt = ctx.mesh
             geo = K.edge_geometry(mt, K.positions(mt, cfg.normalize))
             om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
-            eid = self.interior
-            if self.active is not None:
-                e_idx, _ = self.active.update(f, mt, ctx.beta, ctx.step, None, False, pairs, om)
-                keep = torch.zeros(len(mt.edges), dtype=torch.bool, device=f.device)
-                keep[e_idx] = True
-                eid = eid[keep[eid]]
-            edges = mt.edges[eid]
-            w, alpha = K.edge_crossings(f, edges, pairs, ctx.beta, cfg.visible, om)
-            W = w.sum(dim=0)
-            ef = mt.edge_faces[eid]  # (E, 2)
-            grads = []
-            for side in (0, 1):  # the two faces of each edge (not a loop over faces or pairs)
-                fid = ef[:, side]
-                g = torch.einsum("ekc,ekd->ecd", f[mt.F[fid]], self.G[fid])  # (E, C, 3)
-                gp = g[:, pairs[:, 0]] - g[:, pairs[:, 1]]  # (E, P, 3)
-                if cfg.normalize_gradients:
-                    gp = gp / torch.sqrt((gp * gp).sum(-1, keepdim=True) + 1e-12)
-                grads.append(gp)
-            dd = grads[0] - grads[1]
-            adj = (w * (dd * dd).sum(-1)).sum(dim=0) / K.denominator(W, cfg)
-            loss = K.reduce_pairs(adj, cfg.reduction)
+            cr = K.Crossings(f, mt, geo, pairs, ctx, self.active, cfg.visible, om)
+            if cr.sparse:
+                e, p, w = cr.e, cr.p, cr.w
+            else:  # flatten the (E, P) grid into entries
+                eids = cr.eidx if cr.eidx is not None else torch.arange(len(mt.edges), device=f.device)
+                e = eids.repeat_interleave(len(pairs))
+                p = torch.arange(len(pairs), device=f.device).repeat(len(eids))
+                w = cr.w.reshape(-1)
+            ef = mt.edge_faces[e]  # (K, 2)
+            interior = ef[:, 1] >= 0
+            w = w * interior
+            f1, f2 = ef[:, 0], torch.where(interior, ef[:, 1], ef[:, 0])
+            # per-face gradients of every channel once: (M, C, 3), then per entry the pair's difference
+            g = torch.einsum("mkc,mkd->mcd", f[mt.F], self.G)
+            i, j = pairs[p, 0], pairs[p, 1]
+            gf = g.reshape(-1, 3)
+            g1 = gf[f1 * c + i] - gf[f1 * c + j]  # (K, 3)
+            g2 = gf[f2 * c + i] - gf[f2 * c + j]
+            if cfg.normalize_gradients:
+                g1 = g1 / torch.sqrt((g1 * g1).sum(-1, keepdim=True) + 1e-12)
+                g2 = g2 / torch.sqrt((g2 * g2).sum(-1, keepdim=True) + 1e-12)
+            dd = g1 - g2
+            P = len(pairs)
+            W = torch.zeros(P, dtype=w.dtype, device=w.device).index_add(0, p, w)
+            num = torch.zeros(P, dtype=w.dtype, device=w.device).index_add(0, p, w * (dd * dd).sum(-1))
+            loss = K.reduce_pairs(num / K.denominator(W, cfg), cfg.reduction)
             if cfg.plane_weight > 0:
-                W_, S1, S2 = K.edge_moments(w, alpha, geo, eid)
+                W_, S1, S2 = cr.moments()
                 _, cov = K.covariance(W_, S1, S2)
                 lam = torch.linalg.eigvalsh(0.5 * (cov + cov.transpose(-1, -2)))[:, 0].clamp_min(0.0)
                 lam = lam * (W_ / K.denominator(W_, cfg))
