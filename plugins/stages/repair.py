@@ -410,8 +410,8 @@ class Repair(Stage):
     """Make a per-face labeling valid: remove opposite-label boundaries, small charts, bad corners."""
 
     Config = RepairConfig
-    reads = ("mesh", "labels")
-    writes = ("labels",)
+    reads = ("mesh", "labels", "cut_mesh", "extras")
+    writes = ("labels", "cut_mesh", "boundaries", "extras", "metrics")
 
     def run(self, state) -> None:
         mesh, labels = state.require("mesh", "labels")
@@ -421,7 +421,17 @@ class Repair(Stage):
             min_faces=c.min_faces, strip_rings=c.strip_rings, corner_keep_labels=c.corner_keep_labels,
             split_threshold=c.split_threshold, use_graphcut=c.use_graphcut, graphcut_rings=c.graphcut_rings,
             merge_always=c.merge_always)
-        if report["after"]["valid"]:
+        from relupipe.charts import chart_graph
+
+        # the charts stage judges validity with relupipe.charts (validity-first corner rule);
+        # judge the result the same way, and the cut mesh too when the field cut one
+        cut = state.cut_mesh
+        cut_valid = None
+        if cut is not None and "label" in cut.face_attributes:
+            cut_valid = bool(chart_graph(cut, np.asarray(cut.face_attributes["label"], dtype=np.int64)).valid)
+            report["cut_valid"] = cut_valid
+        valid = bool(chart_graph(mesh, new).valid)
+        if valid:
             state.extras["valid_labels"] = new.copy()
         else:
             last = state.extras.get("valid_labels")
@@ -429,6 +439,14 @@ class Repair(Stage):
                 new = np.asarray(last, dtype=np.int64).copy()
                 report["fallback"] = "last valid labeling (earlier repair stage)"
                 report["after"] = FaceChartGraph(mesh, new).report()
+        report["valid"] = valid or "fallback" in report
+        changed = not np.array_equal(new, np.asarray(labels))
+        if cut is not None and (changed or cut_valid is False):
+            # the cut no longer matches the labels (or is invalid where the labels are not):
+            # downstream stages (charts, polycube) use mesh + labels
+            state.cut_mesh = None
+            state.boundaries = None
+            report["cut_dropped"] = True
         state.labels = new
         state.extras["labels"] = new  # for the labels initializer of the field
         # the field (if any) no longer matches the labels: stages downstream that need a field
