@@ -30,6 +30,7 @@ stages:
     iterations: {iterations}
     initializer: {init}
     progress: false
+    threads: 1
     losses:
       - {{type: {contour}, weight: 1.0, ramp: 0.2}}
       - {{type: area_balance, weight: 1.0, ramp: 0.2}}
@@ -51,7 +52,7 @@ def test_schedules():
 
 
 def test_outputs_pins_exact_and_metrics(tmp_path):
-    out = _pipeline(SMALL.format(iterations=15, init="thesis", contour="contour"), tmp_path)
+    out = _pipeline(SMALL.format(iterations=15, init="normals", contour="contour"), tmp_path)
     field = np.load(out / "field.npy")
     metrics = json.loads((out / "metrics.json").read_text())
     pins = metrics["pins"]["vertices"]
@@ -97,7 +98,7 @@ def test_shipped_sphere_pipelines_validate(name):
 
 
 def test_sphere_six_connected_charts_equal_areas(tmp_path):
-    pipeline, problems = read_spec(PIPELINES / "sphere.yaml", overrides=[("icosphere.subdivisions", 3)])
+    pipeline, problems = read_spec(PIPELINES / "sphere.yaml", overrides=[("icosphere.subdivisions", 3), ("optimize.threads", 1)])
     assert not problems
     m = json.loads((run(pipeline, tmp_path) / "metrics.json").read_text())["optimize"]
     ev = m["evaluation"]
@@ -108,7 +109,8 @@ def test_sphere_six_connected_charts_equal_areas(tmp_path):
 
 def test_thesis_init_reaches_six_charts_on_small_sphere(tmp_path):
     pipeline, problems = read_spec(PIPELINES / "sphere.yaml", overrides=[
-        ("icosphere.subdivisions", 2), ("optimize.initializer", "thesis"), ("optimize.stop_area_tol", 0.01)])
+        ("icosphere.subdivisions", 2), ("optimize.initializer", "thesis"), ("optimize.stop_area_tol", 0.01),
+        ("optimize.threads", 1)])
     assert not problems
     m = json.loads((run(pipeline, tmp_path) / "metrics.json").read_text())["optimize"]
     assert m["stop_reason"] == "converged" and 0 < m["iterations"] <= 1000
@@ -128,7 +130,7 @@ def test_one_channel_field_and_patience(tmp_path):
     state.pins = Pins([int(p[:, 0].argmin()), int(p[:, 0].argmax())], [[1.0], [-1.0]])
     cfg = Optimize.Config.model_validate({
         "iterations": 500, "initializer": "laplace", "schedule": "constant", "lr": 1e-3, "patience": 5,
-        "progress": False, "plot": False,
+        "progress": False, "plot": False, "threads": 1,
         "losses": [{"type": "smoothness"}, {"type": "sigmoid_area_balance"}]})
     Optimize(cfg, name="optimize").run(state)
     assert state.field.shape == (150, 1) and state.labels.shape == (len(mesh.faces),)
