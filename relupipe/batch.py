@@ -903,7 +903,11 @@ def run_batch(
     max_tasks_per_worker: int = 50,
     summary_every_s: float = 2.0,
 ) -> BatchResult:
-    """Apply the pipeline to every mesh below ``input_dir``; see the module docstring."""
+    """Apply the pipeline to every mesh below ``input_dir``; see the module docstring.
+
+    Workers are ``spawn`` processes: a script that calls this must guard its entry point
+    with ``if __name__ == "__main__":`` (each worker imports the calling script's module).
+    """
     if engine not in ("local", "ray"):
         raise RelupipeError(f"unknown engine '{engine}' (local or ray)")
     if address and engine != "ray":
