@@ -20,7 +20,7 @@ stages:
   - type: repair
   - type: label_pins
   - type: optimize
-    iterations: 25
+    iterations: 100
     initializer: labels
     init_options: {smooth: 0}
     lr: 0.01
@@ -33,7 +33,7 @@ stages:
     losses:
       - {type: normal_fidelity, weight: 1.0}
       - {type: feature_smoothness, weight: 0.5}
-      - {type: component_planarity, weight: 50.0, options: {refresh: 10}}
+      - {type: component_planarity, weight: 2000.0, options: {refresh: 10}}
   - type: boundaries
   - type: repair
     name: repair_final
