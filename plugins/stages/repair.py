@@ -451,4 +451,5 @@ class Repair(Stage):
         state.extras["labels"] = new  # for the labels initializer of the field
         # the field (if any) no longer matches the labels: stages downstream that need a field
         # must re-optimize it from the labels (labels initializer)
-        state.metrics.setdefault("repair", {}).update(report)
+        # keyed by the stage's name, so that a second repair (repair_final) does not overwrite the first
+        state.metrics.setdefault(self.name if self.name != type(self).__name__ else "repair", {}).update(report)
