@@ -83,3 +83,27 @@ def test_errors(tmp_path):
         _run(mesh, tmp_path, method="ids", ids=[0, 0, 2, 3, 4, 5])
     with pytest.raises(Exception, match="needs 'ids'"):
         PinsStage.Config.model_validate({"method": "ids"})
+
+
+def test_box_pins_are_face_centres_not_a_shared_corner(tmp_path):
+    from relupipe.generators import lblock
+
+    mesh = lblock()
+    state = _run(mesh, tmp_path, method="bbox")  # pca axes of an L are its diagonals
+    pos = mesh.vertices[state.pins.vertices]
+    lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+    for c in range(6):
+        axis = c // 2
+        # on the extreme face of its axis, and away from that face's edges
+        assert pos[c, axis] == pytest.approx(hi[axis] if c % 2 == 0 else lo[axis])
+        others = [k for k in range(3) if k != axis]
+        assert np.all(pos[c, others] > lo[others] + 0.1 * (hi - lo)[others])
+        assert np.all(pos[c, others] < hi[others] - 0.1 * (hi - lo)[others])
+
+
+def test_twelve_triangle_cube_gets_six_distinct_pins(tmp_path):
+    from conftest import shared_mesh
+    from relupipe.io import read_mesh
+
+    state = _run(read_mesh(shared_mesh("cad_unit_cube.stl")), tmp_path, method="pca")
+    assert len(set(state.pins.vertices.tolist())) == 6

@@ -16,6 +16,10 @@ Methods
     axes inside it.
 ``bbox``
     Extremes along the world axes.
+
+For ``pca`` and ``bbox`` the pinned vertex of a channel is, among the vertices within
+``extreme_band`` of the extreme along its axis, the one nearest the axis through the
+centroid: the centre of a flat face rather than a corner that several channels would share.
 ``ids``
     User-given vertex ids, one per channel.
 ``points``
@@ -42,6 +46,9 @@ class PinsConfig(StageConfig):
     points: list[list[float]] | None = Field(
         None, description="method points: one 3D point per channel, in label order, snapped to the nearest vertex")
     value: float = Field(1.0, gt=0, description="pinned value on the own channel (the others get -value)")
+    extreme_band: float = Field(
+        0.01, ge=0, lt=1, description="pca/bbox: vertices within this fraction of the extent from the extreme "
+        "count as extreme; the one nearest the axis is pinned (the centre of a flat face, not a corner)")
     degenerate_tol: float = Field(
         0.02, ge=0, description="pca: relative eigenvalue gap below which principal axes count as degenerate")
 
@@ -55,6 +62,26 @@ class PinsConfig(StageConfig):
             if any(len(p) != 3 for p in self.points):
                 raise ValueError("each of 'points' must be [x, y, z]")
         return self
+
+
+def extreme_vertices(offsets: np.ndarray, axes: np.ndarray, band: float) -> np.ndarray:
+    """Per axis, the vertex nearest the axis line among those within ``band`` of the extreme.
+
+    On a box the extremes along -X, -Y and -Z are one corner; this picks each face's centre.
+    """
+    proj = offsets @ axes.T  # (N, C)
+    top, low = proj.max(axis=0), proj.min(axis=0)
+    near = proj >= top - band * (top - low)
+    radial = np.maximum((offsets * offsets).sum(axis=1, keepdims=True) - proj * proj, 0.0)
+    score = np.where(near, radial, np.inf)
+    ids = np.argmin(score, axis=0)
+    if len(np.unique(ids)) < len(ids):  # coarse meshes (a 12-triangle cube): distinct, greedily
+        used: set[int] = set()
+        for c in range(len(ids)):
+            ranked = np.argsort(score[:, c], kind="stable")
+            ids[c] = next(int(i) for i in ranked if int(i) not in used)
+            used.add(int(ids[c]))
+    return ids
 
 
 def principal_axes(vertices: np.ndarray, faces: np.ndarray | None = None, degenerate_tol: float = 0.02):
@@ -132,8 +159,7 @@ class PinsStage(Stage):
             else:
                 axes3, evals = np.eye(3), None
             channel_axes = np.repeat(axes3, 2, axis=0) * np.tile([1.0, -1.0], 3)[:, None]
-            proj = (v - centroid) @ channel_axes.T  # (N, 6)
-            ids = np.argmax(proj, axis=0)
+            ids = extreme_vertices(v - centroid, channel_axes, cfg.extreme_band)
             names = LABEL_NAMES
         else:
             if cfg.method == "ids":
