@@ -1,7 +1,7 @@
 """Polycube labelings side by side: field pipelines vs the graph-cut baseline.
 
-Runs each pipeline (default ``pipelines/polycube.yaml``, ``pipelines/graphcut.yaml`` and,
-when present, ``pipelines/polycube_robust.yaml``) over every mesh of a folder (default
+Runs each pipeline (default ``pipelines/polycube.yaml``, ``pipelines/graphcut.yaml`` and
+``pipelines/graphcut_repair.yaml``) over every mesh of a folder (default
 ``../shared/meshes``) with the ``relupipe run`` CLI, one subprocess per run, and prints per
 mesh and pipeline: valid, fidelity (area-weighted n . axis), charts, planarity (mean RMS per
 boundary over the bbox diagonal), area distortion of the polycube map, and seconds (total of
@@ -72,9 +72,8 @@ def summarize(run_dir: Path) -> dict:
     return row
 
 
-#: Per-pipeline overrides the benchmark applies: polycube.yaml's default pins are the
-#: bundled L-block's face centres, so other shapes get the PCA extremes.
-OVERRIDES = {"polycube": ["pins.method=pca"]}
+#: Per-pipeline --set overrides the benchmark applies (none: every pipeline runs on its defaults).
+OVERRIDES: dict[str, list[str]] = {}
 
 
 def run_one(pipeline: Path, mesh: Path, out: Path, timeout: float) -> tuple[dict | None, str]:
@@ -119,8 +118,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     pipelines = args.pipelines or [p for p in (ROOT / "pipelines" / "polycube.yaml", ROOT / "pipelines" / "graphcut.yaml",
-                                               ROOT / "pipelines" / "graphcut_repair.yaml",
-                                               ROOT / "pipelines" / "polycube_robust.yaml") if p.exists()]
+                                               ROOT / "pipelines" / "graphcut_repair.yaml") if p.exists()]
     meshes = sorted(p for p in args.meshes.iterdir() if p.suffix.lower() in MESH_EXT)
     if args.only:
         meshes = [p for p in meshes if args.only in p.name]

@@ -4,7 +4,7 @@ description: >
   feature edges kept) gives the labels room, graph cut with Evocube's costs labels the faces,
   the repair stage removes opposite-label boundaries, small / under-connected charts and bad
   corners; then charts, polycube, renders and exports. The fast, valid baseline that
-  polycube_robust.yaml refines with the field.
+  polycube.yaml refines it with the field.
 vars:
   input: samples/lblock.obj
 stages:

@@ -1,34 +1,43 @@
 name: polycube
 description: >
-  The whole chain, load to export: clean the mesh, pin one vertex per label, optimize the
-  6-channel field (normal-driven initialization, normal fidelity + feature-aware smoothness +
-  per-component boundary planarity), cut the mesh along the exact argmax boundaries
-  f_i = f_j inside triangles (conforming cut mesh), build the chart graph and its validity,
-  deform the cut mesh into a polycube, render and export. On the bundled L-block it runs in
-  well under a minute on a laptop CPU.
-  The default pins are the L-block's face centres (box-like shapes tie at bbox corners under
-  the pca / bbox pins); for another input use e.g. --set pins.method=pca.
+  The default chain, load to export, for real shapes (CAD and organic). The mesh is remeshed isotropically
+  (2% of the bbox diagonal, feature edges kept) so that labels have room; a graph cut with
+  Evocube's costs, repaired to validity (repair stage), initializes the 6-channel field
+  (labels initializer, pins inside the labeled charts: label_pins); a short optimization with the surface-aware losses (normal fidelity,
+  feature-aware smoothness, per-component boundary planarity) moves the boundaries inside
+  triangles; the exact argmax boundaries cut the mesh; a last repair fixes the labeling if
+  the optimization broke validity (the charts are then those of the face labels). Every
+  option is scale-free (bbox diagonal, edge-weight sums), none is tuned per mesh.
 vars:
   input: samples/lblock.obj
 stages:
   - type: load
     path: ${input}
   - type: clean
-  - type: pins
-    method: points
-    points: [[2.0, 0.5, 0.5], [0.0, 1.0, 0.5], [1.0, 2.0, 0.5], [1.0, 0.0, 0.5], [1.0, 1.0, 1.0], [1.0, 1.0, 0.0]]
+  - type: remesh
+    edge_percent: 2.0
+  - type: graphcut
+  - type: repair
+  - type: label_pins
   - type: optimize
-    iterations: 30
-    initializer: normals
-    beta_start: 10.0
-    beta_end: 40.0
+    iterations: 100
+    initializer: labels
+    init_options: {smooth: 0}
+    lr: 0.01
+    schedule: constant
+    beta_start: 20.0
+    beta_end: 20.0
     progress: false
+    plot: false
+    evaluate: false
     losses:
       - {type: normal_fidelity, weight: 1.0}
-      - {type: feature_smoothness, weight: 1.0}
+      - {type: feature_smoothness, weight: 0.5}
+      - {type: component_planarity, weight: 2000.0, options: {refresh: 10}}
   - type: boundaries
+  - type: repair
+    name: repair_final
   - type: charts
   - type: polycube
   - type: render
-    backend: matplotlib  # auto: open3d's offscreen renderer when it starts (slow to start here)
   - type: export
