@@ -22,13 +22,11 @@ stages:
   - type: optimize
     iterations: 100
     initializer: labels
-    init_options: {smooth: 0}
-    lr: 0.01
+    init_options: {smooth: 0, ties: true}  # start exactly on the repaired labeling's edges
+    lr: 0.002  # Adam moves every value by about lr per step, gradient or not
     schedule: constant
     beta_start: 20.0
     beta_end: 20.0
-    progress: false
-    plot: false
     evaluate: false
     losses:
       - {type: normal_fidelity, weight: 1.0}

@@ -125,3 +125,25 @@ def test_labels_initializer_reproduces_labels():
     f = field_from_labels(m, labels, smooth=2)
     face_arg = np.argmax(f[m.faces].mean(axis=1), axis=1)
     assert (face_arg == labels).mean() > 0.95
+
+
+def test_labels_init_with_ties_puts_the_boundary_on_the_labeling_edges():
+    """ties=True: the exact argmax boundary of the start field is the labeling's own edges."""
+    from relupipe.cut import cut_by_field
+    from relupipe.generators import lblock
+
+    m = lblock()
+    labels = np.argmax(m.face_normals @ LABEL_AXES.T, axis=1)
+
+    def mislabelled_area(field):
+        cut = cut_by_field(m, field)
+        sub = cut.mesh.face_attributes
+        wrong = sub["label"] != labels[sub["parent"]]
+        return cut.mesh.face_areas[wrong].sum() / m.area
+
+    # exact ties: only the cut's tie-break slivers at corners (about 1e-11 of the area) differ
+    assert mislabelled_area(field_from_labels(m, labels, smooth=0, ties=True, tie_offset=0)) < 1e-9
+    # the default offset keeps the boundary within ~1e-3 of an edge: ~1e-6 of the area moves
+    assert mislabelled_area(field_from_labels(m, labels, smooth=0, ties=True)) < 2e-6
+    # the vote average instead cuts through the faces next to every boundary
+    assert mislabelled_area(field_from_labels(m, labels, smooth=0)) > 1e-4

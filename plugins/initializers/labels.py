@@ -24,10 +24,20 @@ class LabelsInitConfig(StageConfig):
     smooth: int = Field(0, ge=0, description="rounds of neighbour averaging of the vertex votes (each costs some fidelity)")
     scale: float = Field(1.0, gt=0, description="multiplies the votes")
     repair: bool = Field(True, description="repair the graph-cut labeling when no labels are given")
+    ties: bool = Field(False, description="+1 on every label a vertex touches, -1 elsewhere: exact ties on chart "
+                       "boundaries (less tie_offset x the label's missing area share), so the argmax "
+                       "boundary starts on the labeling's edges")
+    tie_offset: float = Field(1e-3, ge=0, lt=1, description="ties: breaks exact ties; the start boundary lies "
+                              "within about this fraction of an edge from the labeling's edges")
 
 
-def field_from_labels(mesh, labels: np.ndarray, C: int = 6, smooth: int = 2) -> np.ndarray:
-    """(N, C) vertex field whose argmax reproduces a per-face labeling (up to half an edge)."""
+def field_from_labels(mesh, labels: np.ndarray, C: int = 6, smooth: int = 2, ties: bool = False,
+                      tie_offset: float = 1e-3) -> np.ndarray:
+    """(N, C) vertex field whose argmax reproduces a per-face labeling.
+
+    Votes averaged to vertices reproduce it up to half an edge; with ``ties`` every label a
+    vertex touches gets +1, so the argmax boundary lies exactly on the labeling's edges.
+    """
     import scipy.sparse as sp
 
     labels = np.asarray(labels, dtype=np.int64)
@@ -39,6 +49,12 @@ def field_from_labels(mesh, labels: np.ndarray, C: int = 6, smooth: int = 2) -> 
                       shape=(N, mesh.n_faces)).tocsr()
     deg = np.asarray(P.sum(axis=1)).ravel()
     f = (P @ votes) / np.maximum(deg, 1e-300)[:, None]
+    if ties:
+        # +1 on each label the vertex touches (mean vote above -1), less tie_offset times the
+        # share of the vertex's area that label lacks: the boundary starts within about
+        # tie_offset of an edge length from the labeling's edges, never in an exact tie
+        share = (f + 1.0) / 2.0
+        f = np.where(share > 1e-9, 1.0 - tie_offset * (1.0 - share), -1.0)
     if smooth:
         e = mesh.edges
         A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
@@ -65,5 +81,6 @@ class LabelsInit(Initializer):
 
                 labels, _ = repair_labels(mesh, labels)
         C = pins.n_channels if pins is not None else 6
-        f = self.config.scale * field_from_labels(mesh, labels, C, self.config.smooth)
+        f = self.config.scale * field_from_labels(mesh, labels, C, self.config.smooth,
+                                                        self.config.ties, self.config.tie_offset)
         return self.impose(f, pins) if pins is not None else f
