@@ -44,18 +44,27 @@ from ._contour_options import ContourOptions  # noqa: F401  (re-exported)
 EPS = 1e-8
 
 
+_INDEX: dict = {}  # (kind, C, device) -> index tensors; shared, never modified
+
+
 def pair_index(c: int, device) -> torch.Tensor:
-    """(P, 2) channel pairs i < j."""
-    return torch.triu_indices(c, c, 1, device=device).T.contiguous()
+    """(P, 2) channel pairs i < j (cached per C and device)."""
+    key = ("pairs", c, str(device))
+    if key not in _INDEX:
+        _INDEX[key] = torch.triu_indices(c, c, 1, device=device).T.contiguous()
+    return _INDEX[key]
 
 
 def triple_index(c: int, device) -> tuple[torch.Tensor, torch.Tensor]:
     """(T, 3) channel triples c0 < c1 < c2 and (T, 3) the pair ids of (c0,c1), (c0,c2), (c1,c2)."""
-    pid = {p: k for k, p in enumerate(combinations(range(c), 2))}
-    trip = list(combinations(range(c), 3))
-    tp = [[pid[(a, b)], pid[(a, d)], pid[(b, d)]] for a, b, d in trip]
-    t = torch.tensor(trip, dtype=torch.long, device=device).reshape(-1, 3)
-    return t, torch.tensor(tp, dtype=torch.long, device=device).reshape(-1, 3)
+    key = ("triples", c, str(device))
+    if key not in _INDEX:
+        pid = {p: k for k, p in enumerate(combinations(range(c), 2))}
+        trip = list(combinations(range(c), 3))
+        tp = [[pid[(a, b)], pid[(a, d)], pid[(b, d)]] for a, b, d in trip]
+        t = torch.tensor(trip, dtype=torch.long, device=device).reshape(-1, 3)
+        _INDEX[key] = (t, torch.tensor(tp, dtype=torch.long, device=device).reshape(-1, 3))
+    return _INDEX[key]
 
 
 def positions(mt, normalize: bool) -> torch.Tensor:
@@ -189,12 +198,6 @@ def edge_crossings(field, edges, pairs, beta: float, visible: bool, om=None):
     return w, alpha
 
 
-def edge_points(V, edges, alpha):
-    """(E, P, 3) crossing points (only for code that needs them explicitly)."""
-    va, vb = V[edges[:, 0]], V[edges[:, 1]]
-    return va[:, None, :] + alpha[..., None] * (vb - va)[:, None, :]
-
-
 def edge_moments(w, alpha, geo, eidx):
     """Per pair: total weight (P,), weighted sum (P, 3), weighted second moment (P, 3, 3), by GEMMs."""
     va, dv, ABD = geo
@@ -216,15 +219,21 @@ def sym3(s6):
     return torch.stack([r0, r1, r2], dim=1)
 
 
-def edge_residuals(alpha, geo, eidx, n, mu):
-    """(E, P) signed distances n_p . (p - mu_p) of the crossing points to each pair's plane."""
-    va, dv, _ = geo
-    if eidx is not None:
-        va, dv = va[eidx], dv[eidx]
-    return va @ n.T + alpha * (dv @ n.T) - (n * mu).sum(-1)[None, :]
-
-
 _PERMS = list(permutations(range(3)))
+
+
+def _cramer(h1, h2, sharpness: float):
+    """Barycentric (a, b, g) where both linear functions vanish (corner values h (..., 3, ...) on
+    dim 1), by Cramer's rule, and the soft inside-the-triangle test."""
+    axy, bxy, xxy = h1[:, 0] - h1[:, 2], h1[:, 1] - h1[:, 2], -h1[:, 2]
+    axz, bxz, xxz = h2[:, 0] - h2[:, 2], h2[:, 1] - h2[:, 2], -h2[:, 2]
+    det = axy * bxz - bxy * axz
+    det = det + torch.where(det >= 0, EPS, -EPS)
+    a = (xxy * bxz - bxy * xxz) / det
+    b = (axy * xxz - xxy * axz) / det
+    g = 1 - a - b
+    inside = torch.sigmoid(sharpness * a) * torch.sigmoid(sharpness * b) * torch.sigmoid(sharpness * g)
+    return a, b, inside
 
 
 def triple_crossings(field, V, faces, triples, beta_t: float, sharpness: float, symmetric: bool):
@@ -237,16 +246,7 @@ def triple_crossings(field, V, faces, triples, beta_t: float, sharpness: float, 
     """
     fv = field[faces]  # (M, 3, C)
     c0, c1, c2 = triples[:, 0], triples[:, 1], triples[:, 2]
-    h1 = fv[:, :, c0] - fv[:, :, c1]  # (M, 3, T)
-    h2 = fv[:, :, c0] - fv[:, :, c2]
-    axy, bxy, xxy = h1[:, 0] - h1[:, 2], h1[:, 1] - h1[:, 2], -h1[:, 2]
-    axz, bxz, xxz = h2[:, 0] - h2[:, 2], h2[:, 1] - h2[:, 2], -h2[:, 2]
-    det = axy * bxz - bxy * axz
-    det = det + torch.where(det >= 0, EPS, -EPS)
-    a = (xxy * bxz - bxy * xxz) / det
-    b = (axy * xxz - xxy * axz) / det
-    g = 1 - a - b
-    inside = torch.sigmoid(sharpness * a) * torch.sigmoid(sharpness * b) * torch.sigmoid(sharpness * g)
+    a, b, inside = _cramer(fv[:, :, c0] - fv[:, :, c1], fv[:, :, c0] - fv[:, :, c2], sharpness)  # (M, T)
     pi = torch.softmax(beta_t * fv, dim=-1)  # (M, 3, C)
     pm = pi[:, :, triples]  # (M, 3 corners, T, 3 slots)
     if symmetric:
@@ -286,16 +286,7 @@ def triple_crossings_top(field, V, faces, triples, tid, beta_t: float, sharpness
     fv = field[faces]  # (M, 3, C)
     ch = triples[tid]  # (M, 3)
     sel = fv.gather(2, ch[:, None, :].expand(-1, 3, -1))  # (M, 3 corners, 3 channels)
-    h1 = sel[:, :, 0] - sel[:, :, 1]  # (M, 3)
-    h2 = sel[:, :, 0] - sel[:, :, 2]
-    axy, bxy, xxy = h1[:, 0] - h1[:, 2], h1[:, 1] - h1[:, 2], -h1[:, 2]
-    axz, bxz, xxz = h2[:, 0] - h2[:, 2], h2[:, 1] - h2[:, 2], -h2[:, 2]
-    det = axy * bxz - bxy * axz
-    det = det + torch.where(det >= 0, EPS, -EPS)
-    a = (xxy * bxz - bxy * xxz) / det
-    b = (axy * xxz - xxy * axz) / det
-    g = 1 - a - b
-    inside = torch.sigmoid(sharpness * a) * torch.sigmoid(sharpness * b) * torch.sigmoid(sharpness * g)
+    a, b, inside = _cramer(sel[:, :, 0] - sel[:, :, 1], sel[:, :, 0] - sel[:, :, 2], sharpness)  # (M,)
     pi = torch.softmax(beta_t * fv, dim=-1).gather(2, ch[:, None, :].expand(-1, 3, -1))  # (M, 3, 3)
     if symmetric:
         perms = torch.tensor(_PERMS, device=field.device)
@@ -356,14 +347,6 @@ def prepare(field):
     return f
 
 
-def select_edges(active, f, mt, ctx, pairs, om, triple_beta=None, want_faces=False):
-    """(edge ids or None for all, edges (E, 2), faces or None)."""
-    if active is None:
-        return None, mt.edges, (mt.F if want_faces else None)
-    e_idx, f_idx = active.update(f, mt, ctx.beta, ctx.step, triple_beta, want_faces, pairs, om)
-    return e_idx, mt.edges[e_idx], (mt.F[f_idx] if want_faces else None)
-
-
 class Crossings:
     """Soft edge crossings of all channel pairs, on a dense (E, P) grid or as sparse entries.
 
@@ -404,6 +387,17 @@ class Crossings:
             w = w * torch.sigmoid(ctx.beta * (ga + alpha * (gb - ga)))
         self.w, self.alpha = w, alpha
 
+    @classmethod
+    def of(cls, f, ctx, pairs, active, opts, V=None, om=None) -> "Crossings":
+        """The crossings a contour loss with options ``opts`` sees: positions, edge geometry and
+        the visibility maxima (``V`` and ``om`` when the caller already has them)."""
+        mt = ctx.mesh
+        if V is None:
+            V = positions(mt, opts.normalize)
+        if om is None and opts.visible and f.shape[1] > 2:
+            om = other_max(f, pairs)
+        return cls(f, mt, edge_geometry(mt, V), pairs, ctx, active, opts.visible, om)
+
     @property
     def sparse(self) -> bool:
         return self.e is not None
@@ -442,6 +436,14 @@ class Crossings:
     def pair_values(self, x):
         """Broadcast a per-pair (P,) tensor to the crossings' shape."""
         return x[None, :] if not self.sparse else x[self.p]
+
+
+def plane_eigenvalues(W, S1, S2, opts):
+    """Per pair: smallest eigenvalue of the weighted crossing covariance (the weighted mean squared
+    distance to the best plane), scaled by W / (W + weight_floor); gradient through eigvalsh."""
+    _, cov = covariance(W, S1, S2)
+    lam = torch.linalg.eigvalsh(0.5 * (cov + cov.transpose(-1, -2)))[:, 0].clamp_min(0.0)
+    return lam * (W / denominator(W, opts))
 
 
 def denominator(W, opts):

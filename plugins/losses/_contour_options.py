@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from relupipe.stage import StageConfig
 
@@ -23,3 +23,9 @@ class ContourOptions(StageConfig):
                                "thesis's eps): a pair with less than about one crossing's weight fades out "
                                "instead of counting as much as a real boundary")
     reduction: str = Field("sum", pattern="^(sum|mean)$", description="over channel pairs: sum (thesis) | mean")
+
+    @model_validator(mode="after")
+    def _active_needs_visible(self):
+        if self.active_set and not self.visible:
+            raise ValueError("active_set needs visible: true (raw thesis weights are large far from the boundaries)")
+        return self

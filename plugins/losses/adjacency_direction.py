@@ -10,7 +10,7 @@ of the weighted crossing covariance (eq. 4.84). Options as for ``contour``.
 
 from __future__ import annotations
 
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from relupipe.loss import Loss
 
@@ -21,12 +21,6 @@ class AdjacencyDirectionConfig(ContourOptions):
     plane_weight: float = Field(1.0, ge=0, description="weight of the plane term sum_pairs lambda_min (eq. 4.84)")
     normalize_gradients: bool = Field(True, description="compare unit gradient directions (false: raw gradients)")
 
-    @model_validator(mode="after")
-    def _check(self):
-        if self.active_set and not self.visible:
-            raise ValueError("active_set needs visible: true")
-        return self
-
 
 class AdjacencyDirection(Loss):
     """Alignment of channel-difference gradients across adjacent triangles at soft crossings."""
@@ -34,8 +28,6 @@ class AdjacencyDirection(Loss):
     Config = AdjacencyDirectionConfig
 
     def setup(self, ctx) -> None:
-        import torch
-
         from . import _contour as K
 
         from relupipe.field import face_gradient_operator
@@ -44,7 +36,6 @@ class AdjacencyDirection(Loss):
         V = K.positions(mt, self.config.normalize)
         self.G = face_gradient_operator(V, mt.F).float()  # (M, 3, 3)
         self.active = K.ActiveSet(self.config) if self.config.active_set else None
-        self._pairs = None
 
     def __call__(self, field, ctx):
         import torch
@@ -55,13 +46,9 @@ class AdjacencyDirection(Loss):
         with torch.autocast(device_type=field.device.type, enabled=False):
             f = K.prepare(field)
             c = f.shape[1]
-            if self._pairs is None or int(self._pairs.max()) >= c:
-                self._pairs = K.pair_index(c, f.device)
-            pairs = self._pairs
+            pairs = K.pair_index(c, f.device)
             mt = ctx.mesh
-            geo = K.edge_geometry(mt, K.positions(mt, cfg.normalize))
-            om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
-            cr = K.Crossings(f, mt, geo, pairs, ctx, self.active, cfg.visible, om)
+            cr = K.Crossings.of(f, ctx, pairs, self.active, cfg)
             if cr.sparse:
                 e, p, w = cr.e, cr.p, cr.w
             else:  # flatten the (E, P) grid into entries
@@ -88,9 +75,6 @@ class AdjacencyDirection(Loss):
             num = torch.zeros(P, dtype=w.dtype, device=w.device).index_add(0, p, w * (dd * dd).sum(-1))
             loss = K.reduce_pairs(num / K.denominator(W, cfg), cfg.reduction)
             if cfg.plane_weight > 0:
-                W_, S1, S2 = cr.moments()
-                _, cov = K.covariance(W_, S1, S2)
-                lam = torch.linalg.eigvalsh(0.5 * (cov + cov.transpose(-1, -2)))[:, 0].clamp_min(0.0)
-                lam = lam * (W_ / K.denominator(W_, cfg))
+                lam = K.plane_eigenvalues(*cr.moments(), cfg)
                 loss = loss + cfg.plane_weight * K.reduce_pairs(lam, cfg.reduction)
             return loss

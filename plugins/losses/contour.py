@@ -18,7 +18,7 @@ See ``plugins/losses/_contour.py`` for the visibility gate and the exact active 
 
 from __future__ import annotations
 
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from relupipe.loss import Loss
 
@@ -35,12 +35,6 @@ class ContourConfig(ContourOptions):
     symmetric_triples: bool = Field(True, description="sum the corner-channel assignment over all 6 orders "
                                                       "(false: the thesis's corner-ordered product)")
 
-    @model_validator(mode="after")
-    def _check(self):
-        if self.active_set and not self.visible:
-            raise ValueError("active_set needs visible: true (raw thesis weights are large far from the boundaries)")
-        return self
-
 
 class Contour(Loss):
     """Thesis contour alignment: edge crossings + triple points, weighted plane fit per channel pair."""
@@ -51,16 +45,6 @@ class Contour(Loss):
         from . import _contour as K
 
         self.active = K.ActiveSet(self.config) if self.config.active_set else None
-        self._idx = None
-
-    def _index(self, c, device):
-        from . import _contour as K
-
-        if self._idx is None or self._idx[0] != c:
-            pairs = K.pair_index(c, device)
-            trip, tp = K.triple_index(c, device)
-            self._idx = (c, pairs, trip, tp)
-        return self._idx[1:]
 
     def __call__(self, field, ctx):
         import torch
@@ -73,8 +57,8 @@ class Contour(Loss):
             c = f.shape[1]
             mt = ctx.mesh
             V = K.positions(mt, cfg.normalize)
-            geo = K.edge_geometry(mt, V)
-            pairs, trip, tp = self._index(c, f.device)
+            pairs = K.pair_index(c, f.device)
+            trip, tp = K.triple_index(c, f.device)
             beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
             use_triples = cfg.triples != "none" and c >= 3
             om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
@@ -82,7 +66,7 @@ class Contour(Loss):
             if self.active is not None and use_triples:
                 self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
                 faces = mt.F[self.active.faces]
-            cr = K.Crossings(f, mt, geo, pairs, ctx, self.active, cfg.visible, om)
+            cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
             W, S1, S2 = cr.moments()
             if use_triples and cfg.triples == "top":
                 tid = K.top_triples(f, faces, c)

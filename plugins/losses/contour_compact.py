@@ -10,7 +10,6 @@ pass: the cheapest contour term. Options as for ``contour`` (visibility gate, ac
 
 from __future__ import annotations
 
-from pydantic import model_validator
 
 from relupipe.loss import Loss
 
@@ -18,11 +17,7 @@ from ._contour_options import ContourOptions
 
 
 class ContourCompactConfig(ContourOptions):
-    @model_validator(mode="after")
-    def _check(self):
-        if self.active_set and not self.visible:
-            raise ValueError("active_set needs visible: true")
-        return self
+    """The shared contour options."""
 
 
 class ContourCompact(Loss):
@@ -34,7 +29,6 @@ class ContourCompact(Loss):
         from . import _contour as K
 
         self.active = K.ActiveSet(self.config) if self.config.active_set else None
-        self._pairs = None
 
     def __call__(self, field, ctx):
         import torch
@@ -44,14 +38,6 @@ class ContourCompact(Loss):
         cfg = self.config
         with torch.autocast(device_type=field.device.type, enabled=False):
             f = K.prepare(field)
-            c = f.shape[1]
-            if self._pairs is None or int(self._pairs.max()) >= c:
-                self._pairs = K.pair_index(c, f.device)
-            mt = ctx.mesh
-            geo = K.edge_geometry(mt, K.positions(mt, cfg.normalize))
-            om = K.other_max(f, self._pairs) if cfg.visible and c > 2 else None
-            W, S1, S2 = K.Crossings(f, mt, geo, self._pairs, ctx, self.active, cfg.visible, om).moments()
-            _, cov = K.covariance(W, S1, S2)
-            cov = 0.5 * (cov + cov.transpose(-1, -2))
-            lam = torch.linalg.eigvalsh(cov)[:, 0].clamp_min(0.0)
-            return K.reduce_pairs(lam * (W / K.denominator(W, cfg)), cfg.reduction)
+            pairs = K.pair_index(f.shape[1], f.device)
+            W, S1, S2 = K.Crossings.of(f, ctx, pairs, self.active, cfg).moments()
+            return K.reduce_pairs(K.plane_eigenvalues(W, S1, S2, cfg), cfg.reduction)

@@ -19,7 +19,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from relupipe.errors import StageError
 from relupipe.loss import Loss
@@ -30,12 +30,6 @@ from ._contour_options import ContourOptions
 
 class PlaneOffsetsConfig(ContourOptions):
     normals: Literal["bisector", "channel"] = Field("bisector", description="bisector (per pair) | channel (per channel)")
-
-    @model_validator(mode="after")
-    def _check(self):
-        if self.active_set and not self.visible:
-            raise ValueError("active_set needs visible: true")
-        return self
 
 
 class PlaneOffsets(Loss):
@@ -82,11 +76,7 @@ class PlaneOffsets(Loss):
         cfg = self.config
         with torch.autocast(device_type=field.device.type, enabled=False):
             f = K.prepare(field)
-            mt = ctx.mesh
-            V = K.positions(mt, cfg.normalize)
-            geo = K.edge_geometry(mt, V)
-            om = K.other_max(f, self.pairs) if cfg.visible and f.shape[1] > 2 else None
-            cr = K.Crossings(f, mt, geo, self.pairs, ctx, self.active, cfg.visible, om)
+            cr = K.Crossings.of(f, ctx, self.pairs, self.active, cfg)
             w = cr.w
             W = cr.per_pair(w)
             if cfg.normals == "bisector":
