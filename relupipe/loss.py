@@ -42,11 +42,6 @@ class Loss:
     def __call__(self, field, ctx: "LossContext"):  # pragma: no cover - interface
         raise NotImplementedError
 
-    @classmethod
-    def summary(cls) -> str:
-        doc = (cls.__doc__ or "").strip()
-        return doc.splitlines()[0] if doc else ""
-
 
 class LossSpec(StageConfig):
     """One term of an objective: which loss, its weight and its schedule."""

@@ -36,11 +36,6 @@ class Stage:
     def run(self, state) -> None:  # pragma: no cover - interface
         raise NotImplementedError
 
-    @classmethod
-    def summary(cls) -> str:
-        doc = (cls.__doc__ or "").strip()
-        return doc.splitlines()[0] if doc else ""
-
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.config!r})"
 

@@ -28,8 +28,3 @@ class Initializer:
     def impose(field: np.ndarray, pins) -> np.ndarray:
         field[pins.vertices] = pins.values
         return field
-
-    @classmethod
-    def summary(cls) -> str:
-        doc = (cls.__doc__ or "").strip()
-        return doc.splitlines()[0] if doc else ""
