@@ -5,6 +5,15 @@ The CLI prints ``str(error)`` on one line and exits non-zero; tracebacks only wi
 
 from __future__ import annotations
 
+import difflib
+from typing import Iterable
+
+
+def did_you_mean(word: str, choices: Iterable[str], fallback: str = "") -> str:
+    """``"; did you mean 'x'?"`` for the closest of ``choices``, else ``fallback``."""
+    close = difflib.get_close_matches(str(word), list(choices), n=1)
+    return f"; did you mean '{close[0]}'?" if close else fallback
+
 
 class RelupipeError(Exception):
     """A user-facing error naming where it happened: file, line, stage and field."""

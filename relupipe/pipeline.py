@@ -16,7 +16,6 @@ Loading is two-phase: every stage type is resolved and every stage's options val
 
 from __future__ import annotations
 
-import difflib
 import os
 import re
 import shutil
@@ -30,7 +29,7 @@ from pydantic import ValidationError
 
 from . import registry
 from .atomic import write_json
-from .errors import PipelineError, RelupipeError, StageError
+from .errors import PipelineError, RelupipeError, StageError, did_you_mean
 from .stage import Stage
 from .state import State
 
@@ -120,8 +119,7 @@ def substitute(value: Any, variables: dict[str, Any], file: str | None, line: in
 
 def _lookup(name: str, variables: dict[str, Any], file, line):
     if name not in variables:
-        close = difflib.get_close_matches(name, list(variables), n=1)
-        hint = f"; did you mean '{close[0]}'?" if close else ""
+        hint = did_you_mean(name, variables)
         raise PipelineError(f"unknown variable '${{{name}}}'{hint} (set it with --var {name}=VALUE)",
                             file=file, line=line)
     return variables[name]
@@ -247,8 +245,7 @@ def _apply_override(entries: list[StageEntry], key: str, value: Any) -> None:
     else:
         matches = [e for e in entries if e.name == target] or [e for e in entries if e.type == target]
     if not matches:
-        close = difflib.get_close_matches(target, [e.name for e in entries], n=1)
-        hint = f"; did you mean '{close[0]}'?" if close else ""
+        hint = did_you_mean(target, [e.name for e in entries])
         raise PipelineError(f"--set {key}: no stage named '{target}'{hint}")
     if len(matches) > 1:
         raise PipelineError(f"--set {key}: {len(matches)} stages are named '{target}'; use {target}#1, {target}#2, ...")
@@ -296,8 +293,8 @@ def pydantic_problem(err: dict, config_cls, *, file, stage, line_of: Callable[[A
     line = line_of(loc[0]) if loc else line_of(None)
     if err.get("type") == "extra_forbidden":
         known = list(config_cls.model_fields)
-        close = difflib.get_close_matches(loc[-1], known, n=1) if loc else []
-        hint = f"; did you mean '{close[0]}'?" if close else f"; options: {', '.join(known) or '(none)'}"
+        options = f"; options: {', '.join(known) or '(none)'}"
+        hint = did_you_mean(loc[-1], known, options) if loc else options
         msg = f"unknown option{hint}"
     else:
         msg = err.get("msg", "invalid value")

@@ -13,12 +13,11 @@ metadata only; a plugin module is imported when its class is asked for.
 
 from __future__ import annotations
 
-import difflib
 import importlib
 from functools import lru_cache
 from importlib.metadata import EntryPoint, entry_points
 
-from .errors import PipelineError
+from .errors import PipelineError, did_you_mean
 
 GROUPS = {"stage": "relupipe.stages", "loss": "relupipe.losses", "initializer": "relupipe.initializers"}
 
@@ -57,8 +56,7 @@ def resolve(name: str, kind: str = "stage"):
     ep = entry_point(kind, name)
     if ep is None:
         known = names(kind)
-        close = difflib.get_close_matches(name, known, n=1)
-        hint = f"; did you mean '{close[0]}'?" if close else f"; known: {', '.join(known)}"
+        hint = did_you_mean(name, known, f"; known: {', '.join(known)}")
         raise PipelineError(f"unknown {kind} type '{name}'{hint}", field="type")
     try:
         return ep.load()
