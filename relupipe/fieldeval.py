@@ -29,20 +29,13 @@ def area_fractions(mesh, field: np.ndarray) -> np.ndarray:
 
 def region_components(mesh, labels: np.ndarray, n_labels: int) -> np.ndarray:
     """(n_labels,) number of edge-connected face components carrying each label."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
+    from .charts import face_charts
 
-    labels = np.asarray(labels)
-    adj = mesh.face_adjacency
-    same = labels[adj[:, 0]] == labels[adj[:, 1]]
-    a = adj[same]
-    m = mesh.n_faces
-    g = sp.coo_matrix((np.ones(len(a)), (a[:, 0], a[:, 1])), shape=(m, m))
-    _, comp = connected_components(g, directed=False)
-    out = np.zeros(n_labels, dtype=np.int64)
-    for lab in range(n_labels):
-        out[lab] = len(np.unique(comp[labels == lab]))
-    return out
+    labels = np.asarray(labels, dtype=np.int64)
+    chart, n = face_charts(mesh, labels)
+    chart_label = np.empty(n, dtype=np.int64)
+    chart_label[chart] = labels
+    return np.bincount(chart_label, minlength=n_labels)[:n_labels]
 
 
 def boundary_crossings(mesh, field: np.ndarray):

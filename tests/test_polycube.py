@@ -10,15 +10,19 @@ from conftest import shared_mesh
 from plugins.stages.polycube import (
     Polycube,
     _axis_system,
-    face_charts,
     map_distortion,
     orientation_check,
     polycube_deform,
     polycube_metrics,
     singular_values_2x2,
 )
+from relupipe.charts import face_charts as chart_ids_and_count
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
+
+
+def face_charts(mesh, labels):
+    return chart_ids_and_count(mesh, labels)[0]
 
 
 def coordinate_field(V):

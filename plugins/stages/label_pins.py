@@ -15,23 +15,20 @@ from __future__ import annotations
 
 import numpy as np
 
+from relupipe.charts import face_charts
 from relupipe.stage import Stage, StageConfig
 
 
 def pins_from_labels(mesh, labels: np.ndarray) -> np.ndarray:
     """(6,) vertex id per label: deepest vertex of the label's largest chart."""
     import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components, dijkstra
+    from scipy.sparse.csgraph import dijkstra
 
     from relupipe.state import LABEL_AXES
 
     labels = np.asarray(labels, dtype=np.int64)
     F, N, M = mesh.faces, mesh.n_vertices, mesh.n_faces
-    ef = mesh.edge_faces
-    inner = ef[ef[:, 1] >= 0]
-    same = labels[inner[:, 0]] == labels[inner[:, 1]]
-    g = sp.coo_matrix((np.ones(int(same.sum())), (inner[same, 0], inner[same, 1])), shape=(M, M))
-    _, chart = connected_components(g, directed=False)
+    chart, _ = face_charts(mesh, labels)
     area = np.bincount(chart, weights=mesh.face_areas)
     # vertex -> set of charts: a vertex is interior to chart k when all its faces are in k
     vc_min = np.full(N, np.iinfo(np.int64).max)

@@ -51,6 +51,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from relupipe.charts import face_charts
 from relupipe.stage import Stage, StageConfig
 
 #: Faces whose polycube area is below this fraction of (bbox diagonal)^2 are degenerate.
@@ -147,20 +148,6 @@ def map_distortion(V1, V2, F, *, cap: float = 1e8) -> dict[str, float]:
 # ----------------------------------------------------------------------------------------------
 # charts and orientation checks
 # ----------------------------------------------------------------------------------------------
-def face_charts(mesh, labels: np.ndarray) -> np.ndarray:
-    """(M,) chart id per face: connected components of same-label faces over edges."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    adj = mesh.face_adjacency
-    same = labels[adj[:, 0]] == labels[adj[:, 1]]
-    a, b = adj[same, 0], adj[same, 1]
-    M = mesh.n_faces
-    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(M, M))
-    _, comp = connected_components(g, directed=False)
-    return comp.astype(np.int64)
-
-
 def orientation_check(V: np.ndarray, F: np.ndarray, labels: np.ndarray, scale: float) -> dict:
     """Flipped (normal against the label axis) and degenerate (zero-area) faces of ``V``."""
     from relupipe.state import LABEL_AXES
@@ -333,7 +320,7 @@ def polycube_deform(
     F = np.asarray(mesh.faces, dtype=np.int64)
     labels = np.asarray(labels, dtype=np.int64)
     if charts is None:
-        charts = face_charts(mesh, labels)
+        charts, _ = face_charts(mesh, labels)
     charts = np.asarray(charts, dtype=np.int64)
     M = len(F)
     diag = float(np.linalg.norm(V0.max(0) - V0.min(0))) or 1.0
@@ -450,7 +437,7 @@ def source_mesh(state):
         labels = np.asarray(labels, dtype=np.int64)
         charts = None
     if charts is None:
-        charts = face_charts(mesh, labels)
+        charts, _ = face_charts(mesh, labels)
     return mesh, labels, np.asarray(charts, dtype=np.int64)
 
 
