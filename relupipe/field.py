@@ -107,6 +107,16 @@ def _pad3(v: torch.Tensor) -> torch.Tensor:
 # activations
 
 
+def channels_first(field: torch.Tensor) -> torch.Tensor:
+    """(N, C) field -> contiguous (C, N) copy (differentiable).
+
+    Per-vertex gathers and softmaxes over few channels are 2-4x faster on CPU channel-major:
+    ``index_select`` along dim 1 copies long runs, its backward ``index_add`` accumulates rows
+    of length N, and the softmax over dim 0 vectorizes over vertices instead of over 6 values.
+    """
+    return field.T.contiguous()
+
+
 def relu(x):
     """Rectified linear unit, ``max(x, 0)``.
 

@@ -153,7 +153,7 @@ def test_gradients_finite_random_and_degenerate(type_, sphere_field):
 
 
 @pytest.mark.parametrize("type_", LOSSES_3D)
-@pytest.mark.parametrize("beta", [40.0, 400.0])
+@pytest.mark.parametrize("beta", [5.0, 40.0, 400.0])  # 5: most entries active, computed on the dense grid
 def test_active_set_matches_dense(type_, beta, sphere_field):
     mesh, f = sphere_field
     ctx = _ctx(mesh, beta=beta, c=6, axes=LABEL_AXES)
@@ -184,6 +184,23 @@ def test_active_set_refreshed_every_few_steps_stays_close(sphere_field):
         assert float(sparse(field, dense_ctx)) == pytest.approx(float(dense(field, dense_ctx)), rel=1e-3)
         g = g + rng.uniform(-0.01, 0.01, g.shape)
     assert sparse.active.step == 0
+
+
+def test_active_set_refreshed_early_once_a_value_moved_beyond_the_slack(sphere_field):
+    mesh, f = sphere_field
+    ctx = _ctx(mesh, beta=40.0, c=6, axes=LABEL_AXES)
+    loss = _loss("contour", ctx, active_every=100, active_slack=0.01)
+    dense = _loss("contour", ctx, active_set=False)
+    g = f.copy()
+    for step, move in enumerate([0.0, 0.004, 0.004, 0.03]):  # drift 0.004, 0.008, then 0.038 > 0.01
+        ctx.step = step
+        g[7, 2] += move
+        field = torch.tensor(g, dtype=torch.float32)
+        assert float(loss(field, ctx)) == pytest.approx(float(dense(field, ctx)), rel=1e-4)
+        assert loss.active.step == (0 if step < 3 else 3)
+    ctx.step, ctx.beta = 4, 20.0  # a lower beta widens the margins: refreshed too
+    loss(torch.tensor(g, dtype=torch.float32), ctx)
+    assert loss.active.step == 4
 
 
 def test_contour_rejects_active_set_with_raw_weights():

@@ -18,18 +18,23 @@ Active set (``active_set``): the (edge, pair) entries whose weight can exceed ``
 An entry's weight is the product of the crossing factor ``sigmoid(-beta d_a d_b)`` and the gate
 ``sigmoid(beta g)`` with ``g <= max(g_a, g_b)``; an entry with ``d_a d_b > tau / beta`` or
 ``max(g_a, g_b) < -tau / beta`` is dropped, so every dropped weight is below ``sigmoid(-tau)``
-(``tau = 16``: 1e-7). The kept entries (about 1.7 per edge at beta 40 on a partitioned
-sphere, against 15 pairs) are computed sparsely; moments are scattered per pair. The
-per-pair loss divides by ``W + weight_floor`` (about one crossing), so a pair whose total
-weight is negligible contributes negligibly, and the active loss equals the dense one up to
-the bound (checked in ``tests/test_losses3d.py``). Without visibility (C <= 2 or
+(``tau = 12``: 6e-6; the loss then differs from the dense one by about 5e-6 relative, its
+gradient by float32 rounding). The kept entries (about 1.3 per edge at beta 40 against 15
+pairs) are computed sparsely, sorted by pair, so per-pair sums are segment sums. The per-pair
+loss divides by ``W + weight_floor`` (about one crossing), so a pair whose total weight is
+negligible contributes negligibly (checked against the dense loss in
+``tests/test_losses3d.py``). When most entries are active (low beta) the dense (edge, pair) grid
+of the active edges is computed instead: its GEMMs are faster. Without visibility (C <= 2 or
 ``visible: false``) the edge-level rule is used: an edge whose endpoints share the argmax k
 with a top-two gap >= m at both ends has, for pairs (k, j), ``d_a d_b >= m^2`` and otherwise a
 gate ``<= sigmoid(-beta m)``, with ``m = max(sqrt(tau / beta), tau / beta)``. A triple weight
 has a factor ``<= exp(-tau)`` unless each corner's channel is within ``tau / beta_t`` of that
-corner's top, so faces with fewer than 3 such near-top channels around them are dropped. The
-set is recomputed every ``active_every`` steps (one pass of cheap masks, no gradient), with
-``active_slack`` (how far values may move in between) added to the margins.
+corner's top, so faces with fewer than 3 such near-top channels around them are dropped.
+
+Refresh: the margins include ``active_slack`` (values moving by up to s change d and g by up to
+2s), so the set stays a bound while no value has moved by more than s since it was computed;
+it is recomputed after ``active_every`` steps, or as soon as some value moved by more than s or
+beta dropped, whichever comes first (one max over the field per step to check).
 """
 
 from __future__ import annotations
@@ -39,9 +44,12 @@ from itertools import combinations, permutations
 
 import torch
 
+from relupipe.field import channels_first
+
 from ._contour_options import ContourOptions  # noqa: F401  (re-exported)
 
 EPS = 1e-8
+DENSE_ABOVE = 3  # active entries above 1/3 of the active edges' (edge, pair) grid: compute the grid
 
 
 _INDEX: dict = {}  # (kind, C, device) -> index tensors; shared, never modified
@@ -83,6 +91,26 @@ def edge_margin(beta: float, tau: float) -> float:
     return max(math.sqrt(r), r)
 
 
+class Entries:
+    """Active (edge, pair) entries, sorted by pair, with the flat indices their values are read at.
+
+    Sums per pair are segment sums over the sorted runs: ``index_add`` into 15 bins serializes
+    on CPU (14 ms against 2.5 ms for 127k entries, the largest cost of the loss)."""
+
+    def __init__(self, e, p, edges, n: int, pairs) -> None:
+        self.e, self.p, self.P = e, p, len(pairs)
+        self.lengths = torch.bincount(p, minlength=self.P)
+        a, b = edges[e, 0], edges[e, 1]
+        i, j = pairs[p, 0], pairs[p, 1]
+        # into the flattened channel-major (C, N) field and (P, N) visibility table
+        self.ai, self.aj, self.bi, self.bj = i * n + a, j * n + a, i * n + b, j * n + b
+        self.ap, self.bp = p * n + a, p * n + b
+
+    def per_pair(self, x):
+        """(K, ...) -> (P, ...) sums per pair."""
+        return torch.segment_reduce(x, "sum", lengths=self.lengths, axis=0)
+
+
 class ActiveSet:
     """Edges (and faces) near the region boundaries, refreshed every few steps."""
 
@@ -92,6 +120,22 @@ class ActiveSet:
         self.edges = None
         self.faces = None
         self.entries = None
+        self.ref = self.betas = None
+
+    def _current(self, f, step: int, beta: float, triple_beta) -> bool:
+        """Whether the set computed at ``self.step`` still bounds every dropped weight: same step,
+        or fewer than ``active_every`` steps since, no value moved by more than ``active_slack``
+        and no sharpness lowered (a lower beta widens the margins)."""
+        o = self.opts
+        if self.step is None or step < self.step:
+            return False
+        if step == self.step:
+            return True
+        if step - self.step >= o.active_every or o.active_every == 1:
+            return False
+        if beta < self.betas[0] or (triple_beta is not None and self.betas[1] is not None and triple_beta < self.betas[1]):
+            return False
+        return bool((f - self.ref).abs().max() <= o.active_slack)
 
     def _top2(self, field):
         f = field.detach()
@@ -103,54 +147,86 @@ class ActiveSet:
     def update(self, field, mt, beta: float, step: int, triple_beta: float | None, want_faces: bool,
                pairs=None, om=None):
         o = self.opts
-        if self.step is not None and step - self.step < o.active_every and step >= self.step:
+        f = field.detach()
+        if self._current(f, step, beta, triple_beta):
             return self.edges, self.faces
         slack = o.active_slack if o.active_every > 1 else 0.0
-        f = field.detach()
         e = mt.edges
         if pairs is not None and om is not None and f.shape[1] > 2:
             # per (edge, pair): the crossing factor sigmoid(-beta da db) and the visibility gate
             # (<= sigmoid(beta max(g_a, g_b))) must both exceed sigmoid(-tau)
             with torch.no_grad():
-                i, j = pairs[:, 0], pairs[:, 1]
-                d = f[:, i] - f[:, j]  # (N, P)
-                g = 0.5 * (f[:, i] + f[:, j]) - om.detach()
+                # vertex-major (N, P) tables (gathering whole rows per edge is the fast direction):
+                # differences and means of every pair by one small GEMM each
+                Dm, Sm = pair_operators(f.shape[1], pairs, f.dtype)
+                d = f @ Dm
                 lim = o.active_tau / max(beta, 1e-12)
-                da, db = d[e[:, 0]], d[e[:, 1]]
                 # values may move by `slack` before the next refresh: d by 2 slack, g by 2 slack
-                cross = da * db <= lim + 2 * slack * (da.abs() + db.abs()) + 4 * slack * slack
-                gate = torch.maximum(g[e[:, 0]], g[e[:, 1]]) >= -(lim + 2 * slack)
-                mask = cross & gate
+                gate = (f @ Sm - om.detach().T) >= -(lim + 2 * slack)  # per vertex
+                da, db = d.index_select(0, e[:, 0]), d.index_select(0, e[:, 1])  # (E, P)
+                prod = da * db
+                if slack > 0:
+                    prod = prod - 2 * slack * (da.abs() + db.abs())
+                mask = (prod <= lim + 4 * slack * slack) & (gate.index_select(0, e[:, 0]) | gate.index_select(0, e[:, 1]))
                 act = mask.any(dim=1)
-                ent = torch.nonzero(mask)  # (K, 2): edge id, pair id
-                self.entries = (ent[:, 0].contiguous(), ent[:, 1].contiguous())
+                ent = torch.nonzero(mask.T)  # (K, 2): pair id, edge id; sorted by pair
+                self.entries = Entries(ent[:, 1].contiguous(), ent[:, 0].contiguous(), e, len(f), pairs)
         else:
             self.entries = None
             lab, gap = self._top2(f)
-            m = edge_margin(beta, o.active_tau) + slack
+            m = edge_margin(beta, o.active_tau) + 2 * slack  # a gap moves by up to 2 slack
             act = (lab[e[:, 0]] != lab[e[:, 1]]) | (gap[e[:, 0]] < m) | (gap[e[:, 1]] < m)
         self.edges = torch.nonzero(act).reshape(-1)
         if want_faces:
             # a triple weight needs, at each corner, its channel within m of that corner's top
             # (else a factor <= exp(-beta_t m)); so at least 3 channels near-top around the face
-            mt_ = o.active_tau / max(triple_beta, 1e-12) + slack
+            mt_ = o.active_tau / max(triple_beta, 1e-12) + 2 * slack
             cand = f >= (f.max(dim=1, keepdim=True).values - mt_)  # (N, C)
-            union = cand[mt.F[:, 0]] | cand[mt.F[:, 1]] | cand[mt.F[:, 2]]
-            self.faces = torch.nonzero(union.sum(dim=1) >= 3).reshape(-1)
-        self.step = step
+            self.faces = torch.nonzero(union_count(cand, mt.F) >= 3).reshape(-1)
+        self.step, self.ref, self.betas = step, f.clone() if slack > 0 else None, (beta, triple_beta)
         return self.edges, self.faces
 
 
+def pair_operators(c: int, pairs, dtype):
+    """(C, P) matrices with ``f @ D = f_i - f_j`` and ``f @ S = (f_i + f_j) / 2`` per pair."""
+    key = ("pair_ops", c, str(pairs.device), dtype)
+    if key not in _INDEX:
+        D = torch.zeros(c, len(pairs), dtype=dtype, device=pairs.device)
+        cols = torch.arange(len(pairs), device=pairs.device)
+        D[pairs[:, 0], cols] = 1.0
+        S = D.clone()
+        D[pairs[:, 1], cols] = -1.0
+        S[pairs[:, 1], cols] = 1.0
+        _INDEX[key] = (D, 0.5 * S)
+    return _INDEX[key]
+
+
+def union_count(flags, faces):
+    """Per face, how many channels are flagged at one of its corners at least ((N, C) bool)."""
+    c = flags.shape[1]
+    if c > 20:
+        return (flags[faces[:, 0]] | flags[faces[:, 1]] | flags[faces[:, 2]]).sum(dim=1)
+    bits = (flags.to(torch.int32) << torch.arange(c, dtype=torch.int32, device=flags.device)).sum(dim=1, dtype=torch.int32)
+    u = bits[faces[:, 0]] | bits[faces[:, 1]] | bits[faces[:, 2]]
+    key = ("popcount", c, str(flags.device))
+    if key not in _INDEX:
+        v = torch.arange(1 << c, device=flags.device)
+        _INDEX[key] = sum(((v >> k) & 1) for k in range(c))
+    return _INDEX[key][u.long()]
+
+
 def other_max(field, pairs):
-    """(N, P): per vertex, the largest value among the channels outside each pair (top-3 trick)."""
+    """(P, N), channel-major: per pair and vertex, the largest value among the channels outside
+    the pair (top-3 trick)."""
     k = min(3, field.shape[1])
     top = field.topk(k, dim=1)
-    i, j = pairs[:, 0][None, :], pairs[:, 1][None, :]
-    out = top.values[:, k - 1: k].expand(-1, len(pairs))
+    vals, ids = top.values.T, top.indices.T  # (k, N)
+    i, j = pairs[:, 0][:, None], pairs[:, 1][:, None]
+    out = vals[k - 1: k].expand(len(pairs), -1)
     for r in range(k - 2, -1, -1):  # at most 2 rounds: the first of the top 3 outside the pair
-        idx = top.indices[:, r: r + 1]
+        idx = ids[r: r + 1]
         outside = (idx != i) & (idx != j)
-        out = torch.where(outside, top.values[:, r: r + 1].expand(-1, len(pairs)), out)
+        out = torch.where(outside, vals[r: r + 1].expand(len(pairs), -1), out)
     return out
 
 
@@ -179,21 +255,19 @@ def edge_crossings(field, edges, pairs, beta: float, visible: bool, om=None):
     ``v_a + alpha (v_b - v_a)``. The visibility gate is ``sigmoid(beta g)`` with ``g = (1 - alpha)
     g_a + alpha g_b``, ``g_v = (f_i + f_j) / 2 - max_{k != i, j} f_k`` at endpoint v: a lower bound
     of the exact margin at the crossing point (the max of linear functions is convex), equal to
-    it when one channel is the runner-up along the whole edge, from an (N, P) table.
+    it when one channel is the runner-up along the whole edge, from the (P, N) ``other_max`` table.
     """
-    fa, fb = field[edges[:, 0]], field[edges[:, 1]]  # (E, C)
-    i, j = pairs[:, 0], pairs[:, 1]
-    fai, faj, fbi, fbj = fa[:, i], fa[:, j], fb[:, i], fb[:, j]  # (E, P)
-    da = fai - faj
-    db = fbi - fbj
+    Dm, Sm = pair_operators(field.shape[1], pairs, field.dtype)
+    d = field @ Dm  # (N, P) pair differences, then whole rows per edge end
+    da, db = d.index_select(0, edges[:, 0]), d.index_select(0, edges[:, 1])
     w = torch.sigmoid(-beta * da * db)
     ada, adb = da.abs(), db.abs()
     alpha = ada / (ada + adb + EPS)
     if visible and field.shape[1] > 2:
         if om is None:
             om = other_max(field, pairs)
-        ga = 0.5 * (fai + faj) - om[edges[:, 0]]
-        gb = 0.5 * (fbi + fbj) - om[edges[:, 1]]
+        g = field @ Sm - om.T  # (N, P)
+        ga, gb = g.index_select(0, edges[:, 0]), g.index_select(0, edges[:, 1])
         w = w * torch.sigmoid(beta * (ga + alpha * (gb - ga)))
     return w, alpha
 
@@ -211,6 +285,22 @@ def edge_moments(w, alpha, geo, eidx):
     return W, S1, sym3(S6)
 
 
+def point_moments(w, q, reduce):
+    """Total weight, weighted sum and weighted second moment of points ``q`` (K, 3) with weights
+    ``w`` (K,), summed into groups by ``reduce`` ((K, 10) -> (G, 10)): (G,), (G, 3), (G, 3, 3)."""
+    # the 6 unique products in _SYM order, by slices (advanced indexing is slow to differentiate)
+    qq = torch.cat([q * q, q[:, 0:1] * q[:, 1:3], q[:, 1:2] * q[:, 2:3]], dim=1)
+    m = reduce(torch.cat([w[:, None], w[:, None] * q, w[:, None] * qq], dim=1))
+    return m[:, 0], m[:, 1:4], sym3(m[:, 4:10])
+
+
+def pair_incidence(tp_face, n_pairs: int, dtype):
+    """(M, 3) pair ids of each face's triple -> (M, P) 0/1 incidence, for per-pair sums by GEMM
+    (``index_add`` into a few bins serializes on CPU)."""
+    inc = torch.zeros(len(tp_face), n_pairs, dtype=dtype, device=tp_face.device)
+    return inc.scatter_(1, tp_face, 1.0)  # the three pairs of a triple are distinct
+
+
 def sym3(s6):
     """(P, 6) unique entries -> (P, 3, 3) symmetric."""
     r0 = torch.stack([s6[:, 0], s6[:, 3], s6[:, 4]], dim=-1)
@@ -220,6 +310,12 @@ def sym3(s6):
 
 
 _PERMS = list(permutations(range(3)))
+
+
+def rows(x, idx):
+    """``x[idx]`` for an integer index array, by ``index_select`` (its backward is an
+    ``index_add``; advanced indexing's is a much slower accumulating ``index_put``)."""
+    return x.index_select(0, idx.reshape(-1)).reshape(*idx.shape, *x.shape[1:])
 
 
 def _cramer(h1, h2, sharpness: float):
@@ -244,7 +340,7 @@ def triple_crossings(field, V, faces, triples, beta_t: float, sharpness: float, 
     ``symmetric`` the probability part is summed over the 6 assignments of channels to corners
     (the thesis's ``pi_0(c0) pi_1(c1) pi_2(c2)`` depends on the corner order).
     """
-    fv = field[faces]  # (M, 3, C)
+    fv = rows(field, faces)  # (M, 3, C)
     c0, c1, c2 = triples[:, 0], triples[:, 1], triples[:, 2]
     a, b, inside = _cramer(fv[:, :, c0] - fv[:, :, c1], fv[:, :, c0] - fv[:, :, c2], sharpness)  # (M, T)
     pi = torch.softmax(beta_t * fv, dim=-1)  # (M, 3, C)
@@ -261,6 +357,14 @@ def triple_crossings(field, V, faces, triples, beta_t: float, sharpness: float, 
     vf = V[faces]  # (M, 3, 3)
     pts = ac[..., None] * vf[:, None, 0] + bc[..., None] * vf[:, None, 1] + gc[..., None] * vf[:, None, 2]
     return w, pts
+
+
+def permanent3(p):
+    """Permanent of each (3, 3) matrix in ``p`` (..., 3, 3): the sum over the 6 assignments."""
+    r0, r1, r2 = p[..., 0, :], p[..., 1, :], p[..., 2, :]
+    return (r0[..., 0] * (r1[..., 1] * r2[..., 2] + r1[..., 2] * r2[..., 1])
+            + r0[..., 1] * (r1[..., 0] * r2[..., 2] + r1[..., 2] * r2[..., 0])
+            + r0[..., 2] * (r1[..., 0] * r2[..., 1] + r1[..., 1] * r2[..., 0]))
 
 
 def top_triples(field, faces, c: int):
@@ -283,14 +387,16 @@ _LUT: dict = {}
 
 def triple_crossings_top(field, V, faces, triples, tid, beta_t: float, sharpness: float, symmetric: bool):
     """Like ``triple_crossings`` with one triple per face (``tid`` (M,)): weights and points (M, 1[, 3])."""
-    fv = field[faces]  # (M, 3, C)
+    m = len(faces)
+    fc = channels_first(field).index_select(1, faces.reshape(-1))  # (C, 3M): corner values, channel-major
     ch = triples[tid]  # (M, 3)
-    sel = fv.gather(2, ch[:, None, :].expand(-1, 3, -1))  # (M, 3 corners, 3 channels)
+    # flat ids of (face, corner, triple channel) into fc
+    idx = (ch[:, None, :] * (3 * m) + torch.arange(3 * m, device=field.device).reshape(m, 3, 1)).reshape(-1)
+    sel = fc.reshape(-1).index_select(0, idx).reshape(m, 3, 3)  # (M, 3 corners, 3 channels)
     a, b, inside = _cramer(sel[:, :, 0] - sel[:, :, 1], sel[:, :, 0] - sel[:, :, 2], sharpness)  # (M,)
-    pi = torch.softmax(beta_t * fv, dim=-1).gather(2, ch[:, None, :].expand(-1, 3, -1))  # (M, 3, 3)
+    pi = torch.softmax(beta_t * fc, dim=0).reshape(-1).index_select(0, idx).reshape(m, 3, 3)
     if symmetric:
-        perms = torch.tensor(_PERMS, device=field.device)
-        prob = (pi[:, 0][:, perms[:, 0]] * pi[:, 1][:, perms[:, 1]] * pi[:, 2][:, perms[:, 2]]).sum(-1)
+        prob = permanent3(pi)
     else:
         prob = pi[:, 0, 0] * pi[:, 1, 1] * pi[:, 2, 2]
     w = prob * inside
@@ -301,14 +407,10 @@ def triple_crossings_top(field, V, faces, triples, tid, beta_t: float, sharpness
     return w[:, None], pts[:, None, :]
 
 
-def add_triple_moments_top(W, S1, S2, wt, qt, tp_face):
-    """Scatter one-triple-per-face moments into the triple's three pairs (``tp_face`` (M, 3))."""
-    w, q = wt[:, 0], qt[:, 0]
-    idx = tp_face.reshape(-1)
-    W = W.index_add(0, idx, w.repeat_interleave(3))
-    S1 = S1.index_add(0, idx, (w[:, None] * q).repeat_interleave(3, dim=0))
-    S2 = S2.index_add(0, idx, (w[:, None, None] * q[:, :, None] * q[:, None, :]).repeat_interleave(3, dim=0))
-    return W, S1, S2
+def add_triple_moments_top(W, S1, S2, wt, qt, incidence):
+    """Add one-triple-per-face moments to the triple's three pairs (``incidence`` (M, P))."""
+    Wt, S1t, S2t = point_moments(wt[:, 0], qt[:, 0], lambda x: incidence.T @ x)
+    return W + Wt, S1 + S1t, S2 + S2t
 
 
 def add_triple_moments(W, S1, S2, wt, qt, tp):
@@ -363,6 +465,8 @@ class Crossings:
             active.update(f, mt, ctx.beta, ctx.step, None, False, pairs, om)
             entries = active.entries if sparse else None
             self.eidx = active.edges
+            if entries is not None and len(entries.e) * DENSE_ABOVE > len(self.eidx) * self.P:
+                entries = None  # most pairs active (low beta): the dense grid's GEMMs are faster
         else:
             self.eidx = None
         if entries is None:
@@ -370,22 +474,22 @@ class Crossings:
             self.w, self.alpha = edge_crossings(f, edges, pairs, ctx.beta, visible, om)
             self.e = self.p = None
             return
-        self.e, self.p = entries
-        c = f.shape[1]
-        a, b = mt.edges[self.e, 0], mt.edges[self.e, 1]
-        i, j = pairs[self.p, 0], pairs[self.p, 1]
-        flat = f.reshape(-1)
-        fai, faj, fbi, fbj = flat[a * c + i], flat[a * c + j], flat[b * c + i], flat[b * c + j]
+        self.entries = entries
+        self.e, self.p = entries.e, entries.p
+        flat = channels_first(f).reshape(-1)
+        fai, faj, fbi, fbj = (flat.index_select(0, k) for k in (entries.ai, entries.aj, entries.bi, entries.bj))
         da, db = fai - faj, fbi - fbj
         w = torch.sigmoid(-ctx.beta * da * db)
         ada, adb = da.abs(), db.abs()
         alpha = ada / (ada + adb + EPS)
-        if visible and c > 2:
+        if visible and f.shape[1] > 2:
             omf = om.reshape(-1)
-            ga = 0.5 * (fai + faj) - omf[a * self.P + self.p]
-            gb = 0.5 * (fbi + fbj) - omf[b * self.P + self.p]
+            ga = 0.5 * (fai + faj) - omf.index_select(0, entries.ap)
+            gb = 0.5 * (fbi + fbj) - omf.index_select(0, entries.bp)
             w = w * torch.sigmoid(ctx.beta * (ga + alpha * (gb - ga)))
         self.w, self.alpha = w, alpha
+        va, dv = geo[0].index_select(0, self.e), geo[1].index_select(0, self.e)
+        self.points = va + alpha[:, None] * dv  # (K, 3)
 
     @classmethod
     def of(cls, f, ctx, pairs, active, opts, V=None, om=None) -> "Crossings":
@@ -406,22 +510,12 @@ class Crossings:
         """Sum of ``x`` (same shape as ``w``) per pair: (P,)."""
         if not self.sparse:
             return x.sum(dim=0)
-        return torch.zeros(self.P, dtype=x.dtype, device=x.device).index_add(0, self.p, x)
+        return self.entries.per_pair(x)
 
     def moments(self):
         if not self.sparse:
             return edge_moments(self.w, self.alpha, self.geo, self.eidx)
-        va, dv, ABD = self.geo
-        va, dv, ABD = va[self.e], dv[self.e], ABD[self.e]
-        w = self.w
-        wa = w * self.alpha
-        wa2 = wa * self.alpha
-        W = self.per_pair(w)
-        z3 = torch.zeros(self.P, 3, dtype=w.dtype, device=w.device)
-        S1 = z3.index_add(0, self.p, w[:, None] * va + wa[:, None] * dv)
-        s6 = w[:, None] * ABD[:, 0:6] + wa[:, None] * ABD[:, 6:12] + wa2[:, None] * ABD[:, 12:18]
-        S6 = torch.zeros(self.P, 6, dtype=w.dtype, device=w.device).index_add(0, self.p, s6)
-        return W, S1, sym3(S6)
+        return point_moments(self.w, self.points, self.per_pair)
 
     def project(self, normals):
         """``normals[p] . point`` for every crossing; ``normals`` (P, 3), one per pair."""
@@ -430,12 +524,11 @@ class Crossings:
             if self.eidx is not None:
                 va, dv = va[self.eidx], dv[self.eidx]
             return va @ normals.T + self.alpha * (dv @ normals.T)
-        n = normals[self.p]
-        return (va[self.e] * n).sum(-1) + self.alpha * (dv[self.e] * n).sum(-1)
+        return (self.points * normals.index_select(0, self.p)).sum(-1)
 
     def pair_values(self, x):
         """Broadcast a per-pair (P,) tensor to the crossings' shape."""
-        return x[None, :] if not self.sparse else x[self.p]
+        return x[None, :] if not self.sparse else x.index_select(0, self.p)
 
 
 def plane_eigenvalues(W, S1, S2, opts):

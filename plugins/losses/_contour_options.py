@@ -13,9 +13,11 @@ class ContourOptions(StageConfig):
     visible: bool = Field(True, description="weight crossings by the soft test that the pair is the top two "
                                             "channels there (false: the thesis's raw weights)")
     active_set: bool = Field(True, description="compute only on edges/faces near the boundaries (needs visible)")
-    active_tau: float = Field(16.0, gt=0, description="active set: dropped weights are below sigmoid(-tau)")
-    active_every: int = Field(1, ge=1, description="active set: steps between refreshes")
-    active_slack: float = Field(0.05, ge=0, description="active set: extra margin when refreshed less than every step")
+    active_tau: float = Field(12.0, gt=0, description="active set: dropped weights are below sigmoid(-tau) (6e-6)")
+    active_every: int = Field(8, ge=1, description="active set: at most this many steps between refreshes")
+    active_slack: float = Field(
+        0.02, ge=0, description="active set: margin for values moving between refreshes; the set is refreshed "
+                                "early once any value moved by more than this")
     normalize: bool = Field(True, description="measure distances in units of the bounding-box diagonal, "
                                               "from the centroid")
     weight_floor: float = Field(

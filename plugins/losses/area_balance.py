@@ -13,6 +13,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from relupipe.field import channels_first
 from relupipe.loss import Loss
 from relupipe.stage import StageConfig
 
@@ -42,12 +43,13 @@ class AreaBalance(Loss):
             self._cw, self._ew = a, None
 
     def _probs(self, values, beta):
+        """(C, M) channel-major values -> (C', M) probabilities (C' = 2 for one channel)."""
         import torch
 
-        if values.shape[-1] == 1:
+        if values.shape[0] == 1:
             p = torch.sigmoid(beta * values)
-            return torch.cat([p, 1 - p], dim=-1)
-        return torch.softmax(beta * values, dim=-1)
+            return torch.cat([p, 1 - p], dim=0)
+        return torch.softmax(beta * values, dim=0)
 
     def __call__(self, field, ctx):
         import torch
@@ -60,11 +62,12 @@ class AreaBalance(Loss):
 
         mt = ctx.mesh
         f = field.to(mt.dtype) if field.dtype != mt.dtype else field
-        fc = (f[mt.F[:, 0]] + f[mt.F[:, 1]] + f[mt.F[:, 2]]) / 3
-        frac = self._cw @ self._probs(fc, ctx.beta)
+        ft = channels_first(f)
+        fc = (ft.index_select(1, mt.F[:, 0]) + ft.index_select(1, mt.F[:, 1]) + ft.index_select(1, mt.F[:, 2])) / 3
+        frac = self._probs(fc, ctx.beta) @ self._cw
         if self._ew is not None:
-            fe = 0.5 * (f[mt.edges[:, 0]] + f[mt.edges[:, 1]])
-            frac = frac + self._ew @ self._probs(fe, ctx.beta)
+            fe = 0.5 * (ft.index_select(1, mt.edges[:, 0]) + ft.index_select(1, mt.edges[:, 1]))
+            frac = frac + self._probs(fe, ctx.beta) @ self._ew
         c = frac.shape[0]
         if self.config.target is not None:
             if len(self.config.target) != c:

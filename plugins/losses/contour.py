@@ -71,9 +71,10 @@ class Contour(Loss):
             if use_triples and cfg.triples == "top":
                 tid = K.top_triples(f, faces, c)
                 tpf = tp[tid]  # (M, 3) the pairs of each face's triple
+                inc = K.pair_incidence(tpf, len(pairs), f.dtype)
                 wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
                                                 cfg.symmetric_triples)
-                W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, tpf)
+                W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, inc)
             elif use_triples:
                 wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
                 W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
@@ -82,8 +83,9 @@ class Contour(Loss):
             r = cr.project(n) - cr.pair_values((n * mu).sum(-1))  # signed distance n.p + d
             num = cr.per_pair(cr.w * r * r)
             if use_triples and cfg.triples == "top":
-                rt = ((qt[:, 0, None, :] - mu[tpf]) * n[tpf]).sum(-1)  # (M, 3)
-                num = num.index_add(0, tpf.reshape(-1), (wt * rt * rt).reshape(-1))
+                # per face and pair p: w (n_p . (q - mu_p))^2, summed per pair through the incidence
+                rt = qt[:, 0] @ n.T - (n * mu).sum(-1)  # (M, P)
+                num = num + ((wt * rt * rt) * inc).sum(dim=0)
             elif use_triples:
                 rt = ((qt[:, :, None, :] - mu[tp][None]) * n[tp][None]).sum(-1)  # (M, T, 3)
                 num = num.index_add(0, tp.reshape(-1), (wt[..., None] * rt * rt).sum(dim=0).reshape(-1))

@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from relupipe.field import channels_first
 from relupipe.loss import Loss, LossContext
 from relupipe.stage import StageConfig
 
@@ -26,7 +27,8 @@ class Smoothness(Loss):
         f = field if field.ndim == 2 else field[:, None]
         if self.config.channels is not None:
             f = f[:, list(self.config.channels)]
-        d = f[E[:, 0]] - f[E[:, 1]]
+        ft = channels_first(f)
+        d = ft.index_select(1, E[:, 0]) - ft.index_select(1, E[:, 1])
         total = (d * d).sum()
         if self.config.reduction == "mean":
             total = total / max(int(E.shape[0]), 1)
