@@ -129,7 +129,7 @@ class Optimize(Stage):
     """Gradient descent on the vertex field over a weighted, scheduled sum of loss plugins."""
 
     Config = OptimizeConfig
-    reads = ("mesh", "pins", "device", "seed", "extras")
+    reads = ("mesh", "pins", "field", "device", "seed", "extras")
     writes = ("field", "labels", "metrics", "files")
 
     def run(self, state) -> None:
@@ -175,7 +175,9 @@ class Optimize(Stage):
             init_cfg = init_cls.Config.model_validate(cfg.init_options)
         except Exception as exc:
             raise StageError(f"initializer '{cfg.initializer}': {exc}", field="init_options") from exc
-        f0 = np.asarray(init_cls(init_cfg)(mesh, pins, rng=state.rng(4), extras=state.extras), dtype=np.float64)
+        # initializers see the current field (if any) as extras["field"] (the ``field`` initializer)
+        init_extras = state.extras if state.field is None else {**state.extras, "field": state.field}
+        f0 = np.asarray(init_cls(init_cfg)(mesh, pins, rng=state.rng(4), extras=init_extras), dtype=np.float64)
         if f0.shape != (mesh.n_vertices, pins.n_channels):
             raise StageError(f"initializer '{cfg.initializer}' returned shape {f0.shape}, "
                              f"expected {(mesh.n_vertices, pins.n_channels)}", field="initializer")

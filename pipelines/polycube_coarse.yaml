@@ -1,0 +1,58 @@
+name: polycube_coarse
+description: >
+  The default chain (pipelines/polycube.yaml) with a coarse-to-fine field optimization (issue #7):
+  after the graph cut, its repair and the label pins, the mesh is simplified to about a quarter
+  of its faces (quadric edge collapse, boundary / normals / topology kept, planar quadric on;
+  coarsen stage), the labels and pins follow to the coarse mesh, the field is optimized there
+  with more iterations (each is about 4x cheaper), carried back to the full mesh by closest-point
+  barycentric interpolation (refine stage) and refined there with a few iterations (field
+  initializer). The cut, the final repair, charts, polycube, render and export are as in
+  polycube.yaml. Every option is scale-free.
+vars:
+  input: samples/lblock.obj
+stages:
+  - type: load
+    path: ${input}
+  - type: clean
+  - type: remesh
+    edge_percent: 2.0
+  - type: graphcut
+  - type: repair
+  - type: label_pins
+  - type: coarsen
+    fraction: 0.25
+  - type: optimize
+    name: optimize_coarse
+    iterations: 200
+    initializer: labels
+    init_options: {smooth: 0, ties: true}  # start exactly on the (carried) repaired labeling's edges
+    lr: 0.002
+    schedule: constant
+    beta_start: 20.0
+    beta_end: 20.0
+    evaluate: false
+    losses:
+      - {type: normal_fidelity, weight: 1.0}
+      - {type: feature_smoothness, weight: 0.5}
+      - {type: component_planarity, weight: 2000.0, options: {refresh: 10}}
+  - type: refine
+  - type: optimize
+    name: optimize_fine
+    iterations: 30
+    initializer: field
+    lr: 0.002
+    schedule: constant
+    beta_start: 20.0
+    beta_end: 20.0
+    evaluate: false
+    losses:
+      - {type: normal_fidelity, weight: 1.0}
+      - {type: feature_smoothness, weight: 0.5}
+      - {type: component_planarity, weight: 2000.0, options: {refresh: 10}}
+  - type: boundaries
+  - type: repair
+    name: repair_final
+  - type: charts
+  - type: polycube
+  - type: render
+  - type: export
