@@ -1,11 +1,13 @@
 """Milliseconds per optimizer iteration of each 3D field loss, and of optimize's default objective.
 
     python benchmarks/bench_losses.py [--faces 5120 50000 500000] [--device cpu cuda]
-        [--losses ...] [--runs 5] [--threads N] [--dense-max 60000] [--json out.json]
+        [--losses ...] [--runs 5] [--block 8] [--threads N] [--dense-max 60000] [--json out.json]
 
 For geodesic spheres of about 5k, 50k and 500k faces (class-I subdivision of the icosahedron,
 20 n^2 faces; n = 16 gives relupipe's level-4 icosphere), one iteration = forward + backward +
-AdamW step on a 6-channel field, median of ``--runs`` after 2 warm-up iterations. The field is
+AdamW step on a 6-channel field; a sample is the mean over ``--block`` consecutive steps (so the
+active set's refreshes, at most every 8 steps, are included), the table the median of ``--runs``
+samples after 2 warm-up iterations. The field is
 the normal-driven start (n . axis) plus N(0, 0.05^2) noise, at beta = 40 (the thesis's final
 sharpness): a field with boundaries where they will be, so the active set is what it is in
 the late phase of a run. ``contour (dense)`` is the thesis loss without the active set (skipped
@@ -142,7 +144,7 @@ def geodesic_sphere(n: int):
     return Mesh(mesh.vertices, f, name=mesh.name)
 
 
-def run_case(faces: int, loss: str, device: str, runs: int, threads: int | None) -> dict:
+def run_case(faces: int, loss: str, device: str, runs: int, threads: int | None, block: int = 8) -> dict:
     import resource
 
     import numpy as np
@@ -200,10 +202,13 @@ def run_case(faces: int, loss: str, device: str, runs: int, threads: int | None)
     step(0)
     step(1)
     times = []
-    for k in range(runs):
+    k = 2
+    for _ in range(runs):  # a sample is the mean over `block` steps: includes the active set's refreshes
         t0 = time.perf_counter()
-        step(2 + k)
-        times.append(time.perf_counter() - t0)
+        for _ in range(block):
+            step(k)
+            k += 1
+        times.append((time.perf_counter() - t0) / block)
     peak = ((torch.cuda.max_memory_allocated() - base) / 2**20 if cuda
             else (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024)
     active = None
@@ -221,6 +226,7 @@ def main() -> None:
     ap.add_argument("--device", nargs="+", default=None, help="cpu and/or cuda (default: cpu, plus cuda if present)")
     ap.add_argument("--losses", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--block", type=int, default=8, help="steps per timed sample (their mean)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     ap.add_argument("--dense-max", type=int, default=60000,
                     help="skip 'contour (dense)' and the naive reference above this many faces")
@@ -228,7 +234,7 @@ def main() -> None:
     ap.add_argument("--case", nargs=3, metavar=("FACES", "LOSS", "DEVICE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.case:
-        print(json.dumps(run_case(int(args.case[0]), args.case[1], args.case[2], args.runs, args.threads)))
+        print(json.dumps(run_case(int(args.case[0]), args.case[1], args.case[2], args.runs, args.threads, args.block)))
         return
     devices = args.device
     if devices is None:
@@ -241,7 +247,8 @@ def main() -> None:
             for loss in args.losses:
                 if loss in ("contour (dense)", "reference (naive thesis)") and faces > args.dense_max:
                     continue
-                cmd = [sys.executable, __file__, "--case", str(faces), loss, dev, "--runs", str(args.runs)]
+                cmd = [sys.executable, __file__, "--case", str(faces), loss, dev, "--runs", str(args.runs),
+                       "--block", str(args.block)]
                 if args.threads:
                     cmd += ["--threads", str(args.threads)]
                 out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ))

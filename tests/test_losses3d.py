@@ -207,3 +207,22 @@ def test_contour_rejects_active_set_with_raw_weights():
     with pytest.raises(Exception, match="visible"):
         LossSpec(type="contour", options={"visible": False, "active_set": True})
     LossSpec(type="contour", options={"visible": False, "active_set": False})
+
+
+@pytest.mark.parametrize("visible", [True, False])
+def test_sparse_moments_backward_matches_finite_differences(visible):
+    """The hand-written backward of the fused sparse crossings (float64 gradcheck on random entries)."""
+    from plugins.losses import _contour as K
+
+    g = torch.Generator().manual_seed(0)
+    n, c, k = 7, 4, 12
+    flat = torch.randn(c * n, dtype=torch.float64, generator=g).requires_grad_(True)
+    idx = torch.randint(0, c * n, (6, k), generator=g)
+    va = torch.randn(3, k, dtype=torch.float64, generator=g)
+    dv = torch.randn(3, k, dtype=torch.float64, generator=g)
+    lengths = torch.tensor([5, 0, 7])  # a pair without entries too
+
+    def fn(x):
+        return K.SparseMoments.apply(x, idx, va, dv, lengths, 3.0, visible)
+
+    assert torch.autograd.gradcheck(fn, (flat,), eps=1e-6, atol=1e-6)

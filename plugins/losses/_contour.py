@@ -100,11 +100,23 @@ class Entries:
     def __init__(self, e, p, edges, n: int, pairs) -> None:
         self.e, self.p, self.P = e, p, len(pairs)
         self.lengths = torch.bincount(p, minlength=self.P)
-        a, b = edges[e, 0], edges[e, 1]
+        self.n = n
+        self.a, self.b = a, b = edges[e, 0], edges[e, 1]
         i, j = pairs[p, 0], pairs[p, 1]
-        # into the flattened channel-major (C, N) field and (P, N) visibility table
+        # into the flattened channel-major (C, N) field and (P, N) other_max table
         self.ai, self.aj, self.bi, self.bj = i * n + a, j * n + a, i * n + b, j * n + b
         self.ap, self.bp = p * n + a, p * n + b
+
+    def field_index(self, om):
+        """(6, K) flat ids into the channel-major field: f_i and f_j at both ends, then the other
+        maximum's channel at both ends (``om`` (P, N) from ``other_max``; zeros without)."""
+        if om is None:
+            oa = ob = torch.zeros_like(self.a)
+        else:
+            omf = om.reshape(-1)
+            oa = omf.index_select(0, self.ap) * self.n + self.a
+            ob = omf.index_select(0, self.bp) * self.n + self.b
+        return torch.stack([self.ai, self.aj, self.bi, self.bj, oa, ob])
 
     def per_pair(self, x):
         """(K, ...) -> (P, ...) sums per pair."""
@@ -162,7 +174,7 @@ class ActiveSet:
                 d = f @ Dm
                 lim = o.active_tau / max(beta, 1e-12)
                 # values may move by `slack` before the next refresh: d by 2 slack, g by 2 slack
-                gate = (f @ Sm - om.detach().T) >= -(lim + 2 * slack)  # per vertex
+                gate = (f @ Sm - channels_first(f).gather(0, om).T) >= -(lim + 2 * slack)  # per vertex
                 da, db = d.index_select(0, e[:, 0]), d.index_select(0, e[:, 1])  # (E, P)
                 prod = da * db
                 if slack > 0:
@@ -216,18 +228,17 @@ def union_count(flags, faces):
 
 
 def other_max(field, pairs):
-    """(P, N), channel-major: per pair and vertex, the largest value among the channels outside
-    the pair (top-3 trick)."""
+    """(P, N) long, channel-major: per pair and vertex, the channel with the largest value outside
+    the pair (top-3 trick; no gradient: the values are gathered where needed, with theirs)."""
     k = min(3, field.shape[1])
-    top = field.topk(k, dim=1)
-    vals, ids = top.values.T, top.indices.T  # (k, N)
-    i, j = pairs[:, 0][:, None], pairs[:, 1][:, None]
-    out = vals[k - 1: k].expand(len(pairs), -1)
-    for r in range(k - 2, -1, -1):  # at most 2 rounds: the first of the top 3 outside the pair
-        idx = ids[r: r + 1]
-        outside = (idx != i) & (idx != j)
-        out = torch.where(outside, vals[r: r + 1].expand(len(pairs), -1), out)
-    return out
+    with torch.no_grad():
+        ids = field.detach().topk(k, dim=1).indices.T  # (k, N)
+        i, j = pairs[:, 0][:, None], pairs[:, 1][:, None]
+        out = ids[k - 1: k].expand(len(pairs), -1)
+        for r in range(k - 2, -1, -1):  # at most 2 rounds: the first of the top 3 outside the pair
+            idx = ids[r: r + 1]
+            out = torch.where((idx != i) & (idx != j), idx, out)
+    return out.contiguous()
 
 
 _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
@@ -241,10 +252,11 @@ def edge_geometry(mt, V):
         va = V[mt.edges[:, 0]]
         dv = V[mt.edges[:, 1]] - va
         r, c = [a for a, _ in _SYM], [b for _, b in _SYM]
-        A = va[:, r] * va[:, c]
-        B = va[:, r] * dv[:, c] + dv[:, r] * va[:, c]
-        D = dv[:, r] * dv[:, c]
-        mt.cache[key] = (va, dv, torch.cat([A, B, D], dim=1))
+        a, d = va.double(), dv.double()
+        A = a[:, r] * a[:, c]
+        B = a[:, r] * d[:, c] + d[:, r] * a[:, c]
+        D = d[:, r] * d[:, c]
+        mt.cache[key] = (va, dv, torch.cat([A, B, D], dim=1))  # products in float64 (for the moments)
     return mt.cache[key]
 
 
@@ -255,7 +267,7 @@ def edge_crossings(field, edges, pairs, beta: float, visible: bool, om=None):
     ``v_a + alpha (v_b - v_a)``. The visibility gate is ``sigmoid(beta g)`` with ``g = (1 - alpha)
     g_a + alpha g_b``, ``g_v = (f_i + f_j) / 2 - max_{k != i, j} f_k`` at endpoint v: a lower bound
     of the exact margin at the crossing point (the max of linear functions is convex), equal to
-    it when one channel is the runner-up along the whole edge, from the (P, N) ``other_max`` table.
+    it when one channel is the runner-up along the whole edge, from the (P, N) ``other_max`` channels.
     """
     Dm, Sm = pair_operators(field.shape[1], pairs, field.dtype)
     d = field @ Dm  # (N, P) pair differences, then whole rows per edge end
@@ -266,31 +278,31 @@ def edge_crossings(field, edges, pairs, beta: float, visible: bool, om=None):
     if visible and field.shape[1] > 2:
         if om is None:
             om = other_max(field, pairs)
-        g = field @ Sm - om.T  # (N, P)
+        g = field @ Sm - channels_first(field).gather(0, om).T  # (N, P)
         ga, gb = g.index_select(0, edges[:, 0]), g.index_select(0, edges[:, 1])
         w = w * torch.sigmoid(beta * (ga + alpha * (gb - ga)))
     return w, alpha
 
 
 def edge_moments(w, alpha, geo, eidx):
-    """Per pair: total weight (P,), weighted sum (P, 3), weighted second moment (P, 3, 3), by GEMMs."""
+    """Per pair, float64: total weight (P,), weighted sum (P, 3), weighted second moment (P, 3, 3), by GEMMs."""
     va, dv, ABD = geo
     if eidx is not None:
         va, dv, ABD = va[eidx], dv[eidx], ABD[eidx]
+    w, alpha = w.double(), alpha.double()
     wa = w * alpha
     wa2 = wa * alpha
     W = w.sum(dim=0)
-    S1 = w.T @ va + wa.T @ dv
+    S1 = w.T @ va.double() + wa.T @ dv.double()
     S6 = w.T @ ABD[:, 0:6] + wa.T @ ABD[:, 6:12] + wa2.T @ ABD[:, 12:18]  # (P, 6)
     return W, S1, sym3(S6)
 
 
 def point_moments(w, q, reduce):
     """Total weight, weighted sum and weighted second moment of points ``q`` (K, 3) with weights
-    ``w`` (K,), summed into groups by ``reduce`` ((K, 10) -> (G, 10)): (G,), (G, 3), (G, 3, 3)."""
-    # the 6 unique products in _SYM order, by slices (advanced indexing is slow to differentiate)
-    qq = torch.cat([q * q, q[:, 0:1] * q[:, 1:3], q[:, 1:2] * q[:, 2:3]], dim=1)
-    m = reduce(torch.cat([w[:, None], w[:, None] * q, w[:, None] * qq], dim=1))
+    ``w`` (K,), summed into groups by ``reduce`` ((K, 10) -> (G, 10)): (G,), (G, 3), (G, 3, 3), float64."""
+    w, q = w.double(), q.double()
+    m = reduce(torch.cat([w[:, None], w[:, None] * q, w[:, None] * _qq6(q)], dim=1))
     return m[:, 0], m[:, 1:4], sym3(m[:, 4:10])
 
 
@@ -414,7 +426,8 @@ def add_triple_moments_top(W, S1, S2, wt, qt, incidence):
 
 
 def add_triple_moments(W, S1, S2, wt, qt, tp):
-    """Scatter triple-point moments (per triple) into the three pairs of each triple."""
+    """Scatter triple-point moments (per triple) into the three pairs of each triple (float64)."""
+    wt, qt = wt.double(), qt.double()
     Wt = wt.sum(dim=0)  # (T,)
     S1t = torch.einsum("mt,mtk->tk", wt, qt)
     S2t = torch.einsum("mtk,mtl->tkl", wt[..., None] * qt, qt)
@@ -460,6 +473,7 @@ class Crossings:
 
     def __init__(self, f, mt, geo, pairs, ctx, active, visible: bool, om, sparse: bool = True):
         self.geo, self.P = geo, len(pairs)
+        self._w = self._alpha = self._points = None
         entries = None
         if active is not None:
             active.update(f, mt, ctx.beta, ctx.step, None, False, pairs, om)
@@ -476,20 +490,49 @@ class Crossings:
             return
         self.entries = entries
         self.e, self.p = entries.e, entries.p
-        flat = channels_first(f).reshape(-1)
-        fai, faj, fbi, fbj = (flat.index_select(0, k) for k in (entries.ai, entries.aj, entries.bi, entries.bj))
+        self.beta, self.visible = ctx.beta, visible and f.shape[1] > 2
+        self.flat = channels_first(f).reshape(-1)
+        self.idx = entries.field_index(om if self.visible else None)
+        self._w = self._alpha = self._points = None
+
+    def _entry_values(self):
+        """Per-entry weights, alphas and points by autograd (for losses that need them per entry)."""
+        fai, faj, fbi, fbj, foa, fob = (self.flat.index_select(0, k) for k in self.idx)
         da, db = fai - faj, fbi - fbj
-        w = torch.sigmoid(-ctx.beta * da * db)
+        w = torch.sigmoid(-self.beta * da * db)
         ada, adb = da.abs(), db.abs()
         alpha = ada / (ada + adb + EPS)
-        if visible and f.shape[1] > 2:
-            omf = om.reshape(-1)
-            ga = 0.5 * (fai + faj) - omf.index_select(0, entries.ap)
-            gb = 0.5 * (fbi + fbj) - omf.index_select(0, entries.bp)
-            w = w * torch.sigmoid(ctx.beta * (ga + alpha * (gb - ga)))
-        self.w, self.alpha = w, alpha
-        va, dv = geo[0].index_select(0, self.e), geo[1].index_select(0, self.e)
-        self.points = va + alpha[:, None] * dv  # (K, 3)
+        if self.visible:
+            ga, gb = 0.5 * (fai + faj) - foa, 0.5 * (fbi + fbj) - fob
+            w = w * torch.sigmoid(self.beta * (ga + alpha * (gb - ga)))
+        va, dv = self.geo[0].index_select(0, self.e), self.geo[1].index_select(0, self.e)
+        self._w, self._alpha, self._points = w, alpha, va + alpha[:, None] * dv
+
+    @property
+    def w(self):
+        if self.sparse and self._w is None:
+            self._entry_values()
+        return self._w
+
+    @w.setter
+    def w(self, value):
+        self._w = value
+
+    @property
+    def alpha(self):
+        if self.sparse and self._alpha is None:
+            self._entry_values()
+        return self._alpha
+
+    @alpha.setter
+    def alpha(self, value):
+        self._alpha = value
+
+    @property
+    def points(self):
+        if self._points is None:
+            self._entry_values()
+        return self._points
 
     @classmethod
     def of(cls, f, ctx, pairs, active, opts, V=None, om=None) -> "Crossings":
@@ -513,9 +556,14 @@ class Crossings:
         return self.entries.per_pair(x)
 
     def moments(self):
+        """Per pair, in float64: total weight (P,), weighted sum (P, 3), weighted second moment
+        (P, 3, 3) of the crossing points (float64 so that ``S2 - S1 S1^T / W`` keeps the spread
+        of a nearly planar boundary, 1e-8 of S2)."""
         if not self.sparse:
             return edge_moments(self.w, self.alpha, self.geo, self.eidx)
-        return point_moments(self.w, self.points, self.per_pair)
+        va, dv = (g.index_select(0, self.e).double().T.contiguous() for g in self.geo[:2])
+        m = SparseMoments.apply(self.flat, self.idx, va, dv, self.entries.lengths, float(self.beta), self.visible)
+        return m[:, 0], m[:, 1:4], sym3(m[:, 4:10])
 
     def project(self, normals):
         """``normals[p] . point`` for every crossing; ``normals`` (P, 3), one per pair."""
@@ -529,6 +577,87 @@ class Crossings:
     def pair_values(self, x):
         """Broadcast a per-pair (P,) tensor to the crossings' shape."""
         return x[None, :] if not self.sparse else x.index_select(0, self.p)
+
+
+def _qq6(q):
+    """The 6 unique products of q (K, 3) in ``_SYM`` order, by slices."""
+    return torch.cat([q * q, q[:, 0:1] * q[:, 1:3], q[:, 1:2] * q[:, 2:3]], dim=1)
+
+
+class SparseMoments(torch.autograd.Function):
+    """Per-pair moments ``sum [w, w q, w q q^T]`` (P, 10) of the active crossings, forward and
+    backward written out: autograd over the dozen (K,) intermediates of ``Crossings._entry_values``
+    cost twice the forward, this backward is one gather of the per-pair gradient, (K,) vector
+    arithmetic and one ``index_add`` into the field. Entries are sorted by pair (``lengths``).
+
+    Inputs: the flat channel-major field, ``idx`` (6, K) from ``Entries.field_index``, edge
+    starts ``va`` and directions ``dv`` (3, K) float64, one row per coordinate (products of
+    whole rows vectorize; (K, 3) reductions over 3 values do not); ``w = sigmoid(-beta da db)``
+    times, when ``visible``, ``sigmoid(beta (ga + alpha (gb - ga)))``; ``q = va + alpha dv``.
+    Moments in float64, in ``_SYM`` order for the second moment.
+    """
+
+    @staticmethod
+    def forward(ctx, flat, idx, va, dv, lengths, beta: float, visible: bool):
+        fai, faj, fbi, fbj, foa, fob = (flat.index_select(0, k) for k in idx)
+        da, db = fai - faj, fbi - fbj
+        w1 = torch.sigmoid(-beta * da * db)
+        ada, adb = da.abs(), db.abs()
+        s = ada + adb + EPS
+        alpha = ada / s
+        if visible:
+            ga, gb = 0.5 * (fai + faj) - foa, 0.5 * (fbi + fbj) - fob
+            gt = torch.sigmoid(beta * (ga + alpha * (gb - ga)))
+            w = w1 * gt
+        else:
+            ga = gb = gt = None
+            w = w1
+        q = va + alpha.double()[None, :] * dv  # (3, K)
+        wd = w.double()
+        wq = wd * q
+        x = torch.stack([wd, wq[0], wq[1], wq[2], wq[0] * q[0], wq[1] * q[1], wq[2] * q[2],
+                         wq[0] * q[1], wq[0] * q[2], wq[1] * q[2]])  # (10, K)
+        m = torch.segment_reduce(x, "sum", lengths=lengths[None, :].expand(10, -1), axis=1)
+        ctx.save_for_backward(idx, dv, lengths, da, db, w1, s, alpha, q, wd,
+                              *((ga, gb, gt) if visible else ()))
+        ctx.beta, ctx.visible, ctx.numel = beta, visible, flat.numel()
+        return m.T
+
+    @staticmethod
+    def backward(ctx, gm):
+        idx, dv, lengths, da, db, w1, s, alpha, q, wd, *vis = ctx.saved_tensors
+        beta = ctx.beta
+        g = gm.T.contiguous().repeat_interleave(lengths, dim=1)  # (10, K): each entry's pair column
+        qx, qy, qz = q[0], q[1], q[2]
+        # d/dw and d/dq of w [1, q, q q^T] . g
+        lw = (g[0] + g[1] * qx + g[2] * qy + g[3] * qz + g[4] * qx * qx + g[5] * qy * qy + g[6] * qz * qz
+              + g[7] * qx * qy + g[8] * qx * qz + g[9] * qy * qz)
+        lqx = g[1] + 2 * g[4] * qx + g[7] * qy + g[8] * qz
+        lqy = g[2] + 2 * g[5] * qy + g[7] * qx + g[9] * qz
+        lqz = g[3] + 2 * g[6] * qz + g[8] * qx + g[9] * qy
+        la = (wd * (lqx * dv[0] + lqy * dv[1] + lqz * dv[2])).to(da.dtype)  # d/d alpha through q
+        lw = lw.to(da.dtype)
+        if ctx.visible:
+            ga, gb, gt = vis
+            lw1 = lw * gt
+            lh = lw * w1 * beta * gt * (1 - gt)
+            lga, lgb = lh * (1 - alpha), lh * alpha
+            la = la + lh * (gb - ga)
+        else:
+            lw1 = lw
+        lx = lw1 * (-beta) * w1 * (1 - w1)  # d w1 / d(da db)
+        # alpha = |da| / (|da| + |db| + eps)
+        s2 = s * s
+        lda = lx * db + la * torch.sign(da) * (s - da.abs()) / s2
+        ldb = lx * da - la * torch.sign(db) * da.abs() / s2
+        if ctx.visible:
+            parts = [lda + 0.5 * lga, -lda + 0.5 * lga, ldb + 0.5 * lgb, -ldb + 0.5 * lgb, -lga, -lgb]
+            ids = idx.reshape(-1)
+        else:
+            parts = [lda, -lda, ldb, -ldb]
+            ids = idx[:4].reshape(-1)
+        grad = torch.zeros(ctx.numel, dtype=da.dtype, device=da.device).index_add_(0, ids, torch.cat(parts))
+        return grad, None, None, None, None, None, None
 
 
 def plane_eigenvalues(W, S1, S2, opts):

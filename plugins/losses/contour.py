@@ -67,27 +67,20 @@ class Contour(Loss):
                 self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
                 faces = mt.F[self.active.faces]
             cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
-            W, S1, S2 = cr.moments()
+            W, S1, S2 = cr.moments()  # float64
             if use_triples and cfg.triples == "top":
                 tid = K.top_triples(f, faces, c)
-                tpf = tp[tid]  # (M, 3) the pairs of each face's triple
-                inc = K.pair_incidence(tpf, len(pairs), f.dtype)
+                inc = K.pair_incidence(tp[tid], len(pairs), torch.float64)  # (M, P): the pairs of each face's triple
                 wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
                                                 cfg.symmetric_triples)
                 W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, inc)
             elif use_triples:
                 wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
                 W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
-            mu, cov = K.covariance(W, S1, S2)
-            n = K.plane_normals(cov)
-            r = cr.project(n) - cr.pair_values((n * mu).sum(-1))  # signed distance n.p + d
-            num = cr.per_pair(cr.w * r * r)
-            if use_triples and cfg.triples == "top":
-                # per face and pair p: w (n_p . (q - mu_p))^2, summed per pair through the incidence
-                rt = qt[:, 0] @ n.T - (n * mu).sum(-1)  # (M, P)
-                num = num + ((wt * rt * rt) * inc).sum(dim=0)
-            elif use_triples:
-                rt = ((qt[:, :, None, :] - mu[tp][None]) * n[tp][None]).sum(-1)  # (M, T, 3)
-                num = num.index_add(0, tp.reshape(-1), (wt[..., None] * rt * rt).sum(dim=0).reshape(-1))
+            # sum_k w_k (n . (p_k - mu))^2 = n^T (S2 - S1 S1^T / W) n: the scatter about the plane
+            # through the weighted mean, with the normal of its smallest eigenvalue (no gradient)
+            scatter = S2 - S1[:, :, None] * S1[:, None, :] / (W[:, None, None] + K.EPS)
+            n = K.plane_normals(scatter)
+            num = torch.einsum("pk,pkl,pl->p", n, scatter, n)
             per_pair = num / K.denominator(W, cfg)
-            return K.reduce_pairs(per_pair, cfg.reduction)
+            return K.reduce_pairs(per_pair, cfg.reduction).float()
