@@ -218,11 +218,12 @@ def test_sparse_moments_backward_matches_finite_differences(visible):
     n, c, k = 7, 4, 12
     flat = torch.randn(c * n, dtype=torch.float64, generator=g).requires_grad_(True)
     idx = torch.randint(0, c * n, (6, k), generator=g)
+    pair_ids, other_ids = idx[:4], (idx[4:] if visible else None)
     va = torch.randn(3, k, dtype=torch.float64, generator=g)
     dv = torch.randn(3, k, dtype=torch.float64, generator=g)
     lengths = torch.tensor([5, 0, 7])  # a pair without entries too
 
     def fn(x):
-        return K.SparseMoments.apply(x, idx, va, dv, lengths, 3.0, visible)
+        return K.SparseMoments.apply(x, pair_ids, other_ids, va, dv, lengths, 3.0)
 
     assert torch.autograd.gradcheck(fn, (flat,), eps=1e-6, atol=1e-6)

@@ -103,20 +103,24 @@ class Entries:
         self.n = n
         self.a, self.b = a, b = edges[e, 0], edges[e, 1]
         i, j = pairs[p, 0], pairs[p, 1]
-        # into the flattened channel-major (C, N) field and (P, N) other_max table
-        self.ai, self.aj, self.bi, self.bj = i * n + a, j * n + a, i * n + b, j * n + b
-        self.ap, self.bp = p * n + a, p * n + b
+        # flat ids into the channel-major (C, N) field: f_i, f_j at a, then at b
+        self.pair_ids = torch.stack([i * n + a, j * n + a, i * n + b, j * n + b])  # (4, K)
+        self.ap, self.bp = p * n + a, p * n + b  # into the (P, N) other_max table
+        self.cache: dict = {}  # per-geometry gathers, valid while the entries are
 
-    def field_index(self, om):
-        """(6, K) flat ids into the channel-major field: f_i and f_j at both ends, then the other
-        maximum's channel at both ends (``om`` (P, N) from ``other_max``; zeros without)."""
-        if om is None:
-            oa = ob = torch.zeros_like(self.a)
-        else:
-            omf = om.reshape(-1)
-            oa = omf.index_select(0, self.ap) * self.n + self.a
-            ob = omf.index_select(0, self.bp) * self.n + self.b
-        return torch.stack([self.ai, self.aj, self.bi, self.bj, oa, ob])
+    def other_ids(self, om):
+        """(2, K) flat ids into the channel-major field of the other maximum's channel at a and b
+        (``om`` (P, N) from ``other_max``)."""
+        omf = om.reshape(-1)
+        return torch.stack([omf.index_select(0, self.ap).long() * self.n + self.a,
+                            omf.index_select(0, self.bp).long() * self.n + self.b])
+
+    def geometry(self, geo):
+        """Edge starts and directions of the entries as (3, K) float64 rows (cached)."""
+        key = id(geo[0])
+        if key not in self.cache:
+            self.cache[key] = tuple(g.index_select(0, self.e).double().T.contiguous() for g in geo[:2])
+        return self.cache[key]
 
     def per_pair(self, x):
         """(K, ...) -> (P, ...) sums per pair."""
@@ -174,7 +178,7 @@ class ActiveSet:
                 d = f @ Dm
                 lim = o.active_tau / max(beta, 1e-12)
                 # values may move by `slack` before the next refresh: d by 2 slack, g by 2 slack
-                gate = (f @ Sm - channels_first(f).gather(0, om).T) >= -(lim + 2 * slack)  # per vertex
+                gate = (f @ Sm - channels_first(f).gather(0, om.long()).T) >= -(lim + 2 * slack)  # per vertex
                 da, db = d.index_select(0, e[:, 0]), d.index_select(0, e[:, 1])  # (E, P)
                 prod = da * db
                 if slack > 0:
@@ -228,12 +232,14 @@ def union_count(flags, faces):
 
 
 def other_max(field, pairs):
-    """(P, N) long, channel-major: per pair and vertex, the channel with the largest value outside
-    the pair (top-3 trick; no gradient: the values are gathered where needed, with theirs)."""
+    """(P, N) channel ids (uint8 for C < 256), channel-major: per pair and vertex, the channel with
+    the largest value outside the pair (top-3 trick; no gradient: the values are gathered where
+    needed, with theirs)."""
     k = min(3, field.shape[1])
+    small = torch.uint8 if field.shape[1] < 256 else torch.long  # 8x less memory to sweep
     with torch.no_grad():
-        ids = field.detach().topk(k, dim=1).indices.T  # (k, N)
-        i, j = pairs[:, 0][:, None], pairs[:, 1][:, None]
+        ids = field.detach().topk(k, dim=1).indices.T.to(small)  # (k, N)
+        i, j = pairs[:, 0][:, None].to(small), pairs[:, 1][:, None].to(small)
         out = ids[k - 1: k].expand(len(pairs), -1)
         for r in range(k - 2, -1, -1):  # at most 2 rounds: the first of the top 3 outside the pair
             idx = ids[r: r + 1]
@@ -278,7 +284,7 @@ def edge_crossings(field, edges, pairs, beta: float, visible: bool, om=None):
     if visible and field.shape[1] > 2:
         if om is None:
             om = other_max(field, pairs)
-        g = field @ Sm - channels_first(field).gather(0, om).T  # (N, P)
+        g = field @ Sm - channels_first(field).gather(0, om.long()).T  # (N, P)
         ga, gb = g.index_select(0, edges[:, 0]), g.index_select(0, edges[:, 1])
         w = w * torch.sigmoid(beta * (ga + alpha * (gb - ga)))
     return w, alpha
@@ -492,17 +498,18 @@ class Crossings:
         self.e, self.p = entries.e, entries.p
         self.beta, self.visible = ctx.beta, visible and f.shape[1] > 2
         self.flat = channels_first(f).reshape(-1)
-        self.idx = entries.field_index(om if self.visible else None)
+        self.oidx = entries.other_ids(om) if self.visible else None
         self._w = self._alpha = self._points = None
 
     def _entry_values(self):
         """Per-entry weights, alphas and points by autograd (for losses that need them per entry)."""
-        fai, faj, fbi, fbj, foa, fob = (self.flat.index_select(0, k) for k in self.idx)
+        fai, faj, fbi, fbj = (self.flat.index_select(0, k) for k in self.entries.pair_ids)
         da, db = fai - faj, fbi - fbj
         w = torch.sigmoid(-self.beta * da * db)
         ada, adb = da.abs(), db.abs()
         alpha = ada / (ada + adb + EPS)
         if self.visible:
+            foa, fob = (self.flat.index_select(0, k) for k in self.oidx)
             ga, gb = 0.5 * (fai + faj) - foa, 0.5 * (fbi + fbj) - fob
             w = w * torch.sigmoid(self.beta * (ga + alpha * (gb - ga)))
         va, dv = self.geo[0].index_select(0, self.e), self.geo[1].index_select(0, self.e)
@@ -561,8 +568,9 @@ class Crossings:
         of a nearly planar boundary, 1e-8 of S2)."""
         if not self.sparse:
             return edge_moments(self.w, self.alpha, self.geo, self.eidx)
-        va, dv = (g.index_select(0, self.e).double().T.contiguous() for g in self.geo[:2])
-        m = SparseMoments.apply(self.flat, self.idx, va, dv, self.entries.lengths, float(self.beta), self.visible)
+        va, dv = self.entries.geometry(self.geo)
+        m = SparseMoments.apply(self.flat, self.entries.pair_ids, self.oidx, va, dv, self.entries.lengths,
+                                float(self.beta))
         return m[:, 0], m[:, 1:4], sym3(m[:, 4:10])
 
     def project(self, normals):
@@ -590,22 +598,25 @@ class SparseMoments(torch.autograd.Function):
     cost twice the forward, this backward is one gather of the per-pair gradient, (K,) vector
     arithmetic and one ``index_add`` into the field. Entries are sorted by pair (``lengths``).
 
-    Inputs: the flat channel-major field, ``idx`` (6, K) from ``Entries.field_index``, edge
+    Inputs: the flat channel-major field, flat ids ``pair_ids`` (4, K) of f_i, f_j at both ends
+    and ``other_ids`` (2, K) of the other maximum at both ends (None: no visibility gate), edge
     starts ``va`` and directions ``dv`` (3, K) float64, one row per coordinate (products of
     whole rows vectorize; (K, 3) reductions over 3 values do not); ``w = sigmoid(-beta da db)``
-    times, when ``visible``, ``sigmoid(beta (ga + alpha (gb - ga)))``; ``q = va + alpha dv``.
+    times, when visible, ``sigmoid(beta (ga + alpha (gb - ga)))``; ``q = va + alpha dv``.
     Moments in float64, in ``_SYM`` order for the second moment.
     """
 
     @staticmethod
-    def forward(ctx, flat, idx, va, dv, lengths, beta: float, visible: bool):
-        fai, faj, fbi, fbj, foa, fob = (flat.index_select(0, k) for k in idx)
+    def forward(ctx, flat, pair_ids, other_ids, va, dv, lengths, beta: float):
+        visible = other_ids is not None
+        fai, faj, fbi, fbj = (flat.index_select(0, k) for k in pair_ids)
         da, db = fai - faj, fbi - fbj
         w1 = torch.sigmoid(-beta * da * db)
         ada, adb = da.abs(), db.abs()
         s = ada + adb + EPS
         alpha = ada / s
         if visible:
+            foa, fob = (flat.index_select(0, k) for k in other_ids)
             ga, gb = 0.5 * (fai + faj) - foa, 0.5 * (fbi + fbj) - fob
             gt = torch.sigmoid(beta * (ga + alpha * (gb - ga)))
             w = w1 * gt
@@ -618,14 +629,14 @@ class SparseMoments(torch.autograd.Function):
         x = torch.stack([wd, wq[0], wq[1], wq[2], wq[0] * q[0], wq[1] * q[1], wq[2] * q[2],
                          wq[0] * q[1], wq[0] * q[2], wq[1] * q[2]])  # (10, K)
         m = torch.segment_reduce(x, "sum", lengths=lengths[None, :].expand(10, -1), axis=1)
-        ctx.save_for_backward(idx, dv, lengths, da, db, w1, s, alpha, q, wd,
-                              *((ga, gb, gt) if visible else ()))
+        ctx.save_for_backward(pair_ids, dv, lengths, da, db, w1, s, alpha, q, wd,
+                              *((other_ids, ga, gb, gt) if visible else ()))
         ctx.beta, ctx.visible, ctx.numel = beta, visible, flat.numel()
         return m.T
 
     @staticmethod
     def backward(ctx, gm):
-        idx, dv, lengths, da, db, w1, s, alpha, q, wd, *vis = ctx.saved_tensors
+        pair_ids, dv, lengths, da, db, w1, s, alpha, q, wd, *vis = ctx.saved_tensors
         beta = ctx.beta
         g = gm.T.contiguous().repeat_interleave(lengths, dim=1)  # (10, K): each entry's pair column
         qx, qy, qz = q[0], q[1], q[2]
@@ -638,7 +649,7 @@ class SparseMoments(torch.autograd.Function):
         la = (wd * (lqx * dv[0] + lqy * dv[1] + lqz * dv[2])).to(da.dtype)  # d/d alpha through q
         lw = lw.to(da.dtype)
         if ctx.visible:
-            ga, gb, gt = vis
+            other_ids, ga, gb, gt = vis
             lw1 = lw * gt
             lh = lw * w1 * beta * gt * (1 - gt)
             lga, lgb = lh * (1 - alpha), lh * alpha
@@ -650,13 +661,13 @@ class SparseMoments(torch.autograd.Function):
         s2 = s * s
         lda = lx * db + la * torch.sign(da) * (s - da.abs()) / s2
         ldb = lx * da - la * torch.sign(db) * da.abs() / s2
+        grad = torch.zeros(ctx.numel, dtype=da.dtype, device=da.device)
         if ctx.visible:
-            parts = [lda + 0.5 * lga, -lda + 0.5 * lga, ldb + 0.5 * lgb, -ldb + 0.5 * lgb, -lga, -lgb]
-            ids = idx.reshape(-1)
+            grad.index_add_(0, pair_ids.reshape(-1), torch.cat(
+                [lda + 0.5 * lga, -lda + 0.5 * lga, ldb + 0.5 * lgb, -ldb + 0.5 * lgb]))
+            grad.index_add_(0, other_ids.reshape(-1), torch.cat([-lga, -lgb]))
         else:
-            parts = [lda, -lda, ldb, -ldb]
-            ids = idx[:4].reshape(-1)
-        grad = torch.zeros(ctx.numel, dtype=da.dtype, device=da.device).index_add_(0, ids, torch.cat(parts))
+            grad.index_add_(0, pair_ids.reshape(-1), torch.cat([lda, -lda, ldb, -ldb]))
         return grad, None, None, None, None, None, None
 
 
