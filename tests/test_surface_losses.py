@@ -147,3 +147,26 @@ def test_labels_init_with_ties_puts_the_boundary_on_the_labeling_edges():
     assert mislabelled_area(field_from_labels(m, labels, smooth=0, ties=True)) < 2e-6
     # the vote average instead cuts through the faces next to every boundary
     assert mislabelled_area(field_from_labels(m, labels, smooth=0)) > 1e-4
+
+
+def test_feature_aware_smoothing_rounds_staircases_but_keeps_sharp_edges():
+    """feature_aware: values on sharp-edge vertices stay (the L-block's boundaries are all on
+    sharp edges, so its labels are reproduced exactly); uniform smoothing moves them."""
+    from relupipe.cut import cut_by_field
+    from relupipe.generators import lblock, icosphere
+
+    m = lblock()
+    labels = np.argmax(m.face_normals @ LABEL_AXES.T, axis=1)
+    start = field_from_labels(m, labels, smooth=0, ties=True)
+    kept = field_from_labels(m, labels, smooth=5, ties=True, feature_aware=True)
+    moved = field_from_labels(m, labels, smooth=5, ties=True)
+    assert np.array_equal(cut_by_field(m, kept).mesh.face_attributes["label"],
+                          cut_by_field(m, start).mesh.face_attributes["label"])
+    on_sharp = np.unique(m.edges[np.abs(np.einsum("ij,ij->i", *m.face_normals[m.edge_faces.T])) < 0.5])
+    assert np.array_equal(kept[on_sharp], start[on_sharp])
+    assert np.abs(moved[on_sharp] - start[on_sharp]).max() > 0.1
+    # on a sphere (no sharp edges) it is the uniform smoothing
+    s = icosphere(subdivisions=2)
+    sl = np.argmax(s.face_normals @ LABEL_AXES.T, axis=1)
+    assert np.allclose(field_from_labels(s, sl, smooth=3, feature_aware=True),
+                       field_from_labels(s, sl, smooth=3), atol=0.05)

@@ -29,10 +29,13 @@ class LabelsInitConfig(StageConfig):
                        "boundary starts on the labeling's edges")
     tie_offset: float = Field(1e-3, ge=0, lt=1, description="ties: breaks exact ties; the start boundary lies "
                               "within about this fraction of an edge from the labeling's edges")
+    feature_aware: bool = Field(False, description="smooth only across smooth edges (Evocube's weight "
+                                "exp(-0.5((n_p.n_q - 1)/0.25)^2)) and keep the values of vertices on sharp "
+                                "edges: staircases on curved regions round off, boundaries on sharp edges stay")
 
 
 def field_from_labels(mesh, labels: np.ndarray, C: int = 6, smooth: int = 2, ties: bool = False,
-                      tie_offset: float = 1e-3) -> np.ndarray:
+                      tie_offset: float = 1e-3, feature_aware: bool = False) -> np.ndarray:
     """(N, C) vertex field whose argmax reproduces a per-face labeling.
 
     Votes averaged to vertices reproduce it up to half an edge; with ``ties`` every label a
@@ -57,12 +60,33 @@ def field_from_labels(mesh, labels: np.ndarray, C: int = 6, smooth: int = 2, tie
         f = np.where(share > 1e-9, 1.0 - tie_offset * (1.0 - share), -1.0)
     if smooth:
         e = mesh.edges
-        A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+        w = np.ones(len(e))
+        fixed = np.zeros(N, dtype=bool)
+        if feature_aware:
+            w = feature_weights(mesh)
+            sharp = w < 0.5
+            fixed[e[sharp].ravel()] = True
+        A = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
                           shape=(N, N)).tocsr() + sp.identity(N, format="csr")
         d = np.asarray(A.sum(axis=1)).ravel()
+        keep = f[fixed]
         for _ in range(smooth):
             f = (A @ f) / d[:, None]
+            f[fixed] = keep
     return f
+
+
+def feature_weights(mesh, sigma: float = 0.25) -> np.ndarray:
+    """(E,) Evocube's neighbour weight ``exp(-0.5 ((n_p . n_q - 1) / sigma)^2)`` of each edge's two
+    faces (0 on open boundary edges): 1 on flat regions, about exp(-8) across a right angle."""
+    ef = mesh.edge_faces
+    n = mesh.face_normals
+    inner = ef[:, 1] >= 0
+    dots = np.ones(len(ef))
+    dots[inner] = np.einsum("ij,ij->i", n[ef[inner, 0]], n[ef[inner, 1]])
+    w = np.exp(-0.5 * ((dots - 1.0) / sigma) ** 2)
+    w[~inner] = 0.0
+    return w
 
 
 class LabelsInit(Initializer):
@@ -81,6 +105,6 @@ class LabelsInit(Initializer):
 
                 labels, _ = repair_labels(mesh, labels)
         C = pins.n_channels if pins is not None else 6
-        f = self.config.scale * field_from_labels(mesh, labels, C, self.config.smooth,
-                                                        self.config.ties, self.config.tie_offset)
+        f = self.config.scale * field_from_labels(mesh, labels, C, self.config.smooth, self.config.ties,
+                                                  self.config.tie_offset, self.config.feature_aware)
         return self.impose(f, pins) if pins is not None else f

@@ -1,0 +1,130 @@
+"""``field_repair``: make an invalid field cut valid by patching the field where it is wrong.
+
+When the exact cut of the optimized field (``boundaries``) is not a valid polycube labeling
+(a sliver chart, a chart with three neighbours, a bad corner), the usual way out is to
+repair the per-face labels and drop the cut: every boundary then zig-zags along mesh edges,
+also the ones the optimization had made straight. This stage keeps them:
+
+1. the per-face labels of the cut are repaired (``repair`` stage operators) into a valid
+   target labeling T;
+2. the faces where the cut disagrees with T (some sub-face with another label) are found,
+   and at their vertices (grown by ``rings``) the field is replaced by the tie field of T
+   (``labels`` initializer with ``ties``: +1 on every label a vertex touches), so the argmax
+   there is exactly T, with boundaries on T's edges;
+3. the mesh is cut again; while it is still invalid the patch grows by one ring of faces
+   around the disagreements (at worst the whole field becomes T's tie field, whose cut is T).
+
+Elsewhere the optimized boundaries, inside triangles, are kept. Metrics: whether the cut was
+valid before, the rounds, the fraction of vertices patched, the repair operators used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from relupipe.stage import Stage, StageConfig
+
+
+class FieldRepairConfig(StageConfig):
+    rings: int = Field(1, ge=0, description="vertex rings added around the faces where the cut disagrees "
+                                            "with the repaired labeling")
+    max_rounds: int = Field(8, ge=1, description="re-cuts with a growing patch before giving up")
+    tie_offset: float = Field(0.1, ge=0, lt=1, description="the tie field's offset (labels initializer); small offsets leave near-ties at corners whose cut has sliver charts")
+
+
+def _grow(mesh, faces_mask: np.ndarray, rings: int) -> np.ndarray:
+    """Vertices of the marked faces, grown by ``rings`` vertex rings (vectorized over edges)."""
+    verts = np.zeros(mesh.n_vertices, dtype=bool)
+    verts[mesh.faces[faces_mask].ravel()] = True
+    e = mesh.edges
+    for _ in range(rings):
+        grown = verts.copy()
+        grown[e[verts[e[:, 0]], 1]] = True
+        grown[e[verts[e[:, 1]], 0]] = True
+        verts = grown
+    return verts
+
+
+def faces_to_patch(mesh, cut, graph, face_labels: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(M,) bool: input faces whose label (the one covering most of the face) is not
+    ``target``'s, or that hold part of an invalid chart of the cut (fewer than 4 neighbours, or
+    the smaller of two opposite-label charts side by side) or touch an invalid corner."""
+    bad = face_labels != target
+    parent = np.asarray(cut.face_attributes["parent"], dtype=np.int64)
+    n_nbr = np.array([len(n) for n in graph.chart_neighbors], dtype=np.int64)
+    bad_chart = n_nbr < 4
+    if len(graph.adjacency):
+        lab = graph.chart_label[graph.adjacency]
+        pairs = graph.adjacency[lab[:, 0] // 2 == lab[:, 1] // 2]  # +X/-X, +Y/-Y, +Z/-Z next to each other
+        smaller = np.where(graph.chart_area[pairs[:, 0]] <= graph.chart_area[pairs[:, 1]], pairs[:, 0], pairs[:, 1])
+        bad_chart[smaller] = True
+    bad[parent[bad_chart[graph.face_chart]]] = True
+    corners = graph.corner_vertices[~graph.corner_valid]
+    if len(corners):
+        at = np.zeros(cut.n_vertices, dtype=bool)
+        at[corners] = True
+        bad[parent[at[cut.faces].any(axis=1)]] = True
+    return bad
+
+
+class FieldRepair(Stage):
+    """Patch the field where its cut is invalid (tie field of the repaired labeling there), re-cut."""
+
+    Config = FieldRepairConfig
+    reads = ("mesh", "field", "cut_mesh", "labels")
+    writes = ("field", "cut_mesh", "boundaries", "labels", "extras", "metrics", "files")
+
+    def run(self, state) -> None:
+        from plugins.initializers.labels import field_from_labels
+        from plugins.stages.boundaries import write_cut
+        from plugins.stages.repair import repair_with_schedule
+        from relupipe.charts import chart_graph
+        from relupipe.cut import cut_by_field
+        from relupipe.errors import StageError
+
+        cfg = self.config
+        mesh, field, cut = state.require("mesh", "field", "cut_mesh")
+        field = np.asarray(field, dtype=np.float64)
+        if "parent" not in cut.face_attributes or "label" not in cut.face_attributes:
+            raise StageError("needs the cut of a field (run the boundaries stage on a field first)",
+                             stage=state.current_stage, field="cut_mesh")
+        report: dict = {"cut_valid_before": bool(chart_graph(cut, cut.face_attributes["label"]).valid)}
+        if report["cut_valid_before"]:
+            report.update(rounds=0, patched_vertex_fraction=0.0, valid=True)
+            state.metrics[self.name] = report
+            return
+        labels = np.asarray(state.labels, dtype=np.int64)
+        target, rep = repair_with_schedule(mesh, labels)
+        report["repair"] = {"operators": rep["operators"], "max_merge_area": rep["max_merge_area"]}
+        if not chart_graph(mesh, target).valid:
+            report.update(rounds=0, valid=False, reason="the repaired face labeling is not valid either")
+            state.metrics[self.name] = report
+            return
+        tie = field_from_labels(mesh, target, C=field.shape[1], smooth=0, ties=True, tie_offset=cfg.tie_offset)
+        patched = np.zeros(mesh.n_vertices, dtype=bool)
+        graph = chart_graph(cut, cut.face_attributes["label"])
+        bad = faces_to_patch(mesh, cut, graph, labels, target)
+        valid = False
+        rounds = 0
+        res = None
+        for rounds in range(1, cfg.max_rounds + 1):
+            patched |= _grow(mesh, bad, cfg.rings + rounds - 1)
+            f = np.where(patched[:, None], tie, field)
+            res = cut_by_field(mesh, f)
+            graph = chart_graph(res.mesh, res.mesh.face_attributes["label"])
+            if graph.valid:
+                valid = True
+                break
+            bad |= faces_to_patch(mesh, res.mesh, graph, res.face_labels, target)
+        report.update(rounds=rounds, patched_vertex_fraction=float(patched.mean()), valid=valid)
+        if valid:
+            state.field = f.astype(np.float32)
+            state.cut_mesh = res.mesh
+            state.boundaries = graph.boundaries
+            state.labels = res.face_labels
+            state.extras["chart_graph"] = graph
+            state.extras["cut_face_labels"] = res.face_labels.copy()
+            if "boundaries" in state.metrics and state.metrics["boundaries"].get("files"):
+                write_cut(state, res.mesh, graph.boundaries)
+        state.metrics[self.name] = report
