@@ -15,7 +15,7 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from conftest import PIPELINES, ROOT
+from conftest import PIPELINES, ROOT, shared_mesh
 from plugins.initializers.field import FieldInit
 from plugins.stages.coarsen import Coarsen, closest_points, nearest_distinct_vertices
 from plugins.stages.refine import Refine
@@ -124,6 +124,27 @@ def test_labels_follow_to_the_coarse_faces_and_back(tmp_path):
     Refine().run(state)  # no field: the fine labels come back
     assert np.array_equal(state.labels, labels)
     assert np.array_equal(state.extras["valid_labels"], labels)
+
+
+def test_labels_on_coarse_slivers_follow_the_surface_they_stand_for(tmp_path):
+    """The CAD round rod simplifies into long slivers; their labels must still fit their normals
+    (nearest centroid alone gave 0.57 of the fine labeling's fit 0.90 there)."""
+    from plugins.stages.load import Load
+    from plugins.stages.remesh import Remesh
+    from relupipe.state import LABEL_AXES
+
+    state = State(out_dir=tmp_path)
+    Load(Load.Config(path=str(shared_mesh("cad_round_rod.stl")))).run(state)
+    Remesh(Remesh.Config(edge_percent=2.0)).run(state)
+    fine = state.mesh
+    state.labels = np.argmax(fine.face_normals @ LABEL_AXES.T, axis=1)
+    Coarsen().run(state)
+    coarse = state.mesh
+
+    def fit(mesh, labels):
+        return float(((mesh.face_normals * LABEL_AXES[labels]).sum(1) * mesh.face_areas).sum() / mesh.area)
+
+    assert fit(coarse, state.labels) > fit(fine, np.argmax(fine.face_normals @ LABEL_AXES.T, axis=1)) - 0.03
 
 
 def test_refine_without_coarsen_and_with_a_wrong_field(tmp_path):

@@ -11,8 +11,10 @@ On the coarse mesh:
 * ``state.pins`` (if any) move to the nearest coarse vertices (distinct ones: a pin whose
   nearest vertex is taken gets the next nearest free one);
 * ``state.labels`` and ``state.extras["labels"]`` (the per-face labeling the ``graphcut`` /
-  ``repair`` stages leave for the ``labels`` initializer) go to the coarse faces by nearest
-  face centroid (scipy cKDTree);
+  ``repair`` stages leave for the ``labels`` initializer) go to the coarse faces: each coarse
+  face takes the label covering most of the area of the fine faces whose centroids it is the
+  closest coarse face of, or, when it is no fine centroid's closest face, the label of the fine
+  face with the nearest centroid (scipy cKDTree);
 * ``state.field`` (if any) is sampled at the closest points of the fine surface
   (barycentric, as ``refine`` does the other way);
 * ``state.extras["valid_labels"]`` (the fine mesh's last valid labeling, ``repair``'s
@@ -88,14 +90,27 @@ def nearest_distinct_vertices(points: np.ndarray, targets: np.ndarray, k: int = 
     return out
 
 
-def nearest_face_labels(src_mesh, src_labels: np.ndarray, dst_mesh) -> np.ndarray:
-    """Per-face labels of ``dst_mesh``: the label of the ``src_mesh`` face with the nearest centroid."""
+def nearest_face_labels(src_mesh, src_labels: np.ndarray, dst_mesh, vote: bool = True) -> np.ndarray:
+    """Per-face labels of ``dst_mesh`` from the labels of ``src_mesh``'s faces.
+
+    Nearest face centroid (scipy cKDTree); with ``vote``, a ``dst`` face that is the closest
+    face of some ``src`` face centroids takes instead the label covering most of their area
+    (long coarse slivers, on a cylinder say, have centroids far from the surface they stand for).
+    """
     from scipy.spatial import cKDTree
 
+    src_labels = np.asarray(src_labels, dtype=np.int64)
     src_c = src_mesh.vertices[src_mesh.faces].mean(axis=1)
     dst_c = dst_mesh.vertices[dst_mesh.faces].mean(axis=1)
     _, nearest = cKDTree(src_c).query(dst_c)
-    return np.asarray(src_labels)[nearest]
+    out = src_labels[nearest]
+    if vote and len(src_labels) and src_labels.min() >= 0:
+        face, _, _ = closest_points(dst_mesh, src_c)
+        votes = np.zeros((dst_mesh.n_faces, int(src_labels.max()) + 1))
+        np.add.at(votes, (face, src_labels), src_mesh.face_areas)
+        voted = votes.sum(axis=1) > 0
+        out[voted] = np.argmax(votes[voted], axis=1)
+    return out
 
 
 def closest_points(mesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
