@@ -6,7 +6,8 @@ repair the per-face labels and drop the cut: every boundary then zig-zags along 
 also the ones the optimization had made straight. This stage keeps them:
 
 1. the per-face labels of the cut are repaired (``repair`` stage operators) into a valid
-   target labeling T;
+   target labeling T (when they cannot be, T is the valid labeling an earlier repair stage
+   left in ``extras['valid_labels']``);
 2. the faces where the cut disagrees with T (some sub-face with another label) are found,
    and at their vertices (grown by ``rings``) the field is replaced by the tie field of T
    (``labels`` initializer with ``ties``: +1 on every label a vertex touches), so the argmax
@@ -72,7 +73,7 @@ class FieldRepair(Stage):
     """Patch the field where its cut is invalid (tie field of the repaired labeling there), re-cut."""
 
     Config = FieldRepairConfig
-    reads = ("mesh", "field", "cut_mesh", "labels")
+    reads = ("mesh", "field", "cut_mesh", "labels", "extras")
     writes = ("field", "cut_mesh", "boundaries", "labels", "extras", "metrics", "files")
 
     def run(self, state) -> None:
@@ -98,9 +99,13 @@ class FieldRepair(Stage):
         target, rep = repair_with_schedule(mesh, labels)
         report["repair"] = {"operators": rep["operators"], "max_merge_area": rep["max_merge_area"]}
         if not chart_graph(mesh, target).valid:
-            report.update(rounds=0, valid=False, reason="the repaired face labeling is not valid either")
-            state.metrics[self.name] = report
-            return
+            last = state.extras.get("valid_labels")  # an earlier repair stage's valid labeling
+            if last is None or len(last) != mesh.n_faces or not chart_graph(mesh, np.asarray(last)).valid:
+                report.update(rounds=0, valid=False, reason="the repaired face labeling is not valid either")
+                state.metrics[self.name] = report
+                return
+            target = np.asarray(last, dtype=np.int64)
+            report["target"] = "last valid labeling (earlier repair stage)"
         tie = field_from_labels(mesh, target, C=field.shape[1], smooth=0, ties=True, tie_offset=cfg.tie_offset)
         patched = np.zeros(mesh.n_vertices, dtype=bool)
         graph = chart_graph(cut, cut.face_attributes["label"])
