@@ -7,7 +7,11 @@ description: >
   with more iterations (each is about 4x cheaper), carried back to the full mesh by closest-point
   barycentric interpolation (refine stage) and refined there with a few iterations (field
   initializer). The cut, the final repair, charts, polycube, render and export are as in
-  polycube.yaml. Every option is scale-free.
+  polycube.yaml. Every option is scale-free. Measured on the 16 shared meshes (2-core CPU): valid on
+  16/16 like polycube.yaml, but fidelity lower on 7 (bunny 0.83 -> 0.79, octopus 0.62 -> 0.50: small
+  charts do not survive the coarse mesh, the final repair mends them), and a coarse iteration is only
+  2-2.5x cheaper than a fine one at these sizes (overheads), so 200 + 30 iterations cost about 1.3x
+  polycube.yaml's 100 (single-thread loop time): it pays for long optimizations on large meshes, not for this short refinement.
 vars:
   input: samples/lblock.obj
 stages:

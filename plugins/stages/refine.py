@@ -87,6 +87,8 @@ class Refine(Stage):
                 state.extras["labels"] = saved["extras_labels"]
         if saved.get("valid_labels") is not None:
             state.extras["valid_labels"] = saved["valid_labels"]
+        elif len(state.extras.get("valid_labels", ())) != fine.n_faces:
+            state.extras.pop("valid_labels", None)  # a repair on the coarse mesh: not this mesh's labeling
         state.pins = pins
         state.mesh = fine
         state.cut_mesh = state.boundaries = state.charts = None
