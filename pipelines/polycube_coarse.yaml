@@ -54,6 +54,7 @@ stages:
       - {type: feature_smoothness, weight: 0.5}
       - {type: component_planarity, weight: 2000.0, options: {refresh: 10}}
   - type: boundaries
+  - type: field_repair
   - type: repair
     name: repair_final
   - type: charts
