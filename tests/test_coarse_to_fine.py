@@ -205,3 +205,21 @@ def test_coarse_pipeline_end_to_end_is_valid(runner, tmp_path):
     assert m["optimize_fine"]["initializer"] == "field"
     assert m["charts"]["valid"] is True and m["valid"] is True
     assert m["charts"]["fidelity"] > 0.9
+
+
+def test_two_optimize_stages_keep_their_own_files(tmp_path):
+    from relupipe.cli import main
+    from click.testing import CliRunner
+
+    from conftest import ROOT
+
+    out = tmp_path / "runs"
+    r = CliRunner().invoke(main, ["run", str(ROOT / "pipelines" / "polycube_coarse.yaml"), "--input",
+                                  str(ROOT / "samples" / "stepblock.obj"), "--out", str(out), "-q",
+                                  "--set", "optimize_coarse.iterations=5", "--set", "optimize_fine.iterations=3"])
+    assert r.exit_code == 0, r.output
+    run = out / "stepblock"
+    for name in ("optimize_coarse_field.npy", "optimize_coarse_losses.csv",
+                 "optimize_fine_field.npy", "optimize_fine_losses.csv"):
+        assert (run / name).is_file(), name
+    assert len((run / "optimize_coarse_losses.csv").read_text().splitlines()) == 6  # header + 5

@@ -16,7 +16,7 @@ The generic optimizing stage of relupipe (thesis 4.4), for any number of channel
 
 It writes ``state.field`` ((N, C) float64), ``state.labels`` (per-face argmax of the field at
 the face centroid; the boundaries stage refines it), ``field.npy``, ``losses.csv``,
-``losses.png``, and ``state.metrics[<stage name>]``: iterations, seconds, final loss terms,
+``losses.png`` (prefixed ``<stage name>_`` when the stage is not named ``optimize``), and ``state.metrics[<stage name>]``: iterations, seconds, final loss terms,
 whether it stopped early and why, and the evaluation of the result (this stage evaluates; see
 ``relupipe.fieldeval``): exact area fraction per channel (argmax regions clipped inside the
 triangles), boundary smoothness and planarity, field smoothness.
@@ -299,10 +299,12 @@ class Optimize(Stage):
         result[pins.vertices] = pins.values
         state.field = result
         state.labels = face_labels(result, mesh.faces)
-        write_npy(state.path("field.npy"), result)
-        _write_csv(state.path("losses.csv"), header, rows)
+        # a second optimize stage (coarse-to-fine) writes under its own name, not over the first
+        prefix = "" if self.name in ("optimize", type(self).__name__) else f"{self.name}_"
+        write_npy(state.path(f"{prefix}field.npy"), result)
+        _write_csv(state.path(f"{prefix}losses.csv"), header, rows)
         if cfg.plot and rows:
-            _plot(state.path("losses.png"), header, rows, names)
+            _plot(state.path(f"{prefix}losses.png"), header, rows, names)
 
         metrics: dict[str, Any] = {
             "iterations": step,
