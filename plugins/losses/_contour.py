@@ -638,7 +638,10 @@ class SparseMoments(torch.autograd.Function):
     def backward(ctx, gm):
         pair_ids, dv, lengths, da, db, w1, s, alpha, q, wd, *vis = ctx.saved_tensors
         beta = ctx.beta
-        g = gm.T.contiguous().repeat_interleave(lengths, dim=1)  # (10, K): each entry's pair column
+        # (10, K): each entry's pair column, one 1-D gather per moment (repeat_interleave along
+        # dim 1 of the small (10, P) matrix is a slow index_select)
+        pid = torch.repeat_interleave(torch.arange(len(lengths), device=lengths.device), lengths)
+        g = torch.stack([col.index_select(0, pid) for col in gm.T])
         qx, qy, qz = q[0], q[1], q[2]
         # d/dw and d/dq of w [1, q, q q^T] . g
         lw = (g[0] + g[1] * qx + g[2] * qy + g[3] * qz + g[4] * qx * qx + g[5] * qy * qy + g[6] * qz * qz
