@@ -133,8 +133,13 @@ def geodesic_sphere(n: int):
     faces = (tri[None] + (np.arange(len(F0)) * len(i))[:, None, None]).reshape(-1, 3)
     key = np.round(P * 1e9).astype(np.int64)
     _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    faces = inv.reshape(-1)[faces]
-    mesh = Mesh(P[first], faces, name=f"geodesic{n}")
+    # number the merged vertices in generation order (patch by patch, row by row), as a mesh
+    # file would be, not in np.unique's lexicographic order: neighbours keep nearby ids
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    faces = rank[inv.reshape(-1)][faces]
+    mesh = Mesh(P[first[order]], faces, name=f"geodesic{n}")
     # orient outward
     c = mesh.vertices[mesh.faces].mean(axis=1)
     flip = np.einsum("ij,ij->i", np.cross(mesh.vertices[faces[:, 1]] - mesh.vertices[faces[:, 0]],

@@ -222,8 +222,9 @@ def test_sparse_moments_backward_matches_finite_differences(visible):
     va = torch.randn(3, k, dtype=torch.float64, generator=g)
     dv = torch.randn(3, k, dtype=torch.float64, generator=g)
     lengths = torch.tensor([5, 0, 7])  # a pair without entries too
+    pid = torch.repeat_interleave(torch.arange(3), lengths)
 
     def fn(x):
-        return K.SparseMoments.apply(x, pair_ids, other_ids, va, dv, lengths, 3.0)
+        return K.SparseMoments.apply(x, pair_ids, other_ids, pid, va, dv, lengths, 3.0)
 
     assert torch.autograd.gradcheck(fn, (flat,), eps=1e-6, atol=1e-6)

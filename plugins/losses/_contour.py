@@ -569,8 +569,8 @@ class Crossings:
         if not self.sparse:
             return edge_moments(self.w, self.alpha, self.geo, self.eidx)
         va, dv = self.entries.geometry(self.geo)
-        m = SparseMoments.apply(self.flat, self.entries.pair_ids, self.oidx, va, dv, self.entries.lengths,
-                                float(self.beta))
+        m = SparseMoments.apply(self.flat, self.entries.pair_ids, self.oidx, self.p, va, dv,
+                                self.entries.lengths, float(self.beta))
         return m[:, 0], m[:, 1:4], sym3(m[:, 4:10])
 
     def project(self, normals):
@@ -595,19 +595,23 @@ def _qq6(q):
 class SparseMoments(torch.autograd.Function):
     """Per-pair moments ``sum [w, w q, w q q^T]`` (P, 10) of the active crossings, forward and
     backward written out: autograd over the dozen (K,) intermediates of ``Crossings._entry_values``
-    cost twice the forward, this backward is one gather of the per-pair gradient, (K,) vector
-    arithmetic and one ``index_add`` into the field. Entries are sorted by pair (``lengths``).
+    cost twice the forward; this backward is a few gathers of per-pair coefficients, (K,)
+    vector arithmetic and ``index_add`` into the field. Entries are sorted by pair
+    (``lengths``; ``pid`` the pair of each entry).
 
     Inputs: the flat channel-major field, flat ids ``pair_ids`` (4, K) of f_i, f_j at both ends
     and ``other_ids`` (2, K) of the other maximum at both ends (None: no visibility gate), edge
     starts ``va`` and directions ``dv`` (3, K) float64, one row per coordinate (products of
     whole rows vectorize; (K, 3) reductions over 3 values do not); ``w = sigmoid(-beta da db)``
     times, when visible, ``sigmoid(beta (ga + alpha (gb - ga)))``; ``q = va + alpha dv``.
-    Moments in float64, in ``_SYM`` order for the second moment.
+
+    The sums are float64 (the plane's spread is ~1e-8 of the second moment). The backward
+    works in the field's precision on points centred at their pair's mean, ``q - mu``: with
+    the per-pair gradient rewritten about ``mu`` (in float64) nothing cancels per entry.
     """
 
     @staticmethod
-    def forward(ctx, flat, pair_ids, other_ids, va, dv, lengths, beta: float):
+    def forward(ctx, flat, pair_ids, other_ids, pid, va, dv, lengths, beta: float):
         visible = other_ids is not None
         fai, faj, fbi, fbj = (flat.index_select(0, k) for k in pair_ids)
         da, db = fai - faj, fbi - fbj
@@ -626,31 +630,38 @@ class SparseMoments(torch.autograd.Function):
         q = va + alpha.double()[None, :] * dv  # (3, K)
         wd = w.double()
         wq = wd * q
-        x = torch.stack([wd, wq[0], wq[1], wq[2], wq[0] * q[0], wq[1] * q[1], wq[2] * q[2],
-                         wq[0] * q[1], wq[0] * q[2], wq[1] * q[2]])  # (10, K)
-        m = torch.segment_reduce(x, "sum", lengths=lengths[None, :].expand(10, -1), axis=1)
-        ctx.save_for_backward(pair_ids, dv, lengths, da, db, w1, s, alpha, q, wd,
+        # one (K,) row at a time: a stacked (10, K) float64 temporary is large enough (88 MB at
+        # 500k faces) for malloc to map fresh pages for it at every step
+        rows = (lambda: wd, lambda: wq[0], lambda: wq[1], lambda: wq[2], lambda: wq[0] * q[0],
+                lambda: wq[1] * q[1], lambda: wq[2] * q[2], lambda: wq[0] * q[1], lambda: wq[0] * q[2],
+                lambda: wq[1] * q[2])
+        m = torch.stack([torch.segment_reduce(r(), "sum", lengths=lengths) for r in rows], dim=1)  # (P, 10)
+        mu = m[:, 1:4] / (m[:, 0:1] + EPS)
+        qc = (q - mu.T.index_select(1, pid)).to(da.dtype)  # (3, K) centred points
+        ctx.save_for_backward(pair_ids, pid, dv.to(da.dtype), mu, da, db, w1, s, alpha, qc, w,
                               *((other_ids, ga, gb, gt) if visible else ()))
         ctx.beta, ctx.visible, ctx.numel = beta, visible, flat.numel()
-        return m.T
+        return m
 
     @staticmethod
     def backward(ctx, gm):
-        pair_ids, dv, lengths, da, db, w1, s, alpha, q, wd, *vis = ctx.saved_tensors
-        beta = ctx.beta
-        # (10, K): each entry's pair column, one 1-D gather per moment (repeat_interleave along
-        # dim 1 of the small (10, P) matrix is a slow index_select)
-        pid = torch.repeat_interleave(torch.arange(len(lengths), device=lengths.device), lengths)
-        g = torch.stack([col.index_select(0, pid) for col in gm.T])
-        qx, qy, qz = q[0], q[1], q[2]
-        # d/dw and d/dq of w [1, q, q q^T] . g
-        lw = (g[0] + g[1] * qx + g[2] * qy + g[3] * qz + g[4] * qx * qx + g[5] * qy * qy + g[6] * qz * qz
-              + g[7] * qx * qy + g[8] * qx * qz + g[9] * qy * qz)
-        lqx = g[1] + 2 * g[4] * qx + g[7] * qy + g[8] * qz
-        lqy = g[2] + 2 * g[5] * qy + g[7] * qx + g[9] * qz
-        lqz = g[3] + 2 * g[6] * qz + g[8] * qx + g[9] * qy
-        la = (wd * (lqx * dv[0] + lqy * dv[1] + lqz * dv[2])).to(da.dtype)  # d/d alpha through q
-        lw = lw.to(da.dtype)
+        pair_ids, pid, dv, mu, da, db, w1, s, alpha, qc, w, *vis = ctx.saved_tensors
+        beta, dt = ctx.beta, da.dtype
+        # per pair, the gradient g . [1, q, qq] rewritten about q = mu + qc:
+        # a0 + a1 . qc + qc^T H qc, with a0 = g . [1, mu, mu mu], a1 = g1 + 2 H mu
+        g = gm.double()
+        H = sym3(g[:, 4:10] * torch.tensor([1, 1, 1, 0.5, 0.5, 0.5], dtype=g.dtype, device=g.device))
+        a1 = g[:, 1:4] + 2 * (H @ mu[:, :, None])[:, :, 0]
+        a0 = g[:, 0] + (g[:, 1:4] * mu).sum(1) + (mu[:, None, :] @ H @ mu[:, :, None])[:, 0, 0]
+        coef = torch.cat([a0[:, None], a1, g[:, 4:10]], dim=1).to(dt)  # (P, 10)
+        c = [col.index_select(0, pid) for col in coef.T]  # ten (K,) rows
+        x, y, z = qc[0], qc[1], qc[2]
+        lw = (c[0] + c[1] * x + c[2] * y + c[3] * z + c[4] * x * x + c[5] * y * y + c[6] * z * z
+              + c[7] * x * y + c[8] * x * z + c[9] * y * z)
+        lqx = c[1] + 2 * c[4] * x + c[7] * y + c[8] * z
+        lqy = c[2] + 2 * c[5] * y + c[7] * x + c[9] * z
+        lqz = c[3] + 2 * c[6] * z + c[8] * x + c[9] * y
+        la = w * (lqx * dv[0] + lqy * dv[1] + lqz * dv[2])  # d/d alpha through q
         if ctx.visible:
             other_ids, ga, gb, gt = vis
             lw1 = lw * gt
@@ -664,14 +675,17 @@ class SparseMoments(torch.autograd.Function):
         s2 = s * s
         lda = lx * db + la * torch.sign(da) * (s - da.abs()) / s2
         ldb = lx * da - la * torch.sign(db) * da.abs() / s2
-        grad = torch.zeros(ctx.numel, dtype=da.dtype, device=da.device)
+        grad = torch.zeros(ctx.numel, dtype=dt, device=da.device)
         if ctx.visible:
-            grad.index_add_(0, pair_ids.reshape(-1), torch.cat(
-                [lda + 0.5 * lga, -lda + 0.5 * lga, ldb + 0.5 * lgb, -ldb + 0.5 * lgb]))
-            grad.index_add_(0, other_ids.reshape(-1), torch.cat([-lga, -lgb]))
+            parts = (lda + 0.5 * lga, -lda + 0.5 * lga, ldb + 0.5 * lgb, -ldb + 0.5 * lgb)
+            for ids, part in zip(pair_ids, parts):
+                grad.index_add_(0, ids, part)
+            grad.index_add_(0, other_ids[0], -lga)
+            grad.index_add_(0, other_ids[1], -lgb)
         else:
-            grad.index_add_(0, pair_ids.reshape(-1), torch.cat([lda, -lda, ldb, -ldb]))
-        return grad, None, None, None, None, None, None
+            for ids, part in zip(pair_ids, (lda, -lda, ldb, -ldb)):
+                grad.index_add_(0, ids, part)
+        return grad, None, None, None, None, None, None, None
 
 
 def plane_eigenvalues(W, S1, S2, opts):
