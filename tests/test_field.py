@@ -298,3 +298,24 @@ def test_zero_set_components():
     onv = V[:, 0] - V[9 * 17 + 8, 0]  # zero line through a column of vertices
     r = fm.zero_set_components(V, F, onv, m.edges, m.edge_faces)
     assert r["n_components"] == 1 and r["boundary_ends"] == [2]
+
+
+def test_edge_energy_matches_gathered_differences_and_its_gradient():
+    import torch
+
+    from relupipe.field import edge_difference_operator, edge_energy
+    from relupipe.generators import icosphere
+
+    m = icosphere(subdivisions=2)
+    E = torch.as_tensor(m.edges)
+    g = torch.Generator().manual_seed(0)
+    f = torch.randn(m.n_vertices, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    w = torch.rand(len(E), dtype=torch.float64, generator=g)
+    B, Bt = edge_difference_operator(m.n_vertices, E, w, dtype=torch.float64)
+    value = edge_energy(f, B, Bt)
+    d = f[E[:, 0]] - f[E[:, 1]]
+    want = (w * (d * d).sum(1)).sum()
+    assert float(value.detach()) == pytest.approx(float(want.detach()), rel=1e-12)
+    (grad,) = torch.autograd.grad(value, f)
+    (want_grad,) = torch.autograd.grad(want, f)
+    assert torch.allclose(grad, want_grad, rtol=1e-10, atol=1e-12)

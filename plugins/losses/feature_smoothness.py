@@ -42,13 +42,17 @@ class FeatureSmoothness(Loss):
     Config = FeatureSmoothnessConfig
 
     def __call__(self, field, ctx):
+        import torch
+
+        from relupipe.field import edge_difference_operator, edge_energy
+
         mt = ctx.mesh
-        key = ("feature_smoothness_w", self.config.sigma, self.config.floor)
-        w = mt.cache.get(key)
-        if w is None:
-            w = edge_weights(mt, self.config.sigma, self.config.floor)
-            w = w / w.sum().clamp_min(1e-30)
-            mt.cache[key] = w
-        e = mt.edges
-        d = field[e[:, 0]] - field[e[:, 1]]
-        return (w.to(d.dtype) * (d * d).sum(-1)).sum()
+        f = field if field.ndim == 2 else field[:, None]
+        with torch.autocast(device_type=f.device.type, enabled=False):
+            f = f.float() if f.dtype in (torch.float16, torch.bfloat16) else f
+            key = ("edge_B", "feature_smoothness", self.config.sigma, self.config.floor, f.dtype)
+            if key not in mt.cache:
+                w = edge_weights(mt, self.config.sigma, self.config.floor)
+                mt.cache[key] = edge_difference_operator(mt.n_vertices, mt.edges, w / w.sum().clamp_min(1e-30),
+                                                         dtype=f.dtype)
+            return edge_energy(f, *mt.cache[key])

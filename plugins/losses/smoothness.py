@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from relupipe.field import channels_first
+from relupipe.field import edge_difference_operator, edge_energy
 from relupipe.loss import Loss, LossContext
 from relupipe.stage import StageConfig
 
@@ -23,13 +23,19 @@ class Smoothness(Loss):
         channels: list[int] | None = Field(None, description="channels to smooth (default: all)")
 
     def __call__(self, field, ctx: LossContext):
-        E = ctx.mesh.edges
+        import torch
+
+        mt = ctx.mesh
+        E = mt.edges
         f = field if field.ndim == 2 else field[:, None]
         if self.config.channels is not None:
             f = f[:, list(self.config.channels)]
-        ft = channels_first(f)
-        d = ft.index_select(1, E[:, 0]) - ft.index_select(1, E[:, 1])
-        total = (d * d).sum()
+        with torch.autocast(device_type=f.device.type, enabled=False):
+            f = f.float() if f.dtype in (torch.float16, torch.bfloat16) else f
+            key = ("edge_B", None, f.dtype)
+            if key not in mt.cache:
+                mt.cache[key] = edge_difference_operator(mt.n_vertices, E, dtype=f.dtype)
+            total = edge_energy(f, *mt.cache[key])
         if self.config.reduction == "mean":
             total = total / max(int(E.shape[0]), 1)
         return total
