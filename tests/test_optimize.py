@@ -144,3 +144,43 @@ def test_unknown_initializer_and_bad_loss_rejected():
         Optimize.Config.model_validate({"losses": [{"type": "nonexistent_loss"}]})
     _, problems = parse_spec("stages:\n  - type: optimize\n    losses: [{type: contour, options: {bogus: 1}}]\n")
     assert problems
+
+
+def test_hold_sharp_keeps_the_start_on_sharp_edge_vertices(tmp_path):
+    """hold_sharp: vertices on sharp edges keep the initial field (like pins); others move."""
+    from conftest import ROOT
+    from plugins.stages.optimize import sharp_vertices
+    from relupipe.io import read_mesh
+
+    text = """
+name: held
+stages:
+  - type: load
+    path: {path}
+  - type: graphcut
+  - type: repair
+  - type: label_pins
+  - type: optimize
+    iterations: {iterations}
+    initializer: labels
+    init_options: {{smooth: 2}}
+    hold_sharp: 30
+    lr: 0.01
+    schedule: constant
+    progress: false
+    threads: 1
+    losses:
+      - {{type: normal_fidelity}}
+      - {{type: smoothness, weight: 0.01}}
+"""
+    path = ROOT / "samples" / "stepblock.obj"
+    start = np.load(_pipeline(text.format(path=path, iterations=0), tmp_path / "a") / "field.npy")
+    out = _pipeline(text.format(path=path, iterations=20), tmp_path / "b")
+    field = np.load(out / "field.npy")
+    mesh = read_mesh(path)
+    sharp = sharp_vertices(mesh, 30)
+    metrics = json.loads((out / "metrics.json").read_text())["optimize"]
+    assert 0 < len(sharp) < mesh.n_vertices and metrics["held_vertices"] > 0.9 * len(sharp)
+    assert np.array_equal(field[sharp], start[sharp])
+    free = np.setdiff1d(np.arange(mesh.n_vertices), sharp)
+    assert np.abs(field[free] - start[free]).max() > 1e-3

@@ -80,6 +80,10 @@ class OptimizeConfig(StageConfig):
     flush_denormal: bool = Field(True, description="flush denormal floats to zero on CPU while optimizing "
                                                     "(sigmoid(-beta x) tails are denormal; 2x faster)")
     threads: int | None = Field(None, ge=1, description="torch intra-op CPU threads while optimizing (null: torch's default)")
+    hold_sharp: float | None = Field(
+        None, gt=0, lt=180, description="vertices on edges sharper than this dihedral angle (degrees) keep their "
+                                        "initial values, like pins: a start whose boundaries lie on sharp edges "
+                                        "(labels initializer with ties) keeps them there (null: off)")
     log_every: int = Field(1, ge=1, description="record the loss terms every this many steps")
     progress: bool = Field(True, description="show a progress bar on stderr when it is a terminal")
     plot: bool = Field(True, description="write losses.png")
@@ -186,8 +190,14 @@ class Optimize(Stage):
         torch.manual_seed(state.seed)
         mt = MeshTensors(mesh, device, dtype)
         field = torch.nn.Parameter(torch.as_tensor(f0, dtype=dtype, device=device))
-        pin_idx = torch.as_tensor(pins.vertices, dtype=torch.long, device=device)
-        pin_val = torch.as_tensor(pins.values, dtype=dtype, device=device)
+        held = pins.vertices
+        values = pins.values
+        if cfg.hold_sharp is not None:
+            sharp = sharp_vertices(mesh, cfg.hold_sharp)
+            sharp = sharp[~np.isin(sharp, pins.vertices)]
+            held, values = np.r_[pins.vertices, sharp], np.r_[pins.values, f0[sharp]]
+        pin_idx = torch.as_tensor(held, dtype=torch.long, device=device)
+        pin_val = torch.as_tensor(values, dtype=dtype, device=device)
         extras = dict(state.extras)
         extras.setdefault("seed", state.seed)
         ctx = LossContext(mesh=mt, beta=cfg.beta_start, progress=0.0, step=0, pins=pins, extras=extras)
@@ -312,6 +322,7 @@ class Optimize(Stage):
             "ms_per_iteration": round(1000 * seconds / max(step, 1), 3),
             "init_seconds": round(init_seconds, 4),
             "initializer": cfg.initializer,
+            "held_vertices": int(len(held) - len(pins.vertices)),
             "stopped_early": step < total_steps,
             "stop_reason": stop_reason,
             "converged_at": converged_at,
@@ -337,6 +348,16 @@ class Optimize(Stage):
 
 # ---------------------------------------------------------------------------------------
 # helpers
+
+
+def sharp_vertices(mesh, angle_deg: float) -> np.ndarray:
+    """Vertices of the edges whose two faces' normals differ by more than ``angle_deg``."""
+    ef = mesh.edge_faces
+    inner = ef[:, 1] >= 0
+    n = mesh.face_normals
+    cos = np.einsum("ij,ij->i", n[ef[inner, 0]], n[ef[inner, 1]])
+    sharp = mesh.edges[inner][cos < np.cos(np.radians(angle_deg))]
+    return np.unique(sharp.ravel())
 
 
 class _ConvergenceCheck:
