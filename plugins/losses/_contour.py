@@ -491,7 +491,7 @@ class Crossings:
             self.eidx = None
         if entries is None:
             edges = mt.edges if self.eidx is None else mt.edges[self.eidx]
-            self.w, self.alpha = edge_crossings(f, edges, pairs, ctx.beta, visible, om)
+            self._w, self._alpha = edge_crossings(f, edges, pairs, ctx.beta, visible, om)
             self.e = self.p = None
             return
         self.entries = entries
@@ -515,31 +515,15 @@ class Crossings:
         va, dv = self.geo[0].index_select(0, self.e), self.geo[1].index_select(0, self.e)
         self._w, self._alpha, self._points = w, alpha, va + alpha[:, None] * dv
 
-    @property
-    def w(self):
-        if self.sparse and self._w is None:
-            self._entry_values()
-        return self._w
+    def _lazy(name: str):  # noqa: N805  (a property factory, used in the class body)
+        def get(self):
+            if getattr(self, name) is None:
+                self._entry_values()
+            return getattr(self, name)
+        return property(get, doc=f"per-entry {name[1:]} (sparse: computed on first use, by autograd)")
 
-    @w.setter
-    def w(self, value):
-        self._w = value
-
-    @property
-    def alpha(self):
-        if self.sparse and self._alpha is None:
-            self._entry_values()
-        return self._alpha
-
-    @alpha.setter
-    def alpha(self, value):
-        self._alpha = value
-
-    @property
-    def points(self):
-        if self._points is None:
-            self._entry_values()
-        return self._points
+    w, alpha, points = _lazy("_w"), _lazy("_alpha"), _lazy("_points")
+    del _lazy
 
     @classmethod
     def of(cls, f, ctx, pairs, active, opts, V=None, om=None) -> "Crossings":
