@@ -228,3 +228,13 @@ def test_sparse_moments_backward_matches_finite_differences(visible):
         return K.SparseMoments.apply(x, pair_ids, other_ids, pid, va, dv, lengths, 3.0)
 
     assert torch.autograd.gradcheck(fn, (flat,), eps=1e-6, atol=1e-6)
+
+
+def test_plane_offsets_channel_mismatch_is_a_clear_error(sphere_field):
+    from relupipe.errors import StageError
+
+    mesh, f = sphere_field
+    ctx = _ctx(mesh, beta=40.0, c=6, axes=LABEL_AXES)
+    loss = _loss("plane_offsets", ctx)
+    with pytest.raises(StageError, match="set up for 6 channels but the field has 3"):
+        loss(torch.tensor(f[:, :3], dtype=torch.float32), ctx)

@@ -51,6 +51,7 @@ class PlaneOffsets(Loss):
                                  field="losses")
             axes = LABEL_AXES
         axes = torch.as_tensor(np.asarray(axes, dtype=np.float32), device=mt.device)
+        self.n_channels = c
         self.pairs = K.pair_index(c, mt.device)
         if self.config.normals == "bisector":
             n = axes[self.pairs[:, 0]] - axes[self.pairs[:, 1]]
@@ -76,6 +77,10 @@ class PlaneOffsets(Loss):
         cfg = self.config
         with torch.autocast(device_type=field.device.type, enabled=False):
             f = K.prepare(field)
+            if f.shape[1] != self.n_channels:
+                raise StageError(f"plane_offsets was set up for {self.n_channels} channels but the field has "
+                                 f"{f.shape[1]} (its axes come from the pins or extras['channel_axes'])",
+                                 field="losses")
             cr = K.Crossings.of(f, ctx, self.pairs, self.active, cfg)
             w = cr.w
             W = cr.per_pair(w)
