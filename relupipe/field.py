@@ -118,42 +118,50 @@ def channels_first(field: torch.Tensor) -> torch.Tensor:
     return field.T.contiguous()
 
 
-def edge_difference_operator(n_vertices: int, edges: torch.Tensor, weights: torch.Tensor | None = None,
-                             dtype: torch.dtype = torch.float32):
-    """Sparse (E, N) operator ``B`` with ``(B f)_e = sqrt(w_e) (f_a - f_b)`` for edge e = (a, b), and
-    its transpose, as CSR tensors of ``dtype`` on the edges' device (weights default to 1)."""
-    e = edges.long()
-    m = len(e)
-    rows = torch.arange(m, device=e.device).repeat(2)
-    cols = torch.cat([e[:, 0], e[:, 1]])
-    w = torch.ones(m, dtype=dtype, device=e.device) if weights is None else weights.to(dtype).sqrt()
-    vals = torch.cat([w, -w])
-    B = torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (m, n_vertices), check_invariants=True).coalesce()
+def sparse_operator(rows: torch.Tensor, cols: torch.Tensor, values: torch.Tensor, shape: tuple[int, int]):
+    """A sparse (R, N) matrix and its transpose as CSR tensors (duplicates summed), for
+    ``sparse_apply``."""
+    A = torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape, check_invariants=True).coalesce()
     with warnings.catch_warnings():  # "sparse CSR support is in beta": products with a dense matrix are not
         warnings.simplefilter("ignore", UserWarning)
-        return B.to_sparse_csr(), B.t().coalesce().to_sparse_csr()
+        return A.to_sparse_csr(), A.t().coalesce().to_sparse_csr()
 
 
-class _EdgeEnergy(torch.autograd.Function):
+class _SparseApply(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, field, B, Bt):
-        d = B @ field
-        ctx.save_for_backward(d)
-        ctx.Bt = Bt
-        return (d * d).sum()
+    def forward(ctx, x, A, At):
+        ctx.At = At
+        return A @ x
 
     @staticmethod
     def backward(ctx, g):
-        (d,) = ctx.saved_tensors
-        return 2 * g * (ctx.Bt @ d), None, None
+        return ctx.At @ g.contiguous(), None, None
+
+
+def sparse_apply(A, At, x: torch.Tensor) -> torch.Tensor:
+    """``A @ x`` for a sparse CSR ``A`` (with its transpose ``At``) and a dense (N, C) ``x``,
+    differentiable in ``x``: one sparse product forward, one backward. On CPU 3-10x faster than
+    gathering rows of ``x`` by index, whose backward scatters into random rows."""
+    return _SparseApply.apply(x, A, At)
+
+
+def edge_difference_operator(n_vertices: int, edges: torch.Tensor, weights: torch.Tensor | None = None,
+                             dtype: torch.dtype = torch.float32):
+    """Sparse (E, N) operator ``B`` with ``(B f)_e = sqrt(w_e) (f_a - f_b)`` for edge e = (a, b), and
+    its transpose (``sparse_operator``), of ``dtype`` on the edges' device (weights default to 1)."""
+    e = edges.long()
+    m = len(e)
+    w = torch.ones(m, dtype=dtype, device=e.device) if weights is None else weights.to(dtype).sqrt()
+    return sparse_operator(torch.arange(m, device=e.device).repeat(2), torch.cat([e[:, 0], e[:, 1]]),
+                           torch.cat([w, -w]), (m, n_vertices))
 
 
 def edge_energy(field: torch.Tensor, B, Bt) -> torch.Tensor:
     """``sum_e w_e ||f_a - f_b||^2`` for (N, C) ``field`` with the operators of
-    ``edge_difference_operator``: one sparse product forward, one backward. On CPU 3-10x faster
-    than gathering both ends of every edge (whose backward scatters into random rows), and the
-    differences are formed directly, not as ``f . L f`` (which cancels for smooth fields)."""
-    return _EdgeEnergy.apply(field, B, Bt)
+    ``edge_difference_operator``; the differences are formed directly, not as ``f . L f``
+    (which cancels for smooth fields)."""
+    d = sparse_apply(B, Bt, field)
+    return (d * d).sum()
 
 
 def relu(x):

@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from relupipe.field import channels_first
+from relupipe.field import sparse_apply
 from relupipe.loss import Loss
 from relupipe.stage import StageConfig
 
@@ -32,13 +32,22 @@ class AreaBalance(Loss):
     def setup(self, ctx) -> None:
         import torch
 
+        from relupipe.field import sparse_operator
+
         mt = ctx.mesh
         a = mt.face_areas / mt.face_areas.sum()
+        m, n, e = mt.n_faces, mt.n_vertices, mt.edges
+        # sample values as sparse averages of the vertex values: face centroids, edge midpoints
+        self._centroids = sparse_operator(torch.arange(m, device=mt.device).repeat_interleave(3), mt.F.reshape(-1),
+                                          torch.full((3 * m,), 1.0 / 3, dtype=mt.dtype, device=mt.device), (m, n))
         if self.config.samples == 4:
             # each face: 1/4 at the centroid, 1/4 at each edge midpoint
-            ew = torch.zeros(len(mt.edges), dtype=mt.dtype, device=mt.device)
+            ew = torch.zeros(len(e), dtype=mt.dtype, device=mt.device)
             ew.index_add_(0, mt.face_edges.reshape(-1), (a[:, None] / 4).expand(-1, 3).reshape(-1))
             self._cw, self._ew = a / 4, ew
+            self._midpoints = sparse_operator(torch.arange(len(e), device=mt.device).repeat(2), e.T.reshape(-1),
+                                              torch.full((2 * len(e),), 0.5, dtype=mt.dtype, device=mt.device),
+                                              (len(e), n))
         else:
             self._cw, self._ew = a, None
 
@@ -62,12 +71,12 @@ class AreaBalance(Loss):
 
         mt = ctx.mesh
         f = field.to(mt.dtype) if field.dtype != mt.dtype else field
-        ft = channels_first(f)
-        fc = (ft.index_select(1, mt.F[:, 0]) + ft.index_select(1, mt.F[:, 1]) + ft.index_select(1, mt.F[:, 2])) / 3
-        frac = self._probs(fc, ctx.beta) @ self._cw
+        f = f if f.ndim == 2 else f[:, None]
+        # (M, C) sample values; the softmax runs over the transposed view's dim 0, which
+        # vectorizes over samples (over 6 values per row it does not)
+        frac = self._probs(sparse_apply(*self._centroids, f).T, ctx.beta) @ self._cw
         if self._ew is not None:
-            fe = 0.5 * (ft.index_select(1, mt.edges[:, 0]) + ft.index_select(1, mt.edges[:, 1]))
-            frac = frac + self._probs(fe, ctx.beta) @ self._ew
+            frac = frac + self._probs(sparse_apply(*self._midpoints, f).T, ctx.beta) @ self._ew
         c = frac.shape[0]
         if self.config.target is not None:
             if len(self.config.target) != c:
