@@ -90,7 +90,7 @@ def test_adjacency_direction_on_two_triangles():
     field = torch.tensor(np.stack([d, np.zeros(4)], axis=1), dtype=torch.float32, requires_grad=True)
     ctx = _ctx(mesh, beta=50.0, c=2)
     value = _loss("adjacency_direction", ctx, normalize=False, active_set=False, weight_floor=0)(field, ctx)
-    assert float(value) == pytest.approx(2 - math.sqrt(2), rel=1e-4)
+    assert float(value.detach()) == pytest.approx(2 - math.sqrt(2), rel=1e-4)
     value.backward()
     assert torch.isfinite(field.grad).all()
     # a linear field has the same gradient on both sides: zero
