@@ -87,3 +87,38 @@ def test_label_pins_distinct_and_inside_their_charts():
     # the 12-face cube has no interior vertex: pins fall back to distinct best-normal vertices
     m = _load(shared_mesh("cad_unit_cube.stl"))
     assert len(set(pins_from_labels(m, graphcut_labels(m)).tolist())) == 6
+
+
+def test_label_pins_on_chart_borders_agree_with_the_labeling(tmp_path):
+    """The 12-triangle cube has no interior vertex: every pin is a corner touching 3 labels. Its
+    values are +1 on all of them, so pins imposed on the labels initializer's tie field leave
+    its cut as it was."""
+    import trimesh
+
+    from plugins.initializers.labels import field_from_labels
+    from plugins.stages.label_pins import LabelPins
+    from relupipe.cut import cut_by_field
+
+    m = Mesh.from_trimesh(trimesh.creation.box())
+    labels = np.argmax(m.face_normals @ LABEL_AXES.T, axis=1)
+    state = State(out_dir=tmp_path)
+    state.mesh, state.labels = m, labels
+    LabelPins().run(state)
+    pins = state.pins
+    assert state.metrics["pins"]["on_chart_borders"] == 6
+    assert np.all((pins.values == 1.0).sum(axis=1) == 3) and np.all(np.diag(pins.values) == 1.0)
+    start = field_from_labels(m, labels, smooth=0, ties=True)
+
+    def mislabelled_area(f):
+        cut = cut_by_field(m, f).mesh
+        sub = cut.face_attributes
+        return cut.face_areas[sub["label"] != labels[sub["parent"]]].sum() / m.area
+
+    f = start.copy()
+    f[pins.vertices] = pins.values
+    # on this coarse cube every vertex is a corner and the start's tie offsets leave ~1e-4 of the
+    # area to other labels; the border pins (exact ties) add nothing to that
+    assert mislabelled_area(f) <= mislabelled_area(start) + 1e-12
+    thesis = start.copy()  # +1 own / -1 elsewhere at the same vertices moves the boundaries
+    thesis[pins.vertices] = 2 * np.eye(6) - 1
+    assert mislabelled_area(thesis) > 1e-2
