@@ -35,15 +35,12 @@ class FieldRepairConfig(StageConfig):
 
 
 def _grow(mesh, faces_mask: np.ndarray, rings: int) -> np.ndarray:
-    """Vertices of the marked faces, grown by ``rings`` vertex rings (vectorized over edges)."""
+    """Vertices of the marked faces, grown by ``rings`` vertex rings."""
+    from plugins.stages.repair import ring_grow
+
+    faces = ring_grow(mesh, np.flatnonzero(faces_mask), np.ones(mesh.n_faces, dtype=bool), rings + 1)
     verts = np.zeros(mesh.n_vertices, dtype=bool)
-    verts[mesh.faces[faces_mask].ravel()] = True
-    e = mesh.edges
-    for _ in range(rings):
-        grown = verts.copy()
-        grown[e[verts[e[:, 0]], 1]] = True
-        grown[e[verts[e[:, 1]], 0]] = True
-        verts = grown
+    verts[mesh.faces[faces]] = True
     return verts
 
 
@@ -90,7 +87,8 @@ class FieldRepair(Stage):
         if "parent" not in cut.face_attributes or "label" not in cut.face_attributes:
             raise StageError("needs the cut of a field (run the boundaries stage on a field first)",
                              stage=state.current_stage, field="cut_mesh")
-        report: dict = {"cut_valid_before": bool(chart_graph(cut, cut.face_attributes["label"]).valid)}
+        graph = chart_graph(cut, cut.face_attributes["label"])
+        report: dict = {"cut_valid_before": bool(graph.valid)}
         if report["cut_valid_before"]:
             report.update(rounds=0, patched_vertex_fraction=0.0, valid=True)
             state.metrics[self.name] = report
@@ -108,7 +106,6 @@ class FieldRepair(Stage):
             report["target"] = "last valid labeling (earlier repair stage)"
         tie = field_from_labels(mesh, target, C=field.shape[1], smooth=0, ties=True, tie_offset=cfg.tie_offset)
         patched = np.zeros(mesh.n_vertices, dtype=bool)
-        graph = chart_graph(cut, cut.face_attributes["label"])
         bad = faces_to_patch(mesh, cut, graph, labels, target)
         valid = False
         rounds = 0

@@ -134,7 +134,7 @@ def _fit(normals: np.ndarray, areas: np.ndarray, faces: np.ndarray, label: int) 
     return float((areas[faces] * (normals[faces] @ LABEL_AXES[label])).sum())
 
 
-def _ring_grow(mesh, seed_faces: np.ndarray, allowed: np.ndarray, rings: int) -> np.ndarray:
+def ring_grow(mesh, seed_faces: np.ndarray, allowed: np.ndarray, rings: int) -> np.ndarray:
     """Faces reachable from ``seed_faces`` within ``rings`` vertex-rings, restricted to ``allowed``."""
     F = mesh.faces
     sel = np.zeros(mesh.n_faces, dtype=bool)
@@ -176,7 +176,7 @@ def graphcut_relabel(mesh, labels, graph: FaceChartGraph, *, tiny_area: float, m
     if not target.any():
         return labels, 0
     free = np.zeros(mesh.n_faces, dtype=bool)
-    free[_ring_grow(mesh, np.flatnonzero(target), np.ones(mesh.n_faces, dtype=bool), rings + 1)] = True
+    free[ring_grow(mesh, np.flatnonzero(target), np.ones(mesh.n_faces, dtype=bool), rings + 1)] = True
     locked = np.where(free, -1, labels)
     forbidden = np.where(target, labels, -1)
     new = graphcut_labels(mesh, locked=locked, forbidden=forbidden, init_labels=labels, **gc_options)
@@ -253,7 +253,7 @@ def fix_opposite_boundaries(mesh, labels, graph: FaceChartGraph, *, strip_rings:
         for side in (a, b):
             # faces of that side sharing a vertex with the boundary (validity-first's distance 0 or 1),
             # so that the strip is edge-connected, then ``strip_rings - 1`` more vertex rings
-            grown = _ring_grow(mesh, side_faces[side], graph.chart == side, strip_rings + 1)
+            grown = ring_grow(mesh, side_faces[side], graph.chart == side, strip_rings + 1)
             score = float((areas[grown] * (normals[grown] @ LABEL_AXES[new_label])).sum() / max(areas[grown].sum(), 1e-300))
             if score > best_score:
                 best_side, best_faces, best_score = side, grown, score
