@@ -181,6 +181,15 @@ class Mesh:
             e2f[fe[sel], slot] = fid[sel]
         return e2f
 
+    @cached_property
+    def edge_normal_cos(self) -> np.ndarray:
+        """(E,) cosine between the normals of each edge's two faces (1 on boundary edges)."""
+        ef, n = self.edge_faces, self.face_normals
+        cos = np.ones(len(ef))
+        inner = ef[:, 1] >= 0
+        cos[inner] = np.einsum("ij,ij->i", n[ef[inner, 0]], n[ef[inner, 1]])
+        return cos
+
     @property
     def face_adjacency(self) -> np.ndarray:
         """(K, 2) pairs of faces sharing an edge."""

@@ -70,3 +70,13 @@ def test_conversions_roundtrip():
     for back in (Mesh.from_trimesh(m.to_trimesh()), Mesh.from_open3d(m.to_open3d()),
                  Mesh.from_pymeshlab(m.to_pymeshlab())):
         assert np.allclose(back.vertices, TET_V) and np.array_equal(back.faces, TET_F)
+
+
+def test_edge_normal_cos_of_a_box():
+    import trimesh
+
+    m = Mesh.from_trimesh(trimesh.creation.box())
+    cos = m.edge_normal_cos
+    assert len(cos) == len(m.edges) == 18
+    # 12 cube edges at right angles, 6 face diagonals between coplanar triangles
+    assert np.count_nonzero(np.isclose(cos, 0.0)) == 12 and np.count_nonzero(np.isclose(cos, 1.0)) == 6

@@ -79,13 +79,8 @@ def field_from_labels(mesh, labels: np.ndarray, C: int = 6, smooth: int = 2, tie
 def feature_weights(mesh, sigma: float = 0.25) -> np.ndarray:
     """(E,) Evocube's neighbour weight ``exp(-0.5 ((n_p . n_q - 1) / sigma)^2)`` of each edge's two
     faces (0 on open boundary edges): 1 on flat regions, about exp(-8) across a right angle."""
-    ef = mesh.edge_faces
-    n = mesh.face_normals
-    inner = ef[:, 1] >= 0
-    dots = np.ones(len(ef))
-    dots[inner] = np.einsum("ij,ij->i", n[ef[inner, 0]], n[ef[inner, 1]])
-    w = np.exp(-0.5 * ((dots - 1.0) / sigma) ** 2)
-    w[~inner] = 0.0
+    w = np.exp(-0.5 * ((mesh.edge_normal_cos - 1.0) / sigma) ** 2)
+    w[mesh.edge_faces[:, 1] < 0] = 0.0
     return w
 
 

@@ -26,12 +26,7 @@ def edge_weights(mt, sigma: float = 0.25, floor: float = 0.0):
     """(E,) PolyCut/Evocube weight of every mesh edge from its two faces' normals."""
     import torch
 
-    ef = mt.edge_faces
-    inner = ef[:, 1] >= 0
-    n = mt.face_normals
-    dots = torch.ones(len(ef), dtype=n.dtype, device=n.device)
-    a, b = ef[inner, 0], ef[inner, 1]
-    dots[inner] = (n[a] * n[b]).sum(-1)
+    dots = torch.as_tensor(mt.mesh.edge_normal_cos, dtype=mt.dtype, device=mt.device)  # 1 on boundary edges
     w = torch.exp(-0.5 * ((dots - 1.0) / sigma) ** 2)
     return torch.clamp(w, min=floor)
 

@@ -352,12 +352,7 @@ class Optimize(Stage):
 
 def sharp_vertices(mesh, angle_deg: float) -> np.ndarray:
     """Vertices of the edges whose two faces' normals differ by more than ``angle_deg``."""
-    ef = mesh.edge_faces
-    inner = ef[:, 1] >= 0
-    n = mesh.face_normals
-    cos = np.einsum("ij,ij->i", n[ef[inner, 0]], n[ef[inner, 1]])
-    sharp = mesh.edges[inner][cos < np.cos(np.radians(angle_deg))]
-    return np.unique(sharp.ravel())
+    return np.unique(mesh.edges[mesh.edge_normal_cos < np.cos(np.radians(angle_deg))].ravel())
 
 
 class _ConvergenceCheck:
