@@ -266,6 +266,33 @@ def edge_geometry(mt, V):
     return mt.cache[key]
 
 
+def crossing_weights(da, db, ga, gb, beta: float):
+    """The soft crossing of a pair on an edge from the pair differences ``da``, ``db`` at its ends
+    and, with visibility, the margins ``ga``, ``gb`` (None: no gate); any matching shapes.
+
+    Returns ``(w1, s, alpha, gate, w)``: the crossing factor ``sigmoid(-beta da db)``,
+    ``s = |da| + |db| + eps``, ``alpha = |da| / s``, the gate ``sigmoid(beta (ga + alpha (gb - ga)))``
+    (None without visibility) and the weight ``w = w1 gate``."""
+    w1 = torch.sigmoid(-beta * da * db)
+    ada = da.abs()
+    s = ada + db.abs() + EPS
+    alpha = ada / s
+    if ga is None:
+        return w1, s, alpha, None, w1
+    gate = torch.sigmoid(beta * (ga + alpha * (gb - ga)))
+    return w1, s, alpha, gate, w1 * gate
+
+
+def entry_terms(flat, pair_ids, other_ids):
+    """Pair differences ``da``, ``db`` and margins ``ga``, ``gb`` (None without ``other_ids``) of
+    sparse entries, read from the flat channel-major field (``Entries.pair_ids`` / ``other_ids``)."""
+    fai, faj, fbi, fbj = (flat.index_select(0, k) for k in pair_ids)
+    if other_ids is None:
+        return fai - faj, fbi - fbj, None, None
+    foa, fob = (flat.index_select(0, k) for k in other_ids)
+    return fai - faj, fbi - fbj, 0.5 * (fai + faj) - foa, 0.5 * (fbi + fbj) - fob
+
+
 def edge_crossings(field, edges, pairs, beta: float, visible: bool, om=None):
     """Soft crossing weights and interpolation parameters (E, P) on ``edges`` (E, 2), all pairs.
 
@@ -278,15 +305,13 @@ def edge_crossings(field, edges, pairs, beta: float, visible: bool, om=None):
     Dm, Sm = pair_operators(field.shape[1], pairs, field.dtype)
     d = field @ Dm  # (N, P) pair differences, then whole rows per edge end
     da, db = d.index_select(0, edges[:, 0]), d.index_select(0, edges[:, 1])
-    w = torch.sigmoid(-beta * da * db)
-    ada, adb = da.abs(), db.abs()
-    alpha = ada / (ada + adb + EPS)
+    ga = gb = None
     if visible and field.shape[1] > 2:
         if om is None:
             om = other_max(field, pairs)
         g = field @ Sm - channels_first(field).gather(0, om.long()).T  # (N, P)
         ga, gb = g.index_select(0, edges[:, 0]), g.index_select(0, edges[:, 1])
-        w = w * torch.sigmoid(beta * (ga + alpha * (gb - ga)))
+    _, _, alpha, _, w = crossing_weights(da, db, ga, gb, beta)
     return w, alpha
 
 
@@ -503,15 +528,7 @@ class Crossings:
 
     def _entry_values(self):
         """Per-entry weights, alphas and points by autograd (for losses that need them per entry)."""
-        fai, faj, fbi, fbj = (self.flat.index_select(0, k) for k in self.entries.pair_ids)
-        da, db = fai - faj, fbi - fbj
-        w = torch.sigmoid(-self.beta * da * db)
-        ada, adb = da.abs(), db.abs()
-        alpha = ada / (ada + adb + EPS)
-        if self.visible:
-            foa, fob = (self.flat.index_select(0, k) for k in self.oidx)
-            ga, gb = 0.5 * (fai + faj) - foa, 0.5 * (fbi + fbj) - fob
-            w = w * torch.sigmoid(self.beta * (ga + alpha * (gb - ga)))
+        _, _, alpha, _, w = crossing_weights(*entry_terms(self.flat, self.entries.pair_ids, self.oidx), self.beta)
         va, dv = self.geo[0].index_select(0, self.e), self.geo[1].index_select(0, self.e)
         self._w, self._alpha, self._points = w, alpha, va + alpha[:, None] * dv
 
@@ -597,20 +614,8 @@ class SparseMoments(torch.autograd.Function):
     @staticmethod
     def forward(ctx, flat, pair_ids, other_ids, pid, va, dv, lengths, beta: float):
         visible = other_ids is not None
-        fai, faj, fbi, fbj = (flat.index_select(0, k) for k in pair_ids)
-        da, db = fai - faj, fbi - fbj
-        w1 = torch.sigmoid(-beta * da * db)
-        ada, adb = da.abs(), db.abs()
-        s = ada + adb + EPS
-        alpha = ada / s
-        if visible:
-            foa, fob = (flat.index_select(0, k) for k in other_ids)
-            ga, gb = 0.5 * (fai + faj) - foa, 0.5 * (fbi + fbj) - fob
-            gt = torch.sigmoid(beta * (ga + alpha * (gb - ga)))
-            w = w1 * gt
-        else:
-            ga = gb = gt = None
-            w = w1
+        da, db, ga, gb = entry_terms(flat, pair_ids, other_ids)
+        w1, s, alpha, gt, w = crossing_weights(da, db, ga, gb, beta)
         q = va + alpha.double()[None, :] * dv  # (3, K)
         wd = w.double()
         wq = wd * q
