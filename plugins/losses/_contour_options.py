@@ -1,9 +1,10 @@
-"""Options shared by the contour losses (light module: no torch, so validating a pipeline stays fast)."""
+"""Options and base class of the contour losses (light module: no torch, so validating a pipeline stays fast)."""
 
 from __future__ import annotations
 
 from pydantic import Field, model_validator
 
+from relupipe.loss import Loss
 from relupipe.stage import StageConfig
 
 
@@ -31,3 +32,26 @@ class ContourOptions(StageConfig):
         if self.active_set and not self.visible:
             raise ValueError("active_set needs visible: true (raw thesis weights are large far from the boundaries)")
         return self
+
+
+class ContourLoss(Loss):
+    """Base of the contour losses: an active set (when ``active_set``), and ``contour_loss(f,
+    pairs, ctx)`` called with the float32 (N, C) field outside autocast (one channel becomes
+    (f, -f)) and its channel pairs."""
+
+    def setup(self, ctx) -> None:
+        from . import _contour as K
+
+        self.active = K.ActiveSet(self.config) if self.config.active_set else None
+
+    def __call__(self, field, ctx):
+        import torch
+
+        from . import _contour as K
+
+        with torch.autocast(device_type=field.device.type, enabled=False):
+            f = K.prepare(field)
+            return self.contour_loss(f, K.pair_index(f.shape[1], f.device), ctx)
+
+    def contour_loss(self, f, pairs, ctx):
+        raise NotImplementedError

@@ -12,9 +12,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from relupipe.loss import Loss
-
-from ._contour_options import ContourOptions
+from ._contour_options import ContourLoss, ContourOptions
 
 
 class AdjacencyDirectionConfig(ContourOptions):
@@ -22,7 +20,7 @@ class AdjacencyDirectionConfig(ContourOptions):
     normalize_gradients: bool = Field(True, description="compare unit gradient directions (false: raw gradients)")
 
 
-class AdjacencyDirection(Loss):
+class AdjacencyDirection(ContourLoss):
     """Alignment of channel-difference gradients across adjacent triangles at soft crossings."""
 
     Config = AdjacencyDirectionConfig
@@ -32,49 +30,46 @@ class AdjacencyDirection(Loss):
 
         from relupipe.field import face_gradient_operator
 
+        super().setup(ctx)
         mt = ctx.mesh
         V = K.positions(mt, self.config.normalize)
         self.G = face_gradient_operator(V, mt.F).float()  # (M, 3, 3)
-        self.active = K.ActiveSet(self.config) if self.config.active_set else None
 
-    def __call__(self, field, ctx):
+    def contour_loss(self, f, pairs, ctx):
         import torch
 
         from . import _contour as K
 
         cfg = self.config
-        with torch.autocast(device_type=field.device.type, enabled=False):
-            f = K.prepare(field)
-            c = f.shape[1]
-            pairs = K.pair_index(c, f.device)
-            mt = ctx.mesh
-            cr = K.Crossings.of(f, ctx, pairs, self.active, cfg)
-            if cr.sparse:
-                e, p, w = cr.e, cr.p, cr.w
-            else:  # flatten the (E, P) grid into entries
-                eids = cr.eidx if cr.eidx is not None else torch.arange(len(mt.edges), device=f.device)
-                e = eids.repeat_interleave(len(pairs))
-                p = torch.arange(len(pairs), device=f.device).repeat(len(eids))
-                w = cr.w.reshape(-1)
-            ef = mt.edge_faces[e]  # (K, 2)
-            interior = ef[:, 1] >= 0
-            w = w * interior
-            f1, f2 = ef[:, 0], torch.where(interior, ef[:, 1], ef[:, 0])
-            # per-face gradients of every channel once: (M, C, 3), then per entry the pair's difference
-            g = torch.einsum("mkc,mkd->mcd", f[mt.F], self.G)
-            i, j = pairs[p, 0], pairs[p, 1]
-            gf = g.reshape(-1, 3)
-            g1 = gf[f1 * c + i] - gf[f1 * c + j]  # (K, 3)
-            g2 = gf[f2 * c + i] - gf[f2 * c + j]
-            if cfg.normalize_gradients:
-                g1 = g1 / torch.sqrt((g1 * g1).sum(-1, keepdim=True) + 1e-12)
-                g2 = g2 / torch.sqrt((g2 * g2).sum(-1, keepdim=True) + 1e-12)
-            dd = g1 - g2
-            P = len(pairs)
-            W = torch.zeros(P, dtype=w.dtype, device=w.device).index_add(0, p, w)
-            num = torch.zeros(P, dtype=w.dtype, device=w.device).index_add(0, p, w * (dd * dd).sum(-1))
-            loss = K.reduce_pairs(num / K.denominator(W, cfg), cfg.reduction)
-            if cfg.plane_weight > 0:
-                lam = K.plane_eigenvalues(*cr.moments(), cfg)
-                loss = loss + cfg.plane_weight * K.reduce_pairs(lam, cfg.reduction)
-            return loss
+        c = f.shape[1]
+        mt = ctx.mesh
+        cr = K.Crossings.of(f, ctx, pairs, self.active, cfg)
+        if cr.sparse:
+            e, p, w = cr.e, cr.p, cr.w
+        else:  # flatten the (E, P) grid into entries
+            eids = cr.eidx if cr.eidx is not None else torch.arange(len(mt.edges), device=f.device)
+            e = eids.repeat_interleave(len(pairs))
+            p = torch.arange(len(pairs), device=f.device).repeat(len(eids))
+            w = cr.w.reshape(-1)
+        ef = mt.edge_faces[e]  # (K, 2)
+        interior = ef[:, 1] >= 0
+        w = w * interior
+        f1, f2 = ef[:, 0], torch.where(interior, ef[:, 1], ef[:, 0])
+        # per-face gradients of every channel once: (M, C, 3), then per entry the pair's difference
+        g = torch.einsum("mkc,mkd->mcd", f[mt.F], self.G)
+        i, j = pairs[p, 0], pairs[p, 1]
+        gf = g.reshape(-1, 3)
+        g1 = gf[f1 * c + i] - gf[f1 * c + j]  # (K, 3)
+        g2 = gf[f2 * c + i] - gf[f2 * c + j]
+        if cfg.normalize_gradients:
+            g1 = g1 / torch.sqrt((g1 * g1).sum(-1, keepdim=True) + 1e-12)
+            g2 = g2 / torch.sqrt((g2 * g2).sum(-1, keepdim=True) + 1e-12)
+        dd = g1 - g2
+        P = len(pairs)
+        W = torch.zeros(P, dtype=w.dtype, device=w.device).index_add(0, p, w)
+        num = torch.zeros(P, dtype=w.dtype, device=w.device).index_add(0, p, w * (dd * dd).sum(-1))
+        loss = K.reduce_pairs(num / K.denominator(W, cfg), cfg.reduction)
+        if cfg.plane_weight > 0:
+            lam = K.plane_eigenvalues(*cr.moments(), cfg)
+            loss = loss + cfg.plane_weight * K.reduce_pairs(lam, cfg.reduction)
+        return loss

@@ -20,9 +20,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from relupipe.loss import Loss
-
-from ._contour_options import ContourOptions
+from ._contour_options import ContourLoss, ContourOptions
 
 
 class ContourConfig(ContourOptions):
@@ -36,51 +34,43 @@ class ContourConfig(ContourOptions):
                                                       "(false: the thesis's corner-ordered product)")
 
 
-class Contour(Loss):
+class Contour(ContourLoss):
     """Thesis contour alignment: edge crossings + triple points, weighted plane fit per channel pair."""
 
     Config = ContourConfig
 
-    def setup(self, ctx) -> None:
-        from . import _contour as K
-
-        self.active = K.ActiveSet(self.config) if self.config.active_set else None
-
-    def __call__(self, field, ctx):
+    def contour_loss(self, f, pairs, ctx):
         import torch
 
         from . import _contour as K
 
         cfg = self.config
-        with torch.autocast(device_type=field.device.type, enabled=False):
-            f = K.prepare(field)
-            c = f.shape[1]
-            mt = ctx.mesh
-            V = K.positions(mt, cfg.normalize)
-            pairs = K.pair_index(c, f.device)
-            trip, tp = K.triple_index(c, f.device)
-            beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
-            use_triples = cfg.triples != "none" and c >= 3
-            om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
-            faces = mt.F
-            if self.active is not None and use_triples:
-                self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
-                faces = mt.F[self.active.faces]
-            cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
-            W, S1, S2 = cr.moments()  # float64
-            if use_triples and cfg.triples == "top":
-                tid = K.top_triples(f, faces, c)
-                inc = K.pair_incidence(tp[tid], len(pairs), torch.float64)  # (M, P): the pairs of each face's triple
-                wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
-                                                cfg.symmetric_triples)
-                W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, inc)
-            elif use_triples:
-                wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
-                W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
-            # sum_k w_k (n . (p_k - mu))^2 = n^T (S2 - S1 S1^T / W) n: the scatter about the plane
-            # through the weighted mean, with the normal of its smallest eigenvalue (no gradient)
-            scatter = S2 - S1[:, :, None] * S1[:, None, :] / (W[:, None, None] + K.EPS)
-            n = K.plane_normals(scatter)
-            num = torch.einsum("pk,pkl,pl->p", n, scatter, n)
-            per_pair = num / K.denominator(W, cfg)
-            return K.reduce_pairs(per_pair, cfg.reduction).float()
+        c = f.shape[1]
+        mt = ctx.mesh
+        V = K.positions(mt, cfg.normalize)
+        trip, tp = K.triple_index(c, f.device)
+        beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
+        use_triples = cfg.triples != "none" and c >= 3
+        om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
+        faces = mt.F
+        if self.active is not None and use_triples:
+            self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
+            faces = mt.F[self.active.faces]
+        cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
+        W, S1, S2 = cr.moments()  # float64
+        if use_triples and cfg.triples == "top":
+            tid = K.top_triples(f, faces, c)
+            inc = K.pair_incidence(tp[tid], len(pairs), torch.float64)  # (M, P): the pairs of each face's triple
+            wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
+                                            cfg.symmetric_triples)
+            W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, inc)
+        elif use_triples:
+            wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
+            W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
+        # sum_k w_k (n . (p_k - mu))^2 = n^T (S2 - S1 S1^T / W) n: the scatter about the plane
+        # through the weighted mean, with the normal of its smallest eigenvalue (no gradient)
+        scatter = S2 - S1[:, :, None] * S1[:, None, :] / (W[:, None, None] + K.EPS)
+        n = K.plane_normals(scatter)
+        num = torch.einsum("pk,pkl,pl->p", n, scatter, n)
+        per_pair = num / K.denominator(W, cfg)
+        return K.reduce_pairs(per_pair, cfg.reduction).float()

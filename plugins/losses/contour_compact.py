@@ -10,34 +10,21 @@ pass: the cheapest contour term. Options as for ``contour`` (visibility gate, ac
 
 from __future__ import annotations
 
-
-from relupipe.loss import Loss
-
-from ._contour_options import ContourOptions
+from ._contour_options import ContourLoss, ContourOptions
 
 
 class ContourCompactConfig(ContourOptions):
     """The shared contour options."""
 
 
-class ContourCompact(Loss):
+class ContourCompact(ContourLoss):
     """Sum over channel pairs of the smallest eigenvalue of the weighted crossing-point covariance."""
 
     Config = ContourCompactConfig
 
-    def setup(self, ctx) -> None:
-        from . import _contour as K
-
-        self.active = K.ActiveSet(self.config) if self.config.active_set else None
-
-    def __call__(self, field, ctx):
-        import torch
-
+    def contour_loss(self, f, pairs, ctx):
         from . import _contour as K
 
         cfg = self.config
-        with torch.autocast(device_type=field.device.type, enabled=False):
-            f = K.prepare(field)
-            pairs = K.pair_index(f.shape[1], f.device)
-            W, S1, S2 = K.Crossings.of(f, ctx, pairs, self.active, cfg).moments()
-            return K.reduce_pairs(K.plane_eigenvalues(W, S1, S2, cfg), cfg.reduction)
+        W, S1, S2 = K.Crossings.of(f, ctx, pairs, self.active, cfg).moments()
+        return K.reduce_pairs(K.plane_eigenvalues(W, S1, S2, cfg), cfg.reduction)

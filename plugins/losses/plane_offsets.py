@@ -22,17 +22,16 @@ import numpy as np
 from pydantic import Field
 
 from relupipe.errors import StageError
-from relupipe.loss import Loss
 from relupipe.state import LABEL_AXES
 
-from ._contour_options import ContourOptions
+from ._contour_options import ContourLoss, ContourOptions
 
 
 class PlaneOffsetsConfig(ContourOptions):
     normals: Literal["bisector", "channel"] = Field("bisector", description="bisector (per pair) | channel (per channel)")
 
 
-class PlaneOffsets(Loss):
+class PlaneOffsets(ContourLoss):
     """Fixed axis normals, learnable plane offsets (an nn.Parameter optimized with the field)."""
 
     Config = PlaneOffsetsConfig
@@ -60,8 +59,8 @@ class PlaneOffsets(Loss):
             n = axes / axes.norm(dim=1, keepdim=True).clamp_min(1e-12)
         self.n = n
         self.offsets = torch.nn.Parameter(torch.zeros(len(n), device=mt.device))
-        self.active = K.ActiveSet(self.config) if self.config.active_set else None
         self._initialized = False
+        super().setup(ctx)
 
     def parameters(self) -> list:
         return [self.offsets]
@@ -69,42 +68,40 @@ class PlaneOffsets(Loss):
     def report(self) -> dict:
         return {"normals": self.config.normals, "offsets": [round(float(x), 6) for x in self.offsets.detach().cpu()]}
 
-    def __call__(self, field, ctx):
+    def contour_loss(self, f, pairs, ctx):
         import torch
 
         from . import _contour as K
 
         cfg = self.config
-        with torch.autocast(device_type=field.device.type, enabled=False):
-            f = K.prepare(field)
-            if f.shape[1] != self.n_channels:
-                raise StageError(f"plane_offsets was set up for {self.n_channels} channels but the field has "
-                                 f"{f.shape[1]} (its axes come from the pins or extras['channel_axes'])",
-                                 field="losses")
-            cr = K.Crossings.of(f, ctx, self.pairs, self.active, cfg)
-            w = cr.w
-            W = cr.per_pair(w)
-            if cfg.normals == "bisector":
-                proj = cr.project(self.n)  # n_p . p
-                if not self._initialized:
-                    with torch.no_grad():
-                        self.offsets.copy_(-cr.per_pair(w * proj) / (W + K.EPS))
-                    self._initialized = True
-                r = proj + cr.pair_values(self.offsets)
-                per_pair = cr.per_pair(w * r * r) / K.denominator(W, cfg)
-            else:
-                i, j = self.pairs[:, 0], self.pairs[:, 1]
-                pi = cr.project(self.n[i])  # axis_i . p
-                pj = cr.project(self.n[j])
-                if not self._initialized:
-                    with torch.no_grad():
-                        c = len(self.n)
-                        num = torch.zeros(c, device=f.device).index_add(0, i, cr.per_pair(w * pi))
-                        num = num.index_add(0, j, cr.per_pair(w * pj))
-                        den = torch.zeros(c, device=f.device).index_add(0, i, W).index_add(0, j, W)
-                        self.offsets.copy_(-num / (den + K.EPS))
-                    self._initialized = True
-                ri = pi + cr.pair_values(self.offsets[i])
-                rj = pj + cr.pair_values(self.offsets[j])
-                per_pair = cr.per_pair(w * 0.5 * (ri * ri + rj * rj)) / K.denominator(W, cfg)
-            return K.reduce_pairs(per_pair, cfg.reduction)
+        if f.shape[1] != self.n_channels:
+            raise StageError(f"plane_offsets was set up for {self.n_channels} channels but the field has "
+                             f"{f.shape[1]} (its axes come from the pins or extras['channel_axes'])",
+                             field="losses")
+        cr = K.Crossings.of(f, ctx, self.pairs, self.active, cfg)
+        w = cr.w
+        W = cr.per_pair(w)
+        if cfg.normals == "bisector":
+            proj = cr.project(self.n)  # n_p . p
+            if not self._initialized:
+                with torch.no_grad():
+                    self.offsets.copy_(-cr.per_pair(w * proj) / (W + K.EPS))
+                self._initialized = True
+            r = proj + cr.pair_values(self.offsets)
+            per_pair = cr.per_pair(w * r * r) / K.denominator(W, cfg)
+        else:
+            i, j = self.pairs[:, 0], self.pairs[:, 1]
+            pi = cr.project(self.n[i])  # axis_i . p
+            pj = cr.project(self.n[j])
+            if not self._initialized:
+                with torch.no_grad():
+                    c = len(self.n)
+                    num = torch.zeros(c, device=f.device).index_add(0, i, cr.per_pair(w * pi))
+                    num = num.index_add(0, j, cr.per_pair(w * pj))
+                    den = torch.zeros(c, device=f.device).index_add(0, i, W).index_add(0, j, W)
+                    self.offsets.copy_(-num / (den + K.EPS))
+                self._initialized = True
+            ri = pi + cr.pair_values(self.offsets[i])
+            rj = pj + cr.pair_values(self.offsets[j])
+            per_pair = cr.per_pair(w * 0.5 * (ri * ri + rj * rj)) / K.denominator(W, cfg)
+        return K.reduce_pairs(per_pair, cfg.reduction)
