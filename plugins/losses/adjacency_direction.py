@@ -65,9 +65,11 @@ class AdjacencyDirection(ContourLoss):
             g1 = g1 / torch.sqrt((g1 * g1).sum(-1, keepdim=True) + 1e-12)
             g2 = g2 / torch.sqrt((g2 * g2).sum(-1, keepdim=True) + 1e-12)
         dd = g1 - g2
-        P = len(pairs)
-        W = torch.zeros(P, dtype=w.dtype, device=w.device).index_add(0, p, w)
-        num = torch.zeros(P, dtype=w.dtype, device=w.device).index_add(0, p, w * (dd * dd).sum(-1))
+        # per-pair sums: the sparse entries' segment sums, or rows of the flattened grid
+        # (index_add into P bins serializes on CPU)
+        per_pair = cr.per_pair if cr.sparse else (lambda x: x.reshape(-1, len(pairs)).sum(0))
+        W = per_pair(w)
+        num = per_pair(w * (dd * dd).sum(-1))
         loss = K.reduce_pairs(num / K.denominator(W, cfg), cfg.reduction)
         if cfg.plane_weight > 0:
             lam = K.plane_eigenvalues(*cr.moments(), cfg)
