@@ -130,3 +130,38 @@ def test_stage_falls_back_to_last_valid_labeling(tmp_path, sphere):
     state.labels = np.where(c[:, 0] > 0, 0, 1)  # hopeless with no rounds allowed
     Repair(Repair.Config(max_rounds=0)).run(state)
     assert state.metrics["repair"].get("fallback") and np.array_equal(state.labels, good)
+
+
+def test_only_invalid_charts_are_merged_when_merging_all_small_ones_breaks_validity(sphere):
+    from plugins.stages.repair import relabel_small_charts
+
+    labels = centroid_labels(sphere)
+    bad = labels.copy()
+    bad[cap(sphere, [0, 0, 1], 0.97)] = 0  # a +X island inside +Z: one neighbour
+    g = FaceChartGraph(sphere, bad)
+    # with tiny_area 0.5 all seven charts count as tiny; only the island is invalid
+    merged_all, n_all = relabel_small_charts(sphere, bad, g, tiny_area=0.5, max_merge_area=0.01)
+    assert n_all > 1 and not FaceChartGraph(sphere, merged_all).valid
+    merged, n = relabel_small_charts(sphere, bad, g, tiny_area=0.5, max_merge_area=0.01, only_invalid=True)
+    assert n == 1 and np.array_equal(merged, labels)
+    # the repair loop falls back to that when the full merge makes things worse
+    new, report = repair_labels(sphere, bad, tiny_area=0.5, max_merge_area=0.01)
+    assert report["after"]["valid"] and np.array_equal(new, labels)
+
+
+def test_subdivided_spot_graph_cut_is_repaired(tmp_path):
+    """Spot, subdivided to 2% edges: merging its tiny charts all at once made two opposite
+    boundaries; merging only its one surrounded chart is valid."""
+    from conftest import shared_mesh
+    from plugins.stages.graphcut import graphcut_labels
+    from plugins.stages.subdivide import Subdivide, SubdivideConfig
+    from relupipe.io import read_mesh
+
+    state = State(out_dir=tmp_path)
+    state.mesh = read_mesh(shared_mesh("org_spot.obj"))
+    Subdivide(SubdivideConfig(method="midpoint", edge_percent=2.0, iterations=12)).run(state)
+    labels = graphcut_labels(state.mesh)
+    assert not FaceChartGraph(state.mesh, labels).valid
+    new, report = repair_labels(state.mesh, labels, max_merge_area=0.01)
+    assert report["after"]["valid"]
+    assert report["after"]["charts"] >= report["before"]["charts"] - 3

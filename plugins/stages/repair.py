@@ -184,16 +184,19 @@ def graphcut_relabel(mesh, labels, graph: FaceChartGraph, *, tiny_area: float, m
 
 
 def relabel_small_charts(mesh, labels, graph: FaceChartGraph, *, tiny_area: float, max_merge_area: float,
-                         min_faces: int = 0) -> tuple[np.ndarray, int]:
+                         min_faces: int = 0, only_invalid: bool = False) -> tuple[np.ndarray, int]:
     """Give tiny charts and small charts with < 4 neighbours the best-fitting neighbour label.
 
     Charts are processed from the smallest; a chart whose neighbour was already changed this
-    round is left for the next round.
+    round is left for the next round. ``only_invalid``: only charts with < 4 neighbours (tiny
+    valid charts stay, for when merging them too makes things worse).
     """
     total = float(mesh.face_areas.sum())
     frac = graph.chart_area / max(total, 1e-300)
     small = (frac < tiny_area) | (graph.chart_faces < min_faces) | (
         (graph.n_neighbours < 4) & (frac < max_merge_area))
+    if only_invalid:
+        small &= graph.n_neighbours < 4
     cands = np.flatnonzero(small)
     if len(cands) == 0:
         return labels, 0
@@ -332,6 +335,9 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
                                                        rings=graphcut_rings)),
             ("small_charts", lambda g, l: relabel_small_charts(mesh, l, g, tiny_area=tiny_area,
                                                                max_merge_area=max_merge_area, min_faces=min_faces)),
+            ("small_charts", lambda g, l: relabel_small_charts(mesh, l, g, tiny_area=tiny_area,
+                                                               max_merge_area=max_merge_area, min_faces=min_faces,
+                                                               only_invalid=True)),
             ("opposite_boundaries", lambda g, l: fix_opposite_boundaries(mesh, l, g, strip_rings=strip_rings)),
             ("corners", lambda g, l: fix_corners(mesh, l, g, keep_labels=corner_keep_labels)),
             ("splits", lambda g, l: split_large_charts(mesh, l, g, threshold=split_threshold)),
