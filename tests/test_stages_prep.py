@@ -207,6 +207,40 @@ def test_subdivide_threshold_skips_short_edges(tmp_path):
     assert mesh.n_faces < st.mesh.n_faces < 4 * mesh.n_faces
 
 
+def test_subdivide_to_edge_percent_keeps_every_input_point_and_edge(tmp_path):
+    """A coarse CAD box: long edges are split until none is longer than 2% of the diagonal; the
+    input vertices stay, every input edge becomes a straight chain, the volume is unchanged."""
+    import trimesh
+
+    box = Mesh.from_trimesh(trimesh.creation.box(extents=(1.0, 2.0, 4.0)))
+    st = state_with(tmp_path, box)
+    Subdivide(SubdivideConfig(method="midpoint", edge_percent=2.0, iterations=12)).run(st)
+    out = st.mesh
+    lengths = np.linalg.norm(np.diff(out.vertices[out.edges], axis=1)[:, 0], axis=1)
+    assert lengths.max() <= 0.02 * box.bbox_diagonal + 1e-12
+    assert st.metrics["subdivide"]["iterations"] >= 5 and not st.metrics["subdivide"]["budget_reached"]
+    assert out.is_closed and coherent(out)
+    assert out.signed_volume == pytest.approx(box.signed_volume, rel=1e-12)
+    d = np.linalg.norm(box.vertices[:, None] - out.vertices[None], axis=2).min(axis=1)
+    assert d.max() < 1e-12  # the 8 corners are still vertices
+    # points along each input edge are vertices too: the edge survives as a chain
+    t = np.linspace(0, 1, 5)[1:-1]
+    for a, b in box.edges:
+        pts = box.vertices[a] + t[:, None] * (box.vertices[b] - box.vertices[a])
+        inside = np.isclose(np.abs(out.vertices[None] - pts[:, None]).sum(-1), 0).any(1)
+        assert inside.all()
+
+
+def test_subdivide_face_budget_stops_before_exceeding(tmp_path):
+    import trimesh
+
+    box = Mesh.from_trimesh(trimesh.creation.box())
+    st = state_with(tmp_path, box)
+    Subdivide(SubdivideConfig(method="midpoint", edge_percent=1.0, iterations=12, max_faces=5000)).run(st)
+    m = st.metrics["subdivide"]
+    assert m["budget_reached"] and st.mesh.n_faces <= 5000 and st.mesh.n_faces * 4 > 5000
+
+
 # --- export ---------------------------------------------------------------------------------
 
 

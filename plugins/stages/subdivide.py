@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 from pydantic import Field
 
 from relupipe.stage import Stage, StageConfig
@@ -13,17 +14,27 @@ class SubdivideConfig(StageConfig):
     method: Literal["loop", "midpoint"] = Field(
         "loop", description="loop: smooth Loop subdivision; midpoint: split every edge at its midpoint "
                             "(geometry unchanged).")
-    iterations: int = Field(1, ge=1, le=6, description="Times to subdivide; each multiplies the face count by 4.")
+    iterations: int = Field(1, ge=1, le=12, description="Times to subdivide; each multiplies the face count by "
+                                                         "at most 4. With a threshold: the most times.")
     threshold: float = Field(
         0.0, ge=0, description="Only split edges longer than this (absolute length). 0 splits every edge; "
                                "pymeshlab's own default (1% of the diagonal) would silently skip short edges.")
+    edge_percent: float | None = Field(
+        None, gt=0, le=50, description="Threshold as a percentage of the bounding-box diagonal (overrides "
+                                       "threshold); subdivides until no edge is longer, at most iterations times.")
+    max_faces: int = Field(2_000_000, ge=1, description="Without a threshold: an error rather than more faces. "
+                                                        "With one: a face budget; subdividing stops before it is "
+                                                        "exceeded (metric budget_reached).")
 
 
 class Subdivide(Stage):
-    """Subdivide every triangle into four (Loop or midpoint), ``iterations`` times (pymeshlab).
+    """Subdivide triangles (Loop or midpoint), ``iterations`` times (pymeshlab).
 
     With the default ``threshold`` 0 every edge is split, so each iteration gives exactly 4x
-    the faces of a closed mesh; attributes are dropped.
+    the faces of a closed mesh; attributes are dropped. With ``edge_percent`` only edges longer
+    than that share of the diagonal are split, until none is: midpoint subdivision then refines
+    a coarse CAD tessellation without moving a point or losing an edge (every input edge
+    becomes a straight chain of edges), unlike an isotropic remesh.
     """
 
     Config = SubdivideConfig
@@ -38,19 +49,37 @@ class Subdivide(Stage):
 
         mesh = state.require("mesh")
         cfg = self.config
-        if mesh.n_faces * 4 ** cfg.iterations > 2e7:
+        threshold = cfg.threshold if cfg.edge_percent is None else cfg.edge_percent / 100 * mesh.bbox_diagonal
+        if threshold == 0 and mesh.n_faces * 4 ** cfg.iterations > cfg.max_faces:
             raise StageError(f"{cfg.iterations} iterations would make {mesh.n_faces * 4 ** cfg.iterations} "
-                             "faces", field="iterations")
+                             f"faces (max_faces {cfg.max_faces})", field="iterations")
         ms = pymeshlab.MeshSet()
         ms.add_mesh(mesh.to_pymeshlab())
-        thr = pymeshlab.PureValue(cfg.threshold)
-        if cfg.method == "loop":
-            ms.meshing_surface_subdivision_loop(iterations=cfg.iterations, threshold=thr)
-        else:
-            ms.meshing_surface_subdivision_midpoint(iterations=cfg.iterations, threshold=thr)
-        out = Mesh.from_pymeshlab(ms.current_mesh(), name=mesh.name)
+        thr = pymeshlab.PureValue(threshold)
+        done, budget_reached = 0, False
+        out = mesh
+        for _ in range(cfg.iterations):
+            if threshold > 0 and _longest_edge(ms.current_mesh()) <= threshold:
+                break
+            if cfg.method == "loop":
+                ms.meshing_surface_subdivision_loop(iterations=1, threshold=thr)
+            else:
+                ms.meshing_surface_subdivision_midpoint(iterations=1, threshold=thr)
+            if threshold > 0 and ms.current_mesh().face_number() > cfg.max_faces:
+                budget_reached = True  # keep the last mesh within the budget
+                break
+            done += 1
+            out = Mesh.from_pymeshlab(ms.current_mesh(), name=mesh.name)
         out.validate()
         state.mesh = out
-        state.metrics["subdivide"] = {"method": cfg.method, "iterations": cfg.iterations,
+        state.metrics["subdivide"] = {"method": cfg.method, "iterations": done, "threshold": threshold,
+                                      "budget_reached": budget_reached,
                                       "vertices": [mesh.n_vertices, out.n_vertices],
                                       "faces": [mesh.n_faces, out.n_faces]}
+
+
+def _longest_edge(pm_mesh) -> float:
+    V, F = pm_mesh.vertex_matrix(), pm_mesh.face_matrix()
+    if len(F) == 0:
+        return 0.0
+    return float(np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2).max())
