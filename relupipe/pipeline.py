@@ -201,23 +201,7 @@ def parse_spec(
     if not isinstance(stages_doc, list) or not stages_doc:
         raise PipelineError("'stages' must be a non-empty list", file=file, line=lines.get("stages", 1))
 
-    problems: list[RelupipeError] = []
-    entries: list[StageEntry] = []
-    for i, raw in enumerate(stages_doc):
-        line = getattr(raw, "line", lines.get("stages"))
-        if not isinstance(raw, dict) or "type" not in raw:
-            problems.append(PipelineError(f"stage #{i + 1} must be a mapping with a 'type'", file=file, line=line))
-            continue
-        try:
-            raw = substitute(raw, all_vars, file, line)
-        except PipelineError as exc:
-            problems.append(exc)
-            continue
-        opts = {k: v for k, v in raw.items() if k not in ("type", "name")}
-        entries.append(StageEntry(
-            index=i, type=str(raw["type"]), name=str(raw.get("name") or raw["type"]), options=opts,
-            line=line, option_lines=dict(getattr(raw, "lines", {})),
-        ))
+    entries, problems = _raw_entries(stages_doc, file, all_vars, lines.get("stages", 1))
 
     for key, value in overrides or []:
         try:
@@ -230,6 +214,78 @@ def parse_spec(
     pipeline = Pipeline(name=str(doc.get("name") or Path(file or "pipeline").stem), file=file,
                         vars=all_vars, stages=entries, description=str(doc.get("description") or ""))
     return pipeline, problems
+
+
+def _raw_entries(specs: list, file: str | None, variables: dict[str, Any] | None,
+                 line: int | None) -> tuple[list[StageEntry], list[RelupipeError]]:
+    problems: list[RelupipeError] = []
+    entries: list[StageEntry] = []
+    for i, raw in enumerate(specs):
+        at = getattr(raw, "line", line)
+        if not isinstance(raw, dict) or "type" not in raw:
+            problems.append(PipelineError(f"stage #{i + 1} must be a mapping with a 'type'", file=file, line=at))
+            continue
+        if variables is not None:
+            try:
+                raw = substitute(raw, variables, file, at)
+            except PipelineError as exc:
+                problems.append(exc)
+                continue
+        opts = {k: v for k, v in raw.items() if k not in ("type", "name")}
+        entries.append(StageEntry(
+            index=i, type=str(raw["type"]), name=str(raw.get("name") or raw["type"]), options=opts,
+            line=at, option_lines=dict(getattr(raw, "lines", {})),
+        ))
+    return entries, problems
+
+
+def stage_entries(specs: list, file: str | None = None) -> tuple[list[StageEntry], list[RelupipeError]]:
+    """Resolve and validate a list of stage mappings (``{type, name?, options...}``), as the
+    ``stages`` list of a spec is: for stages that run other stages. Returns entries and problems."""
+    if not isinstance(specs, list):
+        return [], [PipelineError("a stage list must be a YAML list of mappings", file=file)]
+    entries, problems = _raw_entries(specs, file, None, None)
+    for e in entries:
+        problems.extend(_validate_entry(e, file))
+    return entries, problems
+
+
+def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float] | None = None,
+               log: Callable[[str], None] | None = None, prefix: str = "") -> None:
+    """Run validated stage entries on ``state`` in order; errors name the stage."""
+    n = len(entries)
+    for k, entry in enumerate(entries, 1):
+        stage = entry.build()
+        state.current_stage = entry.name
+        if log:
+            log(f"{prefix}[{k}/{n}] {entry.name}")
+        t0 = time.perf_counter()
+        try:
+            stage.run(state)
+        except RelupipeError as exc:
+            raise exc.located(stage=entry.name)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as exc:
+            raise StageError(f"{type(exc).__name__}: {exc}", stage=entry.name) from exc
+        if timing is not None:
+            timing[entry.name if entry.name not in timing else f"{entry.name}#{k}"] = time.perf_counter() - t0
+    state.current_stage = None
+
+
+def _nested_specs(value: Any) -> list[dict]:
+    """Stage mappings inside an option value: lists of mappings with a 'type' (stages that run
+    stages, such as best_of), found in lists of such lists and in mappings too."""
+    out: list[dict] = []
+    if isinstance(value, list):
+        for v in value:
+            if isinstance(v, dict) and "type" in v:
+                out.append(v)
+            out.extend(_nested_specs(v))
+    elif isinstance(value, dict):
+        for v in value.values():
+            out.extend(_nested_specs(v))
+    return out
 
 
 def _apply_override(entries: list[StageEntry], key: str, value: Any) -> None:
@@ -245,27 +301,43 @@ def _apply_override(entries: list[StageEntry], key: str, value: Any) -> None:
     else:
         matches = [e for e in entries if e.name == target] or [e for e in entries if e.type == target]
     if not matches:
-        hint = did_you_mean(target, [e.name for e in entries])
+        # a stage inside a stage that runs stages (best_of's chains): its options mapping
+        nested = [spec for e in entries for spec in _nested_specs(e.options)]
+        found = ([d for d in nested if str(d.get("name") or d["type"]) == target]
+                 or [d for d in nested if d["type"] == target])
+        if len(found) == 1:
+            return _set_option(found[0], option, value, key, stage=target, skip=("type", "name"))
+        if len(found) > 1:
+            raise PipelineError(f"--set {key}: {len(found)} nested stages are named '{target}'; "
+                                "give them distinct names")
+        hint = did_you_mean(target, [e.name for e in entries] + [str(d.get("name") or d["type"]) for d in nested])
         raise PipelineError(f"--set {key}: no stage named '{target}'{hint}")
     if len(matches) > 1:
         raise PipelineError(f"--set {key}: {len(matches)} stages are named '{target}'; use {target}#1, {target}#2, ...")
     entry = matches[0]
+    _set_option(entry.options, option, value, key, stage=entry.name)
+
+
+def _set_option(options: dict, option: str, value: Any, key: str, *, stage: str,
+                skip: tuple[str, ...] = ()) -> None:
     parts = option.split(".")
-    node: Any = entry.options
+    if parts[0] in skip:
+        raise PipelineError(f"--set {key}: '{parts[0]}' is not an option", stage=stage)
+    node: Any = options
     for part in parts[:-1]:
         if isinstance(node, list) and part.isdigit() and int(part) < len(node):
             node = node[int(part)]
         elif isinstance(node, dict):
             node = node.setdefault(part, {})
         else:
-            raise PipelineError(f"--set {key}: cannot descend into '{part}'", stage=entry.name)
+            raise PipelineError(f"--set {key}: cannot descend into '{part}'", stage=stage)
     last = parts[-1]
     if isinstance(node, list) and last.isdigit() and int(last) < len(node):
         node[int(last)] = value
     elif isinstance(node, dict):
         node[last] = value
     else:
-        raise PipelineError(f"--set {key}: cannot set '{last}'", stage=entry.name)
+        raise PipelineError(f"--set {key}: cannot set '{last}'", stage=stage)
 
 
 def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
@@ -298,7 +370,9 @@ def pydantic_problem(err: dict, config_cls, *, file, stage, line_of: Callable[[A
         msg = f"unknown option{hint}"
     else:
         msg = err.get("msg", "invalid value")
-        if "input" in err and err.get("type") != "missing":
+        if err.get("type") == "value_error":  # a validator's own message says what was wrong
+            msg = msg.removeprefix("Value error, ")
+        elif "input" in err and err.get("type") != "missing":
             msg += f" (got {err['input']!r})"
     return PipelineError(msg, file=file, line=line, stage=stage, field=field)
 
@@ -331,23 +405,8 @@ def run(
     state = State(out_dir=partial, run_name=pipeline.run_name, device=device, seed=seed,
                   vars=dict(pipeline.vars), input_path=Path(str(input_value)) if input_value else None)
     timing: dict[str, float] = {}
-    n = len(pipeline.stages)
     try:
-        for k, entry in enumerate(pipeline.stages, 1):
-            stage = entry.build()
-            state.current_stage = entry.name
-            log(f"[{k}/{n}] {entry.name}")
-            t0 = time.perf_counter()
-            try:
-                stage.run(state)
-            except RelupipeError as exc:
-                raise exc.located(stage=entry.name)
-            except (KeyboardInterrupt, SystemExit):
-                raise
-            except Exception as exc:
-                raise StageError(f"{type(exc).__name__}: {exc}", stage=entry.name) from exc
-            timing[entry.name if entry.name not in timing else f"{entry.name}#{k}"] = time.perf_counter() - t0
-        state.current_stage = None
+        run_stages(pipeline.stages, state, timing, log)
         state.metrics["timing_s"] = {**timing, "total": sum(timing.values())}
         state.metrics.setdefault("run", {}).update(
             {"pipeline": pipeline.name, "pipeline_file": pipeline.file, "device": device, "seed": seed,

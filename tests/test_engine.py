@@ -35,6 +35,19 @@ class Boom(Stage):
         raise ValueError("boom")
 
 
+class Score(Stage):
+    """Record a score (metrics['score']) and write it to a file."""
+    writes = ("metrics",)
+
+    class Config(StageConfig):
+        value: float = 0.0
+        other: float = 0.0
+
+    def run(self, state):
+        write_text(state.path("score.txt"), str(self.config.value))
+        state.metrics["score"] = {"value": self.config.value, "other": self.config.other}
+
+
 class WithLosses(Stage):
     """Declares losses."""
     class Config(StageConfig):
@@ -155,3 +168,64 @@ def test_missing_state_is_a_clear_error(tmp_path):
     with pytest.raises(StageError) as err:
         s.require("mesh")
     assert "stage 'optimize'" in str(err.value) and "field 'mesh'" in str(err.value)
+
+
+# --- best_of: alternative chains ranked by metrics ------------------------------------------
+
+
+def best_of_spec(plug, candidates, rank=None):
+    import yaml
+
+    stage = {"type": "best_of", "name": "pick", "candidates": candidates,
+             "then": [{"type": f"{plug}:Count", "name": "after", "value": 1}]}
+    if rank is not None:
+        stage["rank"] = rank
+    return yaml.safe_dump({"name": "bo", "stages": [stage]}, sort_keys=False)
+
+
+def run_best_of(tmp_path, text, overrides=None):
+    p, problems = parse_spec(text, "bo.yaml", overrides=overrides)
+    assert problems == []
+    run_dir = run(p, tmp_path / "out")
+    return run_dir, json.loads((run_dir / "metrics.json").read_text())
+
+
+def test_best_of_keeps_the_best_candidate_and_its_files(plug, tmp_path):
+    cands = [[{"type": f"{plug}:Score", "value": v}] for v in (0.2, 0.9, 0.5)]
+    run_dir, m = run_best_of(tmp_path, best_of_spec(plug, cands, rank=[{"metric": "score.value"}]))
+    assert m["pick"]["chosen"] == 2 and m["score"]["value"] == 0.9
+    assert [c["score"]["score.value"] for c in m["pick"]["candidates"]] == [0.2, 0.9, 0.5]
+    assert m["count"] == [1]  # the shared chain ran on the winner's own copy of the state, once
+    assert (run_dir / "score.txt").read_text() == "0.9"
+    assert not any(x.name.startswith("pick-") for x in run_dir.iterdir())
+    assert "score.txt" in json.loads((run_dir / "run.json").read_text())["files"]
+
+
+def test_best_of_tolerance_passes_ties_to_the_next_key(plug, tmp_path):
+    cands = [[{"type": f"{plug}:Score", "value": v, "other": o}] for v, o in ((0.90, 5.0), (0.8995, 1.0), (0.7, 0.0))]
+    rank = [{"metric": "score.value", "tolerance": 0.001}, {"metric": "score.other", "order": "min"}]
+    _, m = run_best_of(tmp_path, best_of_spec(plug, cands, rank=rank))
+    assert m["pick"]["chosen"] == 2  # within 0.001 of the best value, and a smaller 'other'
+
+
+def test_best_of_skips_failed_candidates_and_reports_them(plug, tmp_path):
+    cands = [[{"type": f"{plug}:Boom"}], [{"type": f"{plug}:Score", "value": 0.1}]]
+    _, m = run_best_of(tmp_path, best_of_spec(plug, cands, rank=[{"metric": "score.value"}]))
+    assert m["pick"]["chosen"] == 2 and "boom" in m["pick"]["candidates"][0]["error"]
+
+
+def test_best_of_raises_when_every_candidate_fails(plug, tmp_path):
+    p, _ = parse_spec(best_of_spec(plug, [[{"type": f"{plug}:Boom"}]]), "bo.yaml")
+    with pytest.raises(StageError, match="boom"):
+        run(p, tmp_path / "out")
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_best_of_nested_options_validated_and_settable(plug, tmp_path):
+    _, problems = parse_spec(best_of_spec(plug, [[{"type": f"{plug}:Score", "valeu": 1}]]), "bo.yaml")
+    assert len(problems) == 1
+    msg = str(problems[0])
+    assert "stage 'pick'" in msg and "candidate 1" in msg and "did you mean 'value'" in msg
+    cands = [[{"type": f"{plug}:Score", "name": "s", "value": 0.3}]]
+    _, m = run_best_of(tmp_path, best_of_spec(plug, cands), overrides=[("s.value", 0.7), ("after.value", 4)])
+    assert m["score"]["value"] == 0.7 and m["count"] == [4]

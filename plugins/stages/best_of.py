@@ -1,0 +1,170 @@
+"""``best_of``: run alternative stage chains from the same state and keep the best result.
+
+Multi-start, as a pipeline step: each candidate is a list of stages (say a remesh, or a
+subdivision), followed by the shared ``then`` chain (say graph cut to charts); every
+candidate runs on its own copy of the state, in its own sub-folder, and the one that ranks
+first by ``rank`` becomes the state the pipeline goes on with. Its files move to the run
+folder; the others' are deleted (``keep_files`` keeps them in ``<name>-<k>/``).
+
+Ranking is by metrics (dotted paths into ``state.metrics``, e.g. ``charts.fidelity``), one
+key after another: the candidates within ``tolerance`` of the best value of a key stay in
+the race for the next key; of those left at the end the first listed wins. A candidate that
+fails (a stage error) is out; when all fail, the first one's error is raised. A missing or
+non-numeric metric ranks last. Options of nested stages are set like any other:
+``--set optimize.iterations=50`` finds the ``optimize`` stage inside ``then``.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import shutil
+import time
+from typing import Any, Literal
+
+from pydantic import Field, field_validator
+
+from relupipe.stage import Stage, StageConfig
+
+
+class RankKey(StageConfig):
+    metric: str = Field(..., description="dotted path into the run's metrics, e.g. charts.fidelity")
+    order: Literal["max", "min"] = Field("max", description="max: larger is better; min: smaller is better")
+    tolerance: float = Field(0.0, ge=0, description="values this close to the best count as equal")
+
+
+def _check_chain(chain: list, what: str) -> list:
+    from relupipe.pipeline import stage_entries
+
+    _, problems = stage_entries(chain)
+    if problems:
+        raise ValueError(f"{what}: {problems[0]}")
+    return chain
+
+
+class BestOfConfig(StageConfig):
+    candidates: list[list[dict[str, Any]]] = Field(
+        ..., min_length=1, description="alternative stage lists (YAML lists of {type, name?, options}), "
+                                       "each run on a copy of the state")
+    then: list[dict[str, Any]] = Field(
+        default_factory=list, description="stages run after each candidate's own, before ranking")
+    rank: list[RankKey] = Field(
+        default_factory=lambda: [{"metric": "charts.valid"},
+                                 {"metric": "charts.fidelity", "tolerance": 1e-3},
+                                 {"metric": "charts.planarity_rms_mean", "order": "min"}],
+        min_length=1, description="metrics that rank the results, most important first")
+    keep_files: bool = Field(False, description="keep the other candidates' files in <name>-<k>/")
+
+    @field_validator("candidates")
+    @classmethod
+    def _candidates(cls, value):
+        for k, chain in enumerate(value, 1):
+            _check_chain(chain, f"candidate {k}")
+        return value
+
+    @field_validator("then")
+    @classmethod
+    def _then(cls, value):
+        return _check_chain(value, "then")
+
+
+def metric_value(metrics: dict, path: str) -> float | None:
+    """``metrics['a']['b']`` for ``'a.b'`` as a float (booleans 0/1); None when absent."""
+    node: Any = metrics
+    for part in path.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    if isinstance(node, bool):
+        return float(node)
+    if isinstance(node, (int, float)):
+        return float(node)
+    return None
+
+
+def rank_first(scores: list[dict[str, float | None]], keys: list[RankKey]) -> int:
+    """Index of the winner among ``scores`` (one {metric: value} per candidate, None: failed)."""
+    alive = [k for k, s in enumerate(scores) if s is not None]
+    for key in keys:
+        if len(alive) <= 1:
+            break
+        sign = 1.0 if key.order == "max" else -1.0
+        vals = {k: scores[k].get(key.metric) for k in alive}
+        known = [sign * v for v in vals.values() if v is not None]
+        if not known:
+            continue
+        best = max(known)
+        alive = [k for k in alive if vals[k] is not None and sign * vals[k] >= best - key.tolerance]
+    return alive[0]
+
+
+# state attributes a candidate does not replace
+_RUN_FIELDS = ("out_dir", "run_name", "device", "seed", "vars", "input_path", "files", "current_stage")
+
+
+class BestOf(Stage):
+    """Run alternative stage chains on copies of the state; keep the best-ranked one."""
+
+    Config = BestOfConfig
+    reads = ("mesh",)
+    writes = ("mesh", "field", "labels", "boundaries", "cut_mesh", "charts", "polycube", "pins",
+              "metrics", "files", "extras")
+
+    def run(self, state) -> None:
+        from dataclasses import fields
+
+        from relupipe.errors import RelupipeError
+        from relupipe.pipeline import run_stages, stage_entries
+
+        cfg = self.config
+        then, _ = stage_entries(cfg.then)
+        base = copy.deepcopy({f.name: getattr(state, f.name) for f in fields(state) if f.name not in _RUN_FIELDS})
+        results: list[dict] = []
+        scores: list[dict | None] = []
+        first_error: RelupipeError | None = None
+        for k, chain in enumerate(cfg.candidates, 1):
+            entries, _ = stage_entries(chain)
+            sub = state.out_dir / f"{self.name}-{k}"
+            shutil.rmtree(sub, ignore_errors=True)
+            sub.mkdir(parents=True)
+            cand = copy.copy(state)
+            for name, value in copy.deepcopy(base).items():
+                setattr(cand, name, value)
+            cand.out_dir, cand.files = sub, []
+            timing: dict[str, float] = {}
+            t0 = time.perf_counter()
+            info: dict[str, Any] = {"stages": [e.name for e in entries]}
+            try:
+                run_stages(entries + then, cand, timing)
+            except RelupipeError as exc:
+                first_error = first_error or exc
+                info.update(error=str(exc), seconds=time.perf_counter() - t0)
+                results.append({"state": None, "dir": sub, "info": info})
+                scores.append(None)
+                continue
+            score = {key.metric: metric_value(cand.metrics, key.metric) for key in cfg.rank}
+            info.update(score=score, seconds=time.perf_counter() - t0, timing_s=timing)
+            results.append({"state": cand, "dir": sub, "info": info})
+            scores.append(score)
+        if all(s is None for s in scores):
+            for r in results:
+                shutil.rmtree(r["dir"], ignore_errors=True)
+            raise first_error
+        win = rank_first(scores, cfg.rank)
+        chosen = results[win]["state"]
+        for f in fields(state):
+            if f.name not in _RUN_FIELDS:
+                setattr(state, f.name, getattr(chosen, f.name))
+        for name in chosen.files:  # the winner's files become the run's
+            src, dst = results[win]["dir"] / name, state.out_dir / name
+            if src.exists():
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, dst)
+                state.path(name)
+        for k, r in enumerate(results):
+            if k == win or not cfg.keep_files:
+                shutil.rmtree(r["dir"], ignore_errors=True)
+            elif r["state"] is not None:
+                for name in r["state"].files:
+                    state.path(f"{r['dir'].name}/{name}")
+        state.metrics[self.name] = {"chosen": win + 1, "candidates": [r["info"] for r in results]}
