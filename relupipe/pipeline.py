@@ -239,12 +239,19 @@ def _raw_entries(specs: list, file: str | None, variables: dict[str, Any] | None
     return entries, problems
 
 
-def stage_entries(specs: list, file: str | None = None) -> tuple[list[StageEntry], list[RelupipeError]]:
+def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[str, Any]] | None = None,
+                  ) -> tuple[list[StageEntry], list[RelupipeError]]:
     """Resolve and validate a list of stage mappings (``{type, name?, options...}``), as the
-    ``stages`` list of a spec is: for stages that run other stages. Returns entries and problems."""
+    ``stages`` list of a spec is, after ``overrides`` (as ``--set``): for stages that run other
+    stages. Returns entries and problems."""
     if not isinstance(specs, list):
         return [], [PipelineError("a stage list must be a YAML list of mappings", file=file)]
     entries, problems = _raw_entries(specs, file, None, None)
+    for key, value in overrides or []:
+        try:
+            _apply_override(entries, key, value)
+        except PipelineError as exc:
+            problems.append(exc.located(file=file))
     for e in entries:
         problems.extend(_validate_entry(e, file))
     return entries, problems
@@ -275,7 +282,8 @@ def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float]
 
 def _nested_specs(value: Any) -> list[dict]:
     """Stage mappings inside an option value: lists of mappings with a 'type' (stages that run
-    stages, such as best_of), found in lists of such lists and in mappings too."""
+    stages, such as best_of), found in lists of such lists and in mappings too. ``--set``
+    on a name that only nested stages have sets it in all of them."""
     out: list[dict] = []
     if isinstance(value, list):
         for v in value:
@@ -305,11 +313,10 @@ def _apply_override(entries: list[StageEntry], key: str, value: Any) -> None:
         nested = [spec for e in entries for spec in _nested_specs(e.options)]
         found = ([d for d in nested if str(d.get("name") or d["type"]) == target]
                  or [d for d in nested if d["type"] == target])
-        if len(found) == 1:
-            return _set_option(found[0], option, value, key, stage=target, skip=("type", "name"))
-        if len(found) > 1:
-            raise PipelineError(f"--set {key}: {len(found)} nested stages are named '{target}'; "
-                                "give them distinct names")
+        if found:  # every nested stage of that name (each candidate's remesh, say)
+            for spec in {id(d): d for d in found}.values():
+                _set_option(spec, option, value, key, stage=target, skip=("type", "name"))
+            return
         hint = did_you_mean(target, [e.name for e in entries] + [str(d.get("name") or d["type"]) for d in nested])
         raise PipelineError(f"--set {key}: no stage named '{target}'{hint}")
     if len(matches) > 1:

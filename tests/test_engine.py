@@ -229,3 +229,30 @@ def test_best_of_nested_options_validated_and_settable(plug, tmp_path):
     cands = [[{"type": f"{plug}:Score", "name": "s", "value": 0.3}]]
     _, m = run_best_of(tmp_path, best_of_spec(plug, cands), overrides=[("s.value", 0.7), ("after.value", 4)])
     assert m["score"]["value"] == 0.7 and m["count"] == [4]
+
+
+def test_best_of_candidate_overrides_apply_to_its_copy_of_the_shared_chain(plug, tmp_path):
+    cands = [{"stages": [{"type": f"{plug}:Score", "value": 0.1}], "set": {"after.value": 3}},
+             {"stages": [{"type": f"{plug}:Score", "value": 0.2}]}]
+    _, m = run_best_of(tmp_path, best_of_spec(plug, cands, rank=[{"metric": "count.0", "order": "max"}]))
+    # count.0 is not a mapping path: no candidate has it, so the first listed wins, with its override
+    assert m["pick"]["chosen"] == 1 and m["count"] == [3]
+    assert m["pick"]["candidates"][0]["set"] == {"after.value": 3}
+    _, problems = parse_spec(best_of_spec(plug, [{"stages": [], "set": {"nosuch.value": 1}}]), "bo.yaml")
+    assert len(problems) == 1 and "no stage named 'nosuch'" in str(problems[0])
+
+
+def test_set_reaches_every_nested_stage_of_that_name(plug, tmp_path):
+    text = spec(f"""
+        stages:
+          - type: best_of
+            candidates:
+              - [&s {{type: {plug}:Score, name: s, value: 0.1}}]
+              - {{stages: [*s], set: {{s.other: 2.0}}}}
+            rank: [{{metric: score.other}}]
+    """)
+    p, problems = parse_spec(text, "bo.yaml", overrides=[("s.value", 0.6)])
+    assert problems == []
+    m = json.loads((run(p, tmp_path / "out") / "metrics.json").read_text())
+    assert m["best_of"]["chosen"] == 2 and m["score"] == {"value": 0.6, "other": 2.0}
+    assert [c["score"]["score.other"] for c in m["best_of"]["candidates"]] == [0.0, 2.0]

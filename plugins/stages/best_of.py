@@ -22,7 +22,7 @@ import shutil
 import time
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from relupipe.stage import Stage, StageConfig
 
@@ -33,19 +33,35 @@ class RankKey(StageConfig):
     tolerance: float = Field(0.0, ge=0, description="values this close to the best count as equal")
 
 
-def _check_chain(chain: list, what: str) -> list:
+class Candidate(StageConfig):
+    stages: list[dict[str, Any]] = Field(default_factory=list, description="the candidate's own stages")
+    set: dict[str, Any] = Field(default_factory=dict, description="STAGE.OPTION: VALUE overrides of its own and "
+                                                                  "the shared stages, as --set")
+
+
+def _candidate(value) -> Candidate:
+    return value if isinstance(value, Candidate) else Candidate(stages=value) if isinstance(value, list) else \
+        Candidate.model_validate(value)
+
+
+def chain_entries(stages: list, then: list, overrides: dict[str, Any]):
+    """Validated entries of a candidate's stages followed by (a copy of) the shared ones."""
     from relupipe.pipeline import stage_entries
 
-    _, problems = stage_entries(chain)
+    specs = copy.deepcopy(list(stages) + list(then))
+    return stage_entries(specs, overrides=list(overrides.items()))
+
+
+def _check(stages: list, then: list, overrides: dict[str, Any], what: str) -> None:
+    _, problems = chain_entries(stages, then, overrides)
     if problems:
         raise ValueError(f"{what}: {problems[0]}")
-    return chain
 
 
 class BestOfConfig(StageConfig):
-    candidates: list[list[dict[str, Any]]] = Field(
-        ..., min_length=1, description="alternative stage lists (YAML lists of {type, name?, options}), "
-                                       "each run on a copy of the state")
+    candidates: list[list[dict[str, Any]] | Candidate] = Field(
+        ..., min_length=1, description="alternatives, each run on a copy of the state: a stage list (YAML list "
+                                       "of {type, name?, options}) or {stages: [...], set: {STAGE.OPTION: VALUE}}")
     then: list[dict[str, Any]] = Field(
         default_factory=list, description="stages run after each candidate's own, before ranking")
     rank: list[RankKey] = Field(
@@ -58,14 +74,14 @@ class BestOfConfig(StageConfig):
     @field_validator("candidates")
     @classmethod
     def _candidates(cls, value):
-        for k, chain in enumerate(value, 1):
-            _check_chain(chain, f"candidate {k}")
-        return value
+        return [_candidate(c) for c in value]
 
-    @field_validator("then")
-    @classmethod
-    def _then(cls, value):
-        return _check_chain(value, "then")
+    @model_validator(mode="after")
+    def _chains(self):
+        _check([], self.then, {}, "then")
+        for k, c in enumerate(self.candidates, 1):
+            _check(c.stages, self.then, c.set, f"candidate {k}")
+        return self
 
 
 def metric_value(metrics: dict, path: str) -> float | None:
@@ -114,16 +130,15 @@ class BestOf(Stage):
         from dataclasses import fields
 
         from relupipe.errors import RelupipeError
-        from relupipe.pipeline import run_stages, stage_entries
+        from relupipe.pipeline import run_stages
 
         cfg = self.config
-        then, _ = stage_entries(cfg.then)
         base = copy.deepcopy({f.name: getattr(state, f.name) for f in fields(state) if f.name not in _RUN_FIELDS})
         results: list[dict] = []
         scores: list[dict | None] = []
         first_error: RelupipeError | None = None
-        for k, chain in enumerate(cfg.candidates, 1):
-            entries, _ = stage_entries(chain)
+        for k, cand_cfg in enumerate(cfg.candidates, 1):
+            entries, _ = chain_entries(cand_cfg.stages, cfg.then, cand_cfg.set)
             sub = state.out_dir / f"{self.name}-{k}"
             shutil.rmtree(sub, ignore_errors=True)
             sub.mkdir(parents=True)
@@ -133,9 +148,10 @@ class BestOf(Stage):
             cand.out_dir, cand.files = sub, []
             timing: dict[str, float] = {}
             t0 = time.perf_counter()
-            info: dict[str, Any] = {"stages": [e.name for e in entries]}
+            own = [e.name for e in entries[:len(cand_cfg.stages)]]
+            info: dict[str, Any] = {"stages": own, "set": cand_cfg.set}
             try:
-                run_stages(entries + then, cand, timing)
+                run_stages(entries, cand, timing)
             except RelupipeError as exc:
                 first_error = first_error or exc
                 info.update(error=str(exc), seconds=time.perf_counter() - t0)
