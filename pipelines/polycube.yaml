@@ -1,16 +1,18 @@
 name: polycube
 description: >
-  The default chain, load to export, for real shapes (CAD and organic). The surface is refined
-  two ways, each followed by the same labeling chain, and the better result is kept (best_of:
-  valid, then fidelity, then planarity): an isotropic remesh (2% of the bbox diagonal, feature
-  edges kept), and a midpoint subdivision of the edges longer than that, which keeps the input's
-  edges (a CAD tessellation's lines, on which planar boundaries lie). On each, a graph cut with
-  Evocube's costs, repaired to validity (repair stage), initializes the 6-channel field
-  (labels initializer, pins inside the labeled charts: label_pins); a short optimization with the surface-aware losses (normal fidelity,
-  feature-aware smoothness, per-component boundary planarity) moves the boundaries inside
-  triangles; the exact argmax boundaries cut the mesh; a last repair fixes the labeling if
-  the optimization broke validity (the charts are then those of the face labels). Every
-  option is scale-free (bbox diagonal, edge-weight sums), none is tuned per mesh.
+  The default chain, load to export, for real shapes (CAD and organic). best_of runs the
+  labeling chain on four candidates and keeps the first by validity, then fidelity (within
+  0.001), then boundary planarity: the surface is either remeshed isotropically (2% of the bbox
+  diagonal, feature edges kept: well-shaped triangles) or midpoint-subdivided until no edge is
+  longer (every input edge kept: a CAD tessellation's lines, on which planar boundaries lie),
+  and the field is either optimized or left at the repaired labeling. The chain: a graph cut
+  with Evocube's costs, repaired to validity, initializes the 6-channel field exactly on its
+  edges (labels initializer with ties; pins inside the charts: label_pins); a short
+  optimization with the surface-aware losses (normal fidelity, feature-aware smoothness,
+  per-component boundary planarity) moves the boundaries inside triangles; the exact argmax
+  boundaries cut the mesh; an invalid cut is patched locally (field_repair), and a last repair
+  falls back to face labels if it must. Every option is scale-free (bbox diagonal, edge-weight
+  sums), none is tuned per mesh.
 vars:
   input: samples/lblock.obj
 stages:
@@ -20,10 +22,11 @@ stages:
   - type: best_of
     name: surface
     candidates:
-      # isotropic remesh: well-shaped triangles, best on organic shapes
-      - [{type: remesh, edge_percent: 2.0}]
-      # midpoint subdivision of long edges: keeps every input edge (CAD tessellation lines)
-      - [{type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 40000}]
+      - [&remesh {type: remesh, edge_percent: 2.0}]
+      - [&subdivide {type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 40000}]
+      # the same, with the boundaries left on the repaired labeling's edges (exact ties, no steps)
+      - {stages: [*remesh], set: &unmoved {optimize.iterations: 0, optimize.init_options.tie_offset: 0.0}}
+      - {stages: [*subdivide], set: *unmoved}
     then:
       - type: graphcut
       - type: repair
