@@ -139,6 +139,7 @@ class StageEntry:
     option_lines: dict[str, int] = dc_field(default_factory=dict)
     cls: type[Stage] | None = None
     config: Any = None
+    enabled: bool = True  # the reserved option ``enabled: false`` keeps a stage in the spec but skips it
 
     def build(self) -> Stage:
         return self.cls(self.config, name=self.name)
@@ -260,6 +261,7 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
 def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float] | None = None,
                log: Callable[[str], None] | None = None, prefix: str = "") -> None:
     """Run validated stage entries on ``state`` in order; errors name the stage."""
+    entries = [e for e in entries if e.enabled]
     n = len(entries)
     for k, entry in enumerate(entries, 1):
         stage = entry.build()
@@ -356,8 +358,15 @@ def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
         return [PipelineError(f"'{entry.type}' is not a relupipe Stage class", file=file,
                               line=entry.line, stage=entry.name, field="type")]
     entry.cls = cls
+    options = dict(entry.options)
+    enabled = options.pop("enabled", True)
+    if not isinstance(enabled, bool):
+        return [PipelineError(f"'enabled' must be true or false (got {enabled!r})", file=file,
+                              line=entry.option_lines.get("enabled", entry.line), stage=entry.name,
+                              field="enabled")]
+    entry.enabled = enabled
     try:
-        entry.config = cls.Config.model_validate(entry.options)
+        entry.config = cls.Config.model_validate(options)
     except ValidationError as exc:
         return [pydantic_problem(err, cls.Config, file=file, stage=entry.name,
                                  line_of=lambda k: entry.option_lines.get(k, entry.line))

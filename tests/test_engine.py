@@ -256,3 +256,25 @@ def test_set_reaches_every_nested_stage_of_that_name(plug, tmp_path):
     m = json.loads((run(p, tmp_path / "out") / "metrics.json").read_text())
     assert m["best_of"]["chosen"] == 2 and m["score"] == {"value": 0.6, "other": 2.0}
     assert [c["score"]["score.other"] for c in m["best_of"]["candidates"]] == [0.0, 2.0]
+
+
+def test_enabled_false_skips_a_stage(plug, tmp_path):
+    text = spec(f"""
+        name: en
+        stages:
+          - type: {plug}:Count
+            name: a
+            value: 1
+          - type: {plug}:Boom
+            enabled: false
+          - type: {plug}:Count
+            name: b
+            value: 2
+    """)
+    p, problems = parse_spec(text, "en.yaml", overrides=[("a.enabled", False)])
+    assert problems == []
+    m = json.loads((run(p, tmp_path / "out") / "metrics.json").read_text())
+    assert m["count"] == [2] and list(m["timing_s"]) == ["b", "total"]
+    _, problems = parse_spec(text, "en.yaml", overrides=[("b.enabled", "maybe")])
+    assert len(problems) == 1 and "'enabled' must be true or false" in str(problems[0])
+    assert "en.yaml:" in str(problems[0]) and "stage 'b'" in str(problems[0])

@@ -1,10 +1,13 @@
 """``best_of``: run alternative stage chains from the same state and keep the best result.
 
 Multi-start, as a pipeline step: each candidate is a list of stages (say a remesh, or a
-subdivision), followed by the shared ``then`` chain (say graph cut to charts); every
-candidate runs on its own copy of the state, in its own sub-folder, and the one that ranks
-first by ``rank`` becomes the state the pipeline goes on with. Its files move to the run
-folder; the others' are deleted (``keep_files`` keeps them in ``<name>-<k>/``).
+subdivision), followed by the shared ``then`` chain (say graph cut to charts), or a mapping
+``{stages: [...], set: {STAGE.OPTION: VALUE}}`` whose overrides apply to its own copy of
+both (``set: {optimize.iterations: 0}``); every candidate runs on its own copy of the state,
+in its own sub-folder, and the one that ranks first by ``rank`` becomes the state the
+pipeline goes on with. Its files move to the run folder; the others' are deleted
+(``keep_files`` keeps them in ``<name>-<k>/``). Every candidate's state is kept until the
+ranking, so memory grows with their number.
 
 Ranking is by metrics (dotted paths into ``state.metrics``, e.g. ``charts.fidelity``), one
 key after another: the candidates within ``tolerance`` of the best value of a key stay in
@@ -40,8 +43,11 @@ class Candidate(StageConfig):
 
 
 def _candidate(value) -> Candidate:
-    return value if isinstance(value, Candidate) else Candidate(stages=value) if isinstance(value, list) else \
-        Candidate.model_validate(value)
+    if isinstance(value, Candidate):
+        return value
+    if isinstance(value, list):
+        return Candidate(stages=value)
+    return Candidate.model_validate(value)
 
 
 def chain_entries(stages: list, then: list, overrides: dict[str, Any]):
