@@ -5,7 +5,8 @@ description: >
   0.001), then boundary planarity: the surface is either remeshed isotropically (2% of the bbox
   diagonal, feature edges kept: well-shaped triangles) or midpoint-subdivided until no edge is
   longer (every input edge kept: a CAD tessellation's lines, on which planar boundaries lie),
-  and the field is either optimized or left at the repaired labeling. The chain: a graph cut
+  and the field is either optimized or not used (the repaired labeling, cut along its edges,
+  competes). The chain: a graph cut
   with Evocube's costs, repaired to validity, initializes the 6-channel field exactly on its
   edges (labels initializer with ties; pins inside the charts: label_pins); a short
   optimization with the surface-aware losses (normal fidelity, feature-aware smoothness,
@@ -24,9 +25,10 @@ stages:
     candidates:
       - [&remesh {type: remesh, edge_percent: 2.0}]
       - [&subdivide {type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 40000}]
-      # the same, with the boundaries left on the repaired labeling's edges (exact ties, no steps)
-      - {stages: [*remesh], set: &unmoved {optimize.iterations: 0, optimize.init_options.tie_offset: 0.0}}
-      - {stages: [*subdivide], set: *unmoved}
+      # the same without the field: the repaired labeling, cut along its edges
+      - {stages: [*remesh], set: &labels_only {label_pins.enabled: false, optimize.enabled: false,
+                                               field_repair.enabled: false}}
+      - {stages: [*subdivide], set: *labels_only}
     then:
       - type: graphcut
       - type: repair
