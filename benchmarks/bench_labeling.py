@@ -44,6 +44,16 @@ def _find(metrics: dict, *paths, default=None):
     return default
 
 
+def _chosen(metrics: dict) -> str | None:
+    """'k: stages [set]' of the candidate a best_of stage kept, if the run has one."""
+    for value in metrics.values():
+        if isinstance(value, dict) and "chosen" in value and "candidates" in value:
+            cand = value["candidates"][value["chosen"] - 1]
+            extra = f" {cand['set']}" if cand.get("set") else ""
+            return f"{value['chosen']}: {'+'.join(cand.get('stages', []))}{extra}"
+    return None
+
+
 def summarize(run_dir: Path) -> dict:
     """valid, fidelity, charts, planarity, distortion, seconds of one finished run."""
     m = json.loads((run_dir / "metrics.json").read_text())
@@ -57,6 +67,7 @@ def summarize(run_dir: Path) -> dict:
         "distortion": _find(m, "polycube.area_distortion", "polycube.distortion.area"),
         "seconds": seconds,
         "computed_here": False,
+        "chosen": _chosen(m),
     }
     if row["valid"] is None and (run_dir / "labels.txt").exists() and (run_dir / "surface.ply").exists():
         import numpy as np
@@ -138,6 +149,12 @@ def main(argv=None) -> int:
         rows = [r[pipe] for r in results.values() if "error" not in r[pipe]]
         n_valid = sum(bool(r["valid"]) for r in rows)
         print(f"{pipe}: valid on {n_valid} of {len(results)}")
+        chosen: dict[str, list[str]] = {}
+        for mesh, r in results.items():
+            if r[pipe].get("chosen"):
+                chosen.setdefault(r[pipe]["chosen"], []).append(Path(mesh).stem)
+        for what, which in sorted(chosen.items()):
+            print(f"  best_of kept {what} on {len(which)}: {', '.join(which)}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0
