@@ -202,16 +202,8 @@ def parse_spec(
     if not isinstance(stages_doc, list) or not stages_doc:
         raise PipelineError("'stages' must be a non-empty list", file=file, line=lines.get("stages", 1))
 
-    entries, problems = _raw_entries(stages_doc, file, all_vars, lines.get("stages", 1))
-
-    for key, value in overrides or []:
-        try:
-            _apply_override(entries, key, value)
-        except PipelineError as exc:
-            problems.append(exc.located(file=file))
-
-    for e in entries:
-        problems.extend(_validate_entry(e, file))
+    entries, problems = stage_entries(stages_doc, file, overrides, variables=all_vars,
+                                      line=lines.get("stages", 1))
     pipeline = Pipeline(name=str(doc.get("name") or Path(file or "pipeline").stem), file=file,
                         vars=all_vars, stages=entries, description=str(doc.get("description") or ""))
     return pipeline, problems
@@ -240,14 +232,15 @@ def _raw_entries(specs: list, file: str | None, variables: dict[str, Any] | None
     return entries, problems
 
 
-def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[str, Any]] | None = None,
+def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[str, Any]] | None = None, *,
+                  variables: dict[str, Any] | None = None, line: int | None = None,
                   ) -> tuple[list[StageEntry], list[RelupipeError]]:
-    """Resolve and validate a list of stage mappings (``{type, name?, options...}``), as the
-    ``stages`` list of a spec is, after ``overrides`` (as ``--set``): for stages that run other
-    stages. Returns entries and problems."""
+    """Resolve and validate a list of stage mappings (``{type, name?, options...}``): a spec's
+    ``stages`` (``${VAR}`` replaced from ``variables``), or the chains of a stage that runs
+    stages; ``overrides`` as ``--set``. Returns the entries and every problem found."""
     if not isinstance(specs, list):
         return [], [PipelineError("a stage list must be a YAML list of mappings", file=file)]
-    entries, problems = _raw_entries(specs, file, None, None)
+    entries, problems = _raw_entries(specs, file, variables, line)
     for key, value in overrides or []:
         try:
             _apply_override(entries, key, value)
@@ -259,7 +252,7 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
 
 
 def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float] | None = None,
-               log: Callable[[str], None] | None = None, prefix: str = "") -> None:
+               log: Callable[[str], None] | None = None) -> None:
     """Run validated stage entries on ``state`` in order; errors name the stage."""
     entries = [e for e in entries if e.enabled]
     n = len(entries)
@@ -267,7 +260,7 @@ def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float]
         stage = entry.build()
         state.current_stage = entry.name
         if log:
-            log(f"{prefix}[{k}/{n}] {entry.name}")
+            log(f"[{k}/{n}] {entry.name}")
         t0 = time.perf_counter()
         try:
             stage.run(state)
