@@ -165,3 +165,21 @@ def test_subdivided_spot_graph_cut_is_repaired(tmp_path):
     new, report = repair_labels(state.mesh, labels, max_merge_area=0.01)
     assert report["after"]["valid"]
     assert report["after"]["charts"] >= report["before"]["charts"] - 3
+
+
+def test_chart_too_large_to_merge_is_relabeled_by_graph_cut(sphere):
+    """A -X island covering the +Z cap (5% of the area, one neighbour) is above the merge
+    area: the schedule relabels it by graph cut with -X forbidden, which gives +Z back."""
+    from plugins.stages.repair import repair_with_schedule
+
+    labels = centroid_labels(sphere)
+    bad = labels.copy()
+    bad[cap(sphere, [0, 0, 1], 0.9)] = 1
+    g = FaceChartGraph(sphere, bad)
+    island = g.chart[cap(sphere, [0, 0, 1], 0.9)[0]]
+    assert g.n_neighbours[island] == 1 and g.chart_area[island] / g.chart_area.sum() > 0.04
+    plain, _ = repair_labels(sphere, bad, max_merge_area=0.01)
+    assert not FaceChartGraph(sphere, plain).valid
+    new, report = repair_with_schedule(sphere, bad, merge_areas=(0.01,))
+    assert report["after"]["valid"] and report["operators"]["graphcut"] >= 1
+    assert np.mean(new == labels) > 0.99

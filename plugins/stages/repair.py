@@ -373,12 +373,27 @@ def repair_with_schedule(mesh, labels, merge_areas=(0.01, 0.02, 0.05), **options
     """``repair_labels`` with each ``max_merge_area`` in turn; the first valid result wins.
 
     Small merge areas keep fidelity (knight: 0.835 at 0.01 against 0.68 at 0.05) but leave
-    some shapes invalid (octopus needs 0.05); trying them from the smallest costs a few
-    sub-second repairs. When none is valid, the least invalid result is returned.
+    some shapes invalid; trying them from the smallest costs a few sub-second repairs. Before
+    a larger area is tried, the charts still invalid are relabeled by graph cut with their own
+    label forbidden and the repair is run again (octopus: valid at 0.02 with fidelity 0.69,
+    instead of 0.64 at 0.05). When none is valid, the least invalid result is returned.
     """
     best = None
     for k, area in enumerate(merge_areas):
         new, report = repair_labels(mesh, labels, max_merge_area=float(area), **options)
+        if not report["after"]["valid"] and report["after"]["invalid_charts"]:
+            # charts too large to merge at this area: relabel them by graph cut with their own
+            # label forbidden (validity-first's remove_invalid_charts), then repair again
+            graph = FaceChartGraph(mesh, new)
+            relabeled, n = graphcut_relabel(mesh, new, graph, tiny_area=0.0, max_merge_area=1.0, rings=0)
+            if n:
+                again, rep2 = repair_labels(mesh, relabeled, max_merge_area=float(area), **options)
+                if rep2["after"]["valid"]:
+                    for op, count in report["operators"].items():
+                        rep2["operators"][op] += count
+                    rep2["operators"]["graphcut"] += n
+                    rep2.update(before=report["before"], rounds=report["rounds"] + 1 + rep2["rounds"])
+                    new, report = again, rep2
         report["max_merge_area"] = float(area)
         report["tries"] = k + 1
         a = report["after"]
