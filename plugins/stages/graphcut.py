@@ -14,9 +14,7 @@ Costs, as in Evocube's ``graphcutFlagging`` (``src/graphcut_labeling.cpp``):
 * ``expansion(2)``: two alpha-expansion sweeps.
 
 Evocube does not weight the pairwise term by edge length; ``edge_length_weighting`` offers
-it (weight times edge length / mean edge length, which keeps the cost scale-free), and
-``area_weighting`` the data term by face area / mean area: with both, uneven triangles (a
-partly subdivided CAD mesh) count by their size, not their number.
+it (weight times edge length / mean edge length, which keeps the cost scale-free).
 """
 
 from __future__ import annotations
@@ -52,7 +50,6 @@ def graphcut_labels(
     n_iter: int = 2,
     count_pairs_twice: bool = True,
     edge_length_weighting: bool = False,
-    area_weighting: bool = False,
     scale: float = 100.0,
     locked: np.ndarray | None = None,
     forbidden: np.ndarray | None = None,
@@ -76,10 +73,7 @@ def graphcut_labels(
 
     normals = mesh.face_normals
     M = mesh.n_faces
-    unary = fidelity * scale * data_costs(normals, data_sigma)
-    if area_weighting:
-        unary *= (mesh.face_areas / max(float(mesh.face_areas.mean()), 1e-300))[:, None]
-    unary = unary.astype(np.int64)
+    unary = (fidelity * scale * data_costs(normals, data_sigma)).astype(np.int64)
     big = 100_000
     if locked is not None:
         locked = np.asarray(locked).reshape(-1)
@@ -135,9 +129,6 @@ class GraphcutConfig(StageConfig):
         True, description="double pair weights as Evocube does (it sets each neighbour pair from both faces)")
     edge_length_weighting: bool = Field(
         False, description="multiply pair weights by edge length / mean edge length (Evocube: no)")
-    area_weighting: bool = Field(
-        False, description="multiply data costs by face area / mean face area (Evocube: no): faces count "
-                           "by their size, not their number")
     scale: float = Field(100.0, gt=0, description="cost scale before integer truncation (Evocube: 100)")
 
 
@@ -157,7 +148,7 @@ class Graphcut(Stage):
         labels = graphcut_labels(
             mesh, fidelity=c.fidelity, compactness=c.compactness, data_sigma=c.data_sigma,
             pair_sigma=c.pair_sigma, n_iter=c.n_iter, count_pairs_twice=c.count_pairs_twice,
-            edge_length_weighting=c.edge_length_weighting, area_weighting=c.area_weighting, scale=c.scale)
+            edge_length_weighting=c.edge_length_weighting, scale=c.scale)
         state.labels = labels
         state.extras["labels"] = labels  # for the labels initializer of the field
         state.metrics.setdefault("graphcut", {}).update(
