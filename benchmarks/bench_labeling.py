@@ -4,8 +4,9 @@ Runs each pipeline (default ``pipelines/polycube.yaml``, ``pipelines/graphcut.ya
 ``pipelines/graphcut_repair.yaml``) over every mesh of a folder (default
 ``../shared/meshes``) with the ``relupipe run`` CLI, one subprocess per run, and prints per
 mesh and pipeline: valid, fidelity (area-weighted n . axis), charts, planarity (mean RMS per
-boundary over the bbox diagonal), area distortion of the polycube map, and seconds (total of
-the run's stages, renders excluded).
+boundary over the bbox diagonal), area distortion of the polycube map over its non-degenerate
+triangles with the number of collapsed ones (``dist/deg``), and seconds (total of the run's
+stages, renders excluded).
 
 Metrics come from each run's ``metrics.json`` (the ``charts`` stage's numbers when the
 pipeline has one); when a pipeline has no charts stage, they are computed here from the
@@ -64,7 +65,11 @@ def summarize(run_dir: Path) -> dict:
         "fidelity": _find(m, "charts.fidelity", "metrics.fidelity", "fidelity"),
         "charts": _find(m, "charts.n_charts", "metrics.n_charts", "n_charts"),
         "planarity": _find(m, "charts.planarity_rms_mean", "metrics.planarity_rms_mean", "planarity_rms_mean"),
-        "distortion": _find(m, "polycube.area_distortion", "polycube.distortion.area"),
+        # area distortion over the non-degenerate triangles, and how many collapsed (their
+        # distortion is unbounded and would hide the rest)
+        "distortion": _find(m, "polycube.nondegenerate_distortion.area", "polycube.area_distortion",
+                            "polycube.distortion.area"),
+        "degenerate": _find(m, "polycube.degenerate"),
         "seconds": seconds,
         "computed_here": False,
         "chosen": _chosen(m),
@@ -114,8 +119,9 @@ def fmt(row: dict | None, err: str) -> str:
         return format(x, spec) if isinstance(x, (int, float)) and not isinstance(x, bool) else "-"
     star = "*" if row.get("computed_here") else " "
     valid = "yes" if row["valid"] else ("no" if row["valid"] is not None else "-")
+    dist = f(row['distortion'], '.3f') + (f"/{row['degenerate']}" if row.get("degenerate") else "")
     return (f"{valid:>3} {f(row['fidelity'], '.3f'):>6} {f(row['charts'], 'd'):>4} "
-            f"{f(row['planarity'], '.2e'):>9}{star} {f(row['distortion'], '.3f'):>6} {f(row['seconds'], '.1f'):>5}")
+            f"{f(row['planarity'], '.2e'):>9}{star} {dist:>10} {f(row['seconds'], '.1f'):>5}")
 
 
 def main(argv=None) -> int:
@@ -134,7 +140,7 @@ def main(argv=None) -> int:
     if args.only:
         meshes = [p for p in meshes if args.only in p.name]
     names = [p.stem for p in pipelines]
-    head = "valid   fid  cha  planarity   dist     s"
+    head = "valid   fid  cha  planarity   dist/deg     s"
     print(f"{'mesh':30s} " + " | ".join(f"{n:^44s}" for n in names))
     print(f"{'':30s} " + " | ".join(f"{head:44s}" for _ in names))
     results: dict = {}
