@@ -47,6 +47,7 @@ stages:
           - {type: feature_smoothness, weight: 0.5}
           - {type: component_planarity, weight: 2000.0, options: {refresh: 10}}
       - type: boundaries
+        snap_value: 0.01  # a boundary within ~1% of a vertex passes through it: no sliver sub-faces
       - type: field_repair  # an invalid cut: the field is patched where it disagrees with the repaired labels
       - type: repair
         name: repair_final
