@@ -83,6 +83,12 @@ def test_run_default_pipeline(runner, tmp_path):
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["input"]["faces"] == 1792
     assert [p.name for p in out.iterdir()] == ["lblock"]  # no partial folder left behind
+    # an axis-aligned L-block: a valid labeling that fits every face, with planar boundaries
+    charts = metrics["charts"]
+    assert charts["valid"] and charts["fidelity"] > 0.999 and charts["planarity_rms_mean"] < 1e-6
+    surface = metrics["surface"]  # best_of: every candidate ran and was scored, only the winner's files stay
+    assert len(surface["candidates"]) == 4 and all("score" in c for c in surface["candidates"])
+    assert not any(p.name.startswith("surface-") for p in run_dir.iterdir())
 
 
 def test_run_prep_pipeline(runner, tmp_path):
