@@ -1,12 +1,12 @@
 name: polycube
 description: >
   The default chain, load to export, for real shapes (CAD and organic). best_of runs the
-  labeling chain on four candidates and keeps the first by validity, then fidelity (within
+  labeling chain on five candidates and keeps the first by validity, then fidelity (within
   0.001), then boundary planarity: the surface is either remeshed isotropically (2% of the bbox
   diagonal, feature edges kept: well-shaped triangles) or midpoint-subdivided until no edge is
   longer (every input edge kept: a CAD tessellation's lines, on which planar boundaries lie),
   and the field is either optimized or not used (the repaired labeling, cut along its edges,
-  competes). The chain: a graph cut
+  competes); a fifth, labels only, remeshes at 1%. The chain: a graph cut
   with Evocube's costs, repaired to validity, initializes the 6-channel field exactly on its
   edges (labels initializer with ties; pins inside the charts: label_pins); a short
   optimization with the surface-aware losses (normal fidelity, feature-aware smoothness,
@@ -29,6 +29,8 @@ stages:
       - {stages: [*remesh], set: &labels_only {label_pins.enabled: false, optimize.enabled: false,
                                                field_repair.enabled: false}}
       - {stages: [*subdivide], set: *labels_only}
+      # a finer remesh gives small charts room (labels only: cheap)
+      - {stages: [{type: remesh, edge_percent: 1.0}], set: *labels_only}
     then:
       - type: graphcut
       - type: repair
