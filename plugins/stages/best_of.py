@@ -25,7 +25,7 @@ import shutil
 import time
 from typing import Any, Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, PrivateAttr, field_validator, model_validator
 
 from relupipe.stage import Stage, StageConfig
 
@@ -58,10 +58,11 @@ def chain_entries(stages: list, then: list, overrides: dict[str, Any]):
     return stage_entries(specs, overrides=list(overrides.items()))
 
 
-def _check(stages: list, then: list, overrides: dict[str, Any], what: str) -> None:
-    _, problems = chain_entries(stages, then, overrides)
+def _checked(stages: list, then: list, overrides: dict[str, Any], what: str) -> list:
+    entries, problems = chain_entries(stages, then, overrides)
     if problems:
         raise ValueError(f"{what}: {problems[0]}")
+    return entries
 
 
 class BestOfConfig(StageConfig):
@@ -82,11 +83,14 @@ class BestOfConfig(StageConfig):
     def _candidates(cls, value):
         return [_candidate(c) for c in value]
 
+    # each candidate's validated stage entries (its own, then the shared ones), built once
+    _chains: list = PrivateAttr(default_factory=list)
+
     @model_validator(mode="after")
-    def _chains(self):
-        _check([], self.then, {}, "then")
-        for k, c in enumerate(self.candidates, 1):
-            _check(c.stages, self.then, c.set, f"candidate {k}")
+    def _build_chains(self):
+        _checked([], self.then, {}, "then")
+        self._chains = [_checked(c.stages, self.then, c.set, f"candidate {k}")
+                        for k, c in enumerate(self.candidates, 1)]
         return self
 
 
@@ -139,18 +143,17 @@ class BestOf(Stage):
         from relupipe.pipeline import run_stages
 
         cfg = self.config
-        base = copy.deepcopy({f.name: getattr(state, f.name) for f in fields(state) if f.name not in _RUN_FIELDS})
+        shared = [f.name for f in fields(state) if f.name not in _RUN_FIELDS]
         results: list[dict] = []
         scores: list[dict | None] = []
         first_error: RelupipeError | None = None
-        for k, cand_cfg in enumerate(cfg.candidates, 1):
-            entries, _ = chain_entries(cand_cfg.stages, cfg.then, cand_cfg.set)
+        for k, (cand_cfg, entries) in enumerate(zip(cfg.candidates, cfg._chains), 1):
             sub = state.out_dir / f"{self.name}-{k}"
             shutil.rmtree(sub, ignore_errors=True)
             sub.mkdir(parents=True)
-            cand = copy.copy(state)
-            for name, value in copy.deepcopy(base).items():
-                setattr(cand, name, value)
+            cand = copy.copy(state)  # state itself is untouched until the winner is known
+            for name in shared:
+                setattr(cand, name, copy.deepcopy(getattr(state, name)))
             cand.out_dir, cand.files = sub, []
             timing: dict[str, float] = {}
             t0 = time.perf_counter()
