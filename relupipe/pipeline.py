@@ -209,8 +209,12 @@ def parse_spec(
     return pipeline, problems
 
 
-def _raw_entries(specs: list, file: str | None, variables: dict[str, Any] | None,
-                 line: int | None) -> tuple[list[StageEntry], list[RelupipeError]]:
+def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[str, Any]] | None = None, *,
+                  variables: dict[str, Any] | None = None, line: int | None = None,
+                  ) -> tuple[list[StageEntry], list[RelupipeError]]:
+    """Resolve and validate a list of stage mappings (``{type, name?, options...}``): a spec's
+    ``stages`` (``${VAR}`` replaced from ``variables``), or the chains of a stage that runs
+    stages; ``overrides`` as ``--set``. Returns the entries and every problem found."""
     problems: list[RelupipeError] = []
     entries: list[StageEntry] = []
     for i, raw in enumerate(specs):
@@ -229,18 +233,6 @@ def _raw_entries(specs: list, file: str | None, variables: dict[str, Any] | None
             index=i, type=str(raw["type"]), name=str(raw.get("name") or raw["type"]), options=opts,
             line=at, option_lines=dict(getattr(raw, "lines", {})),
         ))
-    return entries, problems
-
-
-def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[str, Any]] | None = None, *,
-                  variables: dict[str, Any] | None = None, line: int | None = None,
-                  ) -> tuple[list[StageEntry], list[RelupipeError]]:
-    """Resolve and validate a list of stage mappings (``{type, name?, options...}``): a spec's
-    ``stages`` (``${VAR}`` replaced from ``variables``), or the chains of a stage that runs
-    stages; ``overrides`` as ``--set``. Returns the entries and every problem found."""
-    if not isinstance(specs, list):
-        return [], [PipelineError("a stage list must be a YAML list of mappings", file=file)]
-    entries, problems = _raw_entries(specs, file, variables, line)
     for key, value in overrides or []:
         try:
             _apply_override(entries, key, value)
