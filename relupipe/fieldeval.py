@@ -133,8 +133,7 @@ def field_smoothness(mesh, field: np.ndarray) -> dict:
     field = np.asarray(field, dtype=np.float64)
     e = mesh.edges
     d2 = ((field[e[:, 0]] - field[e[:, 1]]) ** 2).sum(axis=1)
-    length = np.linalg.norm(mesh.vertices[e[:, 0]] - mesh.vertices[e[:, 1]], axis=1)
-    grad = np.sqrt(d2) / np.maximum(length, 1e-300) * mesh.bbox_diagonal
+    grad = np.sqrt(d2) / np.maximum(mesh.edge_lengths, 1e-300) * mesh.bbox_diagonal
     return {"mean_sq_edge_difference": float(d2.mean()), "sum_sq_edge_difference": float(d2.sum()),
             "mean_gradient_times_diagonal": float(grad.mean())}
 

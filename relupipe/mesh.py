@@ -216,11 +216,14 @@ class Mesh:
         return float(np.linalg.norm(self._vertices.max(0) - self._vertices.min(0)))
 
     @cached_property
-    def mean_edge_length(self) -> float:
+    def edge_lengths(self) -> np.ndarray:
+        """(E,) length of each edge of ``edges``."""
         e = self.edges
-        if len(e) == 0:
-            return 0.0
-        return float(np.linalg.norm(self._vertices[e[:, 0]] - self._vertices[e[:, 1]], axis=1).mean())
+        return np.linalg.norm(self._vertices[e[:, 0]] - self._vertices[e[:, 1]], axis=1)
+
+    @cached_property
+    def mean_edge_length(self) -> float:
+        return float(self.edge_lengths.mean()) if len(self.edge_lengths) else 0.0
 
     @property
     def area(self) -> float:

@@ -80,3 +80,10 @@ def test_edge_normal_cos_of_a_box():
     assert len(cos) == len(m.edges) == 18
     # 12 cube edges at right angles, 6 face diagonals between coplanar triangles
     assert np.count_nonzero(np.isclose(cos, 0.0)) == 12 and np.count_nonzero(np.isclose(cos, 1.0)) == 6
+
+
+def test_edge_lengths_follow_the_vertices():
+    m = Mesh(np.array([[0.0, 0, 0], [3, 0, 0], [0, 4, 0]]), np.array([[0, 1, 2]]))
+    assert sorted(m.edge_lengths.tolist()) == [3.0, 4.0, 5.0] and m.mean_edge_length == 4.0
+    m.vertices = m.vertices * 2  # cached values are dropped with the vertices
+    assert sorted(m.edge_lengths.tolist()) == [6.0, 8.0, 10.0]

@@ -89,8 +89,7 @@ def graphcut_labels(
     pairs = pairs[keep]
     w = pair_weights(normals, pairs, pair_sigma) * compactness * scale
     if edge_length_weighting:
-        e = mesh.edges[mesh.edge_faces[:, 1] >= 0][keep]
-        length = np.linalg.norm(mesh.vertices[e[:, 0]] - mesh.vertices[e[:, 1]], axis=1)
+        length = mesh.edge_lengths[mesh.edge_faces[:, 1] >= 0][keep]
         w = w * length / max(mesh.mean_edge_length, 1e-300)
     w = w.astype(np.int64)
     if count_pairs_twice:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Literal
 
-import numpy as np
 from pydantic import Field
 
 from relupipe.stage import Stage, StageConfig
@@ -59,7 +58,7 @@ class Subdivide(Stage):
         done, budget_reached = 0, False
         out = mesh
         for _ in range(cfg.iterations):
-            if threshold > 0 and _longest_edge(ms.current_mesh()) <= threshold:
+            if threshold > 0 and (len(out.edge_lengths) == 0 or out.edge_lengths.max() <= threshold):
                 break
             if cfg.method == "loop":
                 ms.meshing_surface_subdivision_loop(iterations=1, threshold=thr)
@@ -76,10 +75,3 @@ class Subdivide(Stage):
                                       "budget_reached": budget_reached,
                                       "vertices": [mesh.n_vertices, out.n_vertices],
                                       "faces": [mesh.n_faces, out.n_faces]}
-
-
-def _longest_edge(pm_mesh) -> float:
-    V, F = pm_mesh.vertex_matrix(), pm_mesh.face_matrix()
-    if len(F) == 0:
-        return 0.0
-    return float(np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2).max())
