@@ -77,9 +77,11 @@ def field_from_labels(mesh, labels: np.ndarray, C: int = 6, smooth: int = 2, tie
 
 
 def feature_weights(mesh, sigma: float = 0.25) -> np.ndarray:
-    """(E,) Evocube's neighbour weight ``exp(-0.5 ((n_p . n_q - 1) / sigma)^2)`` of each edge's two
-    faces (0 on open boundary edges): 1 on flat regions, about exp(-8) across a right angle."""
-    w = np.exp(-0.5 * ((mesh.edge_normal_cos - 1.0) / sigma) ** 2)
+    """(E,) Evocube's neighbour weight (``graphcut.neighbour_weight``) of each edge's two faces,
+    0 on open boundary edges."""
+    from plugins.stages.graphcut import neighbour_weight
+
+    w = neighbour_weight(mesh.edge_normal_cos, sigma)
     w[mesh.edge_faces[:, 1] < 0] = 0.0
     return w
 

@@ -33,11 +33,16 @@ def data_costs(normals: np.ndarray, sigma: float = 0.2) -> np.ndarray:
     return 1.0 - np.exp(-0.5 * ((dots - 1.0) / sigma) ** 2)
 
 
+def neighbour_weight(cos, sigma: float = 0.25) -> np.ndarray:
+    """Evocube/PolyCut neighbour weight ``exp(-0.5 ((n_p . n_q - 1) / sigma)^2)`` from the cosine
+    ``n_p . n_q`` of two faces' normals: 1 on flat regions, about exp(-8) across a right angle."""
+    return np.exp(-0.5 * ((np.asarray(cos, dtype=np.float64) - 1.0) / sigma) ** 2)
+
+
 def pair_weights(normals: np.ndarray, pairs: np.ndarray, sigma: float = 0.25) -> np.ndarray:
-    """Evocube/PolyCut neighbour weight ``exp(-0.5 ((n_p . n_q - 1) / sigma)^2)`` per face pair."""
+    """``neighbour_weight`` of each face pair."""
     n = np.asarray(normals, dtype=np.float64)
-    dots = np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]])
-    return np.exp(-0.5 * ((dots - 1.0) / sigma) ** 2)
+    return neighbour_weight(np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]]), sigma)
 
 
 def graphcut_labels(
