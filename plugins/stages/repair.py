@@ -90,8 +90,9 @@ class FaceChartGraph:
         self.invalid_pairs = self.pairs[(la ^ 1) == lb]
 
         # corners: vertices touched by >= 3 charts
-        vc = np.stack([mesh.faces.ravel(), np.repeat(self.chart, 3)], axis=1)
-        vc = np.unique(vc, axis=0)
+        # (vertex, chart) pairs, unique, sorted by vertex (one int64 key: far faster than rows)
+        key = np.unique(mesh.faces.ravel().astype(np.int64) * C + np.repeat(self.chart, 3))
+        vc = np.stack([key // C, key % C], axis=1)
         counts = np.bincount(vc[:, 0], minlength=mesh.n_vertices)
         self.vertex_chart_count = counts
         self.corner_vertices = np.flatnonzero(counts >= 3)
