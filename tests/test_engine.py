@@ -242,6 +242,22 @@ def test_best_of_candidate_overrides_apply_to_its_copy_of_the_shared_chain(plug,
     assert len(problems) == 1 and "no stage named 'nosuch'" in str(problems[0])
 
 
+def test_best_of_candidates_with_the_same_first_stages_run_them_once(plug, tmp_path):
+    first = {"type": f"{plug}:Count", "name": "first", "value": 2, "label": "a"}
+    cands = [[first, {"type": f"{plug}:Score", "value": 0.2}],
+             [first, {"type": f"{plug}:Score", "value": 0.9}],
+             [dict(first, value=3), {"type": f"{plug}:Score", "value": 0.5}]]
+    run_dir, m = run_best_of(tmp_path, best_of_spec(plug, cands, rank=[{"metric": "score.value"}]))
+    info = m["pick"]["candidates"]
+    assert m["pick"]["chosen"] == 2
+    # candidate 2 went on from a copy of candidate 1's state after 'first'; 3 differs there
+    assert info[1]["shared"] == {"candidate": 1, "stages": 1} and "shared" not in info[2]
+    assert "first" in info[1]["timing_s"]
+    assert m["count"] == [2, 1]  # 'first' once in the winner's state, then 'after'
+    assert (run_dir / "a.txt").read_text() == "2"  # the file 'first' wrote came along
+    assert not any(x.name.startswith((".pick", "pick-")) for x in run_dir.iterdir())
+
+
 def test_set_reaches_every_nested_stage_of_that_name(plug, tmp_path):
     text = spec(f"""
         stages:

@@ -7,7 +7,10 @@ both (``set: {optimize.iterations: 0}``); every candidate runs on its own copy o
 in its own sub-folder, and the one that ranks first by ``rank`` becomes the state the
 pipeline goes on with. Its files move to the run folder; the others' are deleted
 (``keep_files`` keeps them in ``<name>-<k>/``). Every candidate's state is kept until the
-ranking, so memory grows with their number.
+ranking, so memory grows with their number. Candidates whose chains begin with the same
+stages (same type, name and validated options, after their ``set``) run those once: a later
+one goes on from a copy of the earlier one's state (and files) at the point where they part
+(``shared`` in its metrics).
 
 Ranking is by metrics (dotted paths into ``state.metrics``, e.g. ``charts.fidelity``), one
 key after another: the candidates within ``tolerance`` of the best value of a key stay in
@@ -94,6 +97,28 @@ class BestOfConfig(StageConfig):
         return self
 
 
+def _signature(entry) -> tuple:
+    return (entry.type, entry.name, entry.enabled,
+            entry.config.model_dump_json() if entry.config is not None else repr(entry.options))
+
+
+def shared_prefixes(chains: list[list]) -> list[tuple[int, int]]:
+    """For each chain, (j, n): an earlier chain j that begins with the same n stages (same
+    type, name and validated options), the longest such; (0, 0) when none does."""
+    sigs = [[_signature(e) for e in chain] for chain in chains]
+    out = []
+    for k, sig in enumerate(sigs):
+        best = (0, 0)
+        for j in range(k):
+            n = 0
+            while n < min(len(sig), len(sigs[j])) - 1 and sig[n] == sigs[j][n]:
+                n += 1
+            if n > best[1]:
+                best = (j, n)
+        out.append(best)
+    return out
+
+
 def metric_value(metrics: dict, path: str) -> float | None:
     """``metrics['a']['b']`` for ``'a.b'`` as a float (booleans 0/1); None when absent."""
     node: Any = metrics
@@ -144,23 +169,53 @@ class BestOf(Stage):
 
         cfg = self.config
         shared = [f.name for f in fields(state) if f.name not in _RUN_FIELDS]
+        chains = cfg._chains
+        source = shared_prefixes(chains)
+        # the prefix lengths after which a candidate's state is copied for later ones
+        wanted: dict[int, set[int]] = {}
+        for k, (j, n) in enumerate(source):
+            if n:
+                wanted.setdefault(j, set()).add(n)
+        snapshots: dict[tuple[int, int], tuple[Any, dict, Path]] = {}
         results: list[dict] = []
         scores: list[dict | None] = []
         first_error: RelupipeError | None = None
-        for k, (cand_cfg, entries) in enumerate(zip(cfg.candidates, cfg._chains), 1):
-            sub = state.out_dir / f"{self.name}-{k}"
+        for k, (cand_cfg, entries) in enumerate(zip(cfg.candidates, chains)):
+            sub = state.out_dir / f"{self.name}-{k + 1}"
             shutil.rmtree(sub, ignore_errors=True)
             sub.mkdir(parents=True)
-            cand = copy.copy(state)  # state itself is untouched until the winner is known
-            for name in shared:
-                setattr(cand, name, copy.deepcopy(getattr(state, name)))
-            cand.out_dir, cand.files = sub, []
+            j, start = source[k]
             timing: dict[str, float] = {}
+            snap = snapshots.get((j, start)) if start else None
+            if snap is None:
+                start = 0
+                cand = copy.copy(state)  # state itself is untouched until the winner is known
+                for name in shared:
+                    setattr(cand, name, copy.deepcopy(getattr(state, name)))
+                cand.out_dir, cand.files = sub, []
+            else:  # the same first stages ran in candidate j: go on from a copy of its state then
+                held, done, folder = snap
+                cand = self._snapshot(held, shared)
+                timing.update(done)
+                for name in cand.files:
+                    if (folder / name).exists():
+                        (sub / name).parent.mkdir(parents=True, exist_ok=True)
+                        shutil.copy2(folder / name, sub / name)
+                cand.out_dir = sub
             t0 = time.perf_counter()
             own = [e.name for e in entries[:len(cand_cfg.stages)]]
             info: dict[str, Any] = {"stages": own, "set": cand_cfg.set}
+            if start:
+                info["shared"] = {"candidate": j + 1, "stages": start}
+            stops = sorted(n for n in wanted.get(k, ()) if n > start) + [len(entries)]
             try:
-                run_stages(entries, cand, timing)
+                at = start
+                for stop in stops:
+                    run_stages(entries[at:stop], cand, timing)
+                    at = stop
+                    if stop < len(entries):
+                        hold = state.out_dir / f".{self.name}-{k + 1}-{stop}"
+                        snapshots[(k, stop)] = (self._snapshot(cand, shared, sub, hold), dict(timing), hold)
             except RelupipeError as exc:
                 first_error = first_error or exc
                 info.update(error=str(exc), seconds=time.perf_counter() - t0)
@@ -171,6 +226,8 @@ class BestOf(Stage):
             info.update(score=score, seconds=time.perf_counter() - t0, timing_s=timing)
             results.append({"state": cand, "dir": sub, "info": info})
             scores.append(score)
+        for _, _, hold in snapshots.values():
+            shutil.rmtree(hold, ignore_errors=True)
         if all(s is None for s in scores):
             for r in results:
                 shutil.rmtree(r["dir"], ignore_errors=True)
@@ -193,3 +250,19 @@ class BestOf(Stage):
                 for name in r["state"].files:
                     state.path(f"{r['dir'].name}/{name}")
         state.metrics[self.name] = {"chosen": win + 1, "candidates": [r["info"] for r in results]}
+
+    @staticmethod
+    def _snapshot(cand, shared, folder=None, hold=None):
+        """A copy of a candidate's state; with ``hold``, copies of its files so far go there."""
+        keep = copy.copy(cand)
+        for name in shared:
+            setattr(keep, name, copy.deepcopy(getattr(cand, name)))
+        keep.files = list(cand.files)
+        if hold is not None:
+            shutil.rmtree(hold, ignore_errors=True)
+            hold.mkdir(parents=True)
+            for name in keep.files:
+                if (folder / name).exists():
+                    (hold / name).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(folder / name, hold / name)
+        return keep
