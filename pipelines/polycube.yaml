@@ -1,19 +1,19 @@
 name: polycube
 description: >
   The default chain, load to export, for real shapes (CAD and organic). best_of runs the
-  labeling chain on five candidates and keeps the first by validity, then fidelity (within
-  0.001), then boundary planarity: the surface is either remeshed isotropically (2% of the bbox
-  diagonal, feature edges kept: well-shaped triangles) or midpoint-subdivided until no edge is
-  longer (every input edge kept: a CAD tessellation's lines, on which planar boundaries lie),
-  and the field is either optimized or not used (the repaired labeling, cut along its edges,
-  competes); a fifth, labels only, remeshes at 1%. The chain: a graph cut
-  with Evocube's costs, repaired to validity, initializes the 6-channel field exactly on its
-  edges (labels initializer with ties; pins inside the charts: label_pins); a short
-  optimization with the surface-aware losses (normal fidelity, feature-aware smoothness,
-  per-component boundary planarity) moves the boundaries inside triangles; the exact argmax
-  boundaries cut the mesh; an invalid cut is patched locally (field_repair), and a last repair
-  falls back to face labels if it must. Every option is scale-free (bbox diagonal, edge-weight
-  sums), none is tuned per mesh.
+  labeling chain on four candidates and keeps the first by validity, then fidelity (within
+  0.001), then boundary planarity: the surface midpoint-subdivided until no edge is longer
+  than 2% of the bbox diagonal (every input edge kept: a CAD tessellation's lines, on which
+  planar boundaries lie), with the field optimized or not used (the valid labeling, cut along
+  its edges, competes), or remeshed isotropically at 2% or 1% (well-shaped triangles, feature
+  edges kept; labels only). The chain: a graph cut with Evocube's costs, made valid by the
+  better of the repair operators and a re-cut with growing costs on the invalid places
+  (repair recut), initializes the 6-channel field exactly on its edges (labels initializer
+  with ties; pins inside the charts: label_pins); a short optimization with the surface-aware
+  losses (normal fidelity, feature-aware smoothness, per-component boundary planarity) moves
+  the boundaries inside triangles; the exact argmax boundaries cut the mesh; an invalid cut is
+  patched locally (field_repair), and a last repair falls back to face labels if it must.
+  Every option is scale-free (bbox diagonal, edge-weight sums), none is tuned per mesh.
 vars:
   input: samples/lblock.obj
 stages:
@@ -23,17 +23,17 @@ stages:
   - type: best_of
     name: surface
     candidates:
-      - [&remesh {type: remesh, edge_percent: 2.0}]
       - [&subdivide {type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 40000}]
-      # the same without the field: the repaired labeling, cut along its edges
-      - {stages: [*remesh], set: &labels_only {label_pins.enabled: false, optimize.enabled: false,
-                                               field_repair.enabled: false}}
-      - {stages: [*subdivide], set: *labels_only}
-      # a finer remesh gives small charts room (labels only: cheap)
+      # without the field: the valid labeling, cut along its edges
+      - {stages: [*subdivide], set: &labels_only {label_pins.enabled: false, optimize.enabled: false,
+                                                  field_repair.enabled: false}}
+      - {stages: [{type: remesh, edge_percent: 2.0}], set: *labels_only}
+      # a finer remesh gives small charts room
       - {stages: [{type: remesh, edge_percent: 1.0}], set: *labels_only}
     then:
       - type: graphcut
       - type: repair
+        recut: true  # also re-cut with growing costs on the invalid places; keep the better
       - type: label_pins
       - type: optimize
         iterations: 100

@@ -87,8 +87,8 @@ def test_run_default_pipeline(runner, tmp_path):
     charts = metrics["charts"]
     assert charts["valid"] and charts["fidelity"] > 0.999 and charts["planarity_rms_mean"] < 1e-6
     surface = metrics["surface"]  # best_of: every candidate ran and was scored, only the winner's files stay
-    assert len(surface["candidates"]) == 5 and all("score" in c for c in surface["candidates"])
-    assert not any(p.name.startswith("surface-") for p in run_dir.iterdir())
+    assert len(surface["candidates"]) == 4 and all("score" in c for c in surface["candidates"])
+    assert not any(p.name.startswith(("surface-", ".surface-")) for p in run_dir.iterdir())
 
 
 def test_run_prep_pipeline(runner, tmp_path):

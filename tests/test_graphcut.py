@@ -122,3 +122,17 @@ def test_label_pins_on_chart_borders_agree_with_the_labeling(tmp_path):
     thesis = start.copy()  # +1 own / -1 elsewhere at the same vertices moves the boundaries
     thesis[pins.vertices] = 2 * np.eye(6) - 1
     assert mislabelled_area(thesis) > 1e-2
+
+
+def test_extra_costs_and_start_labels():
+    import trimesh
+
+    m = Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=2))
+    plain = graphcut_labels(m)
+    extra = np.zeros((m.n_faces, 6))
+    extra[:, 4] = 10.0  # +Z costs more than any data cost (range: fidelity = 3) everywhere
+    labels = graphcut_labels(m, extra_costs=extra)
+    assert 4 in plain and 4 not in labels
+    assert np.mean(labels[plain != 4] == plain[plain != 4]) > 0.95
+    # starting from the plain cut's labels, the expansion has nothing to change
+    assert np.array_equal(graphcut_labels(m, init_labels=plain), plain)

@@ -183,3 +183,85 @@ def test_chart_too_large_to_merge_is_relabeled_by_graph_cut(sphere):
     new, report = repair_with_schedule(sphere, bad, merge_areas=(0.01,))
     assert report["after"]["valid"] and report["operators"]["graphcut"] >= 1
     assert np.mean(new == labels) > 0.99
+
+
+# --- the penalized re-cut (repair recut) ------------------------------------------------------
+
+
+def noisy_sphere(noise: float = 0.02, seed: int = 1) -> Mesh:
+    """An icosphere (5,120 faces) with radial noise: graph cut leaves ~140 charts, most invalid."""
+    from relupipe.generators import icosphere
+
+    s = icosphere(1000)
+    r = 1.0 + noise * np.random.default_rng(seed).standard_normal((len(s.vertices), 1))
+    return Mesh(s.vertices * r, s.faces)
+
+
+def test_recut_is_kept_when_it_fits_the_normals_better(tmp_path):
+    from plugins.stages.graphcut import graphcut_labels
+    from plugins.stages.repair import RepairConfig, normal_fit, repair_with_schedule
+
+    m = noisy_sphere()
+    labels = graphcut_labels(m)
+    assert not FaceChartGraph(m, labels).valid
+    merged, _ = repair_with_schedule(m, labels)
+    state = State(out_dir=tmp_path)
+    state.mesh, state.labels = m, labels
+    Repair(RepairConfig(recut=True)).run(state)
+    report = state.metrics["repair"]
+    assert report["kept"] == "recut" and report["recut"]["valid"] and FaceChartGraph(m, state.labels).valid
+    assert normal_fit(m, state.labels) > normal_fit(m, merged) + 0.003  # 0.765 against 0.760
+
+
+def test_recut_stops_without_progress_and_the_repair_stays(tmp_path):
+    """A 45-degree L-block: the re-cut never gets below its first invalidity count."""
+    from scipy.spatial.transform import Rotation
+
+    from plugins.stages.graphcut import graphcut_labels
+    from plugins.stages.repair import RepairConfig, penalized_graphcut, repair_with_schedule
+    from relupipe.generators import lblock
+
+    b = lblock()
+    m = Mesh(b.vertices @ Rotation.from_euler("x", 45, degrees=True).as_matrix().T, b.faces)
+    labels = graphcut_labels(m)
+    _, report = penalized_graphcut(m, labels, patience=10)
+    assert report["stopped"] == "no progress" and not report["valid"] and report["iterations"] < 60
+    merged, _ = repair_with_schedule(m, labels)
+    state = State(out_dir=tmp_path)
+    state.mesh, state.labels = m, labels
+    Repair(RepairConfig(recut=True)).run(state)
+    assert "kept" not in state.metrics["repair"] and np.array_equal(state.labels, merged)
+
+
+def test_restore_charts_puts_a_better_fitting_chart_back(sphere):
+    from plugins.stages.repair import normal_fit, restore_charts
+
+    labels = centroid_labels(sphere)
+    worse = labels.copy()
+    c = sphere.vertices[sphere.faces].mean(axis=1)
+    worse[(labels == 4) & (c[:, 0] > 0.45 * np.linalg.norm(c, axis=1))] = 0  # +X grows into +Z: valid, fits worse
+    assert FaceChartGraph(sphere, worse).valid and normal_fit(sphere, worse) < normal_fit(sphere, labels)
+    new, kept = restore_charts(sphere, worse, labels)
+    assert kept == 1 and np.array_equal(new, labels)
+    # a reference chart that would break validity (an island) is not put back
+    island = labels.copy()
+    island[cap(sphere, [1, 0, 0], 0.99)] = 2
+    new, kept = restore_charts(sphere, labels, island)
+    assert kept == 0 and np.array_equal(new, labels)
+
+
+def test_octopus_recut_keeps_the_tentacles(tmp_path):
+    """Octopus, as loaded (898 faces): merging its invalid charts loses whole tentacles."""
+    from conftest import shared_mesh
+    from plugins.stages.graphcut import graphcut_labels
+    from plugins.stages.repair import RepairConfig, normal_fit, repair_with_schedule
+    from relupipe.io import read_mesh
+
+    m = read_mesh(shared_mesh("tet_octopus_low.mesh"))
+    labels = graphcut_labels(m)
+    merged, _ = repair_with_schedule(m, labels)
+    state = State(out_dir=tmp_path)
+    state.mesh, state.labels = m, labels
+    Repair(RepairConfig(recut=True)).run(state)
+    assert FaceChartGraph(m, state.labels).valid
+    assert normal_fit(m, merged) < 0.55 and normal_fit(m, state.labels) > 0.75  # 0.519 -> 0.775

@@ -59,11 +59,14 @@ def graphcut_labels(
     locked: np.ndarray | None = None,
     forbidden: np.ndarray | None = None,
     init_labels: np.ndarray | None = None,
+    extra_costs: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-face polycube labels (M,) int64 of ``mesh`` by alpha-expansion.
 
     ``locked`` / ``forbidden``: optional (M,) label per face (-1 for none) that must / must
-    not be used, enforced through the data costs as Evocube does (cost 1e5).
+    not be used, enforced through the data costs as Evocube does (cost 1e5). ``extra_costs``:
+    optional (M, 6) costs added to the data costs (in their units: ``fidelity`` is their range).
+    ``init_labels``: the labeling the expansion starts from.
 
     Examples
     --------
@@ -78,7 +81,10 @@ def graphcut_labels(
 
     normals = mesh.face_normals
     M = mesh.n_faces
-    unary = (fidelity * scale * data_costs(normals, data_sigma)).astype(np.int64)
+    unary = fidelity * scale * data_costs(normals, data_sigma)
+    if extra_costs is not None:
+        unary = unary + scale * np.asarray(extra_costs, dtype=np.float64).reshape(M, 6)
+    unary = unary.astype(np.int64)
     big = 100_000
     if locked is not None:
         locked = np.asarray(locked).reshape(-1)
@@ -114,8 +120,17 @@ def graphcut_labels(
                              np.ascontiguousarray(w, dtype=np.intc))
         gc.set_smooth_cost((1 - np.eye(6)).astype(np.intc))
         if init_labels is not None:
-            for i, lab in enumerate(np.asarray(init_labels, dtype=np.int64)):
-                gc.init_label_at_site(i, int(lab))
+            # the wrapper checks bounds per call in Python; its C function is half the cost
+            init = getattr(getattr(gco, "pygco", None), "_cgco", None)
+            init = getattr(init, "gcoInitLabelAtSite", None)
+            labels0 = np.clip(np.asarray(init_labels, dtype=np.int64), 0, 5).tolist()
+            if init is None:
+                for i, lab in enumerate(labels0):
+                    gc.init_label_at_site(i, lab)
+            else:
+                handle = gc.handle
+                for i, lab in enumerate(labels0):
+                    init(handle, i, lab)
         gc.expansion(int(n_iter))
         labels = gc.get_labels()
     finally:

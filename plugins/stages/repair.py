@@ -30,6 +30,13 @@ a few vectorized numpy/scipy calls):
 4. Large charts with fewer than 4 neighbours (a band around a cylinder, say) are split: the
    faces of the chart whose second-best label fits nearly as well as its own
    (n . a2 > ``split_threshold`` (n . a1)) are relabeled to that second-best label.
+
+``recut`` (for labels from the graph cut) also tries another way, and keeps whichever valid
+labeling fits the normals better: the graph cut is re-run with growing data costs on the
+labels of the invalid places until it is valid (``penalized_graphcut``), then the incoming
+charts are put back one at a time where validity allows (``restore_charts``). Merging loses
+whole thin parts (an octopus's tentacle strips); the re-cut relabels them as the graph cut
+would, with their current labels made dearer.
 """
 
 from __future__ import annotations
@@ -370,6 +377,116 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
     return labels, {"before": before, "after": after, "operators": ops, "rounds": rounds}
 
 
+#: about the most restore_charts has added to a penalized re-cut's fidelity (octopus: 0.008)
+RESTORE_GAIN = 0.01
+
+
+def normal_fit(mesh, labels) -> float:
+    """Area-weighted mean of n . axis(label) over the faces (the charts stage's fidelity)."""
+    from relupipe.state import LABEL_AXES
+
+    areas = mesh.face_areas
+    dots = np.einsum("ij,ij->i", mesh.face_normals, LABEL_AXES[np.asarray(labels, dtype=np.int64)])
+    return float((areas * dots).sum() / max(float(areas.sum()), 1e-300))
+
+
+def penalized_graphcut(mesh, labels, *, step: float = 0.02, iterations: int = 1000, corner_weight: float = 0.5,
+                       growth: float = 0.03, stop_below: float | None = None, patience: int = 30,
+                       **gc_options) -> tuple[np.ndarray, dict]:
+    """Re-run the graph cut with growing data costs on the labels that make ``labels`` invalid.
+
+    Before each alpha-expansion (started from the current labels) the invalid places get
+    ``step`` (in units of the data cost, whose range is the graph cut's ``fidelity``, 3) more
+    cost for the label they carry: every face of a chart with < 4 neighbours, the faces on
+    both sides of an opposite-label boundary, and (times ``corner_weight``) the faces around an
+    invalid corner; the step grows by ``growth`` per iteration. Like a Lagrangian relaxation
+    of the validity constraints: the graph cut itself chooses the replacement labels, trading
+    normal fidelity against compactness, and the rest of the labeling stays as it was
+    (octopus, 1% remesh: valid at fidelity 0.786, against 0.61 for merging the invalid charts
+    into their neighbours). Stops at the first valid labeling, after ``iterations``, when the
+    fidelity falls below ``stop_below``, or when the invalidity count (boundaries + charts +
+    corners) has not reached a new low for ``patience`` iterations. Returns the last labels
+    and a report.
+    """
+    from plugins.stages.graphcut import graphcut_labels
+
+    F = mesh.faces
+    labels = np.asarray(labels, dtype=np.int64)
+    penalty = np.zeros((mesh.n_faces, 6))
+    rows = np.arange(mesh.n_faces)
+    it, stopped, lowest, since = 0, None, None, 0
+    for it in range(iterations + 1):
+        graph = FaceChartGraph(mesh, labels)
+        if graph.valid or it == iterations:
+            break
+        if stop_below is not None and it and normal_fit(mesh, labels) < stop_below:
+            stopped = "fidelity"
+            break
+        bad = _badness(graph)
+        lowest, since = (bad, 0) if lowest is None or bad < lowest else (lowest, since + 1)
+        if since >= patience:
+            stopped = "no progress"
+            break
+        s = step * (1.0 + growth * it)
+        weight = np.zeros(mesh.n_faces)
+        bad = np.zeros(graph.n_charts, dtype=bool)
+        bad[graph.invalid_charts] = True
+        weight[bad[graph.chart]] = s
+        fp = graph.cut_face_pairs
+        opp = (labels[fp[:, 0]] ^ 1) == labels[fp[:, 1]]
+        weight[fp[opp].ravel()] += s
+        if len(graph.invalid_corners):
+            at = np.zeros(mesh.n_vertices, dtype=bool)
+            at[graph.invalid_corners] = True
+            weight[at[F].any(axis=1)] += s * corner_weight
+        penalty[rows, labels] += weight
+        labels = graphcut_labels(mesh, extra_costs=penalty, init_labels=labels, **gc_options)
+    return labels, {"iterations": int(it), "stopped": stopped, **graph.report()}
+
+
+def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: float = 0.005,
+                   min_gain: float = 1e-4) -> tuple[np.ndarray, int]:
+    """Put charts of ``reference`` (an invalid labeling that fits the normals better) back.
+
+    A valid ``labels`` is changed one reference chart at a time, from the one whose faces lost
+    the most normal fidelity: the chart's faces take their reference labels, the small charts
+    this leaves are repaired (``max_merge_area`` ``merge_area``), and the change is kept when
+    the labeling stays valid and its fidelity grows. Returns the labels and the charts kept.
+    """
+    from relupipe.state import LABEL_AXES
+
+    areas = mesh.face_areas
+    total = max(float(areas.sum()), 1e-300)
+    dots = mesh.face_normals @ LABEL_AXES.T
+    rows = np.arange(mesh.n_faces)
+    ref = FaceChartGraph(mesh, reference)
+    order = np.argsort(ref.chart, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(ref.chart_faces)])
+    current, score, kept = labels.copy(), normal_fit(mesh, labels), 0
+    for _ in range(passes):
+        lost = np.bincount(ref.chart, weights=areas * (dots[rows, reference] - dots[rows, current]),
+                           minlength=ref.n_charts) / total
+        n = 0
+        for c in np.argsort(-lost, kind="stable"):
+            if lost[c] < min_gain:
+                break
+            trial = current.copy()
+            faces = order[starts[c]:starts[c + 1]]
+            trial[faces] = reference[faces]
+            if not FaceChartGraph(mesh, trial).valid:
+                trial, rep = repair_labels(mesh, trial, max_merge_area=merge_area)
+                if not rep["after"]["valid"]:
+                    continue
+            s = normal_fit(mesh, trial)
+            if s > score + 1e-9:
+                current, score = trial, s
+                n += 1
+        kept += n
+        if not n:
+            break
+    return current, kept
+
+
 def repair_with_schedule(mesh, labels, merge_areas=(0.01, 0.02, 0.05), **options) -> tuple[np.ndarray, dict]:
     """``repair_labels`` with each ``max_merge_area`` in turn; the first valid result wins.
 
@@ -423,6 +540,10 @@ class RepairConfig(StageConfig):
         False, description="first try re-running the graph cut on the invalid places with their labels forbidden")
     graphcut_rings: int = Field(2, ge=0, description="graph-cut repair: free face rings around the invalid places")
     merge_always: bool = Field(False, description="accept chart merges even when the invalidity count does not drop")
+    recut: bool = Field(
+        False, description="also re-run the graph cut with growing costs on the invalid places' labels, put the "
+                           "incoming charts back where validity allows, and keep whichever valid labeling fits the "
+                           "normals better (for labels from the graph cut: penalized_graphcut, restore_charts)")
     fallback: bool = Field(
         True, description="when the repaired labeling is still invalid, fall back to the last valid labeling of the "
                           "same mesh that an earlier repair stage produced (extras['valid_labels'])")
@@ -443,6 +564,8 @@ class Repair(Stage):
             min_faces=c.min_faces, strip_rings=c.strip_rings, corner_keep_labels=c.corner_keep_labels,
             split_threshold=c.split_threshold, use_graphcut=c.use_graphcut, graphcut_rings=c.graphcut_rings,
             merge_always=c.merge_always)
+        if c.recut:
+            new, report = self._recut(mesh, np.asarray(labels, dtype=np.int64), new, report)
         from relupipe.charts import chart_graph
 
         # the charts stage judges validity with relupipe.charts (validity-first corner rule);
@@ -475,3 +598,21 @@ class Repair(Stage):
         # must re-optimize it from the labels (labels initializer)
         # keyed by the stage's name, so that a second repair (repair_final) does not overwrite the first
         state.metrics.setdefault(self.name if self.name != type(self).__name__ else "repair", {}).update(report)
+
+    @staticmethod
+    def _recut(mesh, labels, repaired, report):
+        """The penalized re-cut of ``labels`` instead of ``repaired`` when it is valid and fits better."""
+        if FaceChartGraph(mesh, labels).valid:
+            return repaired, report
+        fit = normal_fit(mesh, repaired) if report["after"]["valid"] else None
+        # restore_charts adds at most about 0.01 (octopus 0.786 -> 0.795): below that, stop
+        cut, recut = penalized_graphcut(mesh, labels, stop_below=None if fit is None else fit - RESTORE_GAIN)
+        if recut["valid"]:
+            cut, recut["restored_charts"] = restore_charts(mesh, cut, labels)
+            recut["fidelity"] = normal_fit(mesh, cut)
+        report["recut"] = recut
+        if recut["valid"] and (fit is None or recut["fidelity"] > fit):
+            report["after"] = FaceChartGraph(mesh, cut).report()
+            report["kept"] = "recut"
+            return cut, report
+        return repaired, report
