@@ -422,8 +422,8 @@ def penalized_graphcut(mesh, labels, *, step: float = 0.02, iterations: int = 10
         if stop_below is not None and it and normal_fit(mesh, labels) < stop_below:
             stopped = "fidelity"
             break
-        bad = _badness(graph)
-        lowest, since = (bad, 0) if lowest is None or bad < lowest else (lowest, since + 1)
+        count = _badness(graph)
+        lowest, since = (count, 0) if lowest is None or count < lowest else (lowest, since + 1)
         if since >= patience:
             stopped = "no progress"
             break
@@ -474,8 +474,8 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
             faces = order[starts[c]:starts[c + 1]]
             trial[faces] = reference[faces]
             if not FaceChartGraph(mesh, trial).valid:
-                trial, rep = repair_labels(mesh, trial, max_merge_area=merge_area)
-                if not rep["after"]["valid"]:
+                trial, report = repair_labels(mesh, trial, max_merge_area=merge_area)
+                if not report["after"]["valid"]:
                     continue
             s = normal_fit(mesh, trial)
             if s > score + 1e-9:
