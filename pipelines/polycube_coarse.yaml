@@ -8,8 +8,9 @@ description: >
   barycentric interpolation (refine stage) and refined there with a few iterations (field
   initializer). The cut, the final repair, charts, polycube, render and export are as in
   polycube.yaml. Every option is scale-free. Measured on the 16 shared meshes (2-core CPU): valid on
-  16/16 like polycube.yaml, but fidelity lower on 7 (bunny 0.83 -> 0.79, octopus 0.62 -> 0.50: small
-  charts do not survive the coarse mesh, the final repair mends them), and a coarse iteration is only
+  16/16 like polycube.yaml, but fidelity lower on 10 (bunny 0.833 -> 0.789, octopus 0.796 -> 0.558:
+  one 2% remesh, no best_of; small charts do not survive the coarse mesh, the final repair mends
+  them), and a coarse iteration is only
   2-2.5x cheaper than a fine one at these sizes (overheads), so 200 + 30 iterations cost about 1.3x
   polycube.yaml's 100 (single-thread loop time): it pays for long optimizations on large meshes, not for this short refinement.
 vars:
@@ -22,6 +23,7 @@ stages:
     edge_percent: 2.0
   - type: graphcut
   - type: repair
+    recut: true  # also re-cut with growing costs on the invalid places; keep the better
   - type: label_pins
   - type: coarsen
     fraction: 0.25
