@@ -264,4 +264,4 @@ def test_octopus_recut_keeps_the_tentacles(tmp_path):
     state.mesh, state.labels = m, labels
     Repair(RepairConfig(recut=True)).run(state)
     assert FaceChartGraph(m, state.labels).valid
-    assert normal_fit(m, merged) < 0.55 and normal_fit(m, state.labels) > 0.75  # 0.519 -> 0.775
+    assert normal_fit(m, merged) < 0.55 and normal_fit(m, state.labels) > 0.75  # 0.519 -> 0.774

@@ -377,8 +377,8 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
     return labels, {"before": before, "after": after, "operators": ops, "rounds": rounds}
 
 
-#: about the most restore_charts has added to a penalized re-cut's fidelity (octopus: 0.008)
-RESTORE_GAIN = 0.01
+#: about the most restore_charts has added to a penalized re-cut's fidelity (octopus: 0.017)
+RESTORE_GAIN = 0.02
 
 
 def normal_fit(mesh, labels) -> float:
@@ -444,14 +444,16 @@ def penalized_graphcut(mesh, labels, *, step: float = 0.02, iterations: int = 10
     return labels, {"iterations": int(it), "stopped": stopped, **graph.report()}
 
 
-def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: float = 0.005,
+def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: float = 0.002,
                    min_gain: float = 1e-4) -> tuple[np.ndarray, int]:
     """Put charts of ``reference`` (an invalid labeling that fits the normals better) back.
 
     A valid ``labels`` is changed one reference chart at a time, from the one whose faces lost
     the most normal fidelity: the chart's faces take their reference labels, the small charts
-    this leaves are repaired (``max_merge_area`` ``merge_area``), and the change is kept when
-    the labeling stays valid and its fidelity grows. Returns the labels and the charts kept.
+    this leaves are repaired (``max_merge_area`` ``merge_area``; 0.002 merges only the tiny
+    ones, which the repair merges anyway: octopus 0.786 -> 0.803, against 0.796 at 0.005), and
+    the change is kept when the labeling stays valid and its fidelity grows. Returns the labels
+    and the charts kept.
     """
     from relupipe.state import LABEL_AXES
 
@@ -605,7 +607,7 @@ class Repair(Stage):
         if FaceChartGraph(mesh, labels).valid:
             return repaired, report
         fit = normal_fit(mesh, repaired) if report["after"]["valid"] else None
-        # restore_charts adds at most about 0.01 (octopus 0.786 -> 0.795): below that, stop
+        # restore_charts adds at most about RESTORE_GAIN: a re-cut further below cannot win
         cut, recut = penalized_graphcut(mesh, labels, stop_below=None if fit is None else fit - RESTORE_GAIN)
         if recut["valid"]:
             cut, recut["restored_charts"] = restore_charts(mesh, cut, labels)
