@@ -163,7 +163,7 @@ def test_active_set_matches_dense(type_, beta, sphere_field):
         loss = _loss(type_, ctx, active_set=active)
         value = loss(field, ctx)
         value.backward()
-        out.append((float(value), field.grad.clone(), loss))
+        out.append((float(value.detach()), field.grad.clone(), loss))
     (dense, g_dense, _), (sparse, g_sparse, loss) = out
     assert sparse == pytest.approx(dense, rel=1e-4, abs=1e-7)
     assert torch.allclose(g_sparse, g_dense, rtol=1e-3, atol=1e-3 * float(g_dense.abs().max()))
