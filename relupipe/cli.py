@@ -123,21 +123,26 @@ def run(pipeline_file, input_path, out, sets, var, device, seed, quiet):
 
 
 @main.command()
-@click.argument("pipeline_file", metavar="PIPELINE", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("pipeline_files", metavar="PIPELINE...", nargs=-1, required=True,
+                type=click.Path(dir_okay=False, path_type=Path))
 @set_option
 @var_option
 @guarded
-def validate(pipeline_file, sets, var):
-    """Check PIPELINE without running it; report every problem with its YAML line."""
+def validate(pipeline_files, sets, var):
+    """Check each PIPELINE without running it; report every problem with its YAML line."""
     from .pipeline import read_spec
 
-    pipeline, problems = read_spec(pipeline_file, dict(_assignments(var, "--var")), _assignments(sets, "--set"))
-    for p in problems:
-        click.secho(f"error: {p}", fg="red", err=True)
-    if problems:
+    failed = False
+    for pipeline_file in pipeline_files:
+        pipeline, problems = read_spec(pipeline_file, dict(_assignments(var, "--var")), _assignments(sets, "--set"))
+        for p in problems:
+            click.secho(f"error: {p}", fg="red", err=True)
+        failed = failed or bool(problems)
+        if not problems:
+            click.echo(f"{pipeline_file}: ok ({len(pipeline.stages)} stages: "
+                       f"{', '.join(e.name for e in pipeline.stages)})")
+    if failed:
         sys.exit(1)
-    click.echo(f"{pipeline_file}: ok ({len(pipeline.stages)} stages: "
-               f"{', '.join(e.name for e in pipeline.stages)})")
 
 
 @main.command()

@@ -167,6 +167,21 @@ def test_validate_ok(runner):
     assert r.exit_code == 0 and "ok" in r.stdout
 
 
+def test_validate_every_pipeline_given(runner, tmp_path):
+    """``relupipe validate pipelines/*.yaml``: each is checked; one bad file fails the lot."""
+    bundled = sorted(PIPELINES.glob("*.yaml"))
+    r = invoke(runner, "validate", *bundled)
+    assert r.exit_code == 0, r.output
+    assert [line.split(":")[0] for line in r.stdout.splitlines()] == [str(p) for p in bundled]
+    bad = write(tmp_path / "bad.yaml", """
+        stages:
+          - type: claen
+    """)
+    r = invoke(runner, "validate", PIPELINES / "graphcut.yaml", bad)
+    assert r.exit_code != 0 and "graphcut.yaml: ok" in r.stdout
+    assert len(error_lines(r)) == 1 and "bad.yaml" in r.stderr
+
+
 def test_stages_lists_preparation_stages(runner):
     r = invoke(runner, "stages")
     assert r.exit_code == 0, r.output
