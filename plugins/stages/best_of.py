@@ -176,7 +176,7 @@ class BestOf(Stage):
         for k, (j, n) in enumerate(source):
             if n:
                 wanted.setdefault(j, set()).add(n)
-        snapshots: dict[tuple[int, int], tuple[Any, dict, Path]] = {}
+        snapshots: dict[tuple[int, int], tuple] = {}  # (candidate, stages run): (state, timing, files)
         results: list[dict] = []
         scores: list[dict | None] = []
         first_error: RelupipeError | None = None
