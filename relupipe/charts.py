@@ -455,6 +455,16 @@ def boundary_planarity(boundaries: Boundaries, diagonal: float) -> np.ndarray:
     return rms / (diagonal if diagonal > 0 else 1.0)
 
 
+def label_fidelity(mesh, labels) -> float:
+    """Area-weighted mean of n . axis(label) over the faces (1 = every face faces its axis)."""
+    from .state import LABEL_AXES
+
+    areas = mesh.face_areas
+    total = float(areas.sum())
+    dots = np.einsum("ij,ij->i", mesh.face_normals, LABEL_AXES[np.asarray(labels, dtype=np.int64)])
+    return float((dots * areas).sum() / total) if total > 0 else 0.0
+
+
 def labeling_metrics(mesh, labels, graph: ChartGraph | None = None, *, field_mesh=None,
                      field_labels=None, tiny_chart_fraction: float = 1e-3) -> dict[str, Any]:
     """Fidelity, chart counts, validity and planarity of a labeling, as a flat JSON-able dict.
@@ -480,7 +490,6 @@ def labeling_metrics(mesh, labels, graph: ChartGraph | None = None, *, field_mes
         graph = chart_graph(mesh, labels)
     areas = mesh.face_areas
     total = float(areas.sum())
-    dots = np.einsum("ij,ij->i", mesh.face_normals, LABEL_AXES[labels])
     fm = field_mesh if field_mesh is not None else mesh
     fl = np.asarray(field_labels if field_labels is not None else labels, dtype=np.int64)
     fdots = np.einsum("ij,ij->i", fm.face_normals, LABEL_AXES[fl])
@@ -488,7 +497,7 @@ def labeling_metrics(mesh, labels, graph: ChartGraph | None = None, *, field_mes
     frac = np.bincount(labels, weights=areas, minlength=6) / (total if total > 0 else 1.0)
     tiny = graph.chart_area < tiny_chart_fraction * total
     out: dict[str, Any] = {
-        "fidelity": float((dots * areas).sum() / total) if total > 0 else 0.0,
+        "fidelity": label_fidelity(mesh, labels),
         "fidelity_evocube": float(np.mean(1.0 - fdots)) if len(fdots) else 0.0,
         "fidelity_validity_first": float(np.mean((fdots + 1.0) / 2.0)) if len(fdots) else 0.0,
         "fidelity_validity_first_min": float(np.min((fdots + 1.0) / 2.0)) if len(fdots) else 0.0,

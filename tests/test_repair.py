@@ -199,7 +199,8 @@ def noisy_sphere(noise: float = 0.02, seed: int = 1) -> Mesh:
 
 def test_recut_is_kept_when_it_fits_the_normals_better(tmp_path):
     from plugins.stages.graphcut import graphcut_labels
-    from plugins.stages.repair import RepairConfig, normal_fit, repair_with_schedule
+    from plugins.stages.repair import RepairConfig, repair_with_schedule
+    from relupipe.charts import label_fidelity
 
     m = noisy_sphere()
     labels = graphcut_labels(m)
@@ -210,7 +211,7 @@ def test_recut_is_kept_when_it_fits_the_normals_better(tmp_path):
     Repair(RepairConfig(recut=True)).run(state)
     report = state.metrics["repair"]
     assert report["kept"] == "recut" and report["recut"]["valid"] and FaceChartGraph(m, state.labels).valid
-    assert normal_fit(m, state.labels) > normal_fit(m, merged) + 0.003  # 0.765 against 0.760
+    assert label_fidelity(m, state.labels) > label_fidelity(m, merged) + 0.003  # 0.765 against 0.760
 
 
 def test_recut_stops_without_progress_and_the_repair_stays(tmp_path):
@@ -234,13 +235,14 @@ def test_recut_stops_without_progress_and_the_repair_stays(tmp_path):
 
 
 def test_restore_charts_puts_a_better_fitting_chart_back(sphere):
-    from plugins.stages.repair import normal_fit, restore_charts
+    from plugins.stages.repair import restore_charts
+    from relupipe.charts import label_fidelity
 
     labels = centroid_labels(sphere)
     worse = labels.copy()
     c = sphere.vertices[sphere.faces].mean(axis=1)
     worse[(labels == 4) & (c[:, 0] > 0.45 * np.linalg.norm(c, axis=1))] = 0  # +X grows into +Z: valid, fits worse
-    assert FaceChartGraph(sphere, worse).valid and normal_fit(sphere, worse) < normal_fit(sphere, labels)
+    assert FaceChartGraph(sphere, worse).valid and label_fidelity(sphere, worse) < label_fidelity(sphere, labels)
     new, kept = restore_charts(sphere, worse, labels)
     assert kept == 1 and np.array_equal(new, labels)
     # a reference chart that would break validity (an island) is not put back
@@ -254,7 +256,8 @@ def test_octopus_recut_keeps_the_tentacles(tmp_path):
     """Octopus, as loaded (898 faces): merging its invalid charts loses whole tentacles."""
     from conftest import shared_mesh
     from plugins.stages.graphcut import graphcut_labels
-    from plugins.stages.repair import RepairConfig, normal_fit, repair_with_schedule
+    from plugins.stages.repair import RepairConfig, repair_with_schedule
+    from relupipe.charts import label_fidelity
     from relupipe.io import read_mesh
 
     m = read_mesh(shared_mesh("tet_octopus_low.mesh"))
@@ -264,4 +267,4 @@ def test_octopus_recut_keeps_the_tentacles(tmp_path):
     state.mesh, state.labels = m, labels
     Repair(RepairConfig(recut=True)).run(state)
     assert FaceChartGraph(m, state.labels).valid
-    assert normal_fit(m, merged) < 0.55 and normal_fit(m, state.labels) > 0.75  # 0.519 -> 0.774
+    assert label_fidelity(m, merged) < 0.55 and label_fidelity(m, state.labels) > 0.75  # 0.519 -> 0.774

@@ -44,6 +44,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
+from relupipe.charts import label_fidelity
 from relupipe.stage import Stage, StageConfig
 
 
@@ -381,15 +382,6 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
 RESTORE_GAIN = 0.02
 
 
-def normal_fit(mesh, labels) -> float:
-    """Area-weighted mean of n . axis(label) over the faces (the charts stage's fidelity)."""
-    from relupipe.state import LABEL_AXES
-
-    areas = mesh.face_areas
-    dots = np.einsum("ij,ij->i", mesh.face_normals, LABEL_AXES[np.asarray(labels, dtype=np.int64)])
-    return float((areas * dots).sum() / max(float(areas.sum()), 1e-300))
-
-
 def penalized_graphcut(mesh, labels, *, step: float = 0.02, iterations: int = 1000, corner_weight: float = 0.5,
                        growth: float = 0.03, stop_below: float | None = None, patience: int = 30,
                        **gc_options) -> tuple[np.ndarray, dict]:
@@ -419,7 +411,7 @@ def penalized_graphcut(mesh, labels, *, step: float = 0.02, iterations: int = 10
         graph = FaceChartGraph(mesh, labels)
         if graph.valid or it == iterations:
             break
-        if stop_below is not None and it and normal_fit(mesh, labels) < stop_below:
+        if stop_below is not None and it and label_fidelity(mesh, labels) < stop_below:
             stopped = "fidelity"
             break
         count = _badness(graph)
@@ -464,7 +456,7 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
     ref = FaceChartGraph(mesh, reference)
     order = np.argsort(ref.chart, kind="stable")
     starts = np.concatenate([[0], np.cumsum(ref.chart_faces)])
-    current, score, kept = labels.copy(), normal_fit(mesh, labels), 0
+    current, score, kept = labels.copy(), label_fidelity(mesh, labels), 0
     for _ in range(passes):
         lost = np.bincount(ref.chart, weights=areas * (dots[rows, reference] - dots[rows, current]),
                            minlength=ref.n_charts) / total
@@ -479,7 +471,7 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
                 trial, report = repair_labels(mesh, trial, max_merge_area=merge_area)
                 if not report["after"]["valid"]:
                     continue
-            s = normal_fit(mesh, trial)
+            s = label_fidelity(mesh, trial)
             if s > score + 1e-9:
                 current, score = trial, s
                 n += 1
@@ -606,12 +598,12 @@ class Repair(Stage):
         """The penalized re-cut of ``labels`` instead of ``repaired`` when it is valid and fits better."""
         if FaceChartGraph(mesh, labels).valid:
             return repaired, report
-        fit = normal_fit(mesh, repaired) if report["after"]["valid"] else None
+        fit = label_fidelity(mesh, repaired) if report["after"]["valid"] else None
         # restore_charts adds at most about RESTORE_GAIN: a re-cut further below cannot win
         cut, recut = penalized_graphcut(mesh, labels, stop_below=None if fit is None else fit - RESTORE_GAIN)
         if recut["valid"]:
             cut, recut["restored_charts"] = restore_charts(mesh, cut, labels)
-            recut["fidelity"] = normal_fit(mesh, cut)
+            recut["fidelity"] = label_fidelity(mesh, cut)
         report["recut"] = recut
         if recut["valid"] and (fit is None or recut["fidelity"] > fit):
             report["after"] = FaceChartGraph(mesh, cut).report()
