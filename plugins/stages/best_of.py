@@ -149,6 +149,24 @@ def rank_first(scores: list[dict[str, float | None]], keys: list[RankKey]) -> in
     return alive[0]
 
 
+def _copy_state(state, shared):
+    """A shallow copy of ``state`` with deep copies of its ``shared`` attributes and its own file list."""
+    out = copy.copy(state)
+    for name in shared:
+        setattr(out, name, copy.deepcopy(getattr(state, name)))
+    out.files = list(state.files)
+    return out
+
+
+def _copy_files(names, src, dst) -> None:
+    """Copy the files ``names`` (paths relative to ``src``) that exist into ``dst``."""
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        if (src / name).exists():
+            (dst / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src / name, dst / name)
+
+
 # state attributes a candidate does not replace
 _RUN_FIELDS = ("out_dir", "run_name", "device", "seed", "vars", "input_path", "files", "current_stage")
 
@@ -189,19 +207,14 @@ class BestOf(Stage):
             snap = snapshots.get((j, start)) if start else None
             if snap is None:
                 start = 0
-                cand = copy.copy(state)  # state itself is untouched until the winner is known
-                for name in shared:
-                    setattr(cand, name, copy.deepcopy(getattr(state, name)))
-                cand.out_dir, cand.files = sub, []
+                cand = _copy_state(state, shared)  # state itself is untouched until the winner is known
+                cand.files = []
             else:  # the same first stages ran in candidate j: go on from a copy of its state then
                 held, done, folder = snap
-                cand = self._snapshot(held, shared)
+                cand = _copy_state(held, shared)
                 timing.update(done)
-                for name in cand.files:
-                    if (folder / name).exists():
-                        (sub / name).parent.mkdir(parents=True, exist_ok=True)
-                        shutil.copy2(folder / name, sub / name)
-                cand.out_dir = sub
+                _copy_files(cand.files, folder, sub)
+            cand.out_dir = sub
             t0 = time.perf_counter()
             own = [e.name for e in entries[:len(cand_cfg.stages)]]
             info: dict[str, Any] = {"stages": own, "set": cand_cfg.set}
@@ -215,7 +228,9 @@ class BestOf(Stage):
                     at = stop
                     if stop < len(entries):
                         hold = state.out_dir / f".{self.name}-{k + 1}-{stop}"
-                        snapshots[(k, stop)] = (self._snapshot(cand, shared, sub, hold), dict(timing), hold)
+                        shutil.rmtree(hold, ignore_errors=True)
+                        _copy_files(cand.files, sub, hold)
+                        snapshots[(k, stop)] = (_copy_state(cand, shared), dict(timing), hold)
             except RelupipeError as exc:
                 first_error = first_error or exc
                 info.update(error=str(exc), seconds=time.perf_counter() - t0)
@@ -250,19 +265,3 @@ class BestOf(Stage):
                 for name in r["state"].files:
                     state.path(f"{r['dir'].name}/{name}")
         state.metrics[self.name] = {"chosen": win + 1, "candidates": [r["info"] for r in results]}
-
-    @staticmethod
-    def _snapshot(cand, shared, folder=None, hold=None):
-        """A copy of a candidate's state; with ``hold``, copies of its files so far go there."""
-        keep = copy.copy(cand)
-        for name in shared:
-            setattr(keep, name, copy.deepcopy(getattr(cand, name)))
-        keep.files = list(cand.files)
-        if hold is not None:
-            shutil.rmtree(hold, ignore_errors=True)
-            hold.mkdir(parents=True)
-            for name in keep.files:
-                if (folder / name).exists():
-                    (hold / name).parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copy2(folder / name, hold / name)
-        return keep
