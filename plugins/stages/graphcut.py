@@ -19,6 +19,8 @@ it (weight times edge length / mean edge length, which keeps the cost scale-free
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from pydantic import Field
 
@@ -121,16 +123,10 @@ def graphcut_labels(
         gc.set_smooth_cost((1 - np.eye(6)).astype(np.intc))
         if init_labels is not None:
             # the wrapper checks bounds per call in Python; its C function is half the cost
-            init = getattr(getattr(gco, "pygco", None), "_cgco", None)
-            init = getattr(init, "gcoInitLabelAtSite", None)
-            labels0 = np.clip(np.asarray(init_labels, dtype=np.int64), 0, 5).tolist()
-            if init is None:
-                for i, lab in enumerate(labels0):
-                    gc.init_label_at_site(i, lab)
-            else:
-                handle = gc.handle
-                for i, lab in enumerate(labels0):
-                    init(handle, i, lab)
+            c_init = getattr(getattr(getattr(gco, "pygco", None), "_cgco", None), "gcoInitLabelAtSite", None)
+            set_label = functools.partial(c_init, gc.handle) if c_init is not None else gc.init_label_at_site
+            for i, lab in enumerate(np.clip(np.asarray(init_labels, dtype=np.int64), 0, 5).tolist()):
+                set_label(i, lab)
         gc.expansion(int(n_iter))
         labels = gc.get_labels()
     finally:
