@@ -596,7 +596,7 @@ class Repair(Stage):
     @staticmethod
     def _recut(mesh, labels, repaired, report):
         """The penalized re-cut of ``labels`` instead of ``repaired`` when it is valid and fits better."""
-        if FaceChartGraph(mesh, labels).valid:
+        if report["before"]["valid"]:
             return repaired, report
         fit = label_fidelity(mesh, repaired) if report["after"]["valid"] else None
         # restore_charts adds at most about RESTORE_GAIN: a re-cut further below cannot win
