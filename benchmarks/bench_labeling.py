@@ -4,7 +4,8 @@ Runs each pipeline (default ``pipelines/polycube.yaml``, ``pipelines/graphcut.ya
 ``pipelines/graphcut_repair.yaml``) over every mesh of a folder (default
 ``../shared/meshes``) with the ``relupipe run`` CLI, one subprocess per run, and prints per
 mesh and pipeline: valid, fidelity (area-weighted n . axis), charts, planarity (mean RMS per
-boundary over the bbox diagonal), area distortion of the polycube map over its non-degenerate
+boundary over the bbox diagonal; ``plan>=4``: the same mean over the boundaries of at least
+4 points, since one of 2 or 3 points is planar whatever the labeling), area distortion of the polycube map over its non-degenerate
 triangles with the number of collapsed ones (``dist/deg``), and seconds (total of the run's
 stages, renders excluded).
 
@@ -65,6 +66,7 @@ def summarize(run_dir: Path) -> dict:
         "fidelity": _find(m, "charts.fidelity", "metrics.fidelity", "fidelity"),
         "charts": _find(m, "charts.n_charts", "metrics.n_charts", "n_charts"),
         "planarity": _find(m, "charts.planarity_rms_mean", "metrics.planarity_rms_mean", "planarity_rms_mean"),
+        "planarity_nontrivial": _find(m, "charts.planarity_rms_mean_nontrivial"),
         # area distortion over the non-degenerate triangles, and how many collapsed (their
         # distortion is unbounded and would hide the rest)
         "distortion": _find(m, "polycube.nondegenerate_distortion.area", "polycube.area_distortion",
@@ -84,7 +86,8 @@ def summarize(run_dir: Path) -> dict:
         labels = np.loadtxt(run_dir / "labels.txt", dtype=np.int64).reshape(-1)
         lm = labeling_metrics(mesh, labels)
         row.update(valid=lm["valid"], fidelity=lm["fidelity"], charts=lm["n_charts"],
-                   planarity=lm["planarity_rms_mean"], computed_here=True)
+                   planarity=lm["planarity_rms_mean"], planarity_nontrivial=lm["planarity_rms_mean_nontrivial"],
+                   computed_here=True)
     return row
 
 
@@ -121,7 +124,8 @@ def fmt(row: dict | None, err: str) -> str:
     valid = "yes" if row["valid"] else ("no" if row["valid"] is not None else "-")
     dist = f(row['distortion'], '.3f') + (f"/{row['degenerate']}" if row.get("degenerate") else "")
     return (f"{valid:>3} {f(row['fidelity'], '.3f'):>6} {f(row['charts'], 'd'):>4} "
-            f"{f(row['planarity'], '.2e'):>9}{star} {dist:>10} {f(row['seconds'], '.1f'):>5}")
+            f"{f(row['planarity'], '.2e'):>9}{star} {f(row.get('planarity_nontrivial'), '.2e'):>9} {dist:>10} "
+            f"{f(row['seconds'], '.1f'):>5}")
 
 
 def main(argv=None) -> int:
@@ -140,16 +144,16 @@ def main(argv=None) -> int:
     if args.only:
         meshes = [p for p in meshes if args.only in p.name]
     names = [p.stem for p in pipelines]
-    head = "valid   fid  cha  planarity   dist/deg     s"
-    print(f"{'mesh':30s} " + " | ".join(f"{n:^44s}" for n in names))
-    print(f"{'':30s} " + " | ".join(f"{head:44s}" for _ in names))
+    head = "valid   fid  cha  planarity   plan>=4   dist/deg     s"
+    print(f"{'mesh':30s} " + " | ".join(f"{n:^54s}" for n in names))
+    print(f"{'':30s} " + " | ".join(f"{head:54s}" for _ in names))
     results: dict = {}
     for mesh in meshes:
         cells = []
         for pipe in pipelines:
             row, err = run_one(pipe, mesh, args.out / pipe.stem, args.timeout)
             results.setdefault(mesh.name, {})[pipe.stem] = row if row is not None else {"error": err}
-            cells.append(f"{fmt(row, err):44s}")
+            cells.append(f"{fmt(row, err):54s}")
         print(f"{mesh.name[:30]:30s} " + " | ".join(cells), flush=True)
     for pipe in names:
         rows = [r[pipe] for r in results.values() if "error" not in r[pipe]]

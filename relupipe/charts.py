@@ -480,7 +480,10 @@ def labeling_metrics(mesh, labels, graph: ChartGraph | None = None, *, field_mes
       over faces (1 is best), with its min;
     * ``n_charts``, ``n_tiny_charts`` (area below ``tiny_chart_fraction`` of the total),
       ``n_boundaries``, ``n_corners``, the validity counts, ``valid``;
-    * ``planarity_rms`` per boundary (over the bbox diagonal), with max and mean;
+    * ``planarity_rms`` per boundary (over the bbox diagonal), with max and mean, and
+      ``planarity_rms_mean_nontrivial``, the mean over the boundaries of at least 4 points
+      (``n_boundaries_trivial`` have at most 3: planar whatever the labeling, so a mean
+      counting them rewards many tiny charts);
     * ``area_fraction``: area fraction per label name.
     """
     from .state import LABEL_AXES
@@ -494,6 +497,7 @@ def labeling_metrics(mesh, labels, graph: ChartGraph | None = None, *, field_mes
     fl = np.asarray(field_labels if field_labels is not None else labels, dtype=np.int64)
     fdots = np.einsum("ij,ij->i", fm.face_normals, LABEL_AXES[fl])
     planarity = boundary_planarity(graph.boundaries, mesh.bbox_diagonal)
+    nontrivial = np.diff(graph.boundaries.offsets) >= 4
     frac = np.bincount(labels, weights=areas, minlength=6) / (total if total > 0 else 1.0)
     tiny = graph.chart_area < tiny_chart_fraction * total
     out: dict[str, Any] = {
@@ -510,6 +514,8 @@ def labeling_metrics(mesh, labels, graph: ChartGraph | None = None, *, field_mes
         **{k: v for k, v in graph.validity.items()},
         "planarity_rms_max": float(planarity.max()) if len(planarity) else 0.0,
         "planarity_rms_mean": float(planarity.mean()) if len(planarity) else 0.0,
+        "planarity_rms_mean_nontrivial": float(planarity[nontrivial].mean()) if nontrivial.any() else 0.0,
+        "n_boundaries_trivial": int(np.count_nonzero(~nontrivial)),
         "planarity_rms": planarity.tolist(),
         "area_fraction": {LABEL_NAMES[i]: float(frac[i]) for i in range(6)},
     }

@@ -102,6 +102,28 @@ def test_planarity_of_known_polylines():
     assert rms[1] == pytest.approx(0.01 / 2.0, rel=1e-6)
 
 
+def test_trivial_boundaries_are_left_out_of_the_nontrivial_planarity_mean():
+    mesh = icosphere(subdivisions=3)
+    labels = normal_labels(mesh)
+    base = labeling_metrics(mesh, labels)
+    # one face relabelled inside a chart: a 3-point closed boundary, planar whatever its shape
+    f = int(np.argmax(mesh.face_normals[:, 2]))  # at the +Z pole
+    adj = mesh.face_adjacency
+    nbrs = adj[(adj == f).any(axis=1)].ravel()
+    assert (labels[nbrs] == 4).all()
+    speckled = labels.copy()
+    speckled[f] = 0
+    m = labeling_metrics(mesh, speckled)
+    assert m["n_boundaries"] == base["n_boundaries"] + 1
+    assert m["n_boundaries_trivial"] == base["n_boundaries_trivial"] + 1
+    rms = np.asarray(m["planarity_rms"])
+    assert rms[np.diff(chart_graph(mesh, speckled).boundaries.offsets) < 4].max() < 1e-15
+    # the plain mean drops (one more zero), the mean over boundaries of >= 4 points does not
+    assert m["planarity_rms_mean"] < base["planarity_rms_mean"]
+    assert m["planarity_rms_mean_nontrivial"] == pytest.approx(base["planarity_rms_mean_nontrivial"])
+    assert base["planarity_rms_mean_nontrivial"] > 0
+
+
 def test_charts_stage_on_face_labels(tmp_path):
     mesh = read_mesh(SAMPLES / "lblock.obj")
     state = State(out_dir=tmp_path)
