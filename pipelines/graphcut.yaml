@@ -15,5 +15,4 @@ stages:
   - type: charts
   - type: polycube
   - type: render
-    backend: matplotlib
   - type: export

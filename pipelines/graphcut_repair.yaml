@@ -21,5 +21,4 @@ stages:
   - type: charts
   - type: polycube
   - type: render
-    backend: matplotlib
   - type: export
