@@ -47,23 +47,106 @@ def pair_weights(normals: np.ndarray, pairs: np.ndarray, sigma: float = 0.25) ->
     return neighbour_weight(np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]]), sigma)
 
 
-def graphcut_labels(
-    mesh,
-    *,
-    fidelity: float = 3.0,
-    compactness: float = 1.0,
-    data_sigma: float = 0.2,
-    pair_sigma: float = 0.25,
-    n_iter: int = 2,
-    count_pairs_twice: bool = True,
-    edge_length_weighting: bool = False,
-    scale: float = 100.0,
-    locked: np.ndarray | None = None,
-    forbidden: np.ndarray | None = None,
-    init_labels: np.ndarray | None = None,
-    extra_costs: np.ndarray | None = None,
-) -> np.ndarray:
-    """Per-face polycube labels (M,) int64 of ``mesh`` by alpha-expansion.
+class GraphCut:
+    """One alpha-expansion problem over a mesh's faces with Evocube's costs, kept open.
+
+    The GCO graph (neighbours, weights, smooth cost) is built once; ``solve`` sets the data
+    costs (plus optional ``extra_costs``) and runs the expansion from the current labels, the
+    ones the last ``solve`` left (or ``init_labels``). A re-cut with changing costs, as the
+    repair's penalized graph cut runs about a hundred times, pays for the graph once.
+    Use as a context manager, or call ``close``.
+    """
+
+    def __init__(self, mesh, *, fidelity: float = 3.0, compactness: float = 1.0, data_sigma: float = 0.2,
+                 pair_sigma: float = 0.25, n_iter: int = 2, count_pairs_twice: bool = True,
+                 edge_length_weighting: bool = False, scale: float = 100.0, locked: np.ndarray | None = None,
+                 forbidden: np.ndarray | None = None, init_labels: np.ndarray | None = None) -> None:
+        normals = mesh.face_normals
+        self.M = M = mesh.n_faces
+        self.scale = scale
+        self.n_iter = int(n_iter)
+        unary = fidelity * scale * data_costs(normals, data_sigma)
+        self.locked = self.forbidden = None
+        if locked is not None:
+            locked = np.asarray(locked).reshape(-1)
+            self.locked = np.flatnonzero(locked >= 0), locked[locked >= 0]
+        if forbidden is not None:
+            forbidden = np.asarray(forbidden).reshape(-1)
+            self.forbidden = np.flatnonzero(forbidden >= 0), forbidden[forbidden >= 0]
+        self.unary = unary
+        pairs = np.sort(mesh.face_adjacency, axis=1)
+        keep = pairs[:, 0] != pairs[:, 1]
+        pairs = pairs[keep]
+        w = pair_weights(normals, pairs, pair_sigma) * compactness * scale
+        if edge_length_weighting:
+            length = mesh.edge_lengths[mesh.edge_faces[:, 1] >= 0][keep]
+            w = w * length / max(mesh.mean_edge_length, 1e-300)
+        w = w.astype(np.int64)
+        if count_pairs_twice:
+            w = 2 * w
+        self.gc = None
+        self.labels = None
+        if M == 0 or len(pairs) == 0:
+            return
+        import gco
+
+        # The low-level GCO object with integer energies: exactly Evocube's integer costs.
+        # (gco.cut_general_graph divides integer energies by their maximum and truncates them
+        # to zero, so it cannot be used with integer costs.)
+        self.gc = gco.GCO()
+        self.gc.create_general_graph(M, 6, energy_is_float=False)
+        self.gc.set_all_neighbors(pairs[:, 0].astype(np.intc), pairs[:, 1].astype(np.intc),
+                                  np.ascontiguousarray(w, dtype=np.intc))
+        self.gc.set_smooth_cost((1 - np.eye(6)).astype(np.intc))
+        if init_labels is not None:
+            # the wrapper checks bounds per call in Python; its C function is half the cost
+            c_init = getattr(getattr(getattr(gco, "pygco", None), "_cgco", None), "gcoInitLabelAtSite", None)
+            set_label = functools.partial(c_init, self.gc.handle) if c_init is not None else self.gc.init_label_at_site
+            for i, lab in enumerate(np.clip(np.asarray(init_labels, dtype=np.int64), 0, 5).tolist()):
+                set_label(i, lab)
+
+    def _data_cost(self, extra_costs) -> np.ndarray:
+        unary = self.unary
+        if extra_costs is not None:
+            unary = unary + self.scale * np.asarray(extra_costs, dtype=np.float64).reshape(self.M, 6)
+        unary = unary.astype(np.int64)
+        big = 100_000
+        if self.locked is not None:
+            rows, lab = self.locked
+            unary[rows] = big
+            unary[rows, lab] = 0
+        if self.forbidden is not None:
+            rows, lab = self.forbidden
+            unary[rows, lab] = big
+        return unary
+
+    def solve(self, extra_costs: np.ndarray | None = None) -> np.ndarray:
+        """(M,) int64 labels minimizing the energy with ``extra_costs`` (M, 6) added to the
+        data costs (in their units: ``fidelity`` is their range)."""
+        unary = self._data_cost(extra_costs)
+        if self.gc is None:
+            return np.argmin(unary, axis=1).astype(np.int64) if self.M else np.zeros(0, dtype=np.int64)
+        self.gc.set_data_cost(np.ascontiguousarray(unary, dtype=np.intc))
+        self.gc.expansion(self.n_iter)
+        self.labels = np.asarray(self.gc.get_labels(), dtype=np.int64)
+        return self.labels
+
+    def close(self) -> None:
+        if self.gc is not None:
+            self.gc.destroy_graph()
+            self.gc = None
+
+    def __enter__(self) -> "GraphCut":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def graphcut_labels(mesh, *, extra_costs: np.ndarray | None = None, **options) -> np.ndarray:
+    """Per-face polycube labels (M,) int64 of ``mesh`` by alpha-expansion (one ``GraphCut``
+    solve; ``options`` are its: ``fidelity``, ``compactness``, ``data_sigma``, ``pair_sigma``,
+    ``n_iter``, ``count_pairs_twice``, ``edge_length_weighting``, ``scale``).
 
     ``locked`` / ``forbidden``: optional (M,) label per face (-1 for none) that must / must
     not be used, enforced through the data costs as Evocube does (cost 1e5). ``extra_costs``:
@@ -79,59 +162,8 @@ def graphcut_labels(
     >>> sorted(np.bincount(labels).tolist())
     [2, 2, 2, 2, 2, 2]
     """
-    import gco
-
-    normals = mesh.face_normals
-    M = mesh.n_faces
-    unary = fidelity * scale * data_costs(normals, data_sigma)
-    if extra_costs is not None:
-        unary = unary + scale * np.asarray(extra_costs, dtype=np.float64).reshape(M, 6)
-    unary = unary.astype(np.int64)
-    big = 100_000
-    if locked is not None:
-        locked = np.asarray(locked).reshape(-1)
-        rows = np.flatnonzero(locked >= 0)
-        unary[rows] = big
-        unary[rows, locked[rows]] = 0
-    if forbidden is not None:
-        forbidden = np.asarray(forbidden).reshape(-1)
-        rows = np.flatnonzero(forbidden >= 0)
-        unary[rows, forbidden[rows]] = big
-    pairs = np.sort(mesh.face_adjacency, axis=1)
-    keep = pairs[:, 0] != pairs[:, 1]
-    pairs = pairs[keep]
-    w = pair_weights(normals, pairs, pair_sigma) * compactness * scale
-    if edge_length_weighting:
-        length = mesh.edge_lengths[mesh.edge_faces[:, 1] >= 0][keep]
-        w = w * length / max(mesh.mean_edge_length, 1e-300)
-    w = w.astype(np.int64)
-    if count_pairs_twice:
-        w = 2 * w
-    if M == 0:
-        return np.zeros(0, dtype=np.int64)
-    if len(pairs) == 0:
-        return np.argmin(unary, axis=1).astype(np.int64)
-    # The low-level GCO object with integer energies: exactly Evocube's integer costs.
-    # (gco.cut_general_graph divides integer energies by their maximum and truncates them
-    # to zero, so it cannot be used with integer costs.)
-    gc = gco.GCO()
-    gc.create_general_graph(M, 6, energy_is_float=False)
-    try:
-        gc.set_data_cost(np.ascontiguousarray(unary, dtype=np.intc))
-        gc.set_all_neighbors(pairs[:, 0].astype(np.intc), pairs[:, 1].astype(np.intc),
-                             np.ascontiguousarray(w, dtype=np.intc))
-        gc.set_smooth_cost((1 - np.eye(6)).astype(np.intc))
-        if init_labels is not None:
-            # the wrapper checks bounds per call in Python; its C function is half the cost
-            c_init = getattr(getattr(getattr(gco, "pygco", None), "_cgco", None), "gcoInitLabelAtSite", None)
-            set_label = functools.partial(c_init, gc.handle) if c_init is not None else gc.init_label_at_site
-            for i, lab in enumerate(np.clip(np.asarray(init_labels, dtype=np.int64), 0, 5).tolist()):
-                set_label(i, lab)
-        gc.expansion(int(n_iter))
-        labels = gc.get_labels()
-    finally:
-        gc.destroy_graph()
-    return np.asarray(labels, dtype=np.int64)
+    with GraphCut(mesh, **options) as problem:
+        return problem.solve(extra_costs)
 
 
 class GraphcutConfig(StageConfig):

@@ -400,39 +400,40 @@ def penalized_graphcut(mesh, labels, *, step: float = 0.02, iterations: int = 10
     corners) has not reached a new low for ``patience`` iterations. Returns the last labels
     and a report.
     """
-    from plugins.stages.graphcut import graphcut_labels
+    from plugins.stages.graphcut import GraphCut
 
     F = mesh.faces
     labels = np.asarray(labels, dtype=np.int64)
-    penalty = np.zeros((mesh.n_faces, 6))
-    rows = np.arange(mesh.n_faces)
-    it, stopped, lowest, since = 0, None, None, 0
-    for it in range(iterations + 1):
-        graph = FaceChartGraph(mesh, labels)
-        if graph.valid or it == iterations:
-            break
-        if stop_below is not None and it and label_fidelity(mesh, labels) < stop_below:
-            stopped = "fidelity"
-            break
-        count = _badness(graph)
-        lowest, since = (count, 0) if lowest is None or count < lowest else (lowest, since + 1)
-        if since >= patience:
-            stopped = "no progress"
-            break
-        s = step * (1.0 + growth * it)
-        weight = np.zeros(mesh.n_faces)
-        bad = np.zeros(graph.n_charts, dtype=bool)
-        bad[graph.invalid_charts] = True
-        weight[bad[graph.chart]] = s
-        fp = graph.cut_face_pairs
-        opp = (labels[fp[:, 0]] ^ 1) == labels[fp[:, 1]]
-        weight[fp[opp].ravel()] += s
-        if len(graph.invalid_corners):
-            at = np.zeros(mesh.n_vertices, dtype=bool)
-            at[graph.invalid_corners] = True
-            weight[at[F].any(axis=1)] += s * corner_weight
-        penalty[rows, labels] += weight
-        labels = graphcut_labels(mesh, extra_costs=penalty, init_labels=labels, **gc_options)
+    with GraphCut(mesh, init_labels=labels, **gc_options) as problem:  # each solve starts from the last
+        penalty = np.zeros((mesh.n_faces, 6))
+        rows = np.arange(mesh.n_faces)
+        it, stopped, lowest, since = 0, None, None, 0
+        for it in range(iterations + 1):
+            graph = FaceChartGraph(mesh, labels)
+            if graph.valid or it == iterations:
+                break
+            if stop_below is not None and it and label_fidelity(mesh, labels) < stop_below:
+                stopped = "fidelity"
+                break
+            count = _badness(graph)
+            lowest, since = (count, 0) if lowest is None or count < lowest else (lowest, since + 1)
+            if since >= patience:
+                stopped = "no progress"
+                break
+            s = step * (1.0 + growth * it)
+            weight = np.zeros(mesh.n_faces)
+            bad = np.zeros(graph.n_charts, dtype=bool)
+            bad[graph.invalid_charts] = True
+            weight[bad[graph.chart]] = s
+            fp = graph.cut_face_pairs
+            opp = (labels[fp[:, 0]] ^ 1) == labels[fp[:, 1]]
+            weight[fp[opp].ravel()] += s
+            if len(graph.invalid_corners):
+                at = np.zeros(mesh.n_vertices, dtype=bool)
+                at[graph.invalid_corners] = True
+                weight[at[F].any(axis=1)] += s * corner_weight
+            penalty[rows, labels] += weight
+            labels = problem.solve(penalty)
     return labels, {"iterations": int(it), "stopped": stopped, **graph.report()}
 
 
