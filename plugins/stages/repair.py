@@ -98,8 +98,10 @@ class FaceChartGraph:
         self.invalid_pairs = self.pairs[(la ^ 1) == lb]
 
         # corners: vertices touched by >= 3 charts
-        # (vertex, chart) pairs, unique, sorted by vertex (one int64 key: far faster than rows)
-        key = np.unique(mesh.faces.ravel().astype(np.int64) * C + np.repeat(self.chart, 3))
+        # (vertex, chart) pairs, unique, sorted by vertex (one int64 key: far faster than rows;
+        # sort + mask: numpy 2's hashing np.unique takes 7x as long here, 2.8 ms on 17.6k faces)
+        key = np.sort(mesh.faces.ravel().astype(np.int64) * C + np.repeat(self.chart, 3))
+        key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
         vc = np.stack([key // C, key % C], axis=1)
         counts = np.bincount(vc[:, 0], minlength=mesh.n_vertices)
         self.vertex_chart_count = counts
