@@ -263,7 +263,12 @@ def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float]
         except Exception as exc:
             raise StageError(f"{type(exc).__name__}: {exc}", stage=entry.name) from exc
         if timing is not None:
-            timing[entry.name if entry.name not in timing else f"{entry.name}#{k}"] = time.perf_counter() - t0
+            # a repeated name gets its occurrence number, as --set name#k counts them
+            key, j = entry.name, 1
+            while key in timing:
+                j += 1
+                key = f"{entry.name}#{j}"
+            timing[key] = time.perf_counter() - t0
     state.current_stage = None
 
 

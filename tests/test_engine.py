@@ -294,3 +294,25 @@ def test_enabled_false_skips_a_stage(plug, tmp_path):
     _, problems = parse_spec(text, "en.yaml", overrides=[("b.enabled", "maybe")])
     assert len(problems) == 1 and "'enabled' must be true or false" in str(problems[0])
     assert "en.yaml:" in str(problems[0]) and "stage 'b'" in str(problems[0])
+
+
+def test_repeated_stage_names_get_their_occurrence_in_timing(plug, tmp_path):
+    from relupipe.pipeline import run_stages
+    from relupipe.state import State
+
+    p, problems = parse_spec(spec(f"""
+        name: rep
+        stages:
+          - {{type: {plug}:Count, name: c, value: 1}}
+          - {{type: {plug}:Count, name: c, value: 2}}
+          - {{type: {plug}:Count, name: d, value: 3}}
+          - {{type: {plug}:Count, name: c, value: 4}}
+    """), "rep.yaml")
+    assert problems == []
+    state = State(out_dir=tmp_path, run_name="rep", device="cpu", seed=0, vars={})
+    timing: dict[str, float] = {}
+    # in pieces, as best_of runs a candidate's chain around a shared-prefix snapshot
+    run_stages(p.stages[:1], state, timing)
+    run_stages(p.stages[1:], state, timing)
+    assert list(timing) == ["c", "c#2", "d", "c#3"]
+    assert state.metrics["count"] == [1, 2, 3, 4]
