@@ -409,7 +409,8 @@ def run(
     partial.mkdir(parents=True)
     input_value = pipeline.vars.get("input")
     state = State(out_dir=partial, run_name=pipeline.run_name, device=device, seed=seed,
-                  vars=dict(pipeline.vars), input_path=Path(str(input_value)) if input_value else None)
+                  vars=dict(pipeline.vars), input_path=Path(str(input_value)) if input_value else None,
+                  log=log)
     timing: dict[str, float] = {}
     try:
         run_stages(pipeline.stages, state, timing, log)

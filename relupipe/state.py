@@ -72,6 +72,7 @@ class State:
     extras: dict[str, Any] = dc_field(default_factory=dict)  # plugin-defined data, by key
 
     current_stage: str | None = None
+    log: Any = None  # progress callable (str -> None) of the run, for stages that run stages
 
     def require(self, *names: str):
         """Return the named attributes; raise a clear error for any that no stage wrote."""

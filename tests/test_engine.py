@@ -258,6 +258,19 @@ def test_best_of_candidates_with_the_same_first_stages_run_them_once(plug, tmp_p
     assert not any(x.name.startswith((".pick", "pick-")) for x in run_dir.iterdir())
 
 
+def test_best_of_reports_each_candidates_progress(plug, tmp_path):
+    first = {"type": f"{plug}:Count", "name": "first", "value": 2, "label": "a"}
+    cands = [[first, {"type": f"{plug}:Score", "value": 0.2}], [first, {"type": f"{plug}:Score", "value": 0.9}]]
+    p, problems = parse_spec(best_of_spec(plug, cands, rank=[{"metric": "score.value"}]), "bo.yaml")
+    assert problems == []
+    lines: list[str] = []
+    run(p, tmp_path / "out", log=lines.append)
+    assert lines == ["[1/1] pick",
+                     "  pick 1/2 [1/3] first", f"  pick 1/2 [2/3] {plug}:Score", "  pick 1/2 [3/3] after",
+                     "  pick 2/2: its first stage ran in candidate 1",
+                     f"  pick 2/2 [1/2] {plug}:Score", "  pick 2/2 [2/2] after"]
+
+
 def test_set_reaches_every_nested_stage_of_that_name(plug, tmp_path):
     text = spec(f"""
         stages:

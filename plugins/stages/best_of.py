@@ -158,6 +158,16 @@ def _copy_state(state, shared):
     return out
 
 
+def _candidate_log(log, prefix: str, n: int):
+    """Progress of a candidate's stages, counted over the whole candidate (run in pieces)."""
+    done = [0]
+
+    def emit(msg: str) -> None:
+        done[0] += 1
+        log(f"  {prefix} [{done[0]}/{n}] {msg.split('] ', 1)[-1]}")
+    return emit
+
+
 def _copy_files(names, src, dst) -> None:
     """Copy the files ``names`` (paths relative to ``src``) that exist into ``dst``."""
     dst.mkdir(parents=True, exist_ok=True)
@@ -168,7 +178,7 @@ def _copy_files(names, src, dst) -> None:
 
 
 # state attributes a candidate does not replace
-_RUN_FIELDS = ("out_dir", "run_name", "device", "seed", "vars", "input_path", "files", "current_stage")
+_RUN_FIELDS = ("out_dir", "run_name", "device", "seed", "vars", "input_path", "files", "current_stage", "log")
 
 
 class BestOf(Stage):
@@ -221,10 +231,17 @@ class BestOf(Stage):
             if start:
                 info["shared"] = {"candidate": j + 1, "stages": start}
             stops = sorted(n for n in wanted.get(k, ()) if n > start) + [len(entries)]
+            log = None
+            if state.log:
+                todo = len([e for e in entries[start:] if e.enabled])
+                log = _candidate_log(state.log, f"{self.name} {k + 1}/{len(chains)}", todo)
+                if start:
+                    what = "stage" if start == 1 else f"{start} stages"
+                    state.log(f"  {self.name} {k + 1}/{len(chains)}: its first {what} ran in candidate {j + 1}")
             try:
                 at = start
                 for stop in stops:
-                    run_stages(entries[at:stop], cand, timing)
+                    run_stages(entries[at:stop], cand, timing, log)
                     at = stop
                     if stop < len(entries):
                         hold = state.out_dir / f".{self.name}-{k + 1}-{stop}"
