@@ -120,6 +120,26 @@ def run(pipeline_file, input_path, out, sets, var, device, seed, quiet):
     log = (lambda m: None) if quiet else (lambda m: click.echo(m, err=True))
     run_dir = run_pipeline(pipeline, out, device=device, seed=seed, log=log)
     click.echo(f"results: {run_dir}")
+    problem = invalid_result(run_dir)
+    if problem:
+        click.secho(f"warning: {run_dir.name}: {problem}", fg="yellow", err=True)
+
+
+def invalid_result(run_dir: Path) -> str | None:
+    """'the result is not valid: 4 invalid charts' when the run's metrics say ``valid: false``."""
+    import json
+
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if metrics.get("valid") is not False:
+        return None
+    counts = [f"{v} invalid {k.removeprefix('invalid_').replace('_', ' ')}"
+              for section in metrics.values() if isinstance(section, dict) and section.get("valid") is False
+              for k, v in section.items() if k.startswith("invalid_") and isinstance(v, int) and v and
+              not k.endswith("_strict")]
+    return "the result is not valid" + (f": {', '.join(counts)}" if counts else "")
 
 
 @main.command()

@@ -89,6 +89,22 @@ def test_run_default_pipeline(runner, tmp_path):
     surface = metrics["surface"]  # best_of: every candidate ran and was scored, only the winner's files stay
     assert len(surface["candidates"]) == 4 and all("score" in c for c in surface["candidates"])
     assert not any(p.name.startswith(("surface-", ".surface-")) for p in run_dir.iterdir())
+    assert "warning" not in r.stderr and "surface 4/4 [1/6] remesh" in r.stderr  # candidates' progress
+
+
+def test_run_warns_when_the_result_is_not_valid(runner, tmp_path):
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(3)
+    hemi = trimesh.Trimesh(sphere.vertices, sphere.faces[sphere.triangles_center[:, 2] > 0])
+    hemi.export(tmp_path / "hemi.obj")  # open: the charts along its rim miss neighbours
+    r = invoke(runner, "run", PIPELINES / "graphcut.yaml", "--input", tmp_path / "hemi.obj",
+               "--out", tmp_path / "runs", "-q")
+    assert r.exit_code == 0, r.output
+    metrics = json.loads((tmp_path / "runs" / "hemi" / "metrics.json").read_text())
+    assert metrics["valid"] is False
+    n = metrics["charts"]["invalid_charts"]
+    assert n > 0 and r.stderr.strip() == f"warning: hemi: the result is not valid: {n} invalid charts"
 
 
 def test_run_prep_pipeline(runner, tmp_path):
