@@ -248,6 +248,12 @@ def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeo
                        variables=dict(_assignments(var, "--var")), device=device, seed=seed,
                        gpus_per_task=gpus_per_task, preload=preload, progress=not quiet)
     c = result.counts
+    invalid = [r["run"] for r in result.rows if r["status"] == "ok" and (r.get("metrics") or {}).get("valid") is False]
+    if invalid:
+        shown = ", ".join(invalid[:5]) + (f" and {len(invalid) - 5} more" if len(invalid) > 5 else "")
+        what = "result is" if len(invalid) == 1 else "results are"
+        click.secho(f"warning: {len(invalid)} {what} not valid (valid: false in metrics.json): {shown}",
+                    fg="yellow", err=True)
     click.echo(f"{c['ok']} ok, {c['failed']} failed, {c['skipped']} skipped"
                + (f", {c['pending'] + c['interrupted']} not done (interrupted)" if result.interrupted else "")
                + f"; summary: {result.out / 'summary.csv'}, report: {result.out / 'report.html'}")

@@ -105,6 +105,15 @@ def test_run_warns_when_the_result_is_not_valid(runner, tmp_path):
     assert metrics["valid"] is False
     n = metrics["charts"]["invalid_charts"]
     assert n > 0 and r.stderr.strip() == f"warning: hemi: the result is not valid: {n} invalid charts"
+    # a batch counts and names them
+    (tmp_path / "in").mkdir()
+    (tmp_path / "hemi.obj").rename(tmp_path / "in" / "hemi.obj")
+    trimesh.creation.box().export(tmp_path / "in" / "box.obj")
+    r = invoke(runner, "batch", tmp_path / "in", "-p", PIPELINES / "graphcut.yaml", "-o", tmp_path / "b",
+               "-j", "1", "-q")
+    assert r.exit_code == 0, r.output
+    assert r.stderr.strip() == "warning: 1 result is not valid (valid: false in metrics.json): hemi"
+    assert r.stdout.startswith("2 ok, 0 failed, 0 skipped")
 
 
 def test_run_prep_pipeline(runner, tmp_path):
