@@ -33,7 +33,8 @@ by channel index, in two layers.
 
 3. Edge points within ``snap`` (1e-6 of the edge) of an edge end, or whose end vertex has
    ``|f_i - f_j| <= snap_value * max|f|`` (1e-6: on the boundary to float32 precision), are
-   snapped onto that vertex (decided from the edge alone, so both faces agree); repeated vertices are then
+   snapped onto that vertex (decided from the edge alone, so both faces agree), and so is a
+   triple point within ``snap`` (barycentric) of a corner of its face; repeated vertices are then
    dropped from the region polygons, so a boundary through a vertex (e.g. a vertex normal
    exactly between two axes) leaves no sliver sub-faces.
 
@@ -236,6 +237,10 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int,
             x_val[it] = np.where(good[:, None], v_tri, v_fb)
             x_kind[it] = KIND_TRIPLE
             x_kid[it] = f_x[it]
+            # a triple point within ``snap`` of a corner of its face is that vertex (no sliver)
+            j = np.argmax(lam, axis=1)
+            near = good & (lam[r, j] >= 1.0 - snap)
+            x_snap[it] = np.where(near, Fc[f_x[it], j], -1)
             x_ch[it] = np.sort(np.stack([fl, k1, fk], axis=1), axis=1)
         # --- assemble output: 2 slots per input edge i
         OK = 2 * K

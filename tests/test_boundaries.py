@@ -145,6 +145,22 @@ def test_exact_ties_stay_conforming():
     assert np.all(np.diff(offs) > 0) and np.ptp(np.diff(offs)) > 0  # increasing, not arithmetic
 
 
+def test_a_triple_point_at_a_vertex_leaves_no_sliver():
+    # three linear channels meeting 1e-13 from vertex 0 of a two-triangle square
+    mesh = Mesh(np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]), np.array([[0, 1, 2], [0, 2, 3]]))
+    p = np.array([1e-13, 2e-13, 0.0])
+    x = mesh.vertices - p
+    field = np.zeros((4, 6)) - 5.0
+    field[:, 0] = 0.0
+    field[:, 2] = x @ [1.0, 0.3, 0]
+    field[:, 4] = x @ [0.3, 1.0, 0]
+    res = cut_by_field(mesh, field)
+    assert 2 not in res.vertex_kind.tolist()  # the triple point became vertex 0
+    assert res.mesh.face_areas.min() > 1e-6
+    assert res.mesh.area == pytest.approx(1.0)
+    assert sorted(set(res.mesh.face_attributes["label"].tolist())) == [2, 4]  # channel 0 held only the point
+
+
 def test_random_smooth_field_on_mambo_b0():
     mesh = read_mesh(shared_mesh("cad_mambo_B0_surface.obj"))
     X = (mesh.vertices - mesh.vertices.mean(0)) / mesh.bbox_diagonal
