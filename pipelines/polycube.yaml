@@ -50,6 +50,7 @@ stages:
           - {type: component_planarity, weight: 2000.0, options: {refresh: 10}}
       - type: boundaries
         snap_value: 0.01  # a boundary within ~1% of a vertex passes through it: no sliver sub-faces
+        snap: 0.001  # nor one within 0.1% of an edge from its end (tet_B0: 15 collapsed triangles -> 0)
       - type: field_repair  # an invalid cut: the field is patched where it disagrees with the repaired labels
       - type: repair
         name: repair_final
