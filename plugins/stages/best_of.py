@@ -159,7 +159,8 @@ def _copy_state(state, shared):
 
 
 def _candidate_log(log, prefix: str, n: int):
-    """Progress of a candidate's stages, counted over the whole candidate (run in pieces)."""
+    """Progress of a candidate's stages, counted over the whole candidate: it runs in pieces
+    around the shared-prefix snapshots, so run_stages' own ``[k/n]`` (per piece) is replaced."""
     done = [0]
 
     def emit(msg: str) -> None:
