@@ -55,6 +55,26 @@ def test_island_of_the_opposite_label_is_patched_away_and_the_rest_kept(sphere, 
     assert np.count_nonzero(kinds == 1) > 0.9 * np.count_nonzero(before.vertex_attributes["kind"] == 1) - 40
 
 
+def test_the_re_cut_uses_the_boundaries_stage_cut_options(sphere, tmp_path, monkeypatch):
+    import relupipe.cut
+
+    field = coordinate_field(sphere)
+    bumped = field.copy()
+    bumped[int(np.argmax(sphere.vertices[:, 2])), 5] = 2.0
+    state = State(out_dir=tmp_path)
+    state.mesh, state.field = sphere, bumped
+    state.current_stage = "boundaries"
+    Boundaries(BoundariesConfig(write=False, snap=1e-3, snap_value=0.01)).run(state)
+    assert state.extras["cut_options"] == {"tie_break": 1e-9, "retries": 3, "snap": 1e-3, "snap_value": 0.01}
+    seen = []
+    real = relupipe.cut.cut_by_field
+    monkeypatch.setattr(relupipe.cut, "cut_by_field", lambda *a, **k: seen.append(k) or real(*a, **k))
+    state.current_stage = "field_repair"
+    FieldRepair(name="field_repair").run(state)
+    assert state.metrics["field_repair"]["valid"] and seen
+    assert all(k == state.extras["cut_options"] for k in seen)
+
+
 def test_valid_cut_is_left_alone(sphere, tmp_path):
     field = coordinate_field(sphere)
     state = cut_state(sphere, field, tmp_path)

@@ -12,7 +12,8 @@ also the ones the optimization had made straight. This stage keeps them:
    and at their vertices (grown by ``rings``) the field is replaced by the tie field of T
    (``labels`` initializer with ``ties``: +1 on every label a vertex touches), so the argmax
    there is exactly T, with boundaries on T's edges;
-3. the mesh is cut again; while it is still invalid the patch grows by one ring of faces
+3. the mesh is cut again (with the boundaries stage's cut options, ``extras['cut_options']``);
+   while it is still invalid the patch grows by one ring of faces
    around the disagreements (at worst the whole field becomes T's tie field, whose cut is T).
 
 Elsewhere the optimized boundaries, inside triangles, are kept. Metrics: whether the cut was
@@ -114,7 +115,7 @@ class FieldRepair(Stage):
         for rounds in range(1, cfg.max_rounds + 1):
             patched |= _grow(mesh, bad, cfg.rings + rounds - 1)
             f = np.where(patched[:, None], tie, field)
-            res = cut_by_field(mesh, f)
+            res = cut_by_field(mesh, f, **state.extras.get("cut_options", {}))  # as the boundaries stage cut
             graph = chart_graph(res.mesh, res.mesh.face_attributes["label"])
             if graph.valid:
                 valid = True
