@@ -33,7 +33,8 @@ by channel index, in two layers.
 
 3. Edge points within ``snap`` (1e-6 of the edge) of an edge end, or whose end vertex has
    ``|f_i - f_j| <= snap_value * max|f|`` (1e-6: on the boundary to float32 precision), are
-   snapped onto that vertex (decided from the edge alone, so both faces agree), and so is a
+   snapped onto that vertex when ``i`` or ``j`` wins it (decided from the edge alone, so both
+   faces agree; never onto a third region's vertex), and so is a
    triple point within ``snap`` (barycentric) of a corner of its face; repeated vertices are then
    dropped from the region polygons, so a boundary through a vertex (e.g. a vertex normal
    exactly between two axes) leaves no sliver sub-faces.
@@ -200,8 +201,14 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int,
             t = np.clip(t, 0.0, 1.0)
             x_kind[ie] = KIND_EDGE
             x_kid[ie] = eid
-            near_a = (t <= snap) | (np.abs(da) <= snap_tol)
-            near_b = (t >= 1.0 - snap) | (np.abs(db) <= snap_tol)
+            # only onto a vertex that one of the two channels wins (argmax): snapping a crossing
+            # onto a vertex of a third region put that vertex back into a region the earlier
+            # clips had removed it from, and the region polygons overlapped (spot: 4 edges)
+            top = F.max(axis=1)
+            own_a = np.maximum(F[a, lo], F[a, hi]) >= top[a]
+            own_b = np.maximum(F[b, lo], F[b, hi]) >= top[b]
+            near_a = ((t <= snap) | (np.abs(da) <= snap_tol)) & own_a
+            near_b = ((t >= 1.0 - snap) | (np.abs(db) <= snap_tol)) & own_b
             x_snap[ie] = np.where(near_a & (~near_b | (t < 0.5)), a, np.where(near_b, b, -1))
             x_ch[ie, 0], x_ch[ie, 1] = lo, hi
             x_val[ie] = (1 - t)[:, None] * F[a] + t[:, None] * F[b]

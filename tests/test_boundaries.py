@@ -161,6 +161,21 @@ def test_a_triple_point_at_a_vertex_leaves_no_sliver():
     assert sorted(set(res.mesh.face_attributes["label"].tolist())) == [2, 4]  # channel 0 held only the point
 
 
+def test_value_snap_never_moves_a_crossing_onto_a_third_regions_vertex():
+    # spot's face 242: channel 0 wins vertex 1, where channels 2 and 4 are within 1% of each
+    # other; their crossing on edge (1, 0) must not snap onto vertex 1 (region polygons overlapped)
+    mesh = Mesh(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
+    field = np.array([[-0.80316, -0.93479, 0.80506, -0.94893, 0.81399, -0.96689],
+                      [1.01121, -0.93686, 0.98591, -0.94704, 0.98334, -0.96493],
+                      [-0.80348, -0.93645, 0.89174, -0.95118, -0.80487, -0.96759]])
+    res = cut_by_field(mesh, field, snap_value=0.01)
+    assert res.nonconforming_edges == 0 and res.attempts == 1
+    assert np.all(res.mesh.edge_counts <= 2)
+    assert res.mesh.area == pytest.approx(mesh.area, rel=1e-12)
+    labels = res.mesh.face_attributes["label"]
+    assert 0 in labels and 2 in labels  # vertex 1 stays channel 0's, vertex 2 channel 2's
+
+
 def test_random_smooth_field_on_mambo_b0():
     mesh = read_mesh(shared_mesh("cad_mambo_B0_surface.obj"))
     X = (mesh.vertices - mesh.vertices.mean(0)) / mesh.bbox_diagonal
