@@ -164,6 +164,7 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int,
     kind, kid, snapv, ch, lin, val, pos, cnt = (x[sel] for x in (kind, kid, snapv, ch, lin, val, pos, cnt))
     pf, pl, B = pf[sel], pl[sel], len(sel)
 
+    top = F.max(axis=1)  # the winning value at each vertex (an edge point snaps only onto its own)
     for step in range(c - 1):
         kk = np.where(step < pl, step, step + 1)  # clip channel of each polygon
         slot = np.arange(K)[None, :]
@@ -204,7 +205,6 @@ def _cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float, attempt: int,
             # only onto a vertex that one of the two channels wins (argmax): snapping a crossing
             # onto a vertex of a third region put that vertex back into a region the earlier
             # clips had removed it from, and the region polygons overlapped (spot: 4 edges)
-            top = F.max(axis=1)
             own_a = np.maximum(F[a, lo], F[a, hi]) >= top[a]
             own_b = np.maximum(F[b, lo], F[b, hi]) >= top[b]
             near_a = ((t <= snap) | (np.abs(da) <= snap_tol)) & own_a
