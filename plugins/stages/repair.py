@@ -72,7 +72,6 @@ class FaceChartGraph:
         ef = mesh.edge_faces
         inner = ef[:, 1] >= 0
         fa = ef[inner]
-        edges = mesh.edges[inner]
         same = labels[fa[:, 0]] == labels[fa[:, 1]]
         g = sp.coo_matrix((np.ones(int(same.sum())), (fa[same, 0], fa[same, 1])), shape=(M, M))
         self.n_charts, self.chart = connected_components(g, directed=False)
@@ -85,7 +84,7 @@ class FaceChartGraph:
 
         cut = ~same
         ca, cb = self.chart[fa[cut, 0]], self.chart[fa[cut, 1]]
-        lengths = np.linalg.norm(mesh.vertices[edges[cut, 0]] - mesh.vertices[edges[cut, 1]], axis=1)
+        lengths = mesh.edge_lengths[inner][cut]
         lo, hi = np.minimum(ca, cb), np.maximum(ca, cb)
         key = lo * C + hi
         ukey, inv = np.unique(key, return_inverse=True)
