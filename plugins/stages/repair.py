@@ -469,10 +469,10 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
             trial = current.copy()
             faces = order[starts[c]:starts[c + 1]]
             trial[faces] = reference[faces]
-            if not FaceChartGraph(mesh, trial).valid:
-                trial, report = repair_labels(mesh, trial, max_merge_area=merge_area)
-                if not report["after"]["valid"]:
-                    continue
+            # repair_labels returns a valid labeling unchanged after one chart graph
+            trial, report = repair_labels(mesh, trial, max_merge_area=merge_area)
+            if not report["after"]["valid"]:
+                continue
             s = label_fidelity(mesh, trial)
             if s > score + 1e-9:
                 current, score = trial, s
