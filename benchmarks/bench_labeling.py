@@ -5,9 +5,9 @@ Runs each pipeline (default ``pipelines/polycube.yaml``, ``pipelines/graphcut.ya
 ``../shared/meshes``) with the ``relupipe run`` CLI, one subprocess per run, and prints per
 mesh and pipeline: valid, fidelity (area-weighted n . axis), charts, planarity (mean RMS per
 boundary over the bbox diagonal; ``plan>=4``: the same mean over the boundaries of at least
-4 points, since one of 2 or 3 points is planar whatever the labeling), area distortion of the polycube map over its non-degenerate
-triangles with the number of collapsed ones (``dist/deg``), and seconds (total of the run's
-stages, renders excluded).
+4 points, since one of 2 or 3 points is planar whatever the labeling), area distortion of
+the polycube map over its non-degenerate triangles with the number of collapsed ones
+(``dist/deg``), and seconds (total of the run's stages, renders excluded).
 
 Metrics come from each run's ``metrics.json`` (the ``charts`` stage's numbers when the
 pipeline has one); when a pipeline has no charts stage, they are computed here from the
