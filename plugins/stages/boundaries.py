@@ -35,8 +35,8 @@ class Boundaries(Stage):
     Writes ``cut_mesh`` (face attributes ``label`` and ``parent``, vertex attribute ``kind``:
     0 mesh vertex, 1 edge point, 2 triple point), ``boundaries``
     (``relupipe.charts.Boundaries``: one polyline per boundary component between two charts)
-    and ``labels`` (per face of ``mesh``: the label covering most of its area); with a field,
-    ``extras['cut_options']`` (tie_break, retries, snap, snap_value) for later re-cuts.
+    and ``labels`` (per face of ``mesh``: the label covering most of its area), and
+    ``extras['cut_options']`` (tie_break, retries, snap, snap_value) for later field re-cuts.
     """
 
     Config = BoundariesConfig
@@ -55,6 +55,9 @@ class Boundaries(Stage):
         source = cfg.source
         if source == "auto":
             source = "field" if state.field is not None else "labels"
+        options = {"tie_break": cfg.tie_break, "retries": cfg.retries, "snap": cfg.snap,
+                   "snap_value": cfg.snap_value}
+        state.extras["cut_options"] = options  # for later re-cuts of a (patched) field: field_repair, straighten
         if source == "field":
             field = np.asarray(state.require("field"), dtype=np.float64)
             if field.ndim != 2 or field.shape[0] != mesh.n_vertices:
@@ -63,10 +66,7 @@ class Boundaries(Stage):
             if field.shape[1] != 6:
                 raise StageError(f"field has {field.shape[1]} channels; polycube labels need 6 "
                                  "(+X -X +Y -Y +Z -Z)", stage=state.current_stage, field="field")
-            options = {"tie_break": cfg.tie_break, "retries": cfg.retries, "snap": cfg.snap,
-                       "snap_value": cfg.snap_value}
             res = cut_by_field(mesh, field, **options)
-            state.extras["cut_options"] = options  # a later re-cut of a patched field (field_repair) uses them
         else:
             if state.labels is None:
                 raise StageError("needs a 'field' or 'labels', which no earlier stage produced",

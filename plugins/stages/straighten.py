@@ -1,0 +1,314 @@
+"""``straighten``: move each boundary onto its least-squares plane where that costs little fidelity.
+
+A valid labeling's boundaries follow where the normal turns from one axis to the next, or
+the mesh edges of a per-face labeling: on an organic shape they wander. For each boundary
+component between charts A and B (of the per-face labels' chart graph), the field in a band
+of ``rings`` vertex rings on both sides is set to the signed distance to the plane fitted
+to the boundary's points (channel A minus channel B = 2 h, h the distance over the band's
+width, clipped to [-1, 1]; the other channels -1), so the field's cut there is the plane's
+section, straight inside the triangles. The band holds only vertices of A and B (not those
+at a corner), and a boundary whose plane leaves its band is not tried.
+
+Each boundary is tried alone on the faces its band touches: the fidelity it costs (area
+weighted n . axis of the cut, over the mesh area) against the planarity it gains (RMS
+distance of its points there to their plane, over the bbox diagonal). The ones that cost at
+most ``max_cost`` fidelity per unit of RMS gained are applied together and the mesh is cut
+again (the boundaries stage's cut options, ``snap`` at least ``snap``: the polycube squashes
+sliver sub-faces). The result is kept only if it is a valid, conforming labeling with the
+same charts and boundaries; if it is not, the boundaries that break it alone are dropped,
+then the worse half, up to ``max_rounds`` cuts, else the input stays.
+
+With a field, its cut is redone whole (the field is unchanged away from the bands). Without
+one (a labeling cut along its edges) the bands start from the labels' tie field, and only the
+faces they touch are cut (``cut_where``): the other faces keep their labels exactly, since a
+tie field loses one-face-wide strips; ``field`` stays unset, as no field's cut is the result.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from relupipe.stage import Stage, StageConfig
+
+
+class StraightenConfig(StageConfig):
+    rings: int = Field(2, ge=1, le=6, description="band half-width in vertex rings; the plane's distance is "
+                                                  "scaled by rings times the mean edge length")
+    max_cost: float = Field(0.05, ge=0, description="fidelity given up per unit of boundary RMS (over the bbox "
+                                                    "diagonal) gained, at most, for a boundary to be straightened")
+    max_rounds: int = Field(4, ge=1, description="re-cuts with fewer boundaries before keeping the input")
+    snap: float = Field(0.05, ge=0, le=0.2, description="edge points closer than this fraction of their edge to a "
+                                                        "vertex become that vertex (at least the cut options' snap): "
+                                                        "no sliver sub-faces for the polycube to squash")
+
+
+def _plane_rms(points: np.ndarray) -> float:
+    if len(points) < 3:
+        return 0.0
+    x = points - points.mean(axis=0)
+    return float(np.sqrt(max(np.linalg.eigvalsh(x.T @ x / len(x))[0], 0.0)))
+
+
+def _fidelity_and_rms(res, normals: np.ndarray, la: int, lb: int, near: np.ndarray) -> tuple[float, float]:
+    """Area-weighted sum of n . axis over a cut, and the RMS of its A/B boundary points on the
+    faces ``near`` (input faces)."""
+    from relupipe.state import LABEL_AXES
+
+    fid = float(np.sum(res.region_area[:, :6] * (normals @ LABEL_AXES.T)))
+    cut = res.mesh
+    lab = np.asarray(cut.face_attributes["label"], dtype=np.int64)
+    here = near[np.asarray(cut.face_attributes["parent"], dtype=np.int64)]
+    ef = cut.edge_faces
+    inner = (ef >= 0).all(axis=1)
+    f0, f1 = ef[inner, 0], ef[inner, 1]
+    pair = np.zeros(len(ef), dtype=bool)
+    pair[inner] = ((lab[f0] == la) & (lab[f1] == lb) | (lab[f0] == lb) & (lab[f1] == la)) & here[f0] & here[f1]
+    return fid, _plane_rms(cut.vertices[np.unique(cut.edges[pair])])
+
+
+def cut_where(mesh, field: np.ndarray, labels: np.ndarray, where: np.ndarray, options: dict):
+    """A cut by the field on the faces ``where``, the other faces whole with their ``labels``:
+    a ``relupipe.cut.CutResult`` of the whole mesh, and the faces cut. ``where`` grows over
+    every edge to the other faces that the field's cut puts a point on, so the parts meet."""
+    from relupipe.cut import CutResult, cut_by_field
+    from relupipe.mesh import Mesh
+
+    n = mesh.n_vertices
+    e, ef = mesh.edges, mesh.edge_faces
+    where = where.copy()
+    for _ in range(mesh.n_faces):  # grow over the rim edges the field's cut puts a point on
+        idx = np.flatnonzero(where)
+        used, local = np.unique(mesh.faces[idx], return_inverse=True)
+        part = Mesh(mesh.vertices[used], local.reshape(-1, 3))
+        res = cut_by_field(part, field[used], **options)
+        inside = np.where(ef >= 0, where[np.maximum(ef, 0)], False)
+        rim = np.flatnonzero((inside[:, 0] != inside[:, 1]) & (ef >= 0).all(axis=1))
+        pts = res.vertex_key[res.vertex_kind == 1, 1]
+        hit = np.sort(used[part.edges[pts]], axis=1)
+        crossed = rim[np.isin(e[rim, 0] * n + e[rim, 1], hit[:, 0] * n + hit[:, 1])]
+        if not len(crossed):
+            break
+        where[ef[crossed].ravel()] = True
+    sub = res.mesh
+    kind = np.asarray(res.vertex_kind)
+    new = np.flatnonzero(kind != 0)
+    to_global = np.empty(sub.n_vertices, dtype=np.int64)
+    to_global[kind == 0] = used[res.vertex_key[kind == 0, 1]]
+    to_global[new] = n + np.arange(len(new))
+    rest = np.flatnonzero(~where)
+    faces = np.concatenate([mesh.faces[rest], to_global[sub.faces]])
+    label = np.concatenate([labels[rest], sub.face_attributes["label"]])
+    parent = np.concatenate([rest, idx[sub.face_attributes["parent"]]])
+    cut = Mesh(np.concatenate([mesh.vertices, sub.vertices[new]]), faces,
+               vertex_attributes={"kind": np.concatenate([np.zeros(n, np.int64), kind[new]])},
+               face_attributes={"label": label, "parent": parent}, name=f"{mesh.name}_cut")
+    face_labels = labels.copy()
+    face_labels[idx] = res.face_labels
+    region_area = np.zeros((mesh.n_faces, res.region_area.shape[1]))
+    region_area[rest, labels[rest]] = mesh.face_areas[rest]
+    region_area[idx] = res.region_area
+    key = np.concatenate([np.stack([np.zeros(n, np.int64), np.arange(n)] + [-np.ones(n, np.int64)] * 3, axis=1),
+                          res.vertex_key[new]])
+    counts = cut.edge_counts
+    bad = int(np.count_nonzero(counts != 2 if mesh.is_closed else counts > 2))
+    return CutResult(mesh=cut, vertex_kind=key[:, 0], vertex_key=key, face_labels=face_labels,
+                     region_area=region_area, nonconforming_edges=bad), where
+
+
+class Band:
+    """The band of one boundary: vertices, their plane values h in [-1, 1], the two labels."""
+
+    def __init__(self, index, vertices, h, la, lb):
+        self.index, self.vertices, self.h, self.la, self.lb = index, vertices, h, la, lb
+
+
+def boundary_bands(mesh, labels: np.ndarray, graph, rings: int) -> list[Band]:
+    """One band per boundary whose plane stays inside it (see the module docstring)."""
+    import scipy.sparse as sp
+
+    F, V = mesh.n_faces, mesh.n_vertices
+    fc = graph.face_chart
+    vf = sp.csr_matrix((np.ones(3 * F), (mesh.faces.ravel(), np.repeat(np.arange(F), 3))), shape=(V, F))
+    # charts each vertex touches: count of distinct (vertex, chart) pairs
+    keys = np.unique(mesh.faces.ravel().astype(np.int64) * (fc.max() + 1) + np.repeat(fc, 3))
+    n_touch = np.bincount(keys // (fc.max() + 1), minlength=V)
+    width = rings * mesh.mean_edge_length
+    B = graph.boundaries
+    bands = []
+    for b in range(len(B)):
+        if B.axis[b] < 0:
+            continue
+        vb = B.vertices[B.offsets[b]:B.offsets[b + 1]]
+        if len(vb) < 3:
+            continue
+        ca, cb = B.charts[b]
+        in_a, in_b = fc == ca, fc == cb
+        touch_a = np.zeros(V, dtype=bool)
+        touch_a[mesh.faces[in_a].ravel()] = True
+        touch_b = np.zeros(V, dtype=bool)
+        touch_b[mesh.faces[in_b].ravel()] = True
+        mark = np.zeros(V, dtype=bool)
+        mark[vb] = True
+        near = np.zeros(F, dtype=bool)
+        for _ in range(rings):
+            near = (vf.T @ mark > 0) & (in_a | in_b)
+            mark = np.zeros(V, dtype=bool)
+            mark[mesh.faces[near].ravel()] = True
+        mark &= (touch_a.astype(np.int64) + touch_b) == n_touch
+        band = np.flatnonzero(mark)
+        if not len(band):
+            continue
+        side = touch_a[band].astype(np.float64) - touch_b[band]
+        p = mesh.vertices[vb]
+        x = p - p.mean(axis=0)
+        lam, vec = np.linalg.eigh(x.T @ x / len(x))
+        if lam[1] < (0.1 * mesh.mean_edge_length) ** 2:  # a straight line: the plane holds the normals too
+            normal = np.cross(vec[:, 2], mesh.vertex_normals[vb].sum(axis=0))
+            normal /= max(np.linalg.norm(normal), 1e-300)
+        else:
+            normal = vec[:, 0]
+        d = (mesh.vertices[band] - p.mean(axis=0)) @ normal
+        if np.sum(d * side) < 0:
+            d = -d
+        h = np.clip(d / width, -1.0, 1.0)
+        # the band's rim (vertices also on faces outside it) must stay on its own side
+        rim = np.zeros(V, dtype=bool)
+        rim[mesh.faces[(vf.T @ mark > 0) & ~near].ravel()] = True
+        on_rim = rim[band] & (side != 0)
+        if np.any(np.sign(h[on_rim]) != side[on_rim]):
+            continue
+        la, lb = (int(l) for l in B.labels[b])
+        bands.append(Band(b, band, h, la, lb))
+    return bands
+
+
+def apply_bands(field: np.ndarray, bands: list[Band]) -> np.ndarray:
+    """The field with every band's plane values (where bands overlap, the lowest value wins)."""
+    if not bands:
+        return field.copy()
+    cand = np.full(field.shape, np.inf)
+    for band in bands:
+        np.minimum.at(cand, (band.vertices, np.full(len(band.vertices), band.la)), band.h + 1 - np.abs(band.h))
+        np.minimum.at(cand, (band.vertices, np.full(len(band.vertices), band.lb)), -band.h + 1 - np.abs(band.h))
+    touched = np.isfinite(cand).any(axis=1)
+    out = field.copy()
+    out[touched] = np.where(np.isfinite(cand[touched]), cand[touched], -1.0)
+    return out
+
+
+def score_bands(mesh, cut_of, base, bands: list[Band]) -> np.ndarray:
+    """(K, 2) fidelity change and RMS change (over the diagonal) of each band applied alone:
+    ``cut_of(bands, where)`` cuts the mesh with those bands on the faces ``where`` (and
+    returns the faces it cut), ``base(where)`` is the input's cut there."""
+    out = np.zeros((len(bands), 2))
+    normals = mesh.face_normals
+    for k, band in enumerate(bands):
+        at = np.zeros(mesh.n_vertices, dtype=bool)
+        at[band.vertices] = True
+        after, near = cut_of([band], at[mesh.faces].any(axis=1))
+        before = base(near)
+        fb = _fidelity_and_rms(before, normals, band.la, band.lb, near)
+        fa = _fidelity_and_rms(after, normals, band.la, band.lb, near)
+        out[k] = [(fa[0] - fb[0]) / mesh.area, (fa[1] - fb[1]) / mesh.bbox_diagonal]
+    return out
+
+
+class Straighten(Stage):
+    """Set the field to each boundary's plane distance near it, where that costs little fidelity."""
+
+    Config = StraightenConfig
+    reads = ("mesh", "field", "labels", "cut_mesh", "extras")
+    writes = ("field", "cut_mesh", "boundaries", "labels", "extras", "metrics", "files")
+
+    def run(self, state) -> None:
+        from plugins.initializers.labels import field_from_labels
+        from plugins.stages.boundaries import write_cut
+        from relupipe.charts import chart_graph, labeling_metrics
+        from relupipe.cut import cut_by_field, cut_by_labels
+        from relupipe.errors import StageError
+
+        cfg = self.config
+        mesh, labels = state.require("mesh", "labels")
+        labels = np.asarray(labels, dtype=np.int64)
+        if len(labels) != mesh.n_faces:
+            raise StageError(f"labels has {len(labels)} entries for {mesh.n_faces} faces",
+                             stage=state.current_stage, field="labels")
+        cut = state.cut_mesh
+        if cut is None or "label" not in cut.face_attributes:
+            raise StageError("needs a cut (run the boundaries stage first)", stage=state.current_stage,
+                             field="cut_mesh")
+        has_field = state.field is not None
+        if has_field:
+            field = np.asarray(state.field, dtype=np.float64)
+        else:
+            field = field_from_labels(mesh, labels, C=6, smooth=0, ties=True)
+        options = dict(state.extras.get("cut_options", {}))
+        options["snap"] = max(options.get("snap", 0.0), cfg.snap)
+        graph0 = chart_graph(cut, cut.face_attributes["label"])
+        m0 = labeling_metrics(cut, cut.face_attributes["label"], graph0)
+        report = {"fidelity_before": m0["fidelity"], "planarity_before": m0["planarity_rms_mean"]}
+        if not graph0.valid:
+            report.update(tried=0, straightened=0, reason="the input cut is not a valid labeling")
+            state.metrics[self.name] = report
+            return
+
+        def cut_of(bands, where):
+            return cut_where(mesh, apply_bands(field, bands), labels, where, options)
+
+        if has_field:  # the input's own cut there
+            def base(where):
+                return cut_where(mesh, field, labels, where, options)[0]
+        else:  # the labels, whole faces
+            whole = cut_by_labels(mesh, labels)
+
+            def base(where):
+                return whole
+
+        bands = boundary_bands(mesh, labels, chart_graph(mesh, labels), cfg.rings)
+        score = score_bands(mesh, cut_of, base, bands)
+        dfid, drms = score[:, 0], score[:, 1]
+        good = (drms < 0) & (-dfid <= cfg.max_cost * -drms)
+        order = np.argsort(dfid / np.minimum(drms, -1e-300))  # least fidelity per planarity first
+        chosen = [bands[k] for k in order if good[k]]
+        report.update(tried=len(bands), accepted=len(chosen))
+
+        def attempt(bands):
+            f = apply_bands(field, bands)
+            if has_field:  # the field is unchanged away from the bands: so is its cut
+                res = cut_by_field(mesh, f, **options)
+            else:  # away from the bands the labels stay exact (a tie field loses one-face strips)
+                at = np.zeros(mesh.n_vertices, dtype=bool)
+                at[np.concatenate([band.vertices for band in bands])] = True
+                res = cut_where(mesh, f, labels, at[mesh.faces].any(axis=1), options)[0]
+            graph = chart_graph(res.mesh, res.mesh.face_attributes["label"])
+            same = (len(graph.chart_label) == len(graph0.chart_label)
+                    and len(graph.boundaries) == len(graph0.boundaries))
+            return (f, res, graph) if graph.valid and same and res.nonconforming_edges == 0 else None
+
+        kept = None
+        rounds = 0
+        while chosen and rounds < cfg.max_rounds:
+            rounds += 1
+            kept = attempt(chosen)
+            if kept is not None:
+                break
+            if rounds == 1:  # drop the bands that break the labeling alone
+                chosen = [band for band in chosen if attempt([band]) is not None]
+            else:
+                chosen = chosen[:len(chosen) // 2]  # the better half, by fidelity per planarity
+        report.update(rounds=rounds, straightened=len(chosen) if kept else 0)
+        if kept is not None:
+            f, res, graph = kept
+            m1 = labeling_metrics(res.mesh, res.mesh.face_attributes["label"], graph)
+            report.update(fidelity_after=m1["fidelity"], planarity_after=m1["planarity_rms_mean"])
+            if has_field:  # without one, the cut is no field's: the labels' away from the bands
+                state.field = f.astype(np.float32)
+            state.cut_mesh = res.mesh
+            state.boundaries = graph.boundaries
+            state.labels = res.face_labels
+            state.extras["chart_graph"] = graph
+            state.extras["cut_face_labels"] = res.face_labels.copy()
+            if "boundaries" in state.metrics and state.metrics["boundaries"].get("files"):
+                write_cut(state, res.mesh, graph.boundaries)
+        state.metrics[self.name] = report
