@@ -104,6 +104,18 @@ class Boundaries(Stage):
         state.metrics["boundaries"] = info
 
 
+def adopt_cut(state, res, graph) -> None:
+    """Make a later re-cut (``relupipe.cut.CutResult`` and its chart graph) the state's cut, as
+    this stage leaves one; its files are rewritten when this stage wrote them."""
+    state.cut_mesh = res.mesh
+    state.boundaries = graph.boundaries
+    state.labels = res.face_labels
+    state.extras["chart_graph"] = graph
+    state.extras["cut_face_labels"] = res.face_labels.copy()
+    if "boundaries" in state.metrics and state.metrics["boundaries"].get("files"):
+        write_cut(state, res.mesh, graph.boundaries)
+
+
 def write_cut(state, cut, boundaries) -> list[str]:
     """cut.ply (label colours), cut_labels.txt, boundaries.obj and boundaries.json."""
     from relupipe.atomic import write_json, write_lines

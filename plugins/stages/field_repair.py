@@ -77,7 +77,7 @@ class FieldRepair(Stage):
 
     def run(self, state) -> None:
         from plugins.initializers.labels import field_from_labels
-        from plugins.stages.boundaries import write_cut
+        from plugins.stages.boundaries import adopt_cut
         from plugins.stages.repair import repair_with_schedule
         from relupipe.charts import chart_graph
         from relupipe.cut import cut_by_field
@@ -124,11 +124,5 @@ class FieldRepair(Stage):
         report.update(rounds=rounds, patched_vertex_fraction=float(patched.mean()), valid=valid)
         if valid:
             state.field = f.astype(np.float32)
-            state.cut_mesh = res.mesh
-            state.boundaries = graph.boundaries
-            state.labels = res.face_labels
-            state.extras["chart_graph"] = graph
-            state.extras["cut_face_labels"] = res.face_labels.copy()
-            if "boundaries" in state.metrics and state.metrics["boundaries"].get("files"):
-                write_cut(state, res.mesh, graph.boundaries)
+            adopt_cut(state, res, graph)
         state.metrics[self.name] = report

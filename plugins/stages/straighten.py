@@ -223,7 +223,7 @@ class Straighten(Stage):
 
     def run(self, state) -> None:
         from plugins.initializers.labels import field_from_labels
-        from plugins.stages.boundaries import write_cut
+        from plugins.stages.boundaries import adopt_cut
         from relupipe.charts import chart_graph, labeling_metrics
         from relupipe.cut import cut_by_field, cut_by_labels
         from relupipe.errors import StageError
@@ -304,11 +304,5 @@ class Straighten(Stage):
             report.update(fidelity_after=m1["fidelity"], planarity_after=m1["planarity_rms_mean"])
             if has_field:  # without one, the cut is no field's: the labels' away from the bands
                 state.field = f.astype(np.float32)
-            state.cut_mesh = res.mesh
-            state.boundaries = graph.boundaries
-            state.labels = res.face_labels
-            state.extras["chart_graph"] = graph
-            state.extras["cut_face_labels"] = res.face_labels.copy()
-            if "boundaries" in state.metrics and state.metrics["boundaries"].get("files"):
-                write_cut(state, res.mesh, graph.boundaries)
+            adopt_cut(state, res, graph)
         state.metrics[self.name] = report
