@@ -7,7 +7,8 @@ of ``rings`` vertex rings on both sides is set to the signed distance to the pla
 to the boundary's points (channel A minus channel B = 2 h, h the distance over the band's
 width, clipped to [-1, 1]; the other channels -1), so the field's cut there is the plane's
 section, straight inside the triangles. The band holds only vertices of A and B (not those
-at a corner), and a boundary whose plane leaves its band is not tried.
+at a corner); where the plane leaves it, the band is widened by ``rings`` rings up to three
+times, and a boundary whose plane leaves even that is not tried.
 
 Each boundary is tried alone on the faces its band touches: the fidelity it costs (area
 weighted n . axis of the cut, over the mesh area) against the planarity it gains (RMS
@@ -26,6 +27,8 @@ tie field loses one-face-wide strips; ``field`` stays unset, as no field's cut i
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from pydantic import Field
 
@@ -33,8 +36,9 @@ from relupipe.stage import Stage, StageConfig
 
 
 class StraightenConfig(StageConfig):
-    rings: int = Field(2, ge=1, le=6, description="band half-width in vertex rings; the plane's distance is "
-                                                  "scaled by rings times the mean edge length")
+    rings: int = Field(2, ge=1, le=6, description="band half-width in vertex rings (widened by as many up to 3 "
+                                                  "times when the plane leaves the band); the plane's distance "
+                                                  "is scaled by the band's rings times the mean edge length")
     max_cost: float = Field(0.05, ge=0, description="fidelity given up per unit of boundary RMS (over the bbox "
                                                     "diagonal) gained, at most, for a boundary to be straightened")
     max_rounds: int = Field(4, ge=1, description="re-cuts with fewer boundaries before keeping the input")
@@ -116,15 +120,20 @@ def cut_where(mesh, field: np.ndarray, labels: np.ndarray, where: np.ndarray, op
                      region_area=region_area, nonconforming_edges=bad), where
 
 
+@dataclass
 class Band:
-    """The band of one boundary: vertices, their plane values h in [-1, 1], the two labels."""
+    """The band of one boundary: its vertices, their plane values h in [-1, 1], the two labels."""
 
-    def __init__(self, index, vertices, h, la, lb):
-        self.index, self.vertices, self.h, self.la, self.lb = index, vertices, h, la, lb
+    index: int  # the boundary, in the per-face labels' chart graph
+    vertices: np.ndarray
+    h: np.ndarray
+    la: int
+    lb: int
 
 
-def boundary_bands(mesh, labels: np.ndarray, graph, rings: int) -> list[Band]:
-    """One band per boundary whose plane stays inside it (see the module docstring)."""
+def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) -> list[Band]:
+    """One band per boundary whose plane stays inside it (see the module docstring); a band
+    the plane leaves is widened by ``rings`` rings at a time, up to ``widen`` times as wide."""
     import scipy.sparse as sp
 
     F, V = mesh.n_faces, mesh.n_vertices
@@ -133,15 +142,9 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int) -> list[Band]:
     # charts each vertex touches: count of distinct (vertex, chart) pairs
     keys = np.unique(mesh.faces.ravel().astype(np.int64) * (fc.max() + 1) + np.repeat(fc, 3))
     n_touch = np.bincount(keys // (fc.max() + 1), minlength=V)
-    width = rings * mesh.mean_edge_length
     B = graph.boundaries
-    bands = []
-    for b in range(len(B)):
-        if B.axis[b] < 0:
-            continue
-        vb = B.vertices[B.offsets[b]:B.offsets[b + 1]]
-        if len(vb) < 3:
-            continue
+
+    def band_of(b: int, vb: np.ndarray, normal: np.ndarray, centre: np.ndarray, r: int) -> Band | None:
         ca, cb = B.charts[b]
         in_a, in_b = fc == ca, fc == cb
         touch_a = np.zeros(V, dtype=bool)
@@ -151,35 +154,46 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int) -> list[Band]:
         mark = np.zeros(V, dtype=bool)
         mark[vb] = True
         near = np.zeros(F, dtype=bool)
-        for _ in range(rings):
+        for _ in range(r):
             near = (vf.T @ mark > 0) & (in_a | in_b)
             mark = np.zeros(V, dtype=bool)
             mark[mesh.faces[near].ravel()] = True
         mark &= (touch_a.astype(np.int64) + touch_b) == n_touch
         band = np.flatnonzero(mark)
         if not len(band):
-            continue
+            return None
         side = touch_a[band].astype(np.float64) - touch_b[band]
-        p = mesh.vertices[vb]
-        x = p - p.mean(axis=0)
-        lam, vec = np.linalg.eigh(x.T @ x / len(x))
-        if lam[1] < (0.1 * mesh.mean_edge_length) ** 2:  # a straight line: the plane holds the normals too
-            normal = np.cross(vec[:, 2], mesh.vertex_normals[vb].sum(axis=0))
-            normal /= max(np.linalg.norm(normal), 1e-300)
-        else:
-            normal = vec[:, 0]
-        d = (mesh.vertices[band] - p.mean(axis=0)) @ normal
+        d = (mesh.vertices[band] - centre) @ normal
         if np.sum(d * side) < 0:
             d = -d
-        h = np.clip(d / width, -1.0, 1.0)
+        h = np.clip(d / (r * mesh.mean_edge_length), -1.0, 1.0)
         # the band's rim (vertices also on faces outside it) must stay on its own side
         rim = np.zeros(V, dtype=bool)
         rim[mesh.faces[(vf.T @ mark > 0) & ~near].ravel()] = True
         on_rim = rim[band] & (side != 0)
         if np.any(np.sign(h[on_rim]) != side[on_rim]):
-            continue
+            return None
         la, lb = (int(l) for l in B.labels[b])
-        bands.append(Band(b, band, h, la, lb))
+        return Band(b, band, h, la, lb)
+
+    bands = []
+    for b in range(len(B)):
+        vb = B.vertices[B.offsets[b]:B.offsets[b + 1]]
+        if B.axis[b] < 0 or len(vb) < 3:
+            continue
+        p = mesh.vertices[vb]
+        centre = p.mean(axis=0)
+        lam, vec = np.linalg.eigh((p - centre).T @ (p - centre) / len(p))
+        if lam[1] < (0.1 * mesh.mean_edge_length) ** 2:  # a straight line: the plane holds the normals too
+            normal = np.cross(vec[:, 2], mesh.vertex_normals[vb].sum(axis=0))
+            normal /= max(np.linalg.norm(normal), 1e-300)
+        else:
+            normal = vec[:, 0]
+        for r in range(rings, widen * rings + 1, rings):
+            band = band_of(b, vb, normal, centre, r)
+            if band is not None:
+                bands.append(band)
+                break
     return bands
 
 
