@@ -7,7 +7,8 @@ of ``rings`` vertex rings on both sides is set to the signed distance to the pla
 to the boundary's points (channel A minus channel B = 2 h, h the distance over the band's
 width, clipped to [-1, 1]; the other channels -1), so the field's cut there is the plane's
 section, straight inside the triangles. The band holds only vertices of A and B (not those
-at a corner); where the plane leaves it, the band is widened by ``rings`` rings up to three
+at a corner); a boundary already planar (RMS under 0.1% of the mean edge) is left alone;
+where the plane leaves the band, the band is widened by ``rings`` rings up to three
 times, and a boundary whose plane leaves even that is not tried.
 
 Each boundary is tried alone on the faces its band touches: the fidelity it costs (area
@@ -16,8 +17,9 @@ distance of its points there to their plane, over the bbox diagonal). The ones t
 most ``max_cost`` fidelity per unit of RMS gained are applied together and the mesh is cut
 again (the boundaries stage's cut options, ``snap`` at least ``snap``: the polycube squashes
 sliver sub-faces). The result is kept only if it is a valid, conforming labeling with the
-same charts and boundaries; if it is not, the boundaries that break it alone are dropped,
-then the worse half, up to ``max_rounds`` cuts, else the input stays.
+same charts and boundaries; if it is not, each half is tried in turn (then each quarter...),
+in order of fidelity per planarity, so every boundary that does not break the labeling is kept
+at a few cuts per one that does. With none left, the input stays.
 
 With a field, its cut is redone whole (the field is unchanged away from the bands). Without
 one (a labeling cut along its edges) the bands start from the labels' tie field, and only the
@@ -41,7 +43,6 @@ class StraightenConfig(StageConfig):
                                                   "is scaled by the band's rings times the mean edge length")
     max_cost: float = Field(0.05, ge=0, description="fidelity given up per unit of boundary RMS (over the bbox "
                                                     "diagonal) gained, at most, for a boundary to be straightened")
-    max_rounds: int = Field(4, ge=1, description="re-cuts with fewer boundaries before keeping the input")
     snap: float = Field(0.05, ge=0, le=0.2, description="edge points closer than this fraction of their edge to a "
                                                         "vertex become that vertex (at least the cut options' snap): "
                                                         "no sliver sub-faces for the polycube to squash")
@@ -54,38 +55,39 @@ def _plane_rms(points: np.ndarray) -> float:
     return float(np.sqrt(max(np.linalg.eigvalsh(x.T @ x / len(x))[0], 0.0)))
 
 
-def _fidelity_and_rms(res, normals: np.ndarray, la: int, lb: int, near: np.ndarray) -> tuple[float, float]:
-    """Area-weighted sum of n . axis over a cut, and the RMS of its A/B boundary points on the
-    faces ``near`` (input faces)."""
+def _fidelity_and_rms(res, normals: np.ndarray, la: int, lb: int) -> tuple[float, float]:
+    """Area-weighted sum of n . axis over a cut (``normals`` of its input faces), and the RMS
+    of its A/B boundary points."""
     from relupipe.state import LABEL_AXES
 
     fid = float(np.sum(res.region_area[:, :6] * (normals @ LABEL_AXES.T)))
     cut = res.mesh
     lab = np.asarray(cut.face_attributes["label"], dtype=np.int64)
-    here = near[np.asarray(cut.face_attributes["parent"], dtype=np.int64)]
     ef = cut.edge_faces
     inner = (ef >= 0).all(axis=1)
     f0, f1 = ef[inner, 0], ef[inner, 1]
     pair = np.zeros(len(ef), dtype=bool)
-    pair[inner] = ((lab[f0] == la) & (lab[f1] == lb) | (lab[f0] == lb) & (lab[f1] == la)) & here[f0] & here[f1]
+    pair[inner] = (lab[f0] == la) & (lab[f1] == lb) | (lab[f0] == lb) & (lab[f1] == la)
     return fid, _plane_rms(cut.vertices[np.unique(cut.edges[pair])])
 
 
-def cut_where(mesh, field: np.ndarray, labels: np.ndarray, where: np.ndarray, options: dict):
-    """A cut by the field on the faces ``where``, the other faces whole with their ``labels``:
-    a ``relupipe.cut.CutResult`` of the whole mesh, and the faces cut. ``where`` grows over
-    every edge to the other faces that the field's cut puts a point on, so the parts meet."""
-    from relupipe.cut import CutResult, cut_by_field
+def cut_part(mesh, field: np.ndarray, where: np.ndarray, options: dict, grow: bool = True):
+    """The cut of the faces ``where`` alone, as a mesh of their own: (``CutResult``, that mesh,
+    ``where``, its faces' ids, its vertices' ids). With ``grow``, ``where`` first grows over
+    every edge to the other faces that the field's cut puts a point on."""
+    from relupipe.cut import cut_by_field
     from relupipe.mesh import Mesh
 
     n = mesh.n_vertices
     e, ef = mesh.edges, mesh.edge_faces
     where = where.copy()
-    for _ in range(mesh.n_faces):  # grow over the rim edges the field's cut puts a point on
+    while True:
         idx = np.flatnonzero(where)
         used, local = np.unique(mesh.faces[idx], return_inverse=True)
         part = Mesh(mesh.vertices[used], local.reshape(-1, 3))
         res = cut_by_field(part, field[used], **options)
+        if not grow:
+            break
         inside = np.where(ef >= 0, where[np.maximum(ef, 0)], False)
         rim = np.flatnonzero((inside[:, 0] != inside[:, 1]) & (ef >= 0).all(axis=1))
         pts = res.vertex_key[res.vertex_kind == 1, 1]
@@ -94,6 +96,19 @@ def cut_where(mesh, field: np.ndarray, labels: np.ndarray, where: np.ndarray, op
         if not len(crossed):
             break
         where[ef[crossed].ravel()] = True
+    return res, part, where, idx, used
+
+
+def cut_where(mesh, field: np.ndarray, labels: np.ndarray, where: np.ndarray, options: dict):
+    """A cut by the field on the faces ``where``, the other faces whole with their ``labels``:
+    a ``relupipe.cut.CutResult`` of the whole mesh, and the faces cut. ``where`` grows over
+    every edge to the other faces that the field's cut puts a point on, so the parts meet.
+    The keys of the new points (``vertex_key``) name the cut part's edges and faces."""
+    from relupipe.cut import CutResult
+    from relupipe.mesh import Mesh
+
+    n = mesh.n_vertices
+    res, _, where, idx, used = cut_part(mesh, field, where, options)
     sub = res.mesh
     kind = np.asarray(res.vertex_kind)
     new = np.flatnonzero(kind != 0)
@@ -184,6 +199,8 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
         p = mesh.vertices[vb]
         centre = p.mean(axis=0)
         lam, vec = np.linalg.eigh((p - centre).T @ (p - centre) / len(p))
+        if lam[0] <= (1e-3 * mesh.mean_edge_length) ** 2:  # planar already
+            continue
         if lam[1] < (0.1 * mesh.mean_edge_length) ** 2:  # a straight line: the plane holds the normals too
             normal = np.cross(vec[:, 2], mesh.vertex_normals[vb].sum(axis=0))
             normal /= max(np.linalg.norm(normal), 1e-300)
@@ -211,19 +228,24 @@ def apply_bands(field: np.ndarray, bands: list[Band]) -> np.ndarray:
     return out
 
 
-def score_bands(mesh, cut_of, base, bands: list[Band]) -> np.ndarray:
-    """(K, 2) fidelity change and RMS change (over the diagonal) of each band applied alone:
-    ``cut_of(bands, where)`` cuts the mesh with those bands on the faces ``where`` (and
-    returns the faces it cut), ``base(where)`` is the input's cut there."""
+def score_bands(mesh, field: np.ndarray, labels: np.ndarray, bands: list[Band], options: dict,
+                has_field: bool) -> np.ndarray:
+    """(K, 2) fidelity change and RMS change (over the diagonal) of each band applied alone, on
+    the faces its band touches (cut as a part: the cut of a face depends on its own corners)."""
+    from relupipe.cut import cut_by_labels
+
     out = np.zeros((len(bands), 2))
     normals = mesh.face_normals
     for k, band in enumerate(bands):
         at = np.zeros(mesh.n_vertices, dtype=bool)
         at[band.vertices] = True
-        after, near = cut_of([band], at[mesh.faces].any(axis=1))
-        before = base(near)
-        fb = _fidelity_and_rms(before, normals, band.la, band.lb, near)
-        fa = _fidelity_and_rms(after, normals, band.la, band.lb, near)
+        after, part, where, idx, _ = cut_part(mesh, apply_bands(field, [band]), at[mesh.faces].any(axis=1), options)
+        if has_field:  # the input's own cut of those faces
+            before = cut_part(mesh, field, where, options, grow=False)[0]
+        else:  # the labels, whole faces
+            before = cut_by_labels(part, labels[idx])
+        fb = _fidelity_and_rms(before, normals[idx], band.la, band.lb)
+        fa = _fidelity_and_rms(after, normals[idx], band.la, band.lb)
         out[k] = [(fa[0] - fb[0]) / mesh.area, (fa[1] - fb[1]) / mesh.bbox_diagonal]
     return out
 
@@ -239,7 +261,7 @@ class Straighten(Stage):
         from plugins.initializers.labels import field_from_labels
         from plugins.stages.boundaries import adopt_cut
         from relupipe.charts import chart_graph, labeling_metrics
-        from relupipe.cut import cut_by_field, cut_by_labels
+        from relupipe.cut import cut_by_field
         from relupipe.errors import StageError
 
         cfg = self.config
@@ -267,27 +289,18 @@ class Straighten(Stage):
             state.metrics[self.name] = report
             return
 
-        def cut_of(bands, where):
-            return cut_where(mesh, apply_bands(field, bands), labels, where, options)
-
-        if has_field:  # the input's own cut there
-            def base(where):
-                return cut_where(mesh, field, labels, where, options)[0]
-        else:  # the labels, whole faces
-            whole = cut_by_labels(mesh, labels)
-
-            def base(where):
-                return whole
-
         bands = boundary_bands(mesh, labels, chart_graph(mesh, labels), cfg.rings)
-        score = score_bands(mesh, cut_of, base, bands)
+        score = score_bands(mesh, field, labels, bands, options, has_field)
         dfid, drms = score[:, 0], score[:, 1]
         good = (drms < 0) & (-dfid <= cfg.max_cost * -drms)
         order = np.argsort(dfid / np.minimum(drms, -1e-300))  # least fidelity per planarity first
         chosen = [bands[k] for k in order if good[k]]
         report.update(tried=len(bands), accepted=len(chosen))
 
+        n_cuts = [0]
+
         def attempt(bands):
+            n_cuts[0] += 1
             f = apply_bands(field, bands)
             if has_field:  # the field is unchanged away from the bands: so is its cut
                 res = cut_by_field(mesh, f, **options)
@@ -300,18 +313,25 @@ class Straighten(Stage):
                     and len(graph.boundaries) == len(graph0.boundaries))
             return (f, res, graph) if graph.valid and same and res.nonconforming_edges == 0 else None
 
-        kept = None
-        rounds = 0
-        while chosen and rounds < cfg.max_rounds:
-            rounds += 1
-            kept = attempt(chosen)
-            if kept is not None:
-                break
-            if rounds == 1:  # drop the bands that break the labeling alone
-                chosen = [band for band in chosen if attempt([band]) is not None]
-            else:
-                chosen = chosen[:len(chosen) // 2]  # the better half, by fidelity per planarity
-        report.update(rounds=rounds, straightened=len(chosen) if kept else 0)
+        last = [None]  # the cut of the last set found valid: the set grow returns
+
+        def grow(kept: list, more: list) -> list:
+            """``kept`` and as many of ``more`` as keep the cut valid, in order: all at once, or
+            each half in turn (a few cuts per band that breaks it)."""
+            if not more:
+                return kept
+            res = attempt(kept + more)
+            if res is not None:
+                last[0] = res
+                return kept + more
+            if len(more) == 1:
+                return kept
+            kept = grow(kept, more[:len(more) // 2])
+            return grow(kept, more[len(more) // 2:])
+
+        chosen = grow([], chosen)
+        kept = last[0]
+        report.update(cuts=n_cuts[0], straightened=len(chosen))
         if kept is not None:
             f, res, graph = kept
             m1 = labeling_metrics(res.mesh, res.mesh.face_attributes["label"], graph)
