@@ -13,9 +13,10 @@ description: >
   losses (normal fidelity, feature-aware smoothness, per-component boundary planarity) moves
   the boundaries inside triangles; the exact argmax boundaries cut the mesh; an invalid cut is
   patched locally (field_repair), and a last repair falls back to face labels if it must.
-  Then straighten moves each boundary of the kept labeling onto its least-squares plane (the
-  field near it set to the plane's distance, cut inside triangles) where that costs at most
-  0.2 fidelity per unit of boundary RMS gained and the labeling stays valid.
+  Then straighten moves each boundary of the kept labeling onto a plane (its least-squares
+  plane, or the one through its two corners; the field near it set to the plane's distance,
+  cut inside triangles) where that costs at most 0.15 fidelity per unit of boundary RMS
+  gained and the labeling stays valid.
   Every option is scale-free (bbox diagonal, edge-weight sums), none is tuned per mesh.
 vars:
   input: samples/lblock.obj
@@ -58,8 +59,7 @@ stages:
       - type: repair
         name: repair_final
       - type: charts
-  - type: straighten  # each boundary onto its plane where that costs at most 0.2 fidelity per unit RMS
-    max_cost: 0.2
+  - type: straighten  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS
   - type: charts
   - type: polycube
   - type: render

@@ -46,10 +46,11 @@ def test_zig_zag_boundaries_become_planar_and_the_labeling_stays_valid(sphere, t
     assert after["valid"]
     assert (after["n_charts"], after["n_boundaries"]) == (before["n_charts"], before["n_boundaries"])
     # the sphere's boundaries x = y & co. are planes; the fidelity given up is at most max_cost
-    # (0.05) per unit of the boundaries' RMS sum gained
-    assert after["planarity_rms_mean"] < 0.25 * before["planarity_rms_mean"]
+    # per unit of the boundaries' RMS sum gained
+    # (the planes through each boundary's two corners: least-squares planes alone leave 0.12 of it)
+    assert after["planarity_rms_mean"] < 0.08 * before["planarity_rms_mean"]
     gained = (before["planarity_rms_mean"] - after["planarity_rms_mean"]) * before["n_boundaries"]
-    assert 0 <= before["fidelity"] - after["fidelity"] <= 0.05 * gained
+    assert 0 <= before["fidelity"] - after["fidelity"] <= StraightenConfig().max_cost * gained
     assert report["planarity_after"] == pytest.approx(after["planarity_rms_mean"])
     # the boundaries now run inside triangles, and the cut is closed with the sphere's area
     assert np.count_nonzero(cut.vertex_attributes["kind"] == 1) > 0

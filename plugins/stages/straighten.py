@@ -3,10 +3,13 @@
 A valid labeling's boundaries follow where the normal turns from one axis to the next, or
 the mesh edges of a per-face labeling: on an organic shape they wander. For each boundary
 component between charts A and B (of the per-face labels' chart graph), the field in a band
-of ``rings`` vertex rings on both sides is set to the signed distance to the plane fitted
-to the boundary's points (channel A minus channel B = 2 h, h the distance over the band's
-width, clipped to [-1, 1]; the other channels -1), so the field's cut there is the plane's
-section, straight inside the triangles. The band holds only vertices of A and B (not those
+of ``rings`` vertex rings on both sides is set to the signed distance to a plane (channel A
+minus channel B = 2 h, h the distance over the band's width, clipped to [-1, 1]; the other
+channels -1), so the field's cut there is the plane's section, straight inside the
+triangles. Two planes are tried: the least-squares plane of the boundary's points and, for a
+boundary between two corners, the plane through both corners that fits the rest best (the
+band stops short of the corners, so only that one keeps the whole boundary planar); the
+cheaper one is used. The band holds only vertices of A and B (not those
 at a corner); a boundary already planar (RMS under 0.1% of the mean edge) is left alone;
 where the plane leaves the band, the band is widened by ``rings`` rings up to three
 times, and a boundary whose plane leaves even that is not tried.
@@ -41,7 +44,7 @@ class StraightenConfig(StageConfig):
     rings: int = Field(2, ge=1, le=6, description="band half-width in vertex rings (widened by as many up to 3 "
                                                   "times when the plane leaves the band); the plane's distance "
                                                   "is scaled by the band's rings times the mean edge length")
-    max_cost: float = Field(0.05, ge=0, description="fidelity given up per unit of boundary RMS (over the bbox "
+    max_cost: float = Field(0.15, ge=0, description="fidelity given up per unit of boundary RMS (over the bbox "
                                                     "diagonal) gained, at most, for a boundary to be straightened")
     snap: float = Field(0.05, ge=0, le=0.2, description="edge points closer than this fraction of their edge to a "
                                                         "vertex become that vertex (at least the cut options' snap): "
@@ -206,11 +209,21 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
             normal /= max(np.linalg.norm(normal), 1e-300)
         else:
             normal = vec[:, 0]
-        for r in range(rings, widen * rings + 1, rings):
-            band = band_of(b, vb, normal, centre, r)
-            if band is not None:
-                bands.append(band)
-                break
+        planes = [(normal, centre)]
+        if not B.closed[b]:  # also the plane through both ends (corners) that fits the rest best
+            t = p[-1] - p[0]
+            t /= max(np.linalg.norm(t), 1e-300)
+            q = (p - p[0]) - np.outer((p - p[0]) @ t, t)
+            w, u = np.linalg.eigh(q.T @ q)
+            u = u[:, np.argsort(np.abs(u.T @ t))[:2]]  # the two directions across the chord
+            n2 = u[:, np.argmin(np.einsum("ij,jk,ik->i", u.T, q.T @ q, u.T))]
+            planes.append((n2, p[0]))
+        for n_, c_ in planes:
+            for r in range(rings, widen * rings + 1, rings):
+                band = band_of(b, vb, n_, c_, r)
+                if band is not None:
+                    bands.append(band)
+                    break
     return bands
 
 
@@ -294,7 +307,12 @@ class Straighten(Stage):
         dfid, drms = score[:, 0], score[:, 1]
         good = (drms < 0) & (-dfid <= cfg.max_cost * -drms)
         order = np.argsort(dfid / np.minimum(drms, -1e-300))  # least fidelity per planarity first
-        chosen = [bands[k] for k in order if good[k]]
+        seen: set[int] = set()  # one plane per boundary: the first (cheapest) one
+        chosen = []
+        for k in order:
+            if good[k] and bands[k].index not in seen:
+                seen.add(bands[k].index)
+                chosen.append(bands[k])
         report.update(tried=len(bands), accepted=len(chosen))
 
         n_cuts = [0]
