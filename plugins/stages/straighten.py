@@ -24,7 +24,8 @@ same charts and boundaries; if it is not, each half is tried in turn (then each 
 in order of fidelity per planarity, so every boundary that does not break the labeling is kept
 at a few cuts per one that does. With none left, the input stays.
 
-With a field, its cut is redone whole (the field is unchanged away from the bands). Without
+With a field, the whole mesh is cut again (the field is unchanged away from the bands; the
+larger ``snap`` there only moves boundary points that were within it of a vertex). Without
 one (a labeling cut along its edges) the bands start from the labels' tie field, and only the
 faces they touch are cut (``cut_where``): the other faces keep their labels exactly, since a
 tie field loses one-face-wide strips; ``field`` stays unset, as no field's cut is the result.
@@ -320,7 +321,7 @@ class Straighten(Stage):
         def attempt(bands):
             n_cuts[0] += 1
             f = apply_bands(field, bands)
-            if has_field:  # the field is unchanged away from the bands: so is its cut
+            if has_field:  # the field is unchanged away from the bands
                 res = cut_by_field(mesh, f, **options)
             else:  # away from the bands the labels stay exact (a tie field loses one-face strips)
                 at = np.zeros(mesh.n_vertices, dtype=bool)
