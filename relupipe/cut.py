@@ -98,13 +98,13 @@ def cut_by_field(mesh: Mesh, field: np.ndarray, tie_break: float = 1e-9, retries
     for attempt in range(max(1, retries)):
         res = _cut_by_field(mesh, field, tie_break, attempt, snap, snap_value)
         res.attempts = attempt + 1
-        res.nonconforming_edges = _nonconforming(mesh, res.mesh)
+        res.nonconforming_edges = count_nonconforming(mesh, res.mesh)
         if res.nonconforming_edges == 0 or tie_break <= 0:
             break
     return res
 
 
-def _nonconforming(mesh: Mesh, cut: Mesh) -> int:
+def count_nonconforming(mesh: Mesh, cut: Mesh) -> int:
     """Cut edges not shared by exactly two faces (closed input), or by more than two (open)."""
     counts = cut.edge_counts
     if mesh.is_closed:

@@ -108,11 +108,12 @@ def cut_where(mesh, field: np.ndarray, labels: np.ndarray, where: np.ndarray, op
     a ``relupipe.cut.CutResult`` of the whole mesh, and the faces cut. ``where`` grows over
     every edge to the other faces that the field's cut puts a point on, so the parts meet.
     The keys of the new points (``vertex_key``) name the cut part's edges and faces."""
-    from relupipe.cut import CutResult
+    from relupipe.cut import CutResult, count_nonconforming, cut_by_labels
     from relupipe.mesh import Mesh
 
     n = mesh.n_vertices
     res, _, where, idx, used = cut_part(mesh, field, where, options)
+    whole = cut_by_labels(mesh, labels)  # the faces left whole, and the mesh vertices' keys
     sub = res.mesh
     kind = np.asarray(res.vertex_kind)
     new = np.flatnonzero(kind != 0)
@@ -126,18 +127,13 @@ def cut_where(mesh, field: np.ndarray, labels: np.ndarray, where: np.ndarray, op
     cut = Mesh(np.concatenate([mesh.vertices, sub.vertices[new]]), faces,
                vertex_attributes={"kind": np.concatenate([np.zeros(n, np.int64), kind[new]])},
                face_attributes={"label": label, "parent": parent}, name=f"{mesh.name}_cut")
-    face_labels = labels.copy()
+    face_labels = whole.face_labels
     face_labels[idx] = res.face_labels
-    region_area = np.zeros((mesh.n_faces, res.region_area.shape[1]))
-    region_area[rest, labels[rest]] = mesh.face_areas[rest]
+    region_area = whole.region_area
     region_area[idx] = res.region_area
-    key = np.concatenate([np.stack([np.zeros(n, np.int64), np.arange(n)] + [-np.ones(n, np.int64)] * 3, axis=1),
-                          res.vertex_key[new]])
-    counts = cut.edge_counts
-    bad = int(np.count_nonzero(counts != 2 if mesh.is_closed else counts > 2))
+    key = np.concatenate([whole.vertex_key, res.vertex_key[new]])
     return CutResult(mesh=cut, vertex_kind=key[:, 0], vertex_key=key, face_labels=face_labels,
-                     region_area=region_area, nonconforming_edges=bad), where
-
+                     region_area=region_area, nonconforming_edges=count_nonconforming(mesh, cut)), where
 
 @dataclass
 class Band:
@@ -153,30 +149,20 @@ class Band:
 def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) -> list[Band]:
     """One band per boundary whose plane stays inside it (see the module docstring); a band
     the plane leaves is widened by ``rings`` rings at a time, up to ``widen`` times as wide."""
-    import scipy.sparse as sp
+    from plugins.stages.repair import ring_grow
 
-    F, V = mesh.n_faces, mesh.n_vertices
+    V = mesh.n_vertices
     fc = graph.face_chart
-    vf = sp.csr_matrix((np.ones(3 * F), (mesh.faces.ravel(), np.repeat(np.arange(F), 3))), shape=(V, F))
     # charts each vertex touches: count of distinct (vertex, chart) pairs
     keys = np.unique(mesh.faces.ravel().astype(np.int64) * (fc.max() + 1) + np.repeat(fc, 3))
     n_touch = np.bincount(keys // (fc.max() + 1), minlength=V)
     B = graph.boundaries
 
-    def band_of(b: int, vb: np.ndarray, normal: np.ndarray, centre: np.ndarray, r: int) -> Band | None:
-        ca, cb = B.charts[b]
-        in_a, in_b = fc == ca, fc == cb
-        touch_a = np.zeros(V, dtype=bool)
-        touch_a[mesh.faces[in_a].ravel()] = True
-        touch_b = np.zeros(V, dtype=bool)
-        touch_b[mesh.faces[in_b].ravel()] = True
+    def band_of(b, vb, normal, centre, r, touch_a, touch_b, seeds, allowed) -> Band | None:
+        near = np.zeros(mesh.n_faces, dtype=bool)
+        near[ring_grow(mesh, seeds, allowed, r)] = True
         mark = np.zeros(V, dtype=bool)
-        mark[vb] = True
-        near = np.zeros(F, dtype=bool)
-        for _ in range(r):
-            near = (vf.T @ mark > 0) & (in_a | in_b)
-            mark = np.zeros(V, dtype=bool)
-            mark[mesh.faces[near].ravel()] = True
+        mark[mesh.faces[near].ravel()] = True
         mark &= (touch_a.astype(np.int64) + touch_b) == n_touch
         band = np.flatnonzero(mark)
         if not len(band):
@@ -188,7 +174,7 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
         h = np.clip(d / (r * mesh.mean_edge_length), -1.0, 1.0)
         # the band's rim (vertices also on faces outside it) must stay on its own side
         rim = np.zeros(V, dtype=bool)
-        rim[mesh.faces[(vf.T @ mark > 0) & ~near].ravel()] = True
+        rim[mesh.faces[mark[mesh.faces].any(axis=1) & ~near].ravel()] = True
         on_rim = rim[band] & (side != 0)
         if np.any(np.sign(h[on_rim]) != side[on_rim]):
             return None
@@ -219,9 +205,18 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
             u = u[:, np.argsort(np.abs(u.T @ t))[:2]]  # the two directions across the chord
             n2 = u[:, np.argmin(np.einsum("ij,jk,ik->i", u.T, q.T @ q, u.T))]
             planes.append((n2, p[0]))
+        ca, cb = B.charts[b]
+        touch_a = np.zeros(V, dtype=bool)
+        touch_a[mesh.faces[fc == ca].ravel()] = True
+        touch_b = np.zeros(V, dtype=bool)
+        touch_b[mesh.faces[fc == cb].ravel()] = True
+        at = np.zeros(V, dtype=bool)
+        at[vb] = True
+        seeds = np.flatnonzero(at[mesh.faces].any(axis=1))
+        allowed = (fc == ca) | (fc == cb)
         for n_, c_ in planes:
             for r in range(rings, widen * rings + 1, rings):
-                band = band_of(b, vb, n_, c_, r)
+                band = band_of(b, vb, n_, c_, r, touch_a, touch_b, seeds, allowed)
                 if band is not None:
                     bands.append(band)
                     break
@@ -316,10 +311,12 @@ class Straighten(Stage):
                 chosen.append(bands[k])
         report.update(tried=len(bands), accepted=len(chosen))
 
-        n_cuts = [0]
+        n_cuts = 0
+        last = None  # the cut of the last set found valid: the set grow returns
 
         def attempt(bands):
-            n_cuts[0] += 1
+            nonlocal n_cuts
+            n_cuts += 1
             f = apply_bands(field, bands)
             if has_field:  # the field is unchanged away from the bands
                 res = cut_by_field(mesh, f, **options)
@@ -332,16 +329,15 @@ class Straighten(Stage):
                     and len(graph.boundaries) == len(graph0.boundaries))
             return (f, res, graph) if graph.valid and same and res.nonconforming_edges == 0 else None
 
-        last = [None]  # the cut of the last set found valid: the set grow returns
-
         def grow(kept: list, more: list) -> list:
             """``kept`` and as many of ``more`` as keep the cut valid, in order: all at once, or
             each half in turn (a few cuts per band that breaks it)."""
+            nonlocal last
             if not more:
                 return kept
             res = attempt(kept + more)
             if res is not None:
-                last[0] = res
+                last = res
                 return kept + more
             if len(more) == 1:
                 return kept
@@ -349,10 +345,9 @@ class Straighten(Stage):
             return grow(kept, more[len(more) // 2:])
 
         chosen = grow([], chosen)
-        kept = last[0]
-        report.update(cuts=n_cuts[0], straightened=len(chosen))
-        if kept is not None:
-            f, res, graph = kept
+        report.update(cuts=n_cuts, straightened=len(chosen))
+        if last is not None:
+            f, res, graph = last
             m1 = labeling_metrics(res.mesh, res.mesh.face_attributes["label"], graph)
             report.update(fidelity_after=m1["fidelity"], planarity_after=m1["planarity_rms_mean"])
             if has_field:  # without one, the cut is no field's: the labels' away from the bands
