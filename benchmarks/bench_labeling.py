@@ -11,7 +11,7 @@ the polycube map over its non-degenerate triangles with the number of collapsed 
 
 Metrics come from each run's ``metrics.json`` (the ``charts`` stage's numbers when the
 pipeline has one); when a pipeline has no charts stage, they are computed here from the
-run's ``surface.ply`` + ``labels.txt`` with ``relupipe.charts.labeling_metrics`` (marked
+run's ``surface.ply`` + ``labels.txt`` with ``relupipe.polycube.charts.labeling_metrics`` (marked
 ``*``: face-labeling planarity, along mesh edges).
 
     python benchmarks/bench_labeling.py [--meshes DIR] [--pipelines a.yaml b.yaml] [--out DIR]
@@ -79,8 +79,8 @@ def summarize(run_dir: Path) -> dict:
     if row["valid"] is None and (run_dir / "labels.txt").exists() and (run_dir / "surface.ply").exists():
         import numpy as np
 
-        from relupipe.charts import labeling_metrics
-        from relupipe.io import read_mesh
+        from relupipe.polycube.charts import labeling_metrics
+        from relupipe.mesh.io import read_mesh
 
         mesh = read_mesh(run_dir / "surface.ply")
         labels = np.loadtxt(run_dir / "labels.txt", dtype=np.int64).reshape(-1)

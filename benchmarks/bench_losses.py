@@ -110,7 +110,7 @@ def geodesic_sphere(n: int):
     """Class-I geodesic sphere: each icosahedron face split into n^2 triangles (20 n^2 faces)."""
     import numpy as np
 
-    from relupipe.generators import icosphere
+    from relupipe.mesh.generators import icosphere
     from relupipe.mesh import Mesh
 
     base = icosphere(subdivisions=0)
@@ -158,7 +158,7 @@ def run_case(faces: int, loss: str, device: str, runs: int, threads: int | None,
     from plugins.stages.optimize import OptimizeConfig
     from relupipe.loss import LossContext, LossSpec
     from relupipe.state import LABEL_AXES, Pins
-    from relupipe.tensors import MeshTensors
+    from relupipe.optim.tensors import MeshTensors
 
     if threads:
         torch.set_num_threads(threads)

@@ -56,7 +56,7 @@ from urllib.parse import quote
 
 from .errors import PipelineError, RelupipeError
 
-#: Mesh file extensions a batch picks up when ``relupipe.io`` does not publish its own list.
+#: Mesh file extensions a batch picks up when ``relupipe.mesh.io`` does not publish its own list.
 DEFAULT_EXTENSIONS = (".obj", ".ply", ".off", ".stl", ".mesh", ".vtk", ".vtu")
 
 SUMMARY_FIELDS = ("input", "run", "status", "error", "seconds")
@@ -80,7 +80,7 @@ METRIC_SKIP = ("run", "timing_s", "files")
 def supported_extensions() -> tuple[str, ...]:
     """The I/O module's list of readable extensions when it has one, else the default."""
     try:
-        from . import io as mesh_io  # the I/O engineer's module, when present
+        from relupipe.mesh import io as mesh_io  # the I/O engineer's module, when present
     except Exception:  # absent or broken: a batch still runs on the default list
         return DEFAULT_EXTENSIONS
     for attr in ("READ_FORMATS", "SUPPORTED_EXTENSIONS", "EXTENSIONS", "supported_extensions"):

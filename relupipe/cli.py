@@ -265,7 +265,7 @@ def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeo
 @guarded
 def show(run_dir):
     """Open a run's result (labelled mesh, boundaries, pins, polycube) in Open3D's viewer."""
-    from .viewer import show as show_run
+    from .render.viewer import show as show_run
 
     show_run(run_dir)
 

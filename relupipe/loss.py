@@ -79,7 +79,7 @@ class LossSpec(StageConfig):
 class LossContext:
     """What a loss may look at besides the field."""
 
-    mesh: Any  # relupipe.tensors.MeshTensors
+    mesh: Any  # relupipe.optim.tensors.MeshTensors
     beta: float = 1.0
     progress: float = 0.0  # 0 at the first step, 1 at the last
     step: int = 0

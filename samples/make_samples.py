@@ -1,9 +1,9 @@
 """Regenerate the bundled sample meshes: ``python samples/make_samples.py``.
 
 * ``lblock.obj``: 3D L-shaped extrusion (2 x 2 x 1 cubes minus one), 898 vertices, 1,792
-  uniform triangles, closed and outward (``relupipe.generators.lblock``);
+  uniform triangles, closed and outward (``relupipe.mesh.generators.lblock``);
 * ``stepblock.obj``: box with a step (3 x 2 x 2 cubes minus the top layer's last column),
-  752 vertices, 1,500 triangles (``relupipe.generators.stepblock``).
+  752 vertices, 1,500 triangles (``relupipe.mesh.generators.stepblock``).
 
 ``tests/test_io.py`` checks that the committed files match what the generators make.
 """
@@ -16,8 +16,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from relupipe.generators import SAMPLES  # noqa: E402
-from relupipe.io import write_mesh  # noqa: E402
+from relupipe.mesh.generators import SAMPLES  # noqa: E402
+from relupipe.mesh.io import write_mesh  # noqa: E402
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""boundaries stage and relupipe.cut: exact argmax boundaries, conforming cut mesh."""
+"""boundaries stage and relupipe.field.cut: exact argmax boundaries, conforming cut mesh."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from conftest import shared_mesh
-from relupipe.charts import boundary_planarity, chart_graph
-from relupipe.cut import cut_by_field, tie_offsets
-from relupipe.generators import icosphere
-from relupipe.io import read_mesh
+from relupipe.polycube.charts import boundary_planarity, chart_graph
+from relupipe.field.cut import cut_by_field, tie_offsets
+from relupipe.mesh.generators import icosphere
+from relupipe.mesh.io import read_mesh
 from relupipe.mesh import Mesh
 from relupipe.state import State
 from plugins.stages.boundaries import Boundaries
@@ -232,7 +232,7 @@ def test_exports(tmp_path):
 
 def test_region_areas_match_relupipe_field():
     """Two independent clippers agree: the cut's region areas and relupipe.field's."""
-    from relupipe.field import argmax_region_areas
+    from relupipe.field.ops import argmax_region_areas
 
     mesh = icosphere(subdivisions=2)
     rng = np.random.default_rng(11)

@@ -1,4 +1,4 @@
-"""relupipe.charts (chart graph, validity, metrics) and the charts stage."""
+"""relupipe.polycube.charts (chart graph, validity, metrics) and the charts stage."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLES, shared_mesh
-from relupipe.charts import boundary_planarity, chart_graph, corner_validity, labeling_metrics
-from relupipe.generators import icosphere
-from relupipe.io import read_mesh
+from relupipe.polycube.charts import boundary_planarity, chart_graph, corner_validity, labeling_metrics
+from relupipe.mesh.generators import icosphere
+from relupipe.mesh.io import read_mesh
 from relupipe.state import LABEL_AXES, State
 from plugins.stages.charts import Charts
 
@@ -87,7 +87,7 @@ def test_invalid_charts_boundaries_and_fidelity_forms():
 
 
 def test_planarity_of_known_polylines():
-    from relupipe.charts import Boundaries
+    from relupipe.polycube.charts import Boundaries
 
     t = np.linspace(0, 2 * np.pi, 50, endpoint=False)
     circle = np.stack([np.cos(t), np.sin(t), np.zeros_like(t)], axis=1)

@@ -266,8 +266,8 @@ def test_bad_mesh_one_line_error_and_earlier_result_kept(runner, tmp_path, case)
 
 def read_sample_as(path):
     """Write the L-block sample in ``path``'s format (the earlier, good result)."""
-    from relupipe.generators import lblock
-    from relupipe.io import write_mesh
+    from relupipe.mesh.generators import lblock
+    from relupipe.mesh.io import write_mesh
 
     if path.suffix == ".mesh":  # a volume: one tet
         import meshio

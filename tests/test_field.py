@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from relupipe import field as fm
+from relupipe.field import ops as fm
 
 UNIT = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
 TRI = np.array([[0, 1, 2]])
@@ -303,8 +303,8 @@ def test_zero_set_components():
 def test_edge_energy_matches_gathered_differences_and_its_gradient():
     import torch
 
-    from relupipe.field import edge_difference_operator, edge_energy
-    from relupipe.generators import icosphere
+    from relupipe.field.ops import edge_difference_operator, edge_energy
+    from relupipe.mesh.generators import icosphere
 
     m = icosphere(subdivisions=2)
     E = torch.as_tensor(m.edges)

@@ -7,7 +7,7 @@ import pytest
 
 from plugins.stages.boundaries import Boundaries, BoundariesConfig
 from plugins.stages.field_repair import FieldRepair
-from relupipe.charts import chart_graph
+from relupipe.polycube.charts import chart_graph
 from relupipe.mesh import Mesh
 from relupipe.state import State
 
@@ -56,7 +56,7 @@ def test_island_of_the_opposite_label_is_patched_away_and_the_rest_kept(sphere, 
 
 
 def test_the_re_cut_uses_the_boundaries_stage_cut_options(sphere, tmp_path, monkeypatch):
-    import relupipe.cut
+    import relupipe.field.cut
 
     field = coordinate_field(sphere)
     bumped = field.copy()
@@ -67,8 +67,8 @@ def test_the_re_cut_uses_the_boundaries_stage_cut_options(sphere, tmp_path, monk
     Boundaries(BoundariesConfig(write=False, snap=1e-3, snap_value=0.01)).run(state)
     assert state.extras["cut_options"] == {"tie_break": 1e-9, "retries": 3, "snap": 1e-3, "snap_value": 0.01}
     seen = []
-    real = relupipe.cut.cut_by_field
-    monkeypatch.setattr(relupipe.cut, "cut_by_field", lambda *a, **k: seen.append(k) or real(*a, **k))
+    real = relupipe.field.cut.cut_by_field
+    monkeypatch.setattr(relupipe.field.cut, "cut_by_field", lambda *a, **k: seen.append(k) or real(*a, **k))
     state.current_stage = "field_repair"
     FieldRepair(name="field_repair").run(state)
     assert state.metrics["field_repair"]["valid"] and seen

@@ -97,7 +97,7 @@ def test_label_pins_on_chart_borders_agree_with_the_labeling(tmp_path):
 
     from plugins.initializers.labels import field_from_labels
     from plugins.stages.label_pins import LabelPins
-    from relupipe.cut import cut_by_field
+    from relupipe.field.cut import cut_by_field
 
     m = Mesh.from_trimesh(trimesh.creation.box())
     labels = np.argmax(m.face_normals @ LABEL_AXES.T, axis=1)

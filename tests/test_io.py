@@ -10,8 +10,8 @@ import pytest
 
 from conftest import SAMPLES, SHARED_MESHES, shared_mesh, shared_mesh_names
 from relupipe.errors import MeshError
-from relupipe.generators import icosphere, icosphere_level, icosphere_vertex_count, lblock, stepblock
-from relupipe.io import read_mesh, volume_boundary, write_mesh
+from relupipe.mesh.generators import icosphere, icosphere_level, icosphere_vertex_count, lblock, stepblock
+from relupipe.mesh.io import read_mesh, volume_boundary, write_mesh
 from relupipe.mesh import Mesh
 
 

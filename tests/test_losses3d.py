@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from relupipe.generators import icosphere
+from relupipe.mesh.generators import icosphere
 from relupipe.loss import LossContext, LossSpec
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, Pins
-from relupipe.tensors import MeshTensors
+from relupipe.optim.tensors import MeshTensors
 
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():

@@ -150,7 +150,7 @@ def test_hold_sharp_keeps_the_start_on_sharp_edge_vertices(tmp_path):
     """hold_sharp: vertices on sharp edges keep the initial field (like pins); others move."""
     from conftest import ROOT
     from plugins.stages.optimize import sharp_vertices
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     text = """
 name: held

@@ -8,7 +8,7 @@ import torch
 
 from relupipe.loss import LossContext, LossSpec
 from relupipe.mesh import Mesh
-from relupipe.tensors import MeshTensors
+from relupipe.optim.tensors import MeshTensors
 
 
 def _square(n=300, seed=0):
@@ -39,7 +39,7 @@ def test_smoothness_closed_form_any_channels():
 
 
 def test_sigmoid_area_balance_tends_to_exact_fraction():
-    from relupipe.field import positive_area_fraction
+    from relupipe.field.ops import positive_area_fraction
 
     mesh = _square(400)
     f = torch.tensor(mesh.vertices[:, 0] - 0.3 + 0.2 * mesh.vertices[:, 1])
@@ -183,7 +183,7 @@ def test_partition2d_pipeline_meets_the_thesis_goals(tmp_path, domain, one_threa
     assert field.shape == (1000, 1)
     # evaluate2d's 'before' is optimize's initial field: its smoothness is losses.csv's first row
     from plugins.initializers.thesis import ThesisInit
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     surf = read_mesh(out / "surface.ply")
     pins = type("P", (), {"vertices": np.array([p["vertex"] for p in e["pins"].values()]),
@@ -207,7 +207,7 @@ def test_heaviside_raster_matches_exact_area(tmp_path):
     V = st.mesh.vertices
     f = 0.3 - V[:, 0] + 0.1 * V[:, 1]
     img, _ = rasterize_heaviside(st.mesh, f, 200)
-    from relupipe.field import positive_area_fraction
+    from relupipe.field.ops import positive_area_fraction
 
     inside = np.isfinite(img)
     assert abs(inside.mean() - st.mesh.area) < 0.02  # outside the notch is blank

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from relupipe.errors import RelupipeError
-from relupipe.generators import icosphere
+from relupipe.mesh.generators import icosphere
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, LABEL_NAMES, State
 from plugins.stages.pins import PinsStage, principal_axes
@@ -86,7 +86,7 @@ def test_errors(tmp_path):
 
 
 def test_box_pins_are_face_centres_not_a_shared_corner(tmp_path):
-    from relupipe.generators import lblock
+    from relupipe.mesh.generators import lblock
 
     mesh = lblock()
     state = _run(mesh, tmp_path, method="bbox")  # pca axes of an L are its diagonals
@@ -103,7 +103,7 @@ def test_box_pins_are_face_centres_not_a_shared_corner(tmp_path):
 
 def test_twelve_triangle_cube_gets_six_distinct_pins(tmp_path):
     from conftest import shared_mesh
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     state = _run(read_mesh(shared_mesh("cad_unit_cube.stl")), tmp_path, method="pca")
     assert len(set(state.pins.vertices.tolist())) == 6

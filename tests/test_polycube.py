@@ -16,7 +16,7 @@ from plugins.stages.polycube import (
     polycube_metrics,
     singular_values_2x2,
 )
-from relupipe.charts import face_charts as chart_ids_and_count
+from relupipe.polycube.charts import face_charts as chart_ids_and_count
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
 
@@ -31,7 +31,7 @@ def coordinate_field(V):
 
 def icosphere_cut(level: int) -> Mesh:
     """Icosphere cut along the exact boundaries of the coordinate field (6 charts)."""
-    from relupipe.cut import cut_by_field
+    from relupipe.field.cut import cut_by_field
 
     m = Mesh.from_trimesh(trimesh.creation.icosphere(level))
     return cut_by_field(m, coordinate_field(m.vertices)).mesh
@@ -169,7 +169,7 @@ def test_icosphere_face_argmax_labeling_no_flips_degenerate_only_where_forced():
 
 
 def test_unit_cube_is_its_own_polycube():
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     m = read_mesh(shared_mesh("cad_unit_cube.stl"))
     labels = argmax_labels(m)
@@ -181,7 +181,7 @@ def test_unit_cube_is_its_own_polycube():
 
 
 def test_mambo_b0_polycube_flat_and_flip_free():
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     m = read_mesh(shared_mesh("cad_mambo_B0_surface.obj"))
     assert m.n_faces == 19964
@@ -211,7 +211,7 @@ def test_invalid_labeling_with_opposite_neighbours_still_planar():
 
 # --- the stage -----------------------------------------------------------------------------
 def test_stage_on_a_cut_mesh_writes_polycube_obj_with_the_same_faces(tmp_path):
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     cut = icosphere_cut(2)
     cut.face_attributes["chart"] = face_charts(cut, cut.face_attributes["label"])

@@ -8,7 +8,7 @@ import trimesh
 from click.testing import CliRunner
 
 from plugins.stages import render as R
-from relupipe.colors import LABEL_COLORS
+from relupipe.render.colors import LABEL_COLORS
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
 
@@ -156,7 +156,7 @@ def test_named_backend_failure_is_a_stage_error(monkeypatch):
 def make_run(tmp_path):
     from plugins.stages.polycube import Polycube, write_obj
     from relupipe.atomic import write_json, write_lines
-    from relupipe.io import write_mesh
+    from relupipe.mesh.io import write_mesh
 
     m, labels, _ = sphere_scene(1)
     write_mesh(m, tmp_path / "surface.ply")
@@ -188,7 +188,7 @@ def test_show_reports_a_missing_run_folder(tmp_path):
 
 
 def test_viewer_loads_what_it_shows(tmp_path):
-    from relupipe.viewer import geometries, load_run
+    from relupipe.render.viewer import geometries, load_run
 
     m, labels = make_run(tmp_path)
     view = load_run(tmp_path)

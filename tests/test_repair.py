@@ -155,7 +155,7 @@ def test_subdivided_spot_graph_cut_is_repaired(tmp_path):
     from conftest import shared_mesh
     from plugins.stages.graphcut import graphcut_labels
     from plugins.stages.subdivide import Subdivide, SubdivideConfig
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     state = State(out_dir=tmp_path)
     state.mesh = read_mesh(shared_mesh("org_spot.obj"))
@@ -190,7 +190,7 @@ def test_chart_too_large_to_merge_is_relabeled_by_graph_cut(sphere):
 
 def noisy_sphere(noise: float = 0.02, seed: int = 1) -> Mesh:
     """An icosphere (5,120 faces) with radial noise: graph cut leaves ~140 charts, most invalid."""
-    from relupipe.generators import icosphere
+    from relupipe.mesh.generators import icosphere
 
     s = icosphere(1000)
     r = 1.0 + noise * np.random.default_rng(seed).standard_normal((len(s.vertices), 1))
@@ -200,7 +200,7 @@ def noisy_sphere(noise: float = 0.02, seed: int = 1) -> Mesh:
 def test_recut_is_kept_when_it_fits_the_normals_better(tmp_path):
     from plugins.stages.graphcut import graphcut_labels
     from plugins.stages.repair import RepairConfig, repair_with_schedule
-    from relupipe.charts import label_fidelity
+    from relupipe.polycube.charts import label_fidelity
 
     m = noisy_sphere()
     labels = graphcut_labels(m)
@@ -220,7 +220,7 @@ def test_recut_stops_without_progress_and_the_repair_stays(tmp_path):
 
     from plugins.stages.graphcut import graphcut_labels
     from plugins.stages.repair import RepairConfig, penalized_graphcut, repair_with_schedule
-    from relupipe.generators import lblock
+    from relupipe.mesh.generators import lblock
 
     b = lblock()
     m = Mesh(b.vertices @ Rotation.from_euler("x", 45, degrees=True).as_matrix().T, b.faces)
@@ -236,7 +236,7 @@ def test_recut_stops_without_progress_and_the_repair_stays(tmp_path):
 
 def test_restore_charts_puts_a_better_fitting_chart_back(sphere):
     from plugins.stages.repair import restore_charts
-    from relupipe.charts import label_fidelity
+    from relupipe.polycube.charts import label_fidelity
 
     labels = centroid_labels(sphere)
     worse = labels.copy()
@@ -257,8 +257,8 @@ def test_octopus_recut_keeps_the_tentacles(tmp_path):
     from conftest import shared_mesh
     from plugins.stages.graphcut import graphcut_labels
     from plugins.stages.repair import RepairConfig, repair_with_schedule
-    from relupipe.charts import label_fidelity
-    from relupipe.io import read_mesh
+    from relupipe.polycube.charts import label_fidelity
+    from relupipe.mesh.io import read_mesh
 
     m = read_mesh(shared_mesh("tet_octopus_low.mesh"))
     labels = graphcut_labels(m)

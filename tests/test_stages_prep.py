@@ -13,10 +13,10 @@ from plugins.stages.icosphere import Icosphere, IcosphereConfig
 from plugins.stages.load import Load, LoadConfig
 from plugins.stages.remesh import Remesh, RemeshConfig
 from plugins.stages.subdivide import Subdivide, SubdivideConfig
-from relupipe.colors import LABEL_COLORS
+from relupipe.render.colors import LABEL_COLORS
 from relupipe.errors import StageError
-from relupipe.generators import icosphere, lblock
-from relupipe.io import read_mesh
+from relupipe.mesh.generators import icosphere, lblock
+from relupipe.mesh.io import read_mesh
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
 

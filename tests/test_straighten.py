@@ -7,7 +7,7 @@ import pytest
 
 from plugins.stages.boundaries import Boundaries, BoundariesConfig
 from plugins.stages.straighten import Straighten, StraightenConfig, cut_where
-from relupipe.charts import chart_graph, labeling_metrics
+from relupipe.polycube.charts import chart_graph, labeling_metrics
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
 

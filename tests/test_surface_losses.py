@@ -9,7 +9,7 @@ import torch
 from relupipe.loss import LossContext
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES
-from relupipe.tensors import MeshTensors
+from relupipe.optim.tensors import MeshTensors
 from plugins.losses.component_planarity import ComponentPlanarity, boundary_components
 from plugins.losses.feature_smoothness import FeatureSmoothness
 from plugins.losses.normal_fidelity import NormalFidelity
@@ -129,8 +129,8 @@ def test_labels_initializer_reproduces_labels():
 
 def test_labels_init_with_ties_puts_the_boundary_on_the_labeling_edges():
     """ties=True: the exact argmax boundary of the start field is the labeling's own edges."""
-    from relupipe.cut import cut_by_field
-    from relupipe.generators import lblock
+    from relupipe.field.cut import cut_by_field
+    from relupipe.mesh.generators import lblock
 
     m = lblock()
     labels = np.argmax(m.face_normals @ LABEL_AXES.T, axis=1)
@@ -152,8 +152,8 @@ def test_labels_init_with_ties_puts_the_boundary_on_the_labeling_edges():
 def test_feature_aware_smoothing_rounds_staircases_but_keeps_sharp_edges():
     """feature_aware: values on sharp-edge vertices stay (the L-block's boundaries are all on
     sharp edges, so its labels are reproduced exactly); uniform smoothing moves them."""
-    from relupipe.cut import cut_by_field
-    from relupipe.generators import lblock, icosphere
+    from relupipe.field.cut import cut_by_field
+    from relupipe.mesh.generators import lblock, icosphere
 
     m = lblock()
     labels = np.argmax(m.face_normals @ LABEL_AXES.T, axis=1)

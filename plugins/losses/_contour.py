@@ -44,7 +44,7 @@ from itertools import combinations, permutations
 
 import torch
 
-from relupipe.field import channels_first
+from relupipe.field.ops import channels_first
 
 from ._contour_options import ContourOptions  # noqa: F401  (re-exported)
 

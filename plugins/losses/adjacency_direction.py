@@ -28,7 +28,7 @@ class AdjacencyDirection(ContourLoss):
     def setup(self, ctx) -> None:
         from . import _contour as K
 
-        from relupipe.field import face_gradient_operator
+        from relupipe.field.ops import face_gradient_operator
 
         super().setup(ctx)
         mt = ctx.mesh

@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from relupipe.field import sparse_apply
+from relupipe.field.ops import sparse_apply
 from relupipe.loss import Loss
 from relupipe.stage import StageConfig
 
@@ -32,7 +32,7 @@ class AreaBalance(Loss):
     def setup(self, ctx) -> None:
         import torch
 
-        from relupipe.field import sparse_operator
+        from relupipe.field.ops import sparse_operator
 
         mt = ctx.mesh
         a = mt.face_areas / mt.face_areas.sum()

@@ -40,7 +40,7 @@ class FeatureSmoothness(Loss):
     def __call__(self, field, ctx):
         import torch
 
-        from relupipe.field import edge_difference_operator, edge_energy
+        from relupipe.field.ops import edge_difference_operator, edge_energy
 
         mt = ctx.mesh
         f = field if field.ndim == 2 else field[:, None]

@@ -39,7 +39,7 @@ class GradientAlignment(Loss):
         start: float = Field(0.0, ge=0, lt=1, description="fraction of the run before which the term is off (0 at those steps)")
 
     def setup(self, ctx: LossContext) -> None:
-        from relupipe.field import face_gradient_operator
+        from relupipe.field.ops import face_gradient_operator
 
         m = ctx.mesh
         if "face_gradient_operator" not in m.cache:
@@ -48,7 +48,7 @@ class GradientAlignment(Loss):
     def __call__(self, field, ctx: LossContext):
         import torch
 
-        from relupipe.field import face_crossing_weight, face_crossings, face_gradients
+        from relupipe.field.ops import face_crossing_weight, face_crossings, face_gradients
 
         m = ctx.mesh
         if ctx.progress < self.config.start:

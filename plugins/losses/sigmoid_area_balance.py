@@ -24,7 +24,7 @@ class SigmoidAreaBalance(Loss):
         channel: int = Field(0, ge=0, description="channel of the field to balance")
 
     def setup(self, ctx: LossContext) -> None:
-        from relupipe.field import triangle_samples
+        from relupipe.field.ops import triangle_samples
 
         m = ctx.mesh
         key = ("triangle_samples", self.config.samples)

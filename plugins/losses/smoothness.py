@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from relupipe.field import edge_difference_operator, edge_energy
+from relupipe.field.ops import edge_difference_operator, edge_energy
 from relupipe.loss import Loss, LossContext
 from relupipe.stage import StageConfig
 

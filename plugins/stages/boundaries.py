@@ -28,13 +28,13 @@ class Boundaries(Stage):
     """Cut the mesh along the exact argmax boundaries of the field (or along a face labeling).
 
     With a field (N, C): every triangle is split into the argmax regions of the interpolated
-    field (half-plane clipping ``f_l >= f_k``, ``relupipe.cut.cut_by_field``); split points are
+    field (half-plane clipping ``f_l >= f_k``, ``relupipe.field.cut.cut_by_field``); split points are
     shared by the triangles on both sides, so a closed mesh gives a closed cut mesh of the same
     area. With labels only, the cut mesh is the mesh and boundaries follow its edges.
 
     Writes ``cut_mesh`` (face attributes ``label`` and ``parent``, vertex attribute ``kind``:
     0 mesh vertex, 1 edge point, 2 triple point), ``boundaries``
-    (``relupipe.charts.Boundaries``: one polyline per boundary component between two charts)
+    (``relupipe.polycube.charts.Boundaries``: one polyline per boundary component between two charts)
     and ``labels`` (per face of ``mesh``: the label covering most of its area), and
     ``extras['cut_options']`` (tie_break, retries, snap, snap_value) for later field re-cuts.
     """
@@ -46,8 +46,8 @@ class Boundaries(Stage):
     def run(self, state) -> None:
         import numpy as np
 
-        from relupipe.charts import chart_graph
-        from relupipe.cut import cut_by_field, cut_by_labels
+        from relupipe.polycube.charts import chart_graph
+        from relupipe.field.cut import cut_by_field, cut_by_labels
         from relupipe.errors import StageError
 
         cfg = self.config
@@ -105,7 +105,7 @@ class Boundaries(Stage):
 
 
 def adopt_cut(state, res, graph) -> None:
-    """Make a later re-cut (``relupipe.cut.CutResult`` and its chart graph) the state's cut, as
+    """Make a later re-cut (``relupipe.field.cut.CutResult`` and its chart graph) the state's cut, as
     this stage leaves one; its files are rewritten when this stage wrote them."""
     state.cut_mesh = res.mesh
     state.boundaries = graph.boundaries
@@ -119,8 +119,8 @@ def adopt_cut(state, res, graph) -> None:
 def write_cut(state, cut, boundaries) -> list[str]:
     """cut.ply (label colours), cut_labels.txt, boundaries.obj and boundaries.json."""
     from relupipe.atomic import write_json, write_lines
-    from relupipe.colors import label_colors_u8
-    from relupipe.io import write_mesh
+    from relupipe.render.colors import label_colors_u8
+    from relupipe.mesh.io import write_mesh
 
     labels = cut.face_attributes["label"]
     write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))

@@ -22,9 +22,9 @@ class Charts(Stage):
     """Charts, boundaries, corners and validity of the labeling, with its metrics.
 
     Works on ``cut_mesh`` (its ``label`` face attribute) when there is one, else on ``mesh`` +
-    ``labels`` (``relupipe.charts.chart_graph``); also on ``mesh`` + ``labels`` when a stage
+    ``labels`` (``relupipe.polycube.charts.chart_graph``); also on ``mesh`` + ``labels`` when a stage
     changed ``labels`` after the cut (a repair after ``boundaries``), the cut being stale then. Writes ``cut_mesh.face_attributes['chart']``
-    (or a cut mesh equal to the mesh), ``charts`` (``relupipe.charts.ChartGraph``) and
+    (or a cut mesh equal to the mesh), ``charts`` (``relupipe.polycube.charts.ChartGraph``) and
     ``metrics['charts']``: fidelity (area-weighted mean of n . axis; Evocube's and
     validity-first's unweighted forms), chart / tiny chart / boundary / corner counts,
     validity counts and ``valid``, boundary planarity RMS per boundary component over the
@@ -38,8 +38,8 @@ class Charts(Stage):
     def run(self, state) -> None:
         import numpy as np
 
-        from relupipe.charts import chart_graph, labeling_metrics
-        from relupipe.cut import cut_by_labels
+        from relupipe.polycube.charts import chart_graph, labeling_metrics
+        from relupipe.field.cut import cut_by_labels
         from relupipe.errors import StageError
 
         cfg = self.config
@@ -75,8 +75,8 @@ class Charts(Stage):
         metrics["source"] = source
         if cfg.write:
             from relupipe.atomic import write_json
-            from relupipe.colors import label_colors_u8
-            from relupipe.io import write_mesh
+            from relupipe.render.colors import label_colors_u8
+            from relupipe.mesh.io import write_mesh
 
             write_json(state.path("charts.json"), graph.to_json(cut))
             write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))

@@ -43,7 +43,7 @@ class Evaluate2DConfig(StageConfig):
 
 def gradient_alignment_value(mesh, f: np.ndarray) -> dict:
     """The thesis's gradient alignment (hard crossing test) of a scalar field: sum, pairs, mean."""
-    from relupipe.field import face_crossings, face_gradients
+    from relupipe.field.ops import face_crossings, face_gradients
 
     f = np.asarray(f, dtype=np.float64).reshape(-1)
     g = face_gradients(mesh.vertices[:, :2], mesh.faces, f)
@@ -80,7 +80,7 @@ def sign_components(mesh, f: np.ndarray) -> tuple[int, int, np.ndarray, np.ndarr
 
 def evaluate_partition(mesh, f: np.ndarray, pins=None, named: dict | None = None) -> dict:
     """All metrics of the module docstring for the final field ``f`` (N,) (no 'before')."""
-    from relupipe.field import positive_area_fraction, zero_set_components
+    from relupipe.field.ops import positive_area_fraction, zero_set_components
 
     f = np.asarray(f, dtype=np.float64).reshape(-1)
     V2 = mesh.vertices[:, :2]
@@ -151,7 +151,7 @@ class Evaluate2D(Stage):
             m["initial_zero_set_components"] = evaluate_partition(mesh, f0)["zero_set"]["n_components"]
         state.metrics[self.name] = m
         if cfg.write_mesh:
-            from relupipe.io import write_mesh
+            from relupipe.mesh.io import write_mesh
 
             out = mesh.copy()
             out.vertex_attributes["field"] = f

@@ -27,7 +27,7 @@ class Export(Stage):
     """Write the mesh with its attributes, coloured by face label when labels exist.
 
     ``surface.ply`` holds ``state.mesh`` with every vertex / face attribute, plus per-face
-    properties ``label`` and ``red green blue alpha`` (palette ``relupipe.colors.LABEL_COLORS``)
+    properties ``label`` and ``red green blue alpha`` (palette ``relupipe.render.colors.LABEL_COLORS``)
     when ``state.labels`` is set, and vertex colours by the dominant label around each vertex
     (open3d and other viewers read vertex colours only). ``labels.txt`` has one label per
     face. When the mesh differs from the input mesh (cleaned, remeshed), each input face gets
@@ -43,9 +43,9 @@ class Export(Stage):
         import numpy as np
 
         from relupipe.atomic import write_lines
-        from relupipe.colors import label_colors_u8
+        from relupipe.render.colors import label_colors_u8
         from relupipe.errors import StageError
-        from relupipe.io import write_mesh
+        from relupipe.mesh.io import write_mesh
 
         mesh = state.require("mesh")
         cfg = self.config

@@ -79,8 +79,8 @@ class FieldRepair(Stage):
         from plugins.initializers.labels import field_from_labels
         from plugins.stages.boundaries import adopt_cut
         from plugins.stages.repair import repair_with_schedule
-        from relupipe.charts import chart_graph
-        from relupipe.cut import cut_by_field
+        from relupipe.polycube.charts import chart_graph
+        from relupipe.field.cut import cut_by_field
         from relupipe.errors import StageError
 
         cfg = self.config

@@ -34,7 +34,7 @@ class Icosphere(Stage):
     writes = ("input_mesh", "mesh", "metrics")
 
     def run(self, state) -> None:
-        from relupipe.generators import icosphere, icosphere_level
+        from relupipe.mesh.generators import icosphere, icosphere_level
 
         cfg = self.config
         level = cfg.subdivisions

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from relupipe.charts import face_charts
+from relupipe.polycube.charts import face_charts
 from relupipe.stage import Stage, StageConfig
 
 

@@ -29,7 +29,7 @@ class Load(Stage):
 
     def run(self, state) -> None:
         from relupipe.errors import StageError
-        from relupipe.io import read_mesh
+        from relupipe.mesh.io import read_mesh
 
         path = self.config.path or state.vars.get("input")
         if not path:

@@ -18,7 +18,7 @@ It writes ``state.field`` ((N, C) float64), ``state.labels`` (per-face argmax of
 the face centroid; the boundaries stage refines it), ``field.npy``, ``losses.csv``,
 ``losses.png`` (prefixed ``<stage name>_`` when the stage is not named ``optimize``), and ``state.metrics[<stage name>]``: iterations, seconds, final loss terms,
 whether it stopped early and why, and the evaluation of the result (this stage evaluates; see
-``relupipe.fieldeval``): exact area fraction per channel (argmax regions clipped inside the
+``relupipe.field.evaluate``): exact area fraction per channel (argmax regions clipped inside the
 triangles), boundary smoothness and planarity, field smoothness.
 """
 
@@ -142,7 +142,7 @@ class Optimize(Stage):
         from relupipe import registry
         from relupipe.atomic import write_npy
         from relupipe.loss import LossContext
-        from relupipe.tensors import MeshTensors
+        from relupipe.optim.tensors import MeshTensors
 
         cfg = self.config
         mesh, pins = state.require("mesh", "pins")
@@ -170,7 +170,7 @@ class Optimize(Stage):
         from relupipe import registry
         from relupipe.atomic import write_npy
         from relupipe.loss import LossContext
-        from relupipe.tensors import MeshTensors
+        from relupipe.optim.tensors import MeshTensors
 
         # --- initial field
         t_init = time.perf_counter()
@@ -340,7 +340,7 @@ class Optimize(Stage):
         if extra_params:
             metrics["loss_reports"] = extra_params
         if cfg.evaluate:
-            from relupipe.fieldeval import evaluate_field
+            from relupipe.field.evaluate import evaluate_field
 
             metrics["evaluation"] = evaluate_field(mesh, result)
         state.metrics[self.name] = metrics
@@ -362,7 +362,7 @@ class _ConvergenceCheck:
         self.mesh, self.c, self.tol = mesh, max(n_channels, 2), tol
 
     def __call__(self, field: np.ndarray) -> bool:
-        from relupipe.fieldeval import area_fractions, region_components
+        from relupipe.field.evaluate import area_fractions, region_components
 
         labels = face_labels(field, self.mesh.faces)
         # cheap tests first: connectivity, and the centroid-label area estimate

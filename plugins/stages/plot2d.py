@@ -57,7 +57,7 @@ def rasterize_heaviside(mesh, f: np.ndarray, resolution: int):
     """Per-pixel H(f) image: (H, W) float array, 1 where f >= 0, 0 where f < 0, NaN outside."""
     import matplotlib.tri as mtri
 
-    from relupipe.field import barycentric_coordinates, heaviside, interpolate
+    from relupipe.field.ops import barycentric_coordinates, heaviside, interpolate
 
     V = mesh.vertices[:, :2]
     lo, hi = V.min(0), V.max(0)
@@ -94,7 +94,7 @@ class Plot2D(Stage):
         from matplotlib.colors import ListedColormap, TwoSlopeNorm
 
         from relupipe.atomic import atomic_path
-        from relupipe.field import zero_segments
+        from relupipe.field.ops import zero_segments
 
         cfg = self.config
         mesh, field = state.require("mesh", "field")

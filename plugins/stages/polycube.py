@@ -51,7 +51,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from relupipe.charts import face_charts
+from relupipe.polycube.charts import face_charts
 from relupipe.stage import Stage, StageConfig
 
 #: Faces whose polycube area is below this fraction of (bbox diagonal)^2 are degenerate.

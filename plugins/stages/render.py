@@ -1,7 +1,7 @@
 """``render``: PNG pictures of the labelled mesh and of the polycube.
 
 ``render_labels.png``: three views side by side of the labelled mesh (the cut mesh when there
-is one), faces in the label colours of ``relupipe.colors``, boundaries as black lines, pins as
+is one), faces in the label colours of ``relupipe.render.colors``, boundaries as black lines, pins as
 small dark spheres. ``render_polycube.png``: the same three views of the polycube with its
 chart boundaries.
 
@@ -160,7 +160,7 @@ def _render_open3d_inprocess(scenes: list[dict], width: int, height: int, line_w
     import open3d as o3d
     from open3d.visualization import rendering
 
-    from relupipe.colors import label_colors
+    from relupipe.render.colors import label_colors
 
     r = rendering.OffscreenRenderer(width, height)
     r.scene.set_background([*BACKGROUND, 1.0])
@@ -329,7 +329,7 @@ def render_raycast(scenes: list[dict], width: int = 600, height: int = 600, line
     each pixel takes the exact colour of the face it hits; lines are depth-tested samples."""
     import open3d as o3d
 
-    from relupipe.colors import label_colors
+    from relupipe.render.colors import label_colors
 
     bg = np.round(np.asarray(BACKGROUND) * 255).astype(np.uint8)
     pin_c = np.round(np.asarray(PIN_COLOR) * 255).astype(np.uint8)
@@ -380,7 +380,7 @@ def render_matplotlib(scenes: list[dict], width: int = 600, height: int = 600, l
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
-    from relupipe.colors import label_colors
+    from relupipe.render.colors import label_colors
 
     dpi = 100
     out = []

@@ -44,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from relupipe.charts import label_fidelity
+from relupipe.polycube.charts import label_fidelity
 from relupipe.stage import Stage, StageConfig
 
 
@@ -562,9 +562,9 @@ class Repair(Stage):
             merge_always=c.merge_always)
         if c.recut:
             new, report = self._recut(mesh, np.asarray(labels, dtype=np.int64), new, report)
-        from relupipe.charts import chart_graph
+        from relupipe.polycube.charts import chart_graph
 
-        # the charts stage judges validity with relupipe.charts (validity-first corner rule);
+        # the charts stage judges validity with relupipe.polycube.charts (validity-first corner rule);
         # judge the result the same way, and the cut mesh too when the field cut one
         cut = state.cut_mesh
         cut_valid = None

@@ -79,7 +79,7 @@ def cut_part(mesh, field: np.ndarray, where: np.ndarray, options: dict, grow: bo
     """The cut of the faces ``where`` alone, as a mesh of their own: (``CutResult``, that mesh,
     ``where``, its faces' ids, its vertices' ids). With ``grow``, ``where`` first grows over
     every edge to the other faces that the field's cut puts a point on."""
-    from relupipe.cut import cut_by_field
+    from relupipe.field.cut import cut_by_field
     from relupipe.mesh import Mesh
 
     n = mesh.n_vertices
@@ -105,10 +105,10 @@ def cut_part(mesh, field: np.ndarray, where: np.ndarray, options: dict, grow: bo
 
 def cut_where(mesh, field: np.ndarray, labels: np.ndarray, where: np.ndarray, options: dict):
     """A cut by the field on the faces ``where``, the other faces whole with their ``labels``:
-    a ``relupipe.cut.CutResult`` of the whole mesh, and the faces cut. ``where`` grows over
+    a ``relupipe.field.cut.CutResult`` of the whole mesh, and the faces cut. ``where`` grows over
     every edge to the other faces that the field's cut puts a point on, so the parts meet.
     The keys of the new points (``vertex_key``) name the cut part's edges and faces."""
-    from relupipe.cut import CutResult, count_nonconforming, cut_by_labels
+    from relupipe.field.cut import CutResult, count_nonconforming, cut_by_labels
     from relupipe.mesh import Mesh
 
     n = mesh.n_vertices
@@ -241,7 +241,7 @@ def score_bands(mesh, field: np.ndarray, labels: np.ndarray, bands: list[Band], 
                 has_field: bool) -> np.ndarray:
     """(K, 2) fidelity change and RMS change (over the diagonal) of each band applied alone, on
     the faces its band touches (cut as a part: the cut of a face depends on its own corners)."""
-    from relupipe.cut import cut_by_labels
+    from relupipe.field.cut import cut_by_labels
 
     out = np.zeros((len(bands), 2))
     normals = mesh.face_normals
@@ -269,8 +269,8 @@ class Straighten(Stage):
     def run(self, state) -> None:
         from plugins.initializers.labels import field_from_labels
         from plugins.stages.boundaries import adopt_cut
-        from relupipe.charts import chart_graph, labeling_metrics
-        from relupipe.cut import cut_by_field
+        from relupipe.polycube.charts import chart_graph, labeling_metrics
+        from relupipe.field.cut import cut_by_field
         from relupipe.errors import StageError
 
         cfg = self.config

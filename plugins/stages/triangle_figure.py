@@ -40,7 +40,7 @@ class TriangleFigure(Stage):
         import matplotlib.pyplot as plt
 
         from relupipe.atomic import atomic_path
-        from relupipe.field import (barycentric_coordinates, heaviside, interpolate, relu, sharp_sigmoid,
+        from relupipe.field.ops import (barycentric_coordinates, heaviside, interpolate, relu, sharp_sigmoid,
                                     split_faces, zero_segments)
         from relupipe.errors import StageError
 

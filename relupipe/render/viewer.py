@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import RelupipeError
+from relupipe.errors import RelupipeError
 
 
 def has_display() -> bool:
@@ -81,7 +81,7 @@ def polylines_to_segments(polylines) -> np.ndarray:
 
 def load_run(run_dir) -> RunView:
     """Read the pieces of a run folder that ``show`` draws; raise when there is nothing."""
-    from .io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     run = Path(run_dir)
     if not run.is_dir():
@@ -121,7 +121,7 @@ def geometries(view: RunView) -> list:
     """Open3D geometries: labelled mesh, boundary lines, pin spheres, polycube beside it."""
     import open3d as o3d
 
-    from .colors import SURFACE_COLOR, label_colors
+    from relupipe.render.colors import SURFACE_COLOR, label_colors
 
     def colored(mesh, labels, shift):
         V, F = mesh.vertices, mesh.faces

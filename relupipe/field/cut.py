@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .mesh import Mesh
+from relupipe.mesh.core import Mesh
 
 KIND_VERTEX, KIND_EDGE, KIND_TRIPLE = 0, 1, 2
 

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from .state import LABEL_NAMES
+from relupipe.state import LABEL_NAMES
 
 CORNER_RULES = ("validity_first", "strict")
 
@@ -457,7 +457,7 @@ def boundary_planarity(boundaries: Boundaries, diagonal: float) -> np.ndarray:
 
 def label_fidelity(mesh, labels) -> float:
     """Area-weighted mean of n . axis(label) over the faces (1 = every face faces its axis)."""
-    from .state import LABEL_AXES
+    from relupipe.state import LABEL_AXES
 
     areas = mesh.face_areas
     total = float(areas.sum())
@@ -486,7 +486,7 @@ def labeling_metrics(mesh, labels, graph: ChartGraph | None = None, *, field_mes
       counting them rewards many tiny charts);
     * ``area_fraction``: area fraction per label name.
     """
-    from .state import LABEL_AXES
+    from relupipe.state import LABEL_AXES
 
     labels = np.asarray(labels, dtype=np.int64)
     if graph is None:

@@ -7,7 +7,7 @@ from functools import cached_property
 import numpy as np
 import torch
 
-from .mesh import Mesh
+from relupipe.mesh.core import Mesh
 
 
 class MeshTensors:

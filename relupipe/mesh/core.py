@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import MeshError
+from relupipe.errors import MeshError
 
 
 

@@ -16,7 +16,7 @@ def region_areas(mesh, field: np.ndarray) -> np.ndarray:
     field = np.asarray(field, dtype=np.float64)
     if field.shape[1] == 1:  # two regions: f >= 0 and f < 0
         field = np.concatenate([field, -field], axis=1)
-    from relupipe.field import argmax_region_areas
+    from relupipe.field.ops import argmax_region_areas
 
     return np.asarray(argmax_region_areas(mesh.vertices, mesh.faces, field), dtype=np.float64)
 
@@ -29,7 +29,7 @@ def area_fractions(mesh, field: np.ndarray) -> np.ndarray:
 
 def region_components(mesh, labels: np.ndarray, n_labels: int) -> np.ndarray:
     """(n_labels,) number of edge-connected face components carrying each label."""
-    from .charts import face_charts
+    from relupipe.polycube.charts import face_charts
 
     labels = np.asarray(labels, dtype=np.int64)
     chart, n = face_charts(mesh, labels)

@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_open, atomic_path
-from .errors import MeshError
-from .mesh import Mesh
+from relupipe.atomic import atomic_open, atomic_path
+from relupipe.errors import MeshError
+from relupipe.mesh.core import Mesh
 
 SURFACE_FORMATS = (".obj", ".off", ".ply", ".stl")
 VOLUME_FORMATS = (".mesh", ".vtk", ".vtu")

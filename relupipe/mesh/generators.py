@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mesh import Mesh
+from relupipe.mesh.core import Mesh
 
 
 def icosphere_vertex_count(subdivisions: int) -> int:

@@ -1,0 +1,1 @@
+"""Pictures of labelled meshes: label colours, scenes and renderers, the interactive viewer."""
