@@ -102,7 +102,7 @@ def test_distinct_pins_when_two_share_a_nearest_vertex():
 
 
 def test_labels_follow_to_the_coarse_faces_and_back(tmp_path):
-    from plugins.stages.graphcut import graphcut_labels
+    from relupipe.polycube.graphcut import graphcut_labels
 
     fine = Mesh.from_trimesh(trimesh.creation.box(extents=(1.0, 2.0, 3.0)).subdivide().subdivide().subdivide())
     labels = graphcut_labels(fine)

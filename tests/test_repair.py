@@ -7,7 +7,8 @@ import pytest
 
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
-from plugins.stages.repair import FaceChartGraph, Repair, fix_opposite_boundaries, repair_labels
+from plugins.stages.repair import Repair
+from relupipe.polycube.repair import FaceChartGraph, fix_opposite_boundaries, repair_labels
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +103,7 @@ def test_stage(tmp_path, sphere):
 
 
 def test_schedule_tries_merge_areas_in_turn(sphere):
-    from plugins.stages.repair import repair_with_schedule
+    from relupipe.polycube.repair import repair_with_schedule
 
     labels = centroid_labels(sphere)
     bad = labels.copy()
@@ -133,7 +134,7 @@ def test_stage_falls_back_to_last_valid_labeling(tmp_path, sphere):
 
 
 def test_only_invalid_charts_are_merged_when_merging_all_small_ones_breaks_validity(sphere):
-    from plugins.stages.repair import relabel_small_charts
+    from relupipe.polycube.repair import relabel_small_charts
 
     labels = centroid_labels(sphere)
     bad = labels.copy()
@@ -153,7 +154,7 @@ def test_subdivided_spot_graph_cut_is_repaired(tmp_path):
     """Spot, subdivided to 2% edges: merging its tiny charts all at once made two opposite
     boundaries; merging only its one surrounded chart is valid."""
     from conftest import shared_mesh
-    from plugins.stages.graphcut import graphcut_labels
+    from relupipe.polycube.graphcut import graphcut_labels
     from plugins.stages.subdivide import Subdivide, SubdivideConfig
     from relupipe.mesh.io import read_mesh
 
@@ -170,7 +171,7 @@ def test_subdivided_spot_graph_cut_is_repaired(tmp_path):
 def test_chart_too_large_to_merge_is_relabeled_by_graph_cut(sphere):
     """A -X island covering the +Z cap (5% of the area, one neighbour) is above the merge
     area: the schedule relabels it by graph cut with -X forbidden, which gives +Z back."""
-    from plugins.stages.repair import repair_with_schedule
+    from relupipe.polycube.repair import repair_with_schedule
 
     labels = centroid_labels(sphere)
     bad = labels.copy()
@@ -198,8 +199,9 @@ def noisy_sphere(noise: float = 0.02, seed: int = 1) -> Mesh:
 
 
 def test_recut_is_kept_when_it_fits_the_normals_better(tmp_path):
-    from plugins.stages.graphcut import graphcut_labels
-    from plugins.stages.repair import RepairConfig, repair_with_schedule
+    from relupipe.polycube.graphcut import graphcut_labels
+    from plugins.stages.repair import RepairConfig
+    from relupipe.polycube.repair import repair_with_schedule
     from relupipe.polycube.charts import label_fidelity
 
     m = noisy_sphere()
@@ -218,8 +220,9 @@ def test_recut_stops_without_progress_and_the_repair_stays(tmp_path):
     """A 45-degree L-block: the re-cut never gets below its first invalidity count."""
     from scipy.spatial.transform import Rotation
 
-    from plugins.stages.graphcut import graphcut_labels
-    from plugins.stages.repair import RepairConfig, penalized_graphcut, repair_with_schedule
+    from relupipe.polycube.graphcut import graphcut_labels
+    from plugins.stages.repair import RepairConfig
+    from relupipe.polycube.repair import penalized_graphcut, repair_with_schedule
     from relupipe.mesh.generators import lblock
 
     b = lblock()
@@ -235,7 +238,7 @@ def test_recut_stops_without_progress_and_the_repair_stays(tmp_path):
 
 
 def test_restore_charts_puts_a_better_fitting_chart_back(sphere):
-    from plugins.stages.repair import restore_charts
+    from relupipe.polycube.repair import restore_charts
     from relupipe.polycube.charts import label_fidelity
 
     labels = centroid_labels(sphere)
@@ -255,8 +258,9 @@ def test_restore_charts_puts_a_better_fitting_chart_back(sphere):
 def test_octopus_recut_keeps_the_tentacles(tmp_path):
     """Octopus, as loaded (898 faces): merging its invalid charts loses whole tentacles."""
     from conftest import shared_mesh
-    from plugins.stages.graphcut import graphcut_labels
-    from plugins.stages.repair import RepairConfig, repair_with_schedule
+    from relupipe.polycube.graphcut import graphcut_labels
+    from plugins.stages.repair import RepairConfig
+    from relupipe.polycube.repair import repair_with_schedule
     from relupipe.polycube.charts import label_fidelity
     from relupipe.mesh.io import read_mesh
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from plugins.stages.boundaries import Boundaries, BoundariesConfig
-from plugins.stages.straighten import Straighten, StraightenConfig, cut_where
+from plugins.stages.straighten import Straighten, StraightenConfig
+from relupipe.polycube.straighten import cut_where
 from relupipe.polycube.charts import chart_graph, labeling_metrics
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
@@ -80,7 +81,7 @@ def test_an_invalid_input_cut_is_left_as_it_is(sphere, tmp_path):
 
 
 def test_cut_where_keeps_faces_away_from_the_region_whole(sphere):
-    from plugins.initializers.labels import field_from_labels
+    from relupipe.field.init import field_from_labels
 
     labels = normal_labels(sphere)
     field = field_from_labels(sphere, labels, C=6, smooth=0, ties=True)

@@ -13,7 +13,7 @@ from relupipe.optim.tensors import MeshTensors
 from plugins.losses.component_planarity import ComponentPlanarity, boundary_components
 from plugins.losses.feature_smoothness import FeatureSmoothness
 from plugins.losses.normal_fidelity import NormalFidelity
-from plugins.initializers.labels import field_from_labels
+from relupipe.field.init import field_from_labels
 
 
 def tent() -> Mesh:

@@ -11,6 +11,7 @@ import numpy as np
 from pydantic import Field
 
 from relupipe.errors import StageError
+from relupipe.field.init import normal_field
 from relupipe.stage import StageConfig
 from relupipe.state import LABEL_AXES
 
@@ -38,18 +39,5 @@ class NormalsInit(Initializer):
         if axes.shape != (pins.n_channels, 3):
             raise StageError(f"channel_axes has shape {axes.shape}, expected ({pins.n_channels}, 3)",
                              field="initializer")
-        n = mesh.vertex_normals.copy()
-        if self.config.smooth:
-            import scipy.sparse as sp
-
-            e = mesh.edges
-            N = mesh.n_vertices
-            A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
-                              shape=(N, N)).tocsr()
-            A = A + sp.identity(N)
-            deg = np.asarray(A.sum(axis=1)).ravel()
-            for _ in range(self.config.smooth):
-                n = (A @ n) / deg[:, None]
-            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        f = self.config.scale * (n @ axes.T)
+        f = self.config.scale * normal_field(mesh, axes, self.config.smooth)
         return self.impose(f, pins)

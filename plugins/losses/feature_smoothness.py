@@ -26,7 +26,7 @@ def edge_weights(mt, sigma: float = 0.25, floor: float = 0.0):
     """(E,) PolyCut/Evocube weight of every mesh edge from its two faces' normals."""
     import torch
 
-    from plugins.stages.graphcut import neighbour_weight
+    from relupipe.polycube.graphcut import neighbour_weight
 
     w = neighbour_weight(mt.mesh.edge_normal_cos, sigma)  # edge_normal_cos is 1 on boundary edges
     return torch.clamp(torch.as_tensor(w, dtype=mt.dtype, device=mt.device), min=floor)

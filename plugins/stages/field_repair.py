@@ -1,24 +1,6 @@
-"""``field_repair``: make an invalid field cut valid by patching the field where it is wrong.
-
-When the exact cut of the optimized field (``boundaries``) is not a valid polycube labeling
-(a sliver chart, a chart with three neighbours, a bad corner), the usual way out is to
-repair the per-face labels and drop the cut: every boundary then zig-zags along mesh edges,
-also the ones the optimization had made straight. This stage keeps them:
-
-1. the per-face labels of the cut are repaired (``repair`` stage operators) into a valid
-   target labeling T (when they cannot be, T is the valid labeling an earlier repair stage
-   left in ``extras['valid_labels']``);
-2. the faces where the cut disagrees with T (some sub-face with another label) are found,
-   and at their vertices (grown by ``rings``) the field is replaced by the tie field of T
-   (``labels`` initializer with ``ties``: +1 on every label a vertex touches), so the argmax
-   there is exactly T, with boundaries on T's edges;
-3. the mesh is cut again (with the boundaries stage's cut options, ``extras['cut_options']``);
-   while it is still invalid the patch grows by one ring of faces
-   around the disagreements (at worst the whole field becomes T's tie field, whose cut is T).
-
-Elsewhere the optimized boundaries, inside triangles, are kept. Metrics: whether the cut was
-valid before, the rounds, the fraction of vertices patched, the repair operators used.
-"""
+"""``field_repair``: make an invalid field cut valid by patching the field where it disagrees
+with the repaired labels, so the optimized boundaries elsewhere survive
+(``relupipe.polycube.field_repair``)."""
 
 from __future__ import annotations
 
@@ -36,38 +18,6 @@ class FieldRepairConfig(StageConfig):
                               "offsets leave near-ties at corners whose cut has sliver charts")
 
 
-def _grow(mesh, faces_mask: np.ndarray, rings: int) -> np.ndarray:
-    """Vertices of the marked faces, grown by ``rings`` vertex rings."""
-    from plugins.stages.repair import ring_grow
-
-    faces = ring_grow(mesh, np.flatnonzero(faces_mask), np.ones(mesh.n_faces, dtype=bool), rings + 1)
-    verts = np.zeros(mesh.n_vertices, dtype=bool)
-    verts[mesh.faces[faces]] = True
-    return verts
-
-
-def faces_to_patch(mesh, cut, graph, face_labels: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(M,) bool: input faces whose label (the one covering most of the face) is not
-    ``target``'s, or that hold part of an invalid chart of the cut (fewer than 4 neighbours, or
-    the smaller of two opposite-label charts side by side) or touch an invalid corner."""
-    bad = face_labels != target
-    parent = np.asarray(cut.face_attributes["parent"], dtype=np.int64)
-    n_nbr = np.array([len(n) for n in graph.chart_neighbors], dtype=np.int64)
-    bad_chart = n_nbr < 4
-    if len(graph.adjacency):
-        lab = graph.chart_label[graph.adjacency]
-        pairs = graph.adjacency[lab[:, 0] // 2 == lab[:, 1] // 2]  # +X/-X, +Y/-Y, +Z/-Z next to each other
-        smaller = np.where(graph.chart_area[pairs[:, 0]] <= graph.chart_area[pairs[:, 1]], pairs[:, 0], pairs[:, 1])
-        bad_chart[smaller] = True
-    bad[parent[bad_chart[graph.face_chart]]] = True
-    corners = graph.corner_vertices[~graph.corner_valid]
-    if len(corners):
-        at = np.zeros(cut.n_vertices, dtype=bool)
-        at[corners] = True
-        bad[parent[at[cut.faces].any(axis=1)]] = True
-    return bad
-
-
 class FieldRepair(Stage):
     """Patch the field where its cut is invalid (tie field of the repaired labeling there), re-cut."""
 
@@ -76,53 +26,21 @@ class FieldRepair(Stage):
     writes = ("field", "cut_mesh", "boundaries", "labels", "extras", "metrics", "files")
 
     def run(self, state) -> None:
-        from plugins.initializers.labels import field_from_labels
-        from plugins.stages.boundaries import adopt_cut
-        from plugins.stages.repair import repair_with_schedule
-        from relupipe.polycube.charts import chart_graph
-        from relupipe.field.cut import cut_by_field
         from relupipe.errors import StageError
+        from relupipe.polycube.cut_output import adopt_cut
+        from relupipe.polycube.field_repair import repair_field_cut
 
         cfg = self.config
         mesh, field, cut = state.require("mesh", "field", "cut_mesh")
-        field = np.asarray(field, dtype=np.float64)
         if "parent" not in cut.face_attributes or "label" not in cut.face_attributes:
             raise StageError("needs the cut of a field (run the boundaries stage on a field first)",
                              stage=state.current_stage, field="cut_mesh")
-        graph = chart_graph(cut, cut.face_attributes["label"])
-        report: dict = {"cut_valid_before": bool(graph.valid)}
-        if report["cut_valid_before"]:
-            report.update(rounds=0, patched_vertex_fraction=0.0, valid=True)
-            state.metrics[self.name] = report
-            return
-        labels = np.asarray(state.labels, dtype=np.int64)
-        target, rep = repair_with_schedule(mesh, labels)
-        report["repair"] = {"operators": rep["operators"], "max_merge_area": rep["max_merge_area"]}
-        if not chart_graph(mesh, target).valid:
-            last = state.extras.get("valid_labels")  # an earlier repair stage's valid labeling
-            if last is None or len(last) != mesh.n_faces or not chart_graph(mesh, np.asarray(last)).valid:
-                report.update(rounds=0, valid=False, reason="the repaired face labeling is not valid either")
-                state.metrics[self.name] = report
-                return
-            target = np.asarray(last, dtype=np.int64)
-            report["target"] = "last valid labeling (earlier repair stage)"
-        tie = field_from_labels(mesh, target, C=field.shape[1], smooth=0, ties=True, tie_offset=cfg.tie_offset)
-        patched = np.zeros(mesh.n_vertices, dtype=bool)
-        bad = faces_to_patch(mesh, cut, graph, labels, target)
-        valid = False
-        rounds = 0
-        res = None
-        for rounds in range(1, cfg.max_rounds + 1):
-            patched |= _grow(mesh, bad, cfg.rings + rounds - 1)
-            f = np.where(patched[:, None], tie, field)
-            res = cut_by_field(mesh, f, **state.extras.get("cut_options", {}))  # as the boundaries stage cut
-            graph = chart_graph(res.mesh, res.mesh.face_attributes["label"])
-            if graph.valid:
-                valid = True
-                break
-            bad |= faces_to_patch(mesh, res.mesh, graph, res.face_labels, target)
-        report.update(rounds=rounds, patched_vertex_fraction=float(patched.mean()), valid=valid)
-        if valid:
+        report, result = repair_field_cut(
+            mesh, field, cut, state.labels, fallback_labels=state.extras.get("valid_labels"),
+            cut_options=state.extras.get("cut_options", {}), rings=cfg.rings, max_rounds=cfg.max_rounds,
+            tie_offset=cfg.tie_offset)
+        if result is not None:
+            f, res, graph = result
             state.field = f.astype(np.float32)
             adopt_cut(state, res, graph)
         state.metrics[self.name] = report
