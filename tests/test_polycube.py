@@ -7,15 +7,9 @@ import pytest
 import trimesh
 
 from conftest import shared_mesh
-from plugins.stages.polycube import (
-    Polycube,
-    _axis_system,
-    map_distortion,
-    orientation_check,
-    polycube_deform,
-    polycube_metrics,
-    singular_values_2x2,
-)
+from plugins.stages.polycube import Polycube
+from relupipe.polycube.deform import _axis_system, polycube_deform
+from relupipe.polycube.quality import map_distortion, orientation_check, polycube_metrics, singular_values_2x2
 from relupipe.polycube.charts import face_charts as chart_ids_and_count
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State

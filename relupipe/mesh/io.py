@@ -367,3 +367,12 @@ def ply_bytes(vertices, faces, vertex_attributes=None, face_attributes=None, bin
 
 def _fmt(x) -> str:
     return repr(float(x)) if isinstance(x, np.floating) else str(x)
+
+
+def write_obj(path, V: np.ndarray, F: np.ndarray) -> None:
+    """Plain OBJ (vertices, 1-based triangles), written atomically."""
+    buf = io.StringIO()
+    np.savetxt(buf, V, fmt="v %.17g %.17g %.17g")
+    np.savetxt(buf, np.asarray(F, dtype=np.int64) + 1, fmt="f %d %d %d")
+    with atomic_open(path, "w", encoding="utf-8") as fh:
+        fh.write(buf.getvalue())
