@@ -7,7 +7,8 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from plugins.stages import render as R
+from plugins.stages.render import Render
+from relupipe.render import scene as R
 from relupipe.render.colors import LABEL_COLORS
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
@@ -113,7 +114,7 @@ def test_render_stage_writes_both_pngs(tmp_path):
     state.mesh, state.labels = m, labels
     Polycube(Polycube.Config(filename="", max_iterations=2)).run(state)
     for backend in ("raycast", "matplotlib"):
-        R.Render(R.Render.Config(width=W, height=H, backend=backend)).run(state)
+        Render(Render.Config(width=W, height=H, backend=backend)).run(state)
         for name in ("render_labels.png", "render_polycube.png"):
             img = np.asarray(Image.open(tmp_path / name).convert("RGB"))
             assert_picture(img, 3)
@@ -125,7 +126,7 @@ def test_render_stage_needs_something_to_draw(tmp_path):
     from relupipe.errors import StageError
 
     with pytest.raises(StageError, match="nothing to render"):
-        R.Render().run(State(out_dir=tmp_path))
+        Render().run(State(out_dir=tmp_path))
 
 
 def test_auto_backend_falls_back_in_order(monkeypatch):

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from relupipe.errors import RelupipeError
+from relupipe.render.scene import label_edges, polylines_to_segments
 
 
 def has_display() -> bool:
@@ -62,21 +63,6 @@ def read_obj_polylines(path: Path) -> list[np.ndarray]:
                 lines.append([int(x.split("/")[0]) for x in parts[1:]])
     V = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
     return [V[np.asarray(idx) - 1] for idx in lines if len(idx) > 1]
-
-
-def label_edges(mesh, labels: np.ndarray) -> np.ndarray:
-    """(K, 2, 3) segments of the mesh edges whose two faces carry different labels."""
-    ef = mesh.edge_faces
-    inner = ef[:, 1] >= 0
-    diff = np.zeros(len(ef), dtype=bool)
-    diff[inner] = labels[ef[inner, 0]] != labels[ef[inner, 1]]
-    return mesh.vertices[mesh.edges[diff]]
-
-
-def polylines_to_segments(polylines) -> np.ndarray:
-    """(K, 2, 3) segments of a list of (n_i, 3) polylines."""
-    segs = [np.stack([p[:-1], p[1:]], axis=1) for p in polylines if len(p) > 1]
-    return np.concatenate(segs) if segs else np.zeros((0, 2, 3))
 
 
 def load_run(run_dir) -> RunView:
