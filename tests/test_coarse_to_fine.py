@@ -17,7 +17,8 @@ from click.testing import CliRunner
 
 from conftest import PIPELINES, ROOT, shared_mesh
 from plugins.initializers.field import FieldInit
-from plugins.stages.coarsen import Coarsen, closest_points, nearest_distinct_vertices
+from plugins.stages.coarsen import Coarsen
+from relupipe.mesh.proximity import closest_points, nearest_distinct_vertices
 from plugins.stages.refine import Refine
 from relupipe.cli import main
 from relupipe.errors import StageError

@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLES, shared_mesh, shared_mesh_names
-from plugins.stages.clean import Clean, CleanConfig, clean_mesh
-from plugins.stages.export import (Export, ExportConfig, closest_faces, point_triangle_distance2,
-                                   transfer_face_labels, vertex_labels)
+from plugins.stages.clean import Clean, CleanConfig
+from plugins.stages.export import Export, ExportConfig
+from relupipe.mesh.graph import vertex_labels
+from relupipe.mesh.meshlab import clean_mesh
+from relupipe.mesh.proximity import closest_faces, point_triangle_distance2, transfer_face_labels
 from plugins.stages.icosphere import Icosphere, IcosphereConfig
 from plugins.stages.load import Load, LoadConfig
 from plugins.stages.remesh import Remesh, RemeshConfig

@@ -32,6 +32,8 @@ import time
 import numpy as np
 from pydantic import Field
 
+from relupipe.mesh.meshlab import simplify
+from relupipe.mesh.proximity import closest_points, nearest_distinct_vertices, nearest_face_labels, transfer_field
 from relupipe.stage import Stage, StageConfig
 
 
@@ -46,98 +48,6 @@ class CoarsenConfig(StageConfig):
     preserve_normals: bool = Field(True, description="forbid collapses that flip face normals")
     preserve_topology: bool = Field(True, description="forbid collapses that change the genus or split the mesh")
     preserve_boundary: bool = Field(True, description="keep open boundaries in place")
-
-
-def simplify(mesh, target_faces: int, *, quality_threshold: float = 0.3, planar_weight: float = 1e-3,
-             preserve_normals: bool = True, preserve_topology: bool = True, preserve_boundary: bool = True):
-    """``mesh`` simplified by quadric edge collapse to about ``target_faces`` faces (a new Mesh)."""
-    import pymeshlab
-
-    from relupipe.mesh import Mesh
-
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(mesh.to_pymeshlab())
-    ms.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=int(target_faces), qualitythr=float(quality_threshold), preserveboundary=preserve_boundary,
-        preservenormal=preserve_normals, preservetopology=preserve_topology, optimalplacement=True,
-        planarquadric=True, planarweight=float(planar_weight), autoclean=True)
-    ms.meshing_remove_unreferenced_vertices()
-    return Mesh.from_pymeshlab(ms.current_mesh(), name=mesh.name)
-
-
-def nearest_distinct_vertices(points: np.ndarray, targets: np.ndarray, k: int = 16) -> np.ndarray:
-    """(P,) index of the nearest ``targets`` row per point, no two points sharing one.
-
-    The pins are few: greedy in order, each pin taking the nearest of its ``k`` nearest that
-    is still free (the nearest overall when all ``k`` are taken).
-    """
-    from scipy.spatial import cKDTree
-
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(points) == 0:
-        return np.zeros(0, dtype=np.int64)
-    k = int(min(k, len(targets)))
-    _, idx = cKDTree(targets).query(points, k=k)
-    idx = np.asarray(idx, dtype=np.int64).reshape(len(points), k)
-    out = idx[:, 0].copy()
-    if len(np.unique(out)) == len(out):
-        return out
-    used: set[int] = set()
-    for p in range(len(points)):  # one step per pin (a handful), not per vertex
-        free = [int(j) for j in idx[p] if int(j) not in used]
-        out[p] = free[0] if free else idx[p, 0]
-        used.add(int(out[p]))
-    return out
-
-
-def nearest_face_labels(src_mesh, src_labels: np.ndarray, dst_mesh, vote: bool = True) -> np.ndarray:
-    """Per-face labels of ``dst_mesh`` from the labels of ``src_mesh``'s faces.
-
-    Nearest face centroid (scipy cKDTree); with ``vote``, a ``dst`` face that is the closest
-    face of some ``src`` face centroids takes instead the label covering most of their area
-    (long coarse slivers, on a cylinder say, have centroids far from the surface they stand for).
-    """
-    from scipy.spatial import cKDTree
-
-    src_labels = np.asarray(src_labels, dtype=np.int64)
-    src_c = src_mesh.vertices[src_mesh.faces].mean(axis=1)
-    dst_c = dst_mesh.vertices[dst_mesh.faces].mean(axis=1)
-    _, nearest = cKDTree(src_c).query(dst_c)
-    out = src_labels[nearest]
-    if vote and len(src_labels) and src_labels.min() >= 0:
-        face, _, _ = closest_points(dst_mesh, src_c)
-        votes = np.zeros((dst_mesh.n_faces, int(src_labels.max()) + 1))
-        np.add.at(votes, (face, src_labels), src_mesh.face_areas)
-        voted = votes.sum(axis=1) > 0
-        out[voted] = np.argmax(votes[voted], axis=1)
-    return out
-
-
-def closest_points(mesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closest point of ``mesh``'s surface to each point: (face id (P,), barycentric weights (P, 3)
-    of the face's corners, distance (P,)), by open3d's RaycastingScene."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)))
-    res = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
-    face = res["primitive_ids"].numpy().astype(np.int64)
-    uv = res["primitive_uvs"].numpy().astype(np.float64)
-    # open3d: point = (1 - u - v) v0 + u v1 + v v2
-    w = np.clip(np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1), 0.0, None)
-    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
-    closest = np.einsum("pk,pkd->pd", w, mesh.vertices[mesh.faces[face]])
-    dist = np.linalg.norm(closest - np.asarray(points, dtype=np.float64), axis=1)
-    return face, w, dist
-
-
-def transfer_field(src_mesh, field: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``field`` (N_src, C) on ``src_mesh``'s vertices, interpolated barycentrically at the
-    closest surface point of each of ``points``: ((P, C), distances (P,))."""
-    face, w, dist = closest_points(src_mesh, points)
-    field = np.asarray(field, dtype=np.float64)
-    return np.einsum("pk,pkc->pc", w, field[src_mesh.faces[face]]), dist
 
 
 class Coarsen(Stage):

@@ -32,7 +32,7 @@ class Refine(Stage):
     writes = ("mesh", "pins", "field", "labels", "cut_mesh", "boundaries", "charts", "extras", "metrics", "files")
 
     def run(self, state) -> None:
-        from plugins.stages.coarsen import nearest_distinct_vertices, transfer_field
+        from relupipe.mesh.proximity import nearest_distinct_vertices, transfer_field
         from plugins.stages.optimize import face_labels
         from relupipe.atomic import write_npy
         from relupipe.errors import StageError

@@ -1,4 +1,4 @@
-"""The ``remesh`` stage."""
+"""``remesh``: isotropic explicit remeshing (``relupipe.mesh.meshlab.isotropic_remesh``)."""
 
 from __future__ import annotations
 
@@ -36,34 +36,22 @@ class Remesh(Stage):
     writes = ("mesh", "metrics")
 
     def run(self, state) -> None:
-        import pymeshlab
-
         from relupipe.errors import StageError
-        from relupipe.mesh import Mesh
+        from relupipe.mesh.meshlab import isotropic_remesh
 
         mesh = state.require("mesh")
         cfg = self.config
-        ms = pymeshlab.MeshSet()
-        ms.add_mesh(mesh.to_pymeshlab())
         if cfg.edge_length is not None:
-            target = pymeshlab.PureValue(cfg.edge_length)
             length = cfg.edge_length
         else:
-            target = pymeshlab.PercentageValue(cfg.edge_percent)
             length = cfg.edge_percent / 100.0 * mesh.bbox_diagonal
         est = mesh.area / (0.433 * length * length) if length > 0 else float("inf")
         if est > 5e6:
             raise StageError(f"target edge length {length:.3g} would make about {est:.3g} faces; "
                              "use a longer edge", field="edge_length" if cfg.edge_length else "edge_percent")
-        kwargs = dict(iterations=cfg.iterations, targetlen=target, featuredeg=cfg.feature_angle,
-                      adaptive=cfg.adaptive)
-        if cfg.max_surface_distance is not None:
-            kwargs.update(checksurfdist=True, maxsurfdist=pymeshlab.PercentageValue(cfg.max_surface_distance))
-        else:
-            kwargs.update(checksurfdist=False)
-        ms.meshing_isotropic_explicit_remeshing(**kwargs)
-        ms.meshing_remove_unreferenced_vertices()
-        out = Mesh.from_pymeshlab(ms.current_mesh(), name=mesh.name)
+        out = isotropic_remesh(mesh, edge_length=cfg.edge_length, edge_percent=cfg.edge_percent,
+                               iterations=cfg.iterations, feature_angle=cfg.feature_angle,
+                               adaptive=cfg.adaptive, max_surface_distance=cfg.max_surface_distance)
         out.validate()
         state.mesh = out
         el = out.vertices[out.edges]

@@ -1,4 +1,4 @@
-"""The ``subdivide`` stage."""
+"""``subdivide``: Loop or midpoint subdivision (``relupipe.mesh.meshlab.subdivide``)."""
 
 from __future__ import annotations
 
@@ -41,10 +41,8 @@ class Subdivide(Stage):
     writes = ("mesh", "metrics")
 
     def run(self, state) -> None:
-        import pymeshlab
-
         from relupipe.errors import StageError
-        from relupipe.mesh import Mesh
+        from relupipe.mesh.meshlab import subdivide
 
         mesh = state.require("mesh")
         cfg = self.config
@@ -52,23 +50,8 @@ class Subdivide(Stage):
         if threshold == 0 and mesh.n_faces * 4 ** cfg.iterations > cfg.max_faces:
             raise StageError(f"{cfg.iterations} iterations would make {mesh.n_faces * 4 ** cfg.iterations} "
                              f"faces (max_faces {cfg.max_faces})", field="iterations")
-        ms = pymeshlab.MeshSet()
-        ms.add_mesh(mesh.to_pymeshlab())
-        thr = pymeshlab.PureValue(threshold)
-        done, budget_reached = 0, False
-        out = mesh
-        for _ in range(cfg.iterations):
-            if threshold > 0 and (len(out.edge_lengths) == 0 or out.edge_lengths.max() <= threshold):
-                break
-            if cfg.method == "loop":
-                ms.meshing_surface_subdivision_loop(iterations=1, threshold=thr)
-            else:
-                ms.meshing_surface_subdivision_midpoint(iterations=1, threshold=thr)
-            if threshold > 0 and ms.current_mesh().face_number() > cfg.max_faces:
-                budget_reached = True  # keep the last mesh within the budget
-                break
-            done += 1
-            out = Mesh.from_pymeshlab(ms.current_mesh(), name=mesh.name)
+        out, done, budget_reached = subdivide(mesh, method=cfg.method, iterations=cfg.iterations,
+                                              threshold=threshold, max_faces=cfg.max_faces)
         out.validate()
         state.mesh = out
         state.metrics["subdivide"] = {"method": cfg.method, "iterations": done, "threshold": threshold,

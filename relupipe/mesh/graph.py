@@ -17,3 +17,14 @@ def ring_grow(mesh, seed_faces: np.ndarray, allowed: np.ndarray, rings: int) -> 
         sel = (sel | vmark[F].any(axis=1)) & allowed
     return np.flatnonzero(sel)
 
+
+def vertex_labels(mesh, labels):
+    """Per-vertex label: the label covering the largest area of the faces around the vertex."""
+    labels = np.asarray(labels, dtype=np.int64)
+    k = max(int(labels.max()) + 1, 1) if len(labels) else 1
+    acc = np.zeros((mesh.n_vertices, k + 1))
+    lab = np.where(labels >= 0, labels, k)
+    for c in range(3):
+        np.add.at(acc, (mesh.faces[:, c], lab), mesh.face_areas + 1e-300)
+    out = acc.argmax(axis=1)
+    return np.where(out == k, -1, out)
