@@ -11,7 +11,8 @@ from relupipe.pipeline import parse_spec, read_spec, run
 from relupipe.state import Pins, State
 
 from conftest import PIPELINES
-from plugins.stages.optimize import Optimize, OptimizeConfig, beta_at, lr_factor
+from plugins.stages.optimize import Optimize, OptimizeConfig
+from relupipe.optim.schedule import beta_at, lr_factor
 
 
 def _pipeline(text, tmp_path, **kw):
@@ -149,7 +150,7 @@ def test_unknown_initializer_and_bad_loss_rejected():
 def test_hold_sharp_keeps_the_start_on_sharp_edge_vertices(tmp_path):
     """hold_sharp: vertices on sharp edges keep the initial field (like pins); others move."""
     from conftest import ROOT
-    from plugins.stages.optimize import sharp_vertices
+    from relupipe.mesh.graph import sharp_vertices
     from relupipe.mesh.io import read_mesh
 
     text = """

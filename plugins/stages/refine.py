@@ -33,7 +33,7 @@ class Refine(Stage):
 
     def run(self, state) -> None:
         from relupipe.mesh.proximity import nearest_distinct_vertices, transfer_field
-        from plugins.stages.optimize import face_labels
+        from relupipe.field.evaluate import face_labels
         from relupipe.atomic import write_npy
         from relupipe.errors import StageError
         from relupipe.state import Pins

@@ -158,3 +158,11 @@ def evaluate_field(mesh, field: np.ndarray) -> dict:
         "boundary": boundary_smoothness(mesh, field) if c > 1 else {},
         "field": field_smoothness(mesh, field),
     }
+
+
+def face_labels(field: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Per-face argmax of the field at the centroid (C = 1: 0 where the field is >= 0, else 1)."""
+    fc = field[faces].mean(axis=1)
+    if fc.shape[1] == 1:
+        return (fc[:, 0] < 0).astype(np.int64)
+    return np.argmax(fc, axis=1).astype(np.int64)

@@ -28,3 +28,8 @@ def vertex_labels(mesh, labels):
         np.add.at(acc, (mesh.faces[:, c], lab), mesh.face_areas + 1e-300)
     out = acc.argmax(axis=1)
     return np.where(out == k, -1, out)
+
+
+def sharp_vertices(mesh, angle_deg: float) -> np.ndarray:
+    """Vertices of the edges whose two faces' normals differ by more than ``angle_deg``."""
+    return np.unique(mesh.edges[mesh.edge_normal_cos < np.cos(np.radians(angle_deg))].ravel())
