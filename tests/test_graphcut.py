@@ -75,7 +75,7 @@ def test_organic_mesh_runs():
 def test_label_pins_distinct_and_inside_their_charts():
     import trimesh
 
-    from plugins.stages.label_pins import pins_from_labels
+    from relupipe.field.pins import pins_from_labels
 
     m = Mesh.from_trimesh(trimesh.creation.box().subdivide().subdivide())
     labels = graphcut_labels(m)

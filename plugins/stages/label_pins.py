@@ -19,49 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from relupipe.polycube.charts import face_charts
+from relupipe.field.pins import pins_from_labels
 from relupipe.stage import Stage, StageConfig
-
-
-def pins_from_labels(mesh, labels: np.ndarray) -> np.ndarray:
-    """(6,) vertex id per label: deepest vertex of the label's largest chart."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import dijkstra
-
-    from relupipe.state import LABEL_AXES
-
-    labels = np.asarray(labels, dtype=np.int64)
-    F, N, M = mesh.faces, mesh.n_vertices, mesh.n_faces
-    chart, _ = face_charts(mesh, labels)
-    area = np.bincount(chart, weights=mesh.face_areas)
-    # vertex -> set of charts: a vertex is interior to chart k when all its faces are in k
-    vc_min = np.full(N, np.iinfo(np.int64).max)
-    vc_max = np.full(N, -1)
-    np.minimum.at(vc_min, F.ravel(), np.repeat(chart, 3))
-    np.maximum.at(vc_max, F.ravel(), np.repeat(chart, 3))
-    interior = vc_min == vc_max
-    e = mesh.edges
-    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(N, N)).tocsr()
-    border = np.flatnonzero(~interior)
-    depth = dijkstra(A, directed=False, indices=border, unweighted=True, min_only=True) if len(border) else np.zeros(N)
-    vchart = np.where(interior, vc_min, -1)
-    chart_label = np.zeros(chart.max() + 1, dtype=np.int64)
-    chart_label[chart] = labels
-    out = np.full(6, -1, dtype=np.int64)
-    used = np.zeros(N, dtype=bool)
-    for c in range(6):
-        charts_c = np.flatnonzero(chart_label == c)
-        if len(charts_c):
-            best = charts_c[np.argmax(area[charts_c])]
-            cand = np.flatnonzero((vchart == best) & ~used)
-            if len(cand):
-                out[c] = cand[np.argmax(depth[cand])]
-        if out[c] < 0:  # label absent, or its chart has no interior vertex
-            score = mesh.vertex_normals @ LABEL_AXES[c]
-            score[used] = -np.inf
-            out[c] = int(np.argmax(score))
-        used[out[c]] = True
-    return out
 
 
 class LabelPins(Stage):

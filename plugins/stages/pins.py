@@ -28,13 +28,13 @@ centroid: the centre of a flat face rather than a corner that several channels w
 
 from __future__ import annotations
 
-from itertools import permutations
 from typing import Literal
 
 import numpy as np
 from pydantic import Field, model_validator
 
 from relupipe.errors import StageError
+from relupipe.field.pins import extreme_vertices, principal_axes
 from relupipe.stage import Stage, StageConfig
 from relupipe.state import LABEL_AXES, LABEL_NAMES, Pins
 
@@ -64,81 +64,6 @@ class PinsConfig(StageConfig):
         return self
 
 
-def extreme_vertices(offsets: np.ndarray, axes: np.ndarray, band: float) -> np.ndarray:
-    """Per axis, the vertex nearest the axis line among those within ``band`` of the extreme.
-
-    On a box the extremes along -X, -Y and -Z are one corner; this picks each face's centre.
-    """
-    proj = offsets @ axes.T  # (N, C)
-    top, low = proj.max(axis=0), proj.min(axis=0)
-    near = proj >= top - band * (top - low)
-    radial = np.maximum((offsets * offsets).sum(axis=1, keepdims=True) - proj * proj, 0.0)
-    score = np.where(near, radial, np.inf)
-    ids = np.argmin(score, axis=0)
-    if len(np.unique(ids)) < len(ids):  # coarse meshes (a 12-triangle cube): distinct, greedily
-        used: set[int] = set()
-        for c in range(len(ids)):
-            ranked = np.argsort(score[:, c], kind="stable")
-            ids[c] = next(int(i) for i in ranked if int(i) not in used)
-            used.add(int(ids[c]))
-    return ids
-
-
-def principal_axes(vertices: np.ndarray, faces: np.ndarray | None = None, degenerate_tol: float = 0.02):
-    """Principal axes of a surface, matched to the world axes.
-
-    Returns ``(axes, eigenvalues)`` with ``axes[k]`` the unit principal direction standing for
-    world axis ``k`` (x, y, z), oriented so that ``axes[k, k] >= 0``. With ``faces`` the covariance
-    is that of the surface (area-weighted face centroids), otherwise of the vertices.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    if faces is not None and len(faces):
-        tri = v[faces]
-        pts = tri.mean(axis=1)
-        w = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    else:
-        pts, w = v, np.ones(len(v))
-    w = w / max(w.sum(), 1e-300)
-    mu = w @ pts
-    x = pts - mu
-    cov = (x * w[:, None]).T @ x
-    evals, evecs = np.linalg.eigh(cov)  # ascending
-    evals, evecs = evals[::-1], evecs[:, ::-1]
-    scale = max(evals[0], 1e-300)
-    # group (nearly) equal eigenvalues; inside a degenerate group use the world axes
-    basis = evecs.T.copy()  # rows: principal directions, largest variance first
-    groups: list[list[int]] = [[0]]
-    for k in (1, 2):
-        if (evals[k - 1] - evals[k]) / scale < degenerate_tol:
-            groups[-1].append(k)
-        else:
-            groups.append([k])
-    for g in groups:
-        if len(g) == 1:
-            continue
-        sub = basis[g]  # orthonormal basis of the eigenspace
-        proj = np.eye(3) @ sub.T @ sub  # world axes projected into it
-        order = np.argsort(-np.linalg.norm(proj, axis=1))
-        new = []
-        for k in order:
-            vec = proj[k].copy()
-            for u in new:
-                vec -= (vec @ u) * u
-            n = np.linalg.norm(vec)
-            if n > 1e-8:
-                new.append(vec / n)
-            if len(new) == len(g):
-                break
-        basis[g] = np.array(new)
-    # match principal directions to world axes (max total |cosine|)
-    best, best_score = None, -1.0
-    for perm in permutations(range(3)):
-        score = sum(abs(basis[perm[k], k]) for k in range(3))
-        if score > best_score + 1e-12:
-            best, best_score = perm, score
-    axes = np.array([basis[best[k]] for k in range(3)])
-    axes *= np.where(np.diag(axes) < 0, -1.0, 1.0)[:, None]
-    return axes, np.array([evals[best[k]] for k in range(3)])
 
 
 class PinsStage(Stage):

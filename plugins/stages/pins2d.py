@@ -12,6 +12,7 @@ import numpy as np
 from pydantic import Field
 
 from relupipe.errors import StageError
+from relupipe.field.pins import choose_pins
 from relupipe.stage import Stage, StageConfig
 from relupipe.state import Pins
 
@@ -22,21 +23,6 @@ class Pins2DConfig(StageConfig):
     tie_tol: float = Field(1e-9, ge=0, description="x distance within which vertices count as equally far left/right")
 
 
-def choose_pins(vertices: np.ndarray, tie_tol: float = 1e-9) -> tuple[int, int, int]:
-    """Vertex ids of A (leftmost), B (rightmost) and C (nearest the midpoint of A and B)."""
-    V = np.asarray(vertices, dtype=float)[:, :2]
-    ymid = 0.5 * (V[:, 1].min() + V[:, 1].max())
-    x = V[:, 0]
-    dy = np.abs(V[:, 1] - ymid)
-    left = np.flatnonzero(x <= x.min() + tie_tol)
-    right = np.flatnonzero(x >= x.max() - tie_tol)
-    a = int(left[np.argmin(dy[left])])
-    b = int(right[np.argmin(dy[right])])
-    mid = 0.5 * (V[a] + V[b])
-    d = ((V - mid) ** 2).sum(1)
-    d[[a, b]] = np.inf
-    c = int(np.argmin(d))
-    return a, b, c
 
 
 class Pins2D(Stage):
