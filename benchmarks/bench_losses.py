@@ -52,7 +52,7 @@ class NaiveThesisObjective:
     def setup(self, ctx):
         import torch
 
-        from plugins.losses import _contour as K
+        from relupipe.optim import contour as K
 
         mt = ctx.mesh
         self.V = mt.V.float()

@@ -99,7 +99,7 @@ def test_adjacency_direction_on_two_triangles():
 
 
 def test_triple_point_by_cramer_rule_at_the_centroid():
-    from plugins.losses import _contour as K
+    from relupipe.optim import contour as K
 
     v = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
     faces = torch.tensor([[0, 1, 2]])
@@ -212,7 +212,7 @@ def test_contour_rejects_active_set_with_raw_weights():
 @pytest.mark.parametrize("visible", [True, False])
 def test_sparse_moments_backward_matches_finite_differences(visible):
     """The hand-written backward of the fused sparse crossings (float64 gradcheck on random entries)."""
-    from plugins.losses import _contour as K
+    from relupipe.optim import contour as K
 
     g = torch.Generator().manual_seed(0)
     n, c, k = 7, 4, 12

@@ -86,7 +86,8 @@ def _state(tmp_path, seed=0):
 
 @pytest.mark.parametrize("shape", ["square", "notch", "lshape"])
 def test_domain2d_covers_the_domain(tmp_path, shape):
-    from plugins.stages.domain2d import Domain2D, inside
+    from plugins.thesis.domain2d import Domain2D
+    from relupipe.mesh.domain2d import inside
 
     st = _state(tmp_path)
     Domain2D(Domain2D.Config(shape=shape, n_points=800)).run(st)
@@ -108,8 +109,8 @@ def test_domain2d_covers_the_domain(tmp_path, shape):
 
 
 def test_pins2d_choice(tmp_path):
-    from plugins.stages.domain2d import Domain2D
-    from plugins.stages.pins2d import Pins2D
+    from plugins.thesis.domain2d import Domain2D
+    from plugins.thesis.pins2d import Pins2D
 
     st = _state(tmp_path)
     Domain2D(Domain2D.Config(n_points=500)).run(st)
@@ -126,9 +127,9 @@ def test_pins2d_choice(tmp_path):
 
 
 def test_evaluate_partition_on_known_fields(tmp_path):
-    from plugins.stages.domain2d import Domain2D
-    from plugins.stages.evaluate2d import evaluate_partition
-    from plugins.stages.pins2d import Pins2D
+    from plugins.thesis.domain2d import Domain2D
+    from relupipe.field.evaluate2d import evaluate_partition
+    from plugins.thesis.pins2d import Pins2D
 
     st = _state(tmp_path)
     Domain2D(Domain2D.Config(n_points=600)).run(st)
@@ -199,8 +200,8 @@ def test_partition2d_pipeline_meets_the_thesis_goals(tmp_path, domain, one_threa
 
 
 def test_heaviside_raster_matches_exact_area(tmp_path):
-    from plugins.stages.domain2d import Domain2D
-    from plugins.stages.plot2d import rasterize_heaviside
+    from plugins.thesis.domain2d import Domain2D
+    from relupipe.render.figures import rasterize_heaviside
 
     st = _state(tmp_path)
     Domain2D(Domain2D.Config(shape="notch", n_points=400)).run(st)

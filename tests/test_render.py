@@ -156,7 +156,6 @@ def test_named_backend_failure_is_a_stage_error(monkeypatch):
 # --- relupipe show ----------------------------------------------------------------------------
 def make_run(tmp_path):
     from plugins.stages.polycube import Polycube
-    from relupipe.mesh.io import write_obj
     from relupipe.atomic import write_json, write_lines
     from relupipe.mesh.io import write_mesh
 

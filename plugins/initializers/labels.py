@@ -12,7 +12,6 @@ costs) followed, when ``repair`` is on, by the repair operators.
 
 from __future__ import annotations
 
-import numpy as np
 from pydantic import Field
 
 from relupipe.field.init import field_from_labels

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from ._contour_options import ContourLoss, ContourOptions
+from relupipe.optim.contour_base import ContourLoss, ContourOptions
 
 
 class AdjacencyDirectionConfig(ContourOptions):
@@ -26,7 +26,7 @@ class AdjacencyDirection(ContourLoss):
     Config = AdjacencyDirectionConfig
 
     def setup(self, ctx) -> None:
-        from . import _contour as K
+        from relupipe.optim import contour as K
 
         from relupipe.field.ops import face_gradient_operator
 
@@ -38,7 +38,7 @@ class AdjacencyDirection(ContourLoss):
     def contour_loss(self, f, pairs, ctx):
         import torch
 
-        from . import _contour as K
+        from relupipe.optim import contour as K
 
         cfg = self.config
         c = f.shape[1]

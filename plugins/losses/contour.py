@@ -13,14 +13,14 @@ The normal is taken without gradient (eigenvector gradients blow up at near-equa
 eigenvalues, the "numerical instability in SVD" of thesis 4.7.4); the gradient is the same by
 the envelope theorem, since the plane minimizes the weighted squared distance. Distances are in
 bounding-box diagonals from the centroid (``normalize``), so weights do not depend on scale.
-See ``plugins/losses/_contour.py`` for the visibility gate and the exact active set.
+See ``relupipe/optim/contour.py`` for the visibility gate and the exact active set.
 """
 
 from __future__ import annotations
 
 from pydantic import Field
 
-from ._contour_options import ContourLoss, ContourOptions
+from relupipe.optim.contour_base import ContourLoss, ContourOptions
 
 
 class ContourConfig(ContourOptions):
@@ -42,7 +42,7 @@ class Contour(ContourLoss):
     def contour_loss(self, f, pairs, ctx):
         import torch
 
-        from . import _contour as K
+        from relupipe.optim import contour as K
 
         cfg = self.config
         c = f.shape[1]

@@ -10,7 +10,7 @@ pass: the cheapest contour term. Options as for ``contour`` (visibility gate, ac
 
 from __future__ import annotations
 
-from ._contour_options import ContourLoss, ContourOptions
+from relupipe.optim.contour_base import ContourLoss, ContourOptions
 
 
 class ContourCompactConfig(ContourOptions):
@@ -23,7 +23,7 @@ class ContourCompact(ContourLoss):
     Config = ContourCompactConfig
 
     def contour_loss(self, f, pairs, ctx):
-        from . import _contour as K
+        from relupipe.optim import contour as K
 
         cfg = self.config
         W, S1, S2 = K.Crossings.of(f, ctx, pairs, self.active, cfg).moments()

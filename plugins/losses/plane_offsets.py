@@ -24,7 +24,7 @@ from pydantic import Field
 from relupipe.errors import StageError
 from relupipe.state import LABEL_AXES
 
-from ._contour_options import ContourLoss, ContourOptions
+from relupipe.optim.contour_base import ContourLoss, ContourOptions
 
 
 class PlaneOffsetsConfig(ContourOptions):
@@ -39,7 +39,7 @@ class PlaneOffsets(ContourLoss):
     def setup(self, ctx) -> None:
         import torch
 
-        from . import _contour as K
+        from relupipe.optim import contour as K
 
         mt = ctx.mesh
         c = ctx.pins.n_channels if ctx.pins is not None else len(LABEL_AXES)
@@ -71,7 +71,7 @@ class PlaneOffsets(ContourLoss):
     def contour_loss(self, f, pairs, ctx):
         import torch
 
-        from . import _contour as K
+        from relupipe.optim import contour as K
 
         cfg = self.config
         if f.shape[1] != self.n_channels:

@@ -29,11 +29,3 @@ def lr_factor(cfg, t: int, total: int) -> float:
 
 def beta_at(cfg, progress: float) -> float:
     return cfg.beta_start + (cfg.beta_end - cfg.beta_start) * min(max(progress, 0.0), 1.0)
-
-
-def face_labels(field: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Per-face argmax of the field at the centroid (C = 1: 0 where the field is >= 0, else 1)."""
-    fc = field[faces].mean(axis=1)
-    if fc.shape[1] == 1:
-        return (fc[:, 0] < 0).astype(np.int64)
-    return np.argmax(fc, axis=1).astype(np.int64)

@@ -40,14 +40,14 @@ class ContourLoss(Loss):
     (f, -f)) and its channel pairs."""
 
     def setup(self, ctx) -> None:
-        from . import _contour as K
+        from relupipe.optim import contour as K
 
         self.active = K.ActiveSet(self.config) if self.config.active_set else None
 
     def __call__(self, field, ctx):
         import torch
 
-        from . import _contour as K
+        from relupipe.optim import contour as K
 
         with torch.autocast(device_type=field.device.type, enabled=False):
             f = K.prepare(field)

@@ -8,7 +8,6 @@ channel: ``Pins(vertices=[a, b, c], values=[[1], [-1], [0]])``.
 
 from __future__ import annotations
 
-import numpy as np
 from pydantic import Field
 
 from relupipe.errors import StageError

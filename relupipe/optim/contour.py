@@ -1,4 +1,5 @@
-"""Shared, vectorized machinery of the contour losses (thesis 4.3.1 and 4.7); not a loss itself.
+"""Shared, vectorized machinery of the contour losses (thesis 4.3.1 and 4.7); not a loss itself
+(their options and base class: ``relupipe.optim.contour_base``, which imports no torch).
 
 Everything runs over all edges (or faces) and all channel pairs (or triples) at once, with
 index tensors of the pairs (``triu_indices``) and triples; there are no Python loops over
@@ -45,8 +46,6 @@ from itertools import combinations, permutations
 import torch
 
 from relupipe.field.ops import channels_first
-
-from ._contour_options import ContourOptions  # noqa: F401  (re-exported)
 
 EPS = 1e-8
 DENSE_ABOVE = 3  # active entries above 1/3 of the active edges' (edge, pair) grid: compute the grid
@@ -130,7 +129,7 @@ class Entries:
 class ActiveSet:
     """Edges (and faces) near the region boundaries, refreshed every few steps."""
 
-    def __init__(self, opts: ContourOptions) -> None:
+    def __init__(self, opts) -> None:  # a ContourOptions (relupipe.optim.contour_base)
         self.opts = opts
         self.step = None
         self.edges = None
