@@ -1,35 +1,13 @@
-"""``best_of``: run alternative stage chains from the same state and keep the best result.
-
-Multi-start, as a pipeline step: each candidate is a list of stages (say a remesh, or a
-subdivision), followed by the shared ``then`` chain (say graph cut to charts), or a mapping
-``{stages: [...], set: {STAGE.OPTION: VALUE}}`` whose overrides apply to its own copy of
-both (``set: {optimize.iterations: 0}``); every candidate runs on its own copy of the state,
-in its own sub-folder, and the one that ranks first by ``rank`` becomes the state the
-pipeline goes on with. Its files move to the run folder; the others' are deleted
-(``keep_files`` keeps them in ``<name>-<k>/``). Every candidate's state is kept until the
-ranking, so memory grows with their number. Candidates whose chains begin with the same
-stages (same type, name and validated options, after their ``set``) run those once: a later
-one goes on from a copy of the earlier one's state (and files) at the point where they part
-(``shared`` in its metrics).
-
-Ranking is by metrics (dotted paths into ``state.metrics``, e.g. ``charts.fidelity``), one
-key after another: the candidates within ``tolerance`` of the best value of a key stay in
-the race for the next key; of those left at the end the first listed wins. A candidate that
-fails (a stage error) is out; when all fail, the first one's error is raised. A missing or
-non-numeric metric ranks last. Options of nested stages are set like any other:
-``--set optimize.iterations=50`` finds the ``optimize`` stage inside ``then``.
-"""
+"""``best_of``: run alternative stage chains from the same state and keep the best result
+(``relupipe.chains``: the candidates, their shared prefixes, the ranking)."""
 
 from __future__ import annotations
 
-import copy
-import os
-import shutil
-import time
 from typing import Any, Literal
 
 from pydantic import Field, PrivateAttr, field_validator, model_validator
 
+from relupipe.chains import chain_entries
 from relupipe.stage import Stage, StageConfig
 
 
@@ -51,14 +29,6 @@ def _candidate(value) -> Candidate:
     if isinstance(value, list):
         return Candidate(stages=value)
     return Candidate.model_validate(value)
-
-
-def chain_entries(stages: list, then: list, overrides: dict[str, Any]):
-    """Validated entries of a candidate's stages followed by (a copy of) the shared ones."""
-    from relupipe.pipeline import stage_entries
-
-    specs = copy.deepcopy(list(stages) + list(then))
-    return stage_entries(specs, overrides=list(overrides.items()))
 
 
 def _checked(stages: list, then: list, overrides: dict[str, Any], what: str) -> list:
@@ -97,91 +67,6 @@ class BestOfConfig(StageConfig):
         return self
 
 
-def _signature(entry) -> tuple:
-    return (entry.type, entry.name, entry.enabled,
-            entry.config.model_dump_json() if entry.config is not None else repr(entry.options))
-
-
-def shared_prefixes(chains: list[list]) -> list[tuple[int, int]]:
-    """For each chain, (j, n): an earlier chain j that begins with the same n stages (same
-    type, name and validated options), the longest such; (0, 0) when none does."""
-    sigs = [[_signature(e) for e in chain] for chain in chains]
-    out = []
-    for k, sig in enumerate(sigs):
-        best = (0, 0)
-        for j in range(k):
-            n = 0
-            while n < min(len(sig), len(sigs[j])) - 1 and sig[n] == sigs[j][n]:
-                n += 1
-            if n > best[1]:
-                best = (j, n)
-        out.append(best)
-    return out
-
-
-def metric_value(metrics: dict, path: str) -> float | None:
-    """``metrics['a']['b']`` for ``'a.b'`` as a float (booleans 0/1); None when absent."""
-    node: Any = metrics
-    for part in path.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return None
-        node = node[part]
-    if isinstance(node, bool):
-        return float(node)
-    if isinstance(node, (int, float)):
-        return float(node)
-    return None
-
-
-def rank_first(scores: list[dict[str, float | None]], keys: list[RankKey]) -> int:
-    """Index of the winner among ``scores`` (one {metric: value} per candidate, None: failed)."""
-    alive = [k for k, s in enumerate(scores) if s is not None]
-    for key in keys:
-        if len(alive) <= 1:
-            break
-        sign = 1.0 if key.order == "max" else -1.0
-        vals = {k: scores[k].get(key.metric) for k in alive}
-        known = [sign * v for v in vals.values() if v is not None]
-        if not known:
-            continue
-        best = max(known)
-        alive = [k for k in alive if vals[k] is not None and sign * vals[k] >= best - key.tolerance]
-    return alive[0]
-
-
-def _copy_state(state, shared):
-    """A shallow copy of ``state`` with deep copies of its ``shared`` attributes and its own file list."""
-    out = copy.copy(state)
-    for name in shared:
-        setattr(out, name, copy.deepcopy(getattr(state, name)))
-    out.files = list(state.files)
-    return out
-
-
-def _candidate_log(log, prefix: str, n: int):
-    """Progress of a candidate's stages, counted over the whole candidate: it runs in pieces
-    around the shared-prefix snapshots, so run_stages' own ``[k/n]`` (per piece) is replaced."""
-    done = [0]
-
-    def emit(msg: str) -> None:
-        done[0] += 1
-        log(f"  {prefix} [{done[0]}/{n}] {msg.split('] ', 1)[-1]}")
-    return emit
-
-
-def _copy_files(names, src, dst) -> None:
-    """Copy the files ``names`` (paths relative to ``src``) that exist into ``dst``."""
-    dst.mkdir(parents=True, exist_ok=True)
-    for name in names:
-        if (src / name).exists():
-            (dst / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src / name, dst / name)
-
-
-# state attributes a candidate does not replace
-_RUN_FIELDS = ("out_dir", "run_name", "device", "seed", "vars", "input_path", "files", "current_stage", "log")
-
-
 class BestOf(Stage):
     """Run alternative stage chains on copies of the state; keep the best-ranked one."""
 
@@ -191,95 +76,7 @@ class BestOf(Stage):
               "metrics", "files", "extras")
 
     def run(self, state) -> None:
-        from dataclasses import fields
-
-        from relupipe.errors import RelupipeError
-        from relupipe.pipeline import run_stages
+        from relupipe.chains import run_alternatives
 
         cfg = self.config
-        shared = [f.name for f in fields(state) if f.name not in _RUN_FIELDS]
-        chains = cfg._chains
-        source = shared_prefixes(chains)
-        # the prefix lengths after which a candidate's state is copied for later ones
-        wanted: dict[int, set[int]] = {}
-        for k, (j, n) in enumerate(source):
-            if n:
-                wanted.setdefault(j, set()).add(n)
-        snapshots: dict[tuple[int, int], tuple] = {}  # (candidate, stages run): (state, timing, files)
-        results: list[dict] = []
-        scores: list[dict | None] = []
-        first_error: RelupipeError | None = None
-        for k, (cand_cfg, entries) in enumerate(zip(cfg.candidates, chains)):
-            sub = state.out_dir / f"{self.name}-{k + 1}"
-            shutil.rmtree(sub, ignore_errors=True)
-            sub.mkdir(parents=True)
-            j, start = source[k]
-            timing: dict[str, float] = {}
-            snap = snapshots.get((j, start)) if start else None
-            if snap is None:
-                start = 0
-                cand = _copy_state(state, shared)  # state itself is untouched until the winner is known
-                cand.files = []
-            else:  # the same first stages ran in candidate j: go on from a copy of its state then
-                held, done, folder = snap
-                cand = _copy_state(held, shared)
-                timing.update(done)
-                _copy_files(cand.files, folder, sub)
-            cand.out_dir = sub
-            t0 = time.perf_counter()
-            own = [e.name for e in entries[:len(cand_cfg.stages)]]
-            info: dict[str, Any] = {"stages": own, "set": cand_cfg.set}
-            if start:
-                info["shared"] = {"candidate": j + 1, "stages": start}
-            stops = sorted(n for n in wanted.get(k, ()) if n > start) + [len(entries)]
-            log = None
-            if state.log:
-                todo = len([e for e in entries[start:] if e.enabled])
-                log = _candidate_log(state.log, f"{self.name} {k + 1}/{len(chains)}", todo)
-                if start:
-                    what = "stage" if start == 1 else f"{start} stages"
-                    state.log(f"  {self.name} {k + 1}/{len(chains)}: its first {what} ran in candidate {j + 1}")
-            try:
-                at = start
-                for stop in stops:
-                    run_stages(entries[at:stop], cand, timing, log)
-                    at = stop
-                    if stop < len(entries):
-                        hold = state.out_dir / f".{self.name}-{k + 1}-{stop}"
-                        shutil.rmtree(hold, ignore_errors=True)
-                        _copy_files(cand.files, sub, hold)
-                        snapshots[(k, stop)] = (_copy_state(cand, shared), dict(timing), hold)
-            except RelupipeError as exc:
-                first_error = first_error or exc
-                info.update(error=str(exc), seconds=time.perf_counter() - t0)
-                results.append({"state": None, "dir": sub, "info": info})
-                scores.append(None)
-                continue
-            score = {key.metric: metric_value(cand.metrics, key.metric) for key in cfg.rank}
-            info.update(score=score, seconds=time.perf_counter() - t0, timing_s=timing)
-            results.append({"state": cand, "dir": sub, "info": info})
-            scores.append(score)
-        for _, _, hold in snapshots.values():
-            shutil.rmtree(hold, ignore_errors=True)
-        if all(s is None for s in scores):
-            for r in results:
-                shutil.rmtree(r["dir"], ignore_errors=True)
-            raise first_error
-        win = rank_first(scores, cfg.rank)
-        chosen = results[win]["state"]
-        for f in fields(state):
-            if f.name not in _RUN_FIELDS:
-                setattr(state, f.name, getattr(chosen, f.name))
-        for name in chosen.files:  # the winner's files become the run's
-            src, dst = results[win]["dir"] / name, state.out_dir / name
-            if src.exists():
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(src, dst)
-                state.path(name)
-        for k, r in enumerate(results):
-            if k == win or not cfg.keep_files:
-                shutil.rmtree(r["dir"], ignore_errors=True)
-            elif r["state"] is not None:
-                for name in r["state"].files:
-                    state.path(f"{r['dir'].name}/{name}")
-        state.metrics[self.name] = {"chosen": win + 1, "candidates": [r["info"] for r in results]}
+        run_alternatives(state, self.name, cfg.candidates, cfg._chains, cfg.rank, cfg.keep_files)
