@@ -122,11 +122,11 @@ def _copy_files(names, src, dst) -> None:
 _RUN_FIELDS = ("out_dir", "run_name", "device", "seed", "vars", "input_path", "files", "current_stage", "log")
 
 
-def run_alternatives(state, name: str, candidates: list, chains: list[list], rank: list,
+def run_alternatives(state, stage_name: str, candidates: list, chains: list[list], rank: list,
                      keep_files: bool = False) -> None:
     """Run each chain (validated entries; ``candidates[k]`` has its ``stages`` and ``set``) on its
-    own copy of ``state`` in ``<out_dir>/<name>-<k>``; the winner by ``rank`` (``RankKey``s: metric,
-    order, tolerance) becomes ``state``, its files the run's; ``state.metrics[name]`` says which."""
+    own copy of ``state`` in ``<out_dir>/<stage_name>-<k>``; the winner by ``rank`` (``RankKey``s: metric,
+    order, tolerance) becomes ``state``, its files the run's; ``state.metrics[stage_name]`` says which."""
     from dataclasses import fields
 
     from relupipe.errors import RelupipeError
@@ -145,7 +145,7 @@ def run_alternatives(state, name: str, candidates: list, chains: list[list], ran
     scores: list[dict | None] = []
     first_error: RelupipeError | None = None
     for k, (cand_cfg, entries) in enumerate(zip(candidates, chains)):
-        sub = state.out_dir / f"{name}-{k + 1}"
+        sub = state.out_dir / f"{stage_name}-{k + 1}"
         shutil.rmtree(sub, ignore_errors=True)
         sub.mkdir(parents=True)
         j, start = source[k]
@@ -170,17 +170,17 @@ def run_alternatives(state, name: str, candidates: list, chains: list[list], ran
         log = None
         if state.log:
             todo = len([e for e in entries[start:] if e.enabled])
-            log = _candidate_log(state.log, f"{name} {k + 1}/{len(chains)}", todo)
+            log = _candidate_log(state.log, f"{stage_name} {k + 1}/{len(chains)}", todo)
             if start:
                 what = "stage" if start == 1 else f"{start} stages"
-                state.log(f"  {name} {k + 1}/{len(chains)}: its first {what} ran in candidate {j + 1}")
+                state.log(f"  {stage_name} {k + 1}/{len(chains)}: its first {what} ran in candidate {j + 1}")
         try:
             at = start
             for stop in stops:
                 run_stages(entries[at:stop], cand, timing, log)
                 at = stop
                 if stop < len(entries):
-                    hold = state.out_dir / f".{name}-{k + 1}-{stop}"
+                    hold = state.out_dir / f".{stage_name}-{k + 1}-{stop}"
                     shutil.rmtree(hold, ignore_errors=True)
                     _copy_files(cand.files, sub, hold)
                     snapshots[(k, stop)] = (_copy_state(cand, shared), dict(timing), hold)
@@ -217,4 +217,4 @@ def run_alternatives(state, name: str, candidates: list, chains: list[list], ran
         elif r["state"] is not None:
             for name in r["state"].files:
                 state.path(f"{r['dir'].name}/{name}")
-    state.metrics[name] = {"chosen": win + 1, "candidates": [r["info"] for r in results]}
+    state.metrics[stage_name] = {"chosen": win + 1, "candidates": [r["info"] for r in results]}
