@@ -155,7 +155,7 @@ def run_case(faces: int, loss: str, device: str, runs: int, threads: int | None,
     import numpy as np
     import torch
 
-    from plugins.stages.optimize import OptimizeConfig
+    from relupipe_builtins.stages.optimize import OptimizeConfig
     from relupipe.loss import LossContext, LossSpec
     from relupipe.state import LABEL_AXES, Pins
     from relupipe.optim.tensors import MeshTensors

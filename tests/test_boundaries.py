@@ -14,9 +14,9 @@ from relupipe.mesh.generators import icosphere
 from relupipe.mesh.io import read_mesh
 from relupipe.mesh import Mesh
 from relupipe.state import State
-from plugins.stages.boundaries import Boundaries
-from plugins.stages.charts import Charts
-from plugins.stages.coordinate_field import CoordinateField
+from relupipe_builtins.stages.boundaries import Boundaries
+from relupipe_builtins.stages.charts import Charts
+from relupipe_builtins.stages.coordinate_field import CoordinateField
 
 
 def coordinate_field(mesh: Mesh) -> np.ndarray:

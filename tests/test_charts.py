@@ -12,7 +12,7 @@ from relupipe.polycube.charts import boundary_planarity, chart_graph, corner_val
 from relupipe.mesh.generators import icosphere
 from relupipe.mesh.io import read_mesh
 from relupipe.state import LABEL_AXES, State
-from plugins.stages.charts import Charts
+from relupipe_builtins.stages.charts import Charts
 
 
 def normal_labels(mesh) -> np.ndarray:
@@ -152,7 +152,7 @@ def test_strict_rule_option(tmp_path):
 
 
 def test_labels_changed_after_the_cut_are_charted(tmp_path):
-    from plugins.stages.boundaries import Boundaries
+    from relupipe_builtins.stages.boundaries import Boundaries
 
     mesh = icosphere(subdivisions=2)
     X = mesh.vertices

@@ -16,10 +16,10 @@ import trimesh
 from click.testing import CliRunner
 
 from conftest import PIPELINES, ROOT, shared_mesh
-from plugins.initializers.field import FieldInit
-from plugins.stages.coarsen import Coarsen
+from relupipe_builtins.initializers.field import FieldInit
+from relupipe_builtins.stages.coarsen import Coarsen
 from relupipe.mesh.proximity import closest_points, nearest_distinct_vertices
-from plugins.stages.refine import Refine
+from relupipe_builtins.stages.refine import Refine
 from relupipe.cli import main
 from relupipe.errors import StageError
 from relupipe.mesh import Mesh
@@ -130,8 +130,8 @@ def test_labels_follow_to_the_coarse_faces_and_back(tmp_path):
 def test_labels_on_coarse_slivers_follow_the_surface_they_stand_for(tmp_path):
     """The CAD round rod simplifies into long slivers; their labels must still fit their normals
     (nearest centroid alone gave 0.57 of the fine labeling's fit 0.90 there)."""
-    from plugins.stages.load import Load
-    from plugins.stages.remesh import Remesh
+    from relupipe_builtins.stages.load import Load
+    from relupipe_builtins.stages.remesh import Remesh
     from relupipe.state import LABEL_AXES
 
     state = State(out_dir=tmp_path)

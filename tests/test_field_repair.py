@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plugins.stages.boundaries import Boundaries, BoundariesConfig
-from plugins.stages.field_repair import FieldRepair
+from relupipe_builtins.stages.boundaries import Boundaries, BoundariesConfig
+from relupipe_builtins.stages.field_repair import FieldRepair
 from relupipe.polycube.charts import chart_graph
 from relupipe.mesh import Mesh
 from relupipe.state import State

@@ -7,7 +7,7 @@ import pytest
 
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
-from plugins.stages.graphcut import Graphcut
+from relupipe_builtins.stages.graphcut import Graphcut
 from relupipe.polycube.graphcut import data_costs, graphcut_labels, pair_weights
 from relupipe.polycube.repair import FaceChartGraph
 from tests.conftest import shared_mesh
@@ -97,7 +97,7 @@ def test_label_pins_on_chart_borders_agree_with_the_labeling(tmp_path):
     import trimesh
 
     from relupipe.field.init import field_from_labels
-    from plugins.stages.label_pins import LabelPins
+    from relupipe_builtins.stages.label_pins import LabelPins
     from relupipe.field.cut import cut_by_field
 
     m = Mesh.from_trimesh(trimesh.creation.box())

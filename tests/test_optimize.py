@@ -11,7 +11,7 @@ from relupipe.pipeline import parse_spec, read_spec, run
 from relupipe.state import Pins, State
 
 from conftest import PIPELINES
-from plugins.stages.optimize import Optimize, OptimizeConfig
+from relupipe_builtins.stages.optimize import Optimize, OptimizeConfig
 from relupipe.optim.schedule import beta_at, lr_factor
 
 

@@ -86,7 +86,7 @@ def _state(tmp_path, seed=0):
 
 @pytest.mark.parametrize("shape", ["square", "notch", "lshape"])
 def test_domain2d_covers_the_domain(tmp_path, shape):
-    from plugins.thesis.domain2d import Domain2D
+    from relupipe_builtins.thesis.domain2d import Domain2D
     from relupipe.mesh.domain2d import inside
 
     st = _state(tmp_path)
@@ -109,8 +109,8 @@ def test_domain2d_covers_the_domain(tmp_path, shape):
 
 
 def test_pins2d_choice(tmp_path):
-    from plugins.thesis.domain2d import Domain2D
-    from plugins.thesis.pins2d import Pins2D
+    from relupipe_builtins.thesis.domain2d import Domain2D
+    from relupipe_builtins.thesis.pins2d import Pins2D
 
     st = _state(tmp_path)
     Domain2D(Domain2D.Config(n_points=500)).run(st)
@@ -127,9 +127,9 @@ def test_pins2d_choice(tmp_path):
 
 
 def test_evaluate_partition_on_known_fields(tmp_path):
-    from plugins.thesis.domain2d import Domain2D
+    from relupipe_builtins.thesis.domain2d import Domain2D
     from relupipe.field.evaluate2d import evaluate_partition
-    from plugins.thesis.pins2d import Pins2D
+    from relupipe_builtins.thesis.pins2d import Pins2D
 
     st = _state(tmp_path)
     Domain2D(Domain2D.Config(n_points=600)).run(st)
@@ -183,7 +183,7 @@ def test_partition2d_pipeline_meets_the_thesis_goals(tmp_path, domain, one_threa
     field = np.load(out / "field.npy")
     assert field.shape == (1000, 1)
     # evaluate2d's 'before' is optimize's initial field: its smoothness is losses.csv's first row
-    from plugins.initializers.thesis import ThesisInit
+    from relupipe_builtins.initializers.thesis import ThesisInit
     from relupipe.mesh.io import read_mesh
 
     surf = read_mesh(out / "surface.ply")
@@ -200,7 +200,7 @@ def test_partition2d_pipeline_meets_the_thesis_goals(tmp_path, domain, one_threa
 
 
 def test_heaviside_raster_matches_exact_area(tmp_path):
-    from plugins.thesis.domain2d import Domain2D
+    from relupipe_builtins.thesis.domain2d import Domain2D
     from relupipe.render.figures import rasterize_heaviside
 
     st = _state(tmp_path)

@@ -9,7 +9,7 @@ from relupipe.errors import RelupipeError
 from relupipe.mesh.generators import icosphere
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, LABEL_NAMES, State
-from plugins.stages.pins import PinsStage
+from relupipe_builtins.stages.pins import PinsStage
 from relupipe.field.pins import principal_axes
 
 

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from conftest import shared_mesh
-from plugins.stages.polycube import Polycube
+from relupipe_builtins.stages.polycube import Polycube
 from relupipe.polycube.deform import _axis_system, polycube_deform
 from relupipe.polycube.quality import map_distortion, orientation_check, polycube_metrics, singular_values_2x2
 from relupipe.polycube.charts import face_charts as chart_ids_and_count

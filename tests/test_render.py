@@ -7,7 +7,7 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from plugins.stages.render import Render
+from relupipe_builtins.stages.render import Render
 from relupipe.render import scene as R
 from relupipe.render.colors import LABEL_COLORS
 from relupipe.mesh import Mesh
@@ -107,7 +107,7 @@ def test_open3d_offscreen_draws_exact_label_colours():
 def test_render_stage_writes_both_pngs(tmp_path):
     from PIL import Image
 
-    from plugins.stages.polycube import Polycube
+    from relupipe_builtins.stages.polycube import Polycube
 
     m, labels, _ = sphere_scene()
     state = State(out_dir=tmp_path)
@@ -155,7 +155,7 @@ def test_named_backend_failure_is_a_stage_error(monkeypatch):
 
 # --- relupipe show ----------------------------------------------------------------------------
 def make_run(tmp_path):
-    from plugins.stages.polycube import Polycube
+    from relupipe_builtins.stages.polycube import Polycube
     from relupipe.atomic import write_json, write_lines
     from relupipe.mesh.io import write_mesh
 

@@ -7,7 +7,7 @@ import pytest
 
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES, State
-from plugins.stages.repair import Repair
+from relupipe_builtins.stages.repair import Repair
 from relupipe.polycube.repair import FaceChartGraph, fix_opposite_boundaries, repair_labels
 
 
@@ -114,7 +114,7 @@ def test_schedule_tries_merge_areas_in_turn(sphere):
 
 
 def test_stage_options_validate():
-    from plugins.stages.repair import RepairConfig
+    from relupipe_builtins.stages.repair import RepairConfig
 
     assert RepairConfig().max_merge_area == [0.01, 0.02, 0.05]
     with pytest.raises(Exception):
@@ -155,7 +155,7 @@ def test_subdivided_spot_graph_cut_is_repaired(tmp_path):
     boundaries; merging only its one surrounded chart is valid."""
     from conftest import shared_mesh
     from relupipe.polycube.graphcut import graphcut_labels
-    from plugins.stages.subdivide import Subdivide, SubdivideConfig
+    from relupipe_builtins.stages.subdivide import Subdivide, SubdivideConfig
     from relupipe.mesh.io import read_mesh
 
     state = State(out_dir=tmp_path)
@@ -200,7 +200,7 @@ def noisy_sphere(noise: float = 0.02, seed: int = 1) -> Mesh:
 
 def test_recut_is_kept_when_it_fits_the_normals_better(tmp_path):
     from relupipe.polycube.graphcut import graphcut_labels
-    from plugins.stages.repair import RepairConfig
+    from relupipe_builtins.stages.repair import RepairConfig
     from relupipe.polycube.repair import repair_with_schedule
     from relupipe.polycube.charts import label_fidelity
 
@@ -221,7 +221,7 @@ def test_recut_stops_without_progress_and_the_repair_stays(tmp_path):
     from scipy.spatial.transform import Rotation
 
     from relupipe.polycube.graphcut import graphcut_labels
-    from plugins.stages.repair import RepairConfig
+    from relupipe_builtins.stages.repair import RepairConfig
     from relupipe.polycube.repair import penalized_graphcut, repair_with_schedule
     from relupipe.mesh.generators import lblock
 
@@ -259,7 +259,7 @@ def test_octopus_recut_keeps_the_tentacles(tmp_path):
     """Octopus, as loaded (898 faces): merging its invalid charts loses whole tentacles."""
     from conftest import shared_mesh
     from relupipe.polycube.graphcut import graphcut_labels
-    from plugins.stages.repair import RepairConfig
+    from relupipe_builtins.stages.repair import RepairConfig
     from relupipe.polycube.repair import repair_with_schedule
     from relupipe.polycube.charts import label_fidelity
     from relupipe.mesh.io import read_mesh

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 
 from conftest import SAMPLES, shared_mesh, shared_mesh_names
-from plugins.stages.clean import Clean, CleanConfig
-from plugins.stages.export import Export, ExportConfig
+from relupipe_builtins.stages.clean import Clean, CleanConfig
+from relupipe_builtins.stages.export import Export, ExportConfig
 from relupipe.mesh.graph import vertex_labels
 from relupipe.mesh.meshlab import clean_mesh
 from relupipe.mesh.proximity import closest_faces, point_triangle_distance2, transfer_face_labels
-from plugins.stages.icosphere import Icosphere, IcosphereConfig
-from plugins.stages.load import Load, LoadConfig
-from plugins.stages.remesh import Remesh, RemeshConfig
-from plugins.stages.subdivide import Subdivide, SubdivideConfig
+from relupipe_builtins.stages.icosphere import Icosphere, IcosphereConfig
+from relupipe_builtins.stages.load import Load, LoadConfig
+from relupipe_builtins.stages.remesh import Remesh, RemeshConfig
+from relupipe_builtins.stages.subdivide import Subdivide, SubdivideConfig
 from relupipe.render.colors import LABEL_COLORS
 from relupipe.errors import StageError
 from relupipe.mesh.generators import icosphere, lblock

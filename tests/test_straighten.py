@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plugins.stages.boundaries import Boundaries, BoundariesConfig
-from plugins.stages.straighten import Straighten, StraightenConfig
+from relupipe_builtins.stages.boundaries import Boundaries, BoundariesConfig
+from relupipe_builtins.stages.straighten import Straighten, StraightenConfig
 from relupipe.polycube.straighten import cut_where
 from relupipe.polycube.charts import chart_graph, labeling_metrics
 from relupipe.mesh import Mesh

@@ -10,9 +10,9 @@ from relupipe.loss import LossContext
 from relupipe.mesh import Mesh
 from relupipe.state import LABEL_AXES
 from relupipe.optim.tensors import MeshTensors
-from plugins.losses.component_planarity import ComponentPlanarity, boundary_components
-from plugins.losses.feature_smoothness import FeatureSmoothness
-from plugins.losses.normal_fidelity import NormalFidelity
+from relupipe_builtins.losses.component_planarity import ComponentPlanarity, boundary_components
+from relupipe_builtins.losses.feature_smoothness import FeatureSmoothness
+from relupipe_builtins.losses.normal_fidelity import NormalFidelity
 from relupipe.field.init import field_from_labels
 
 

@@ -14,7 +14,7 @@ from pydantic import Field
 from relupipe.errors import StageError
 from relupipe.stage import StageConfig
 
-from . import Initializer
+from relupipe.initializer import Initializer
 
 
 class FieldInitConfig(StageConfig):

@@ -17,7 +17,7 @@ from pydantic import Field
 from relupipe.field.init import field_from_labels
 from relupipe.stage import StageConfig
 
-from . import Initializer
+from relupipe.initializer import Initializer
 
 
 class LabelsInitConfig(StageConfig):

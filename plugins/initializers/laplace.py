@@ -15,7 +15,7 @@ from pydantic import Field
 from relupipe.field.init import pinned_laplace
 from relupipe.stage import StageConfig
 
-from . import Initializer
+from relupipe.initializer import Initializer
 
 
 class LaplaceInitConfig(StageConfig):

@@ -15,7 +15,7 @@ from relupipe.field.init import normal_field
 from relupipe.stage import StageConfig
 from relupipe.state import LABEL_AXES
 
-from . import Initializer
+from relupipe.initializer import Initializer
 
 
 class NormalsInitConfig(StageConfig):

@@ -6,7 +6,7 @@ from pydantic import Field
 
 from relupipe.stage import StageConfig
 
-from . import Initializer
+from relupipe.initializer import Initializer
 
 
 class ThesisInitConfig(StageConfig):
