@@ -150,7 +150,9 @@ def unique_run_names(rels: list[str]) -> list[str]:
     def key(s: str) -> str:
         return s.lower()
 
-    stems = [Path(r).stem for r in rels]
+    from .pipeline import safe_stem
+
+    stems = [safe_stem(Path(r).stem) for r in rels]
     counts: dict[str, int] = {}
     for s in stems:
         counts[key(s)] = counts.get(key(s), 0) + 1
@@ -160,7 +162,7 @@ def unique_run_names(rels: list[str]) -> list[str]:
             names.append(stem)
             continue
         p = Path(rel)
-        names.append("__".join(p.with_suffix("").parts))
+        names.append(safe_stem("__".join(p.with_suffix("").parts)))
     counts = {}
     for n in names:
         counts[key(n)] = counts.get(key(n), 0) + 1

@@ -30,7 +30,7 @@ from pydantic import ValidationError
 from . import registry
 from .atomic import write_json
 from .errors import PipelineError, RelupipeError, StageError, did_you_mean
-from .stage import Stage
+from .stage import Stage, name_problem
 from .state import State
 
 # ---------------------------------------------------------------------------------------
@@ -155,11 +155,28 @@ class Pipeline:
 
     @property
     def run_name(self) -> str:
-        """The run folder's name: the input mesh's stem when there is one."""
+        """The run folder's name: the input mesh's stem when there is one (made one safe path
+        component, ``safe_stem``), else the pipeline's ``name`` (checked by ``parse_spec``)."""
         value = self.vars.get("input")
         if value:
-            return Path(str(value)).stem
+            return safe_stem(Path(str(value)).stem)
         return self.name
+
+
+def safe_stem(stem: str) -> str:
+    """A file stem as a run folder name: one safe path component (``stage.name_problem``).
+
+    Control characters and separators become ``_``, leading dots too (``..`` -> ``__``),
+    an empty stem is ``_``, and a long one is cut to ``MAX_NAME_BYTES`` bytes."""
+    from .stage import MAX_NAME_BYTES
+
+    out = "".join("_" if ord(c) < 32 or ord(c) == 127 or c in "/\\" else c for c in str(stem))
+    dots = len(out) - len(out.lstrip("."))
+    out = "_" * dots + out[dots:]
+    raw = out.encode("utf-8", "surrogateescape")
+    if len(raw) > MAX_NAME_BYTES:
+        out = raw[:MAX_NAME_BYTES].decode("utf-8", "ignore")
+    return out or "_"
 
 
 def read_spec(
@@ -204,7 +221,15 @@ def parse_spec(
 
     entries, problems = stage_entries(stages_doc, file, overrides, variables=all_vars,
                                       line=lines.get("stages", 1))
-    pipeline = Pipeline(name=str(doc.get("name") or Path(file or "pipeline").stem), file=file,
+    if doc.get("name") is not None:
+        name = str(doc["name"])
+        problem = name_problem(name, "the pipeline's name (the run folder's name without an input)")
+        if problem:  # the run folder is OUT/<name>: it must stay inside OUT
+            problems.insert(0, PipelineError(problem, file=file, line=lines.get("name"), field="name"))
+            name = safe_stem(name)
+    else:
+        name = safe_stem(Path(file or "pipeline").stem)
+    pipeline = Pipeline(name=name, file=file,
                         vars=all_vars, stages=entries, description=str(doc.get("description") or ""))
     return pipeline, problems
 
@@ -402,11 +427,7 @@ def run(
     """
     log = log or (lambda msg: None)
     out_root = Path(out_root)
-    final = out_root / pipeline.run_name
-    partial = out_root / f".{pipeline.run_name}.partial-{os.getpid()}"
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir(parents=True)
+    final, partial = _prepare_out(out_root, pipeline.run_name)
     input_value = pipeline.vars.get("input")
     state = State(out_dir=partial, run_name=pipeline.run_name, device=device, seed=seed,
                   vars=dict(pipeline.vars), input_path=Path(str(input_value)) if input_value else None,
@@ -427,8 +448,79 @@ def run(
     return final
 
 
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # ours, from an earlier run() in this process: not in use any more
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # someone else's live process (or cannot tell): leave its folder alone
+    return True
+
+
+def _leftovers(out_root: Path, run_name: str, kind: str) -> list[Path]:
+    """``.NAME.KIND-PID`` folders in ``out_root`` (real folders, not links) whose process is
+    gone, newest first."""
+    pattern = re.compile(rf"\.{re.escape(run_name)}\.{kind}-(\d+)")
+    found = []
+    try:
+        entries = list(os.scandir(out_root))
+    except OSError:
+        return []
+    for entry in entries:
+        m = pattern.fullmatch(entry.name)
+        if m and entry.is_dir(follow_symlinks=False) and not _pid_alive(int(m.group(1))):
+            found.append((entry.stat(follow_symlinks=False).st_mtime, Path(entry.path)))
+    return [p for _, p in sorted(found, reverse=True)]
+
+
+def _prepare_out(out_root: Path, run_name: str) -> tuple[Path, Path]:
+    """Check where a run will land, tidy what killed runs of this name left, make the partial
+    folder. Returns (final, partial); refuses (PipelineError) before any stage runs when the
+    result could not be swapped in safely."""
+    problem = name_problem(run_name, "run folder name")
+    if problem:
+        raise PipelineError(problem, field="name")
+    if out_root.exists() and not out_root.is_dir():
+        raise PipelineError(f"--out {out_root} is not a folder")
+    try:
+        out_root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PipelineError(f"cannot create the output folder {out_root}: {exc.strerror or exc}") from exc
+    final = out_root / run_name
+    # a kill between the swap's two renames leaves the last result displaced: put it back
+    olds = _leftovers(out_root, run_name, "old")
+    if olds and not os.path.lexists(final):
+        os.replace(olds[0], final)
+        olds = olds[1:]
+    for path in olds + _leftovers(out_root, run_name, "partial"):
+        shutil.rmtree(path, ignore_errors=True)
+    if final.is_symlink():
+        raise PipelineError(f"{final} is a symbolic link; refusing to replace it (remove it or choose "
+                            "another --out)")
+    if os.path.lexists(final) and not final.is_dir():
+        raise PipelineError(f"{final} exists and is not a run folder; refusing to replace it "
+                            "(remove it or choose another --out)")
+    partial = out_root / f".{run_name}.partial-{os.getpid()}"
+    if os.path.lexists(partial):
+        if partial.is_symlink() or not partial.is_dir():
+            partial.unlink()
+        else:
+            shutil.rmtree(partial)
+    partial.mkdir()
+    return final, partial
+
+
 def _swap_into_place(partial: Path, final: Path) -> None:
+    """Rename ``partial`` onto ``final`` (both inside the same output folder), the earlier
+    result aside first and removed after; never follows links."""
+    if partial.parent != final.parent:  # pragma: no cover - _prepare_out makes them siblings
+        raise PipelineError(f"internal: {partial} and {final} are not in the same folder")
     old = None
+    if final.is_symlink() or (os.path.lexists(final) and not final.is_dir()):
+        raise PipelineError(f"{final} is no longer a run folder; the result stays in {partial}")
     if final.exists():
         old = final.with_name(f".{final.name}.old-{os.getpid()}")
         os.replace(final, old)

@@ -90,6 +90,13 @@ class State:
 
     def path(self, filename: str) -> Path:
         """Path of an output file in the run folder; records it among the written files."""
+        from .stage import name_problem
+
+        parts = str(filename).split("/")
+        problem = next((name_problem(part, "file name") for part in parts if name_problem(part)), None)
+        if problem:  # configs are validated (OutputName); this guards code that builds names
+            raise StageError(f"refusing to write {filename!r} in the run folder: {problem}",
+                             stage=self.current_stage)
         p = Path(self.out_dir) / filename
         if filename not in self.files:
             self.files.append(filename)

@@ -4,18 +4,18 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import MESH_SUFFIXES, OutputName, Stage, StageConfig
 
 
 class ExportConfig(StageConfig):
-    filename: str = Field("surface.ply", description="Mesh file written in the run folder "
+    filename: OutputName(*MESH_SUFFIXES, allow_empty=False) = Field("surface.ply", description="Mesh file written in the run folder "
                                                     "(.ply keeps attributes and colours; .obj/.off/.stl geometry only).")
-    labels_file: str = Field("labels.txt", description="One label per face of the mesh, one integer per "
+    labels_file: OutputName() = Field("labels.txt", description="One label per face of the mesh, one integer per "
                                                        "line (written when labels exist; '' to skip).")
-    input_labels_file: str = Field(
+    input_labels_file: OutputName() = Field(
         "input_labels.txt", description="Labels transferred to the faces of the input mesh by closest point, "
                                         "written when the mesh was cleaned or remeshed and labels exist ('' to skip).")
-    input_filename: str = Field("", description="Also write the input mesh (coloured by the transferred labels) "
+    input_filename: OutputName(*MESH_SUFFIXES) = Field("", description="Also write the input mesh (coloured by the transferred labels) "
                                                 "under this name, e.g. input.ply ('' to skip).")
     vertex_colors: bool = Field(True, description="Also colour vertices (by the label with the largest incident "
                                                   "area), for viewers such as open3d that ignore face colours.")

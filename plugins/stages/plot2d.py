@@ -16,16 +16,16 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import FIGURE_SUFFIXES, OutputName, Stage, StageConfig
 
 
 class Plot2DConfig(StageConfig):
     resolution: int = Field(600, ge=16, le=4000, description="pixels along the longer side of heaviside.png")
     dpi: int = Field(120, ge=50, le=600, description="figure resolution")
     show_mesh: bool = Field(False, description="draw the triangle edges on field.png")
-    field_file: str = Field("field.png", description="name of the field picture")
-    heaviside_file: str = Field("heaviside.png", description="name of the rasterized Heaviside picture")
-    combined_file: str | None = Field("partition.png", description="both side by side, as thesis fig. 3.2 (null: skip)")
+    field_file: OutputName(*FIGURE_SUFFIXES, allow_empty=False) = Field("field.png", description="name of the field picture")
+    heaviside_file: OutputName(*FIGURE_SUFFIXES, allow_empty=False) = Field("heaviside.png", description="name of the rasterized Heaviside picture")
+    combined_file: OutputName(*FIGURE_SUFFIXES) | None = Field("partition.png", description="both side by side, as thesis fig. 3.2 (null: skip)")
 
 
 _MARKERS = {"A": ("^", "A = {v:g}"), "B": ("s", "B = {v:g}"), "C": ("o", "C = {v:g}")}

@@ -52,7 +52,7 @@ import numpy as np
 from pydantic import Field
 
 from relupipe.charts import face_charts
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import OutputName, Stage, StageConfig
 
 #: Faces whose polycube area is below this fraction of (bbox diagonal)^2 are degenerate.
 DEGENERATE_AREA = 1e-14
@@ -462,7 +462,7 @@ class Polycube(Stage):
         init: Literal["rotate", "identity"] = Field("rotate", description="First targets: triangles rotated so their normal meets their label axis, or the input edges (plain Laplacian).")
         regularization: float = Field(1e-9, ge=0, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
         flip_reweight: float = Field(4.0, ge=1, description="Factor on the energy weight of triangles still flipped after an iteration (at most 100 in all); 1 disables.")
-        filename: str = Field("polycube.obj", description="Output file in the run folder ('' to skip the export).")
+        filename: OutputName(".obj") = Field("polycube.obj", description="Output file in the run folder ('' to skip the export).")
 
     reads = ("cut_mesh", "mesh", "labels")
     writes = ("polycube", "metrics")

@@ -34,7 +34,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import OutputName, Stage, StageConfig
 
 #: View directions (from the centre towards the camera) of the three panels.
 VIEW_DIRECTIONS = np.array([[1.0, -1.3, 0.9], [-1.0, 1.3, 0.9], [0.35, 0.5, -1.0]])
@@ -498,8 +498,8 @@ class Render(Stage):
         timeout: float = Field(60.0, gt=0, description="Seconds the offscreen renderer may take per picture before it counts as failed.")
         line_width: float = Field(2.0, gt=0, description="Boundary line width in pixels.")
         pin_radius: float = Field(0.02, ge=0, description="Pin sphere radius as a fraction of the mesh's bounding-sphere radius (0: no pins).")
-        labels_file: str = Field("render_labels.png", description="PNG of the labelled mesh ('' to skip).")
-        polycube_file: str = Field("render_polycube.png", description="PNG of the polycube ('' to skip).")
+        labels_file: OutputName(".png") = Field("render_labels.png", description="PNG of the labelled mesh ('' to skip).")
+        polycube_file: OutputName(".png") = Field("render_polycube.png", description="PNG of the polycube ('' to skip).")
 
     reads = ("cut_mesh", "mesh", "labels", "boundaries", "pins", "polycube")
     writes = ("metrics",)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import FIGURE_SUFFIXES, OutputName, Stage, StageConfig
 
 
 class TriangleFigureConfig(StageConfig):
@@ -23,7 +23,7 @@ class TriangleFigureConfig(StageConfig):
     beta: float = Field(10.0, gt=0, description="slope of the sharp sigmoid panel")
     resolution: int = Field(400, ge=16, le=4000, description="pixels along the longer side of each panel")
     dpi: int = Field(120, ge=50, le=600, description="figure resolution")
-    file: str = Field("triangle.png", description="output picture")
+    file: OutputName(*FIGURE_SUFFIXES, allow_empty=False) = Field("triangle.png", description="output picture")
 
 
 class TriangleFigure(Stage):
