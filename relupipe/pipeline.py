@@ -47,8 +47,58 @@ class LineDict(dict):
         self.lines: dict[Any, int] = {}
 
 
-class _LineLoader(yaml.SafeLoader):
+#: libyaml's parser when PyYAML has it (PyPI's wheels do): 6x faster than the pure-Python one
+_BaseLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+#: A pipeline is small (the shipped ones have <= 200 nodes); a document is refused when it
+#: holds more nodes than this once aliases are expanded (``&a`` / ``*a``), or nests deeper.
+MAX_NODES = 20_000
+MAX_DEPTH = 50
+
+
+class _LineLoader(_BaseLoader):
     pass
+
+
+def check_yaml_size(text: str, file: str | None = None, what: str = "document") -> None:
+    """Refuse YAML that would expand past ``MAX_NODES`` nodes or nest deeper than ``MAX_DEPTH``,
+    before building anything: a single pass over the parser's events that counts each alias
+    as the size of what it stands for, and stops at the first excess (an alias bomb costs
+    milliseconds, not gigabytes). Syntax errors are left to the loader."""
+    total = 0
+    open_starts: list[tuple[int, str | None]] = []
+    sizes: dict[str, int] = {}
+    try:
+        for ev in yaml.parse(text, Loader=_BaseLoader):
+            if isinstance(ev, yaml.AliasEvent):
+                if ev.anchor not in sizes:
+                    if any(a == ev.anchor for _, a in open_starts):
+                        raise PipelineError(f"YAML alias '*{ev.anchor}' refers to a node that contains it "
+                                            "(a recursive structure)", file=file, line=ev.start_mark.line + 1)
+                    continue  # undefined: the loader reports it with its line
+                total += sizes[ev.anchor]
+            elif isinstance(ev, yaml.ScalarEvent):
+                total += 1
+                if ev.anchor:
+                    sizes[ev.anchor] = 1
+            elif isinstance(ev, (yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+                total += 1
+                open_starts.append((total - 1, ev.anchor))
+                if len(open_starts) > MAX_DEPTH:
+                    raise PipelineError(f"YAML nested deeper than {MAX_DEPTH} levels", file=file,
+                                        line=ev.start_mark.line + 1)
+            elif isinstance(ev, (yaml.SequenceEndEvent, yaml.MappingEndEvent)):
+                start, anchor = open_starts.pop()
+                if anchor:
+                    sizes[anchor] = total - start
+            else:
+                continue
+            if total > MAX_NODES:
+                raise PipelineError(
+                    f"YAML {what} too large: more than {MAX_NODES} nodes once its aliases (*name) are "
+                    "expanded (an alias bomb?)", file=file, line=ev.start_mark.line + 1)
+    except yaml.YAMLError:
+        return  # the loader reports it, with its line
 
 
 def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> LineDict:
@@ -57,6 +107,12 @@ def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> LineDict:
     out.line = node.start_mark.line + 1
     for key_node, value_node in node.value:
         key = loader.construct_object(key_node, deep=True)
+        try:
+            hash(key)
+        except TypeError:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"a mapping key must be a plain value, not a {type(key).__name__}",
+                key_node.start_mark) from None
         if key in out:
             raise yaml.constructor.ConstructorError(
                 None, None, f"duplicate key '{key}'", key_node.start_mark)
@@ -69,6 +125,7 @@ _LineLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _con
 
 
 def load_yaml(text: str, file: str | None = None) -> Any:
+    check_yaml_size(text, file)
     try:
         return yaml.load(text, Loader=_LineLoader)  # noqa: S506 - SafeLoader subclass
     except yaml.MarkedYAMLError as exc:
@@ -77,12 +134,15 @@ def load_yaml(text: str, file: str | None = None) -> Any:
         raise PipelineError(f"YAML syntax error: {exc.problem or exc}", file=file, line=line) from exc
     except yaml.YAMLError as exc:
         raise PipelineError(f"YAML error: {exc}", file=file) from exc
+    except RecursionError as exc:
+        raise PipelineError(f"YAML nested too deeply (more than {MAX_DEPTH} levels)", file=file) from exc
 
 
 def parse_value(text: str) -> Any:
     """A command-line value, read as YAML (``3``, ``0.5``, ``true``, ``[1, 2]``, ``name``)."""
+    check_yaml_size(text, what="value")
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=_BaseLoader)  # noqa: S506 - SafeLoader
     except yaml.YAMLError:
         return text
 
@@ -100,20 +160,63 @@ def parse_assignment(text: str, what: str) -> tuple[str, Any]:
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
 
-def substitute(value: Any, variables: dict[str, Any], file: str | None, line: int | None) -> Any:
+def value_size(value: Any, limit: int = MAX_NODES) -> int:
+    """Nodes in ``value`` counted as a tree (a list or mapping shared twice counts twice, as YAML
+    aliases construct shared objects); stops counting past ``limit``."""
+    n, todo = 0, [value]
+    while todo and n <= limit:
+        v = todo.pop()
+        n += 1
+        if isinstance(v, dict):
+            todo.extend(v.keys())
+            todo.extend(v.values())
+        elif isinstance(v, (list, tuple)):
+            todo.extend(v)
+        elif isinstance(v, str):
+            n += len(v) // 1000  # a long string costs like a few nodes
+    return n
+
+
+class _Budget:
+    """What variable substitution may still expand (``MAX_NODES`` for a whole spec)."""
+
+    def __init__(self, left: int = MAX_NODES) -> None:
+        self.left = left
+
+    def spend(self, value: Any, file, line) -> None:
+        self.left -= value_size(value, self.left)
+        if self.left < 0:
+            raise PipelineError(f"variables expand past {MAX_NODES} nodes (an alias or variable bomb?)",
+                                file=file, line=line)
+
+
+def substitute(value: Any, variables: dict[str, Any], file: str | None, line: int | None,
+               budget: _Budget | None = None) -> Any:
+    budget = budget or _Budget()
     if isinstance(value, str):
         whole = _VAR.fullmatch(value)
         if whole:
-            return _lookup(whole.group(1), variables, file, line)
-        return _VAR.sub(lambda m: str(_lookup(m.group(1), variables, file, line)), value)
+            out = _lookup(whole.group(1), variables, file, line)
+            budget.spend(out, file, line)
+            return out
+        if "${" not in value:
+            return value
+
+        def one(m):
+            text = str(_lookup(m.group(1), variables, file, line))
+            budget.spend(text, file, line)
+            return text
+
+        return _VAR.sub(one, value)
+    budget.spend(None, file, line)
     if isinstance(value, LineDict):
-        out = LineDict({k: substitute(v, variables, file, value.lines.get(k, line)) for k, v in value.items()})
+        out = LineDict({k: substitute(v, variables, file, value.lines.get(k, line), budget) for k, v in value.items()})
         out.line, out.lines = value.line, dict(value.lines)
         return out
     if isinstance(value, dict):
-        return {k: substitute(v, variables, file, line) for k, v in value.items()}
+        return {k: substitute(v, variables, file, line, budget) for k, v in value.items()}
     if isinstance(value, list):
-        return [substitute(v, variables, file, line) for v in value]
+        return [substitute(v, variables, file, line, budget) for v in value]
     return value
 
 
@@ -242,6 +345,7 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
     stages; ``overrides`` as ``--set``. Returns the entries and every problem found."""
     problems: list[RelupipeError] = []
     entries: list[StageEntry] = []
+    budget = _Budget()
     for i, raw in enumerate(specs):
         at = getattr(raw, "line", line)
         if not isinstance(raw, dict) or "type" not in raw:
@@ -249,7 +353,7 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
             continue
         if variables is not None:
             try:
-                raw = substitute(raw, variables, file, at)
+                raw = substitute(raw, variables, file, at, budget)
             except PipelineError as exc:
                 problems.append(exc)
                 continue

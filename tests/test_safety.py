@@ -149,3 +149,55 @@ def test_state_path_refuses_a_way_out(plug, tmp_path):
     with pytest.raises(StageError, match="refusing to write"):
         run(p, tmp_path / "out")
     assert not (tmp_path / "sneaky.txt").exists() and not (tmp_path / "out" / "sneaky.txt").exists()
+
+
+# --- 3. hostile YAML is cheap ----------------------------------------------------------------
+
+
+def billion_laughs(levels: int = 9) -> str:
+    lines = ["name: bomb", "vars:", '  a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]']
+    prev = "a"
+    for c in "bcdefghijk"[:levels - 1]:
+        lines.append(f"  {c}: &{c} [" + ",".join([f"*{prev}"] * 9) + "]")
+        prev = c
+    lines += ["stages:", "  - type: clean", f"    name: ${{{prev}}}"]
+    return "\n".join(lines) + "\n"
+
+
+def test_alias_bomb_is_refused_before_it_expands(monkeypatch):
+    import yaml
+
+    text = billion_laughs()
+    assert len(text) < 500
+    monkeypatch.setattr(yaml, "load", lambda *a, **k: pytest.fail("the bomb reached the constructor"))
+    with pytest.raises(PipelineError, match="alias bomb") as err:
+        parse_spec(text, "bomb.yaml")
+    assert err.value.line == 7  # the alias that crossed the budget
+
+
+def test_alias_bomb_in_a_set_value_and_in_variables():
+    from relupipe.pipeline import parse_value
+
+    with pytest.raises(PipelineError, match="too large"):
+        parse_value("{a: &a [1,1,1,1,1,1,1,1,1,1], b: &b [*a,*a,*a,*a,*a,*a,*a,*a,*a,*a], "
+                    "c: &c [*b,*b,*b,*b,*b,*b,*b,*b,*b,*b], d: &d [*c,*c,*c,*c,*c,*c,*c,*c,*c,*c], "
+                    "e: [*d,*d,*d,*d,*d,*d,*d,*d,*d,*d]}")
+    # no alias at all: a modest list used by many stages
+    v = "[" + ",".join(["1"] * 1000) + "]"
+    stages = "".join(f"  - type: clean\n    name: c{i}\n    x: ${{v}}\n" for i in range(50))
+    _, problems = parse_spec(f"vars:\n  v: {v}\nstages:\n{stages}", "v.yaml")
+    assert any("variables expand past" in str(p) for p in problems)
+
+
+@pytest.mark.parametrize("text, why", [
+    ("vars:\n  a: &a [*a]\nstages:\n  - type: clean\n", "recursive"),
+    ("vars: &m\n  self: *m\nstages:\n  - type: clean\n", "recursive"),
+    ("stages:\n  - type: clean\n    x: " + "[" * 2000 + "]" * 2000 + "\n", "nest"),
+    ("stages:\n" + "".join("  " * (i + 1) + f"- k{i}:\n" for i in range(100)), "nested deeper"),
+    ("vars:\n  ? [1, 2]\n  : 3\nstages:\n  - type: clean\n", "plain value"),
+    ("stages:\n" + "  - type: clean\n" * 11000, "too large"),
+])
+def test_hostile_yaml_shapes_are_one_line_errors(text, why):
+    with pytest.raises(PipelineError, match=why) as err:
+        parse_spec(text, "h.yaml")
+    assert err.value.line is not None
