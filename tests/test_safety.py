@@ -201,3 +201,79 @@ def test_hostile_yaml_shapes_are_one_line_errors(text, why):
     with pytest.raises(PipelineError, match=why) as err:
         parse_spec(text, "h.yaml")
     assert err.value.line is not None
+
+
+# --- 8. what killed runs leave behind ----------------------------------------------------------
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid  # reaped: no process has it (until the system reuses it)
+
+
+def test_stale_partial_folders_of_this_name_are_removed(plug, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    dead = _dead_pid()
+    stale = out / f".n.partial-{dead}"
+    stale.mkdir()
+    (stale / "big.bin").write_bytes(b"x" * 1000)
+    alive = out / f".n.partial-{os.getppid()}"  # a live process's (say, a run in progress)
+    alive.mkdir()
+    other = out / f".other.partial-{dead}"  # another run name's: not ours to judge
+    other.mkdir()
+    p, _ = parse_spec(f"name: n\nstages:\n  - type: {plug}:Note\n", "n.yaml")
+    run(p, out)
+    assert not stale.exists() and alive.exists() and other.exists()
+    assert (out / "n" / "note.txt").exists()
+
+
+def test_a_displaced_result_is_restored_when_the_run_folder_is_missing(plug, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    dead = _dead_pid()
+    old = out / f".n.old-{dead}"  # killed between the swap's two renames
+    old.mkdir()
+    (old / "note.txt").write_text("earlier")
+    (old / "run.json").write_text('{"status": "complete"}')
+    p, _ = parse_spec(f"name: n\nstages:\n  - type: {plug}:Note\n  - type: {plug}:Sneaky\n", "n.yaml")
+    with pytest.raises(StageError):
+        run(p, out)  # fails: the restored earlier result must stay
+    assert (out / "n" / "note.txt").read_text() == "earlier" and not old.exists()
+    assert sorted(x.name for x in out.iterdir()) == ["n"]
+
+
+def test_a_plain_file_at_the_run_folder_is_refused_not_moved(plug, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "n").write_text("my notes")
+    p, _ = parse_spec(f"name: n\nstages:\n  - type: {plug}:Note\n", "n.yaml")
+    with pytest.raises(PipelineError, match="not a run folder"):
+        run(p, out)
+    assert (out / "n").read_text() == "my notes" and sorted(x.name for x in out.iterdir()) == ["n"]
+
+
+# --- 9. file modes ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o077, 0o002])
+def test_output_files_follow_the_umask(plug, tmp_path, mask):
+    from relupipe.atomic import atomic_path, write_text
+
+    old = os.umask(mask)
+    try:
+        p, _ = parse_spec(f"name: n\nstages:\n  - type: {plug}:Note\n", "n.yaml")
+        run_dir = run(p, tmp_path / "out")
+        with atomic_path(tmp_path / "pic.png") as tmp:
+            tmp.write_bytes(b"png")
+        write_text(tmp_path / "t.txt", "x")
+    finally:
+        os.umask(old)
+    want = 0o666 & ~mask
+    for f in (run_dir / "note.txt", run_dir / "metrics.json", run_dir / "run.json", tmp_path / "pic.png",
+              tmp_path / "t.txt"):
+        assert stat.S_IMODE(f.stat().st_mode) == want, f
