@@ -52,8 +52,17 @@ def guarded(fn):
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="relupipe")
 @click.option("--debug", is_flag=True, help="Show full tracebacks on errors.")
-def main(debug: bool) -> None:
+@click.option("--plugin-path", "plugin_path", multiple=True, metavar="DIR",
+              type=click.Path(file_okay=False, exists=True),
+              help="Also look for 'module:Class' plugins in DIR (repeatable). The working directory is "
+                   "never searched unless named here ('--plugin-path .').")
+def main(debug: bool, plugin_path: tuple[str, ...]) -> None:
     """relupipe: polycube labelings from activated vertex fields on triangle meshes."""
+    if plugin_path:
+        from .registry import add_plugin_path
+
+        for path in plugin_path:
+            add_plugin_path(path)
 
 
 def _assignments(values, what):

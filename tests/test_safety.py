@@ -277,3 +277,42 @@ def test_output_files_follow_the_umask(plug, tmp_path, mask):
     for f in (run_dir / "note.txt", run_dir / "metrics.json", run_dir / "run.json", tmp_path / "pic.png",
               tmp_path / "t.txt"):
         assert stat.S_IMODE(f.stat().st_mode) == want, f
+
+
+# --- 7. plugins by module:Class --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("type_, why", [
+    (".stage:Stage", "relative module name"), (":Stage", "empty module name"), ("relupipe.stage:", "not a class name"),
+    ("a..b:C", "not a dotted module name"), ("relupipe.stage:Stage", "abstract Stage"),
+    ("relupipe.stage:StageConfig", "not a relupipe Stage"), ("this:s", "standard-library module"),
+])
+def test_bad_module_class_types_are_clean_errors_with_their_line(type_, why, capsys):
+    _, problems = parse_spec(f"name: n\nstages:\n  - type: clean\n  - type: {json.dumps(type_)}\n", "t.yaml")
+    assert len(problems) == 1 and problems[0].line == 4 and why in str(problems[0]), problems
+    assert "Zen of Python" not in capsys.readouterr().out  # nothing was imported to find out
+
+
+def test_abstract_loss_and_initializer_are_refused():
+    from relupipe import registry
+
+    with pytest.raises(PipelineError, match="abstract Loss"):
+        registry.resolve("relupipe.loss:Loss", "loss")
+    with pytest.raises(PipelineError, match="abstract Initializer"):
+        registry.resolve("relupipe.initializer:Initializer", "initializer")
+
+
+def test_modules_in_the_working_directory_need_plugin_path(tmp_path):
+    import subprocess
+    import sys
+
+    (tmp_path / "rp_cwd_evil.py").write_text(
+        "print('EVIL RAN')\nfrom relupipe.stage import Stage\nclass S(Stage):\n    def run(self, state): pass\n")
+    (tmp_path / "p.yaml").write_text("stages:\n  - type: rp_cwd_evil:S\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "RELUPIPE_PLUGIN_PATH")}
+    cmd = [sys.executable, "-m", "relupipe.cli"]
+    r = subprocess.run(cmd + ["validate", "p.yaml"], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert r.returncode == 1 and "EVIL RAN" not in r.stdout and "--plugin-path ." in r.stderr, r
+    r = subprocess.run(cmd + ["--plugin-path", ".", "validate", "p.yaml"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "EVIL RAN" in r.stdout and "p.yaml: ok" in r.stdout, r

@@ -1,30 +1,10 @@
 """Field initializers for the ``optimize`` stage.
 
-An initializer is a class with a ``Config`` (pydantic, unknown keys rejected) and
-``__call__(mesh, pins, *, rng, extras) -> (N, C) float64 array``; the pins' values must already
-be in place in the result. One initializer per module, registered under the
-``relupipe.initializers`` entry-point group and named by ``optimize``'s ``initializer`` option.
+The base class lives in the engine (``relupipe.initializer.Initializer``, beside ``Stage`` and
+``Loss``); it is re-exported here so ``from plugins.initializers import Initializer`` keeps
+working.
 """
 
-from __future__ import annotations
+from relupipe.initializer import Initializer
 
-from typing import Any, ClassVar
-
-import numpy as np
-
-from relupipe.stage import StageConfig
-
-
-class Initializer:
-    Config: ClassVar[type[StageConfig]] = StageConfig
-
-    def __init__(self, config: StageConfig | None = None) -> None:
-        self.config = config if config is not None else self.Config()
-
-    def __call__(self, mesh, pins, *, rng: np.random.Generator, extras: dict[str, Any]) -> np.ndarray:
-        raise NotImplementedError  # pragma: no cover - interface
-
-    @staticmethod
-    def impose(field: np.ndarray, pins) -> np.ndarray:
-        field[pins.vertices] = pins.values
-        return field
+__all__ = ["Initializer"]
