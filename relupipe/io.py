@@ -82,6 +82,9 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
             mesh = _read_surface(p, ext)
     except MeshError as exc:
         raise exc.located(file=file)
+    except UnicodeDecodeError as exc:  # binary junk where the format is text
+        raise MeshError(f"cannot read {ext[1:].upper()} file: byte {exc.start} (0x{exc.object[exc.start]:02x}) is "
+                        "not text; the file is binary or corrupted", file=file) from exc
     except IndexError as exc:  # parsers index vertex arrays with the file's face indices
         raise MeshError(f"faces index vertices that do not exist ({' '.join(str(exc).split())})",
                         file=file, field="faces") from exc

@@ -316,3 +316,47 @@ def test_modules_in_the_working_directory_need_plugin_path(tmp_path):
     r = subprocess.run(cmd + ["--plugin-path", ".", "validate", "p.yaml"], cwd=tmp_path, env=env,
                        capture_output=True, text=True)
     assert r.returncode == 0 and "EVIL RAN" in r.stdout and "p.yaml: ok" in r.stdout, r
+
+
+# --- 10. odd inputs fail at the right place, in one line -------------------------------------
+
+
+def test_degenerate_only_mesh_fails_in_clean(tmp_path):
+    from relupipe.io import read_mesh
+    from relupipe.pipeline import run_stages, stage_entries
+    from relupipe.state import State
+
+    f = tmp_path / "degen.obj"
+    f.write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 0 0 0\nf 1 2 3\nf 1 4 2\n")
+    entries, problems = stage_entries([{"type": "clean"}, {"type": "subdivide"}])
+    assert not problems
+    mesh = read_mesh(f)
+    state = State(out_dir=tmp_path, mesh=mesh.copy(), input_mesh=mesh)
+    with pytest.raises(StageError, match="no faces left after clean") as err:
+        run_stages(entries, state)
+    assert err.value.stage == "clean"
+
+
+@pytest.mark.parametrize("ext", [".mesh", ".vtk"])
+def test_random_bytes_in_text_formats_are_one_line_mesh_errors(tmp_path, ext):
+    from relupipe.errors import MeshError
+    from relupipe.io import read_mesh
+
+    f = tmp_path / f"junk{ext}"
+    f.write_bytes(bytes([0x87, 0xf1, 0xff, 0x00, 0x9c]) * 400)
+    with pytest.raises(MeshError, match="not text") as err:
+        read_mesh(f)
+    assert "UnicodeDecodeError" not in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("key, value", [("optimize.iterations", "1e23"), ("optimize.iterations", "1.0e+23"),
+                                        ("optimize.iterations", "1000000000000"),
+                                        ("polycube.max_iterations", "1000000000"), ("graphcut.n_iter", "1000000000"),
+                                        ("optimize.min_iterations", "100000000000")])
+def test_iteration_counts_are_bounded(key, value):
+    from relupipe.pipeline import parse_value
+
+    stage, option = key.split(".")
+    _, problems = parse_spec(f"name: n\nstages:\n  - type: {stage}\n", "i.yaml",
+                             overrides=[(key, parse_value(value))])  # as --set reads it
+    assert len(problems) == 1 and problems[0].field == option, problems

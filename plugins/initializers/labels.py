@@ -21,7 +21,7 @@ from . import Initializer
 
 
 class LabelsInitConfig(StageConfig):
-    smooth: int = Field(0, ge=0, description="rounds of neighbour averaging of the vertex votes (each costs some fidelity)")
+    smooth: int = Field(0, ge=0, le=100_000, description="rounds of neighbour averaging of the vertex votes (each costs some fidelity)")
     scale: float = Field(1.0, gt=0, description="multiplies the votes")
     repair: bool = Field(True, description="repair the graph-cut labeling when no labels are given")
     ties: bool = Field(False, description="+1 on every label a vertex touches, -1 elsewhere: exact ties on chart "

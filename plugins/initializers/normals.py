@@ -19,7 +19,7 @@ from . import Initializer
 
 class NormalsInitConfig(StageConfig):
     scale: float = Field(1.0, gt=0, description="multiplies n . axis")
-    smooth: int = Field(0, ge=0, description="rounds of neighbour averaging of the vertex normals")
+    smooth: int = Field(0, ge=0, le=100_000, description="rounds of neighbour averaging of the vertex normals")
 
 
 class NormalsInit(Initializer):

@@ -15,7 +15,7 @@ class ContourOptions(StageConfig):
                                             "channels there (false: the thesis's raw weights)")
     active_set: bool = Field(True, description="compute only on edges/faces near the boundaries (needs visible)")
     active_tau: float = Field(12.0, gt=0, description="active set: dropped weights are below sigmoid(-tau) (6e-6)")
-    active_every: int = Field(8, ge=1, description="active set: at most this many steps between refreshes")
+    active_every: int = Field(8, ge=1, le=10_000_000, description="active set: at most this many steps between refreshes")
     active_slack: float = Field(
         0.02, ge=0, description="active set: margin for values moving between refreshes; the set is refreshed "
                                 "early once any value moved by more than this")

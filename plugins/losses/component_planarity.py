@@ -27,7 +27,7 @@ from relupipe.stage import StageConfig
 
 
 class ComponentPlanarityConfig(StageConfig):
-    refresh: int = Field(10, ge=1, description="recompute the boundary components every this many steps")
+    refresh: int = Field(10, ge=1, le=10_000_000, description="recompute the boundary components every this many steps")
     min_points: int = Field(3, ge=3, description="components with fewer crossing points are ignored")
 
 

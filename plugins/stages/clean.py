@@ -36,8 +36,13 @@ class Clean(Stage):
     writes = ("mesh", "metrics")
 
     def run(self, state) -> None:
+        from relupipe.errors import StageError
+
         mesh = state.require("mesh")
         cleaned, report = clean_mesh(mesh, self.config)
+        if cleaned.n_faces == 0:
+            raise StageError(f"no faces left after clean: all {mesh.n_faces} faces were degenerate (zero area), "
+                             "duplicate or dangling", field="mesh")
         state.mesh = cleaned
         state.metrics["clean"] = report
 

@@ -38,7 +38,7 @@ from relupipe.stage import Stage, StageConfig
 class CoarsenConfig(StageConfig):
     fraction: float = Field(0.25, gt=0, le=1, description="target face count as a fraction of the current one "
                                                           "(ignored when target_faces is set)")
-    target_faces: int | None = Field(None, ge=4, description="target face count (absolute); overrides fraction")
+    target_faces: int | None = Field(None, ge=4, le=1_000_000_000, description="target face count (absolute); overrides fraction")
     quality_threshold: float = Field(0.3, ge=0, le=1, description="quadric collapse: penalize collapses making "
                                                                   "triangles worse than this quality")
     planar_weight: float = Field(1e-3, ge=0, description="quadric collapse: weight of the planar-simplification "

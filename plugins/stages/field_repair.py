@@ -29,9 +29,9 @@ from relupipe.stage import Stage, StageConfig
 
 
 class FieldRepairConfig(StageConfig):
-    rings: int = Field(1, ge=0, description="vertex rings added around the faces where the cut disagrees "
+    rings: int = Field(1, ge=0, le=1000, description="vertex rings added around the faces where the cut disagrees "
                                             "with the repaired labeling")
-    max_rounds: int = Field(8, ge=1, description="re-cuts with a growing patch before giving up")
+    max_rounds: int = Field(8, ge=1, le=10_000, description="re-cuts with a growing patch before giving up")
     tie_offset: float = Field(0.1, ge=0, lt=1, description="the tie field's offset (labels initializer); small "
                               "offsets leave near-ties at corners whose cut has sliver charts")
 

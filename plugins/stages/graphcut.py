@@ -171,7 +171,7 @@ class GraphcutConfig(StageConfig):
     compactness: float = Field(1.0, ge=0, description="weight of the pairwise (compactness) cost (Evocube: 1)")
     data_sigma: float = Field(0.2, gt=0, description="width of the Gaussian data cost in n.axis - 1")
     pair_sigma: float = Field(0.25, gt=0, description="width of the Gaussian neighbour weight in n_p.n_q - 1")
-    n_iter: int = Field(2, ge=-1, description="alpha-expansion sweeps (Evocube: 2; -1 until convergence)")
+    n_iter: int = Field(2, ge=-1, le=10_000, description="alpha-expansion sweeps (Evocube: 2; -1 until convergence)")
     count_pairs_twice: bool = Field(
         True, description="double pair weights as Evocube does (it sets each neighbour pair from both faces)")
     edge_length_weighting: bool = Field(

@@ -11,7 +11,7 @@ from relupipe.stage import Stage, StageConfig
 
 class IcosphereConfig(StageConfig):
     vertices: int = Field(
-        5000, ge=1, description="Target vertex count; levels have 10*4^k+2 vertices, so 'round' picks "
+        5000, ge=1, le=10 * 4 ** 8 + 2, description="Target vertex count; levels have 10*4^k+2 vertices, so 'round' picks "
                                 "one (5000 -> 10242 with 'up', 2562 with 'nearest').")
     subdivisions: int | None = Field(
         None, ge=0, le=8, description="Exact subdivision level k (10*4^k+2 vertices); overrides 'vertices'.")

@@ -47,7 +47,7 @@ def _default_losses() -> list[dict[str, Any]]:
 
 
 class OptimizeConfig(StageConfig):
-    iterations: int = Field(1000, ge=0, description="maximum number of optimizer steps")
+    iterations: int = Field(1000, ge=0, le=10_000_000, description="maximum number of optimizer steps")
     initializer: str = Field("thesis", description="registered initializer (thesis | laplace | normals | module:Class)")
     init_options: dict[str, Any] = Field(default_factory=dict, description="options of the initializer")
     losses: list[LossSpec] = Field(default_factory=lambda: [LossSpec(**d) for d in _default_losses()],
@@ -62,29 +62,29 @@ class OptimizeConfig(StageConfig):
     warmup: float = Field(0.3, gt=0, lt=1, description="onecycle: fraction of the run spent warming up")
     div_factor: float = Field(25.0, gt=0, description="onecycle/multiphase: initial lr = lr / div_factor")
     final_div_factor: float = Field(1e4, gt=0, description="onecycle: final lr = initial lr / final_div_factor")
-    phases: int = Field(4, ge=1, description="multiphase: number of sine phases")
+    phases: int = Field(4, ge=1, le=1000, description="multiphase: number of sine phases")
     phase_decay: float = Field(0.5, gt=0, le=1, description="multiphase: peak lr factor from one phase to the next")
     beta_start: float = Field(1.0, gt=0, description="softmax sharpness at the first step")
     beta_end: float = Field(40.0, gt=0, description="softmax sharpness at the last step (= beta_start: fixed)")
     grad_clip: float = Field(5.0, ge=0, description="clip the gradient's L2 norm to this (0: off)")
-    patience: int = Field(0, ge=0, description="early stopping: steps without improvement of the total loss (0: off)")
+    patience: int = Field(0, ge=0, le=10_000_000, description="early stopping: steps without improvement of the total loss (0: off)")
     min_delta: float = Field(0.0, ge=0, description="early stopping: improvement smaller than this does not count")
     stop_area_tol: float | None = Field(
         None, gt=0, description="stop once every exact area fraction is within this of its target and each region "
                                 "is one connected piece (null: off)")
-    check_every: int = Field(10, ge=1, description="steps between checks of stop_area_tol")
-    min_iterations: int = Field(0, ge=0, description="never stop (early or converged) before this many steps")
+    check_every: int = Field(10, ge=1, le=10_000_000, description="steps between checks of stop_area_tol")
+    min_iterations: int = Field(0, ge=0, le=10_000_000, description="never stop (early or converged) before this many steps")
     dtype: Literal["float32", "float64"] = Field("float32", description="dtype of the field while optimizing")
     mixed_precision: bool = Field(True, description="autocast the losses on CUDA (ignored on CPU)")
     amp_dtype: Literal["bfloat16", "float16"] = Field("bfloat16", description="autocast dtype on CUDA (float16 uses a GradScaler)")
     flush_denormal: bool = Field(True, description="flush denormal floats to zero on CPU while optimizing "
                                                     "(sigmoid(-beta x) tails are denormal; 2x faster)")
-    threads: int | None = Field(None, ge=1, description="torch intra-op CPU threads while optimizing (null: torch's default)")
+    threads: int | None = Field(None, ge=1, le=4096, description="torch intra-op CPU threads while optimizing (null: torch's default)")
     hold_sharp: float | None = Field(
         None, gt=0, lt=180, description="vertices on edges sharper than this dihedral angle (degrees) keep their "
                                         "initial values, like pins: a start whose boundaries lie on sharp edges "
                                         "(labels initializer with ties) keeps them there (null: off)")
-    log_every: int = Field(1, ge=1, description="record the loss terms every this many steps")
+    log_every: int = Field(1, ge=1, le=10_000_000, description="record the loss terms every this many steps")
     progress: bool = Field(True, description="show a progress bar on stderr when it is a terminal")
     plot: bool = Field(True, description="write losses.png")
     evaluate: bool = Field(True, description="evaluate the result (exact areas, smoothness) into the metrics")

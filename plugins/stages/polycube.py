@@ -456,8 +456,8 @@ class Polycube(Stage):
     """
 
     class Config(StageConfig):
-        iterations: int = Field(5, ge=0, description="ARAP local-global iterations after the first solve.")
-        max_iterations: int = Field(30, ge=0, description="Keep iterating up to this many while triangles are flipped or degenerate.")
+        iterations: int = Field(5, ge=0, le=10_000, description="ARAP local-global iterations after the first solve.")
+        max_iterations: int = Field(30, ge=0, le=10_000, description="Keep iterating up to this many while triangles are flipped or degenerate.")
         weights: Literal["cotan", "uniform"] = Field("cotan", description="Edge weights of the shape energy: per-triangle cotangents (clipped positive) or uniform.")
         init: Literal["rotate", "identity"] = Field("rotate", description="First targets: triangles rotated so their normal meets their label axis, or the input edges (plain Laplacian).")
         regularization: float = Field(1e-9, ge=0, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")

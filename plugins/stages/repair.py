@@ -520,21 +520,21 @@ def repair_with_schedule(mesh, labels, merge_areas=(0.01, 0.02, 0.05), **options
 
 
 class RepairConfig(StageConfig):
-    max_rounds: int = Field(100, ge=0, description="at most this many operator applications")
+    max_rounds: int = Field(100, ge=0, le=1_000_000, description="at most this many operator applications")
     tiny_area: float = Field(0.002, ge=0, le=1, description="charts below this fraction of the total area are merged")
     max_merge_area: list[float] = Field(
         [0.01, 0.02, 0.05], min_length=1,
         description="charts with < 4 neighbours below this area fraction take a neighbour's label; "
                     "several values are tried in turn until the labeling is valid")
     min_faces: int = Field(0, ge=0, description="charts with fewer faces are merged too")
-    strip_rings: int = Field(1, ge=1, description="width in face rings of the strip inserted along an opposite-label boundary")
+    strip_rings: int = Field(1, ge=1, le=1000, description="width in face rings of the strip inserted along an opposite-label boundary")
     corner_keep_labels: bool = Field(True, description="an invalid corner's new label is one already present around it")
     split_threshold: float | None = Field(
         None, ge=0, le=1, description="(off by default) large charts with < 4 neighbours: faces with n.a2 > t n.a1 take their second label a2")
 
     use_graphcut: bool = Field(
         False, description="first try re-running the graph cut on the invalid places with their labels forbidden")
-    graphcut_rings: int = Field(2, ge=0, description="graph-cut repair: free face rings around the invalid places")
+    graphcut_rings: int = Field(2, ge=0, le=1000, description="graph-cut repair: free face rings around the invalid places")
     merge_always: bool = Field(False, description="accept chart merges even when the invalidity count does not drop")
     recut: bool = Field(
         False, description="also re-run the graph cut with growing costs on the invalid places' labels, put the "

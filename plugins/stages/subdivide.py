@@ -21,7 +21,7 @@ class SubdivideConfig(StageConfig):
     edge_percent: float | None = Field(
         None, gt=0, le=50, description="Threshold as a percentage of the bounding-box diagonal (overrides "
                                        "threshold); subdivides until no edge is longer, at most iterations times.")
-    max_faces: int = Field(2_000_000, ge=1, description="Without a threshold: an error rather than more faces. "
+    max_faces: int = Field(2_000_000, ge=1, le=1_000_000_000, description="Without a threshold: an error rather than more faces. "
                                                         "With one: a face budget; subdividing stops before it is "
                                                         "exceeded (metric budget_reached).")
 
