@@ -360,3 +360,33 @@ def test_iteration_counts_are_bounded(key, value):
     _, problems = parse_spec(f"name: n\nstages:\n  - type: {stage}\n", "i.yaml",
                              overrides=[(key, parse_value(value))])  # as --set reads it
     assert len(problems) == 1 and problems[0].field == option, problems
+
+
+# --- 5. an open surface runs to the end ------------------------------------------------------
+
+
+def test_polycube_solve_of_a_patch_in_one_chart_is_not_singular():
+    import numpy as np
+
+    from plugins.stages.polycube import polycube_deform
+    from relupipe.mesh import Mesh
+
+    square = Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]))
+    V, info = polycube_deform(square, np.array([4, 4]))  # one +Z chart: z has one unknown and no energy
+    assert np.allclose(V[:, 2], 0) and np.allclose(V[:, :2], square.vertices[:, :2], atol=1e-6)
+    assert info["flipped"] == 0 and info["degenerate"] == 0
+
+
+def test_open_square_runs_to_the_end_with_the_warning(tmp_path):
+    from click.testing import CliRunner
+
+    from relupipe.cli import main
+
+    (tmp_path / "square.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 4\n")
+    (tmp_path / "p.yaml").write_text("stages:\n  - type: load\n  - type: clean\n  - type: graphcut\n"
+                                     "  - type: boundaries\n  - type: charts\n  - type: polycube\n  - type: export\n")
+    r = CliRunner().invoke(main, ["run", str(tmp_path / "p.yaml"), "--input", str(tmp_path / "square.obj"),
+                                  "--out", str(tmp_path / "runs"), "-q"])
+    assert r.exit_code == 0, r.output
+    assert "warning: square: the result is not valid" in r.stderr
+    assert (tmp_path / "runs" / "square" / "polycube.obj").exists()

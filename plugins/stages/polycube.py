@@ -281,7 +281,12 @@ class _AxisSolver:
         self.G = G
         A = (G.T.multiply(wk[None, :]) @ G).tocsc()
         diag = A.diagonal()
-        self.lam = reg * (float(diag.mean()) if n and diag.size else 1.0)
+        # the energy sees only differences, so each connected component of unknowns is anchored
+        # by lam * I alone; relative to the mean diagonal, lam is 0 when no edge joins two
+        # unknowns (an open patch lying in one chart of this axis: one unknown, no energy), and
+        # the matrix is exactly singular: such a component is anchored at unit scale instead
+        scale = float(diag.mean()) if n and diag.size else 1.0
+        self.lam = reg * (scale if scale > 0 else 1.0)
         # initial value of each unknown: mean coordinate of its vertices
         cnt = np.bincount(var, minlength=n).astype(float)
         self.z0 = np.bincount(var, weights=x0, minlength=n) / np.maximum(cnt, 1)
@@ -460,7 +465,7 @@ class Polycube(Stage):
         max_iterations: int = Field(30, ge=0, le=10_000, description="Keep iterating up to this many while triangles are flipped or degenerate.")
         weights: Literal["cotan", "uniform"] = Field("cotan", description="Edge weights of the shape energy: per-triangle cotangents (clipped positive) or uniform.")
         init: Literal["rotate", "identity"] = Field("rotate", description="First targets: triangles rotated so their normal meets their label axis, or the input edges (plain Laplacian).")
-        regularization: float = Field(1e-9, ge=0, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
+        regularization: float = Field(1e-9, gt=0, le=1, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
         flip_reweight: float = Field(4.0, ge=1, description="Factor on the energy weight of triangles still flipped after an iteration (at most 100 in all); 1 disables.")
         filename: OutputName(".obj") = Field("polycube.obj", description="Output file in the run folder ('' to skip the export).")
 
