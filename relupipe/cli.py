@@ -142,13 +142,20 @@ def invalid_result(run_dir: Path) -> str | None:
         metrics = json.loads((run_dir / "metrics.json").read_text())
     except (OSError, ValueError):
         return None
-    if metrics.get("valid") is not False:
-        return None
-    counts = [f"{v} invalid {k.removeprefix('invalid_').replace('_', ' ')}"
-              for section in metrics.values() if isinstance(section, dict) and section.get("valid") is False
-              for k, v in section.items() if k.startswith("invalid_") and isinstance(v, int) and v and
-              not k.endswith("_strict")]
-    return "the result is not valid" + (f": {', '.join(counts)}" if counts else "")
+    problems = []
+    if metrics.get("valid") is False:
+        counts = [f"{v} invalid {k.removeprefix('invalid_').replace('_', ' ')}"
+                  for section in metrics.values() if isinstance(section, dict) and section.get("valid") is False
+                  for k, v in section.items() if k.startswith("invalid_") and isinstance(v, int) and v and
+                  not k.endswith("_strict")]
+        problems.append("the result is not valid" + (f": {', '.join(counts)}" if counts else ""))
+    export = metrics.get("export") if isinstance(metrics.get("export"), dict) else {}
+    if export.get("input_valid") is False:  # the labels transferred to the user's own mesh
+        counts = [f"{v} invalid {k.removeprefix('input_invalid_').replace('_', ' ')}"
+                  for k, v in export.items() if k.startswith("input_invalid_") and isinstance(v, int) and v]
+        problems.append(f"{export.get('input_labels_file', 'input_labels.txt')} (the labels on the input mesh) "
+                        "is not valid" + (f": {', '.join(counts)}" if counts else ""))
+    return "; ".join(problems) or None
 
 
 @main.command()
@@ -257,11 +264,13 @@ def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeo
                        variables=dict(_assignments(var, "--var")), device=device, seed=seed,
                        gpus_per_task=gpus_per_task, preload=preload, progress=not quiet)
     c = result.counts
-    invalid = [r["run"] for r in result.rows if r["status"] == "ok" and (r.get("metrics") or {}).get("valid") is False]
+    invalid = [r["run"] for r in result.rows if r["status"] == "ok" and False in (
+        (r.get("metrics") or {}).get("valid"), (r.get("metrics") or {}).get("export.input_valid"))]
     if invalid:
         shown = ", ".join(invalid[:5]) + (f" and {len(invalid) - 5} more" if len(invalid) > 5 else "")
         what = "result is" if len(invalid) == 1 else "results are"
-        click.secho(f"warning: {len(invalid)} {what} not valid (valid: false in metrics.json): {shown}",
+        click.secho(f"warning: {len(invalid)} {what} not valid (valid or export.input_valid false in "
+                    f"metrics.json): {shown}",
                     fg="yellow", err=True)
     click.echo(f"{c['ok']} ok, {c['failed']} failed, {c['skipped']} skipped"
                + (f", {c['pending'] + c['interrupted']} not done (interrupted)" if result.interrupted else "")

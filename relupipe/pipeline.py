@@ -539,6 +539,10 @@ def run(
     timing: dict[str, float] = {}
     try:
         run_stages(pipeline.stages, state, timing, log)
+        from .outputs import check_outputs
+
+        check_outputs(partial, state.metrics,
+                      input_faces=getattr(state.input_mesh, "n_faces", None))  # before the swap
         state.metrics["timing_s"] = {**timing, "total": sum(timing.values())}
         state.metrics.setdefault("run", {}).update(
             {"pipeline": pipeline.name, "pipeline_file": pipeline.file, "device": device, "seed": seed,

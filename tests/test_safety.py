@@ -390,3 +390,126 @@ def test_open_square_runs_to_the_end_with_the_warning(tmp_path):
     assert r.exit_code == 0, r.output
     assert "warning: square: the result is not valid" in r.stderr
     assert (tmp_path / "runs" / "square" / "polycube.obj").exists()
+
+
+# --- 6. the files of a run agree with each other ---------------------------------------------
+
+CONSISTENCY_PLUGIN = '''
+import numpy as np
+from relupipe.atomic import write_lines
+from relupipe.io import write_mesh
+from relupipe.stage import Stage, StageConfig
+
+
+class FlipOne(Stage):
+    """Change one face label (as a repair stage does after the cut)."""
+    reads = ("labels",)
+    writes = ("labels",)
+
+    def run(self, state):
+        labels = np.asarray(state.labels).copy()
+        labels[0] = (labels[0] + 2) % 6
+        state.labels = labels
+
+
+class Liar(Stage):
+    """Write a labels file one line short of its mesh."""
+    reads = ("mesh",)
+    writes = ("files",)
+
+    def run(self, state):
+        write_mesh(state.mesh, state.path("part.ply"))
+        write_lines(state.path("part_labels.txt"), np.zeros(state.mesh.n_faces - 1, dtype=int))
+'''
+
+
+@pytest.fixture
+def cplug(tmp_path, monkeypatch):
+    (tmp_path / "rp_consistency.py").write_text(CONSISTENCY_PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return "rp_consistency"
+
+
+def _ply_faces(path):
+    for line in path.read_bytes().split(b"end_header")[0].decode().splitlines():
+        if line.startswith("element face"):
+            return int(line.split()[2])
+
+
+def test_charts_after_changed_labels_rewrites_cut_labels_with_cut_ply(cplug, tmp_path):
+    text = spec(f"""
+        name: s
+        stages:
+          - type: icosphere
+            vertices: 162
+          - type: coordinate_field
+          - type: boundaries
+          - type: {cplug}:FlipOne
+          - type: charts
+    """)
+    p, problems = parse_spec(text, "c.yaml")
+    assert not problems
+    run_dir = run(p, tmp_path / "out")
+    lines = (run_dir / "cut_labels.txt").read_text().count("\n")
+    assert lines == _ply_faces(run_dir / "cut.ply")
+
+
+def test_inconsistent_files_fail_the_run_before_the_swap(cplug, tmp_path):
+    from relupipe.outputs import count_faces, count_lines
+
+    out = tmp_path / "out"
+    good, _ = parse_spec("name: s\nstages:\n  - type: icosphere\n    vertices: 12\n", "g.yaml")
+    run(good, out)
+    bad, _ = parse_spec(f"name: s\nstages:\n  - type: icosphere\n    vertices: 12\n  - type: {cplug}:Liar\n", "b.yaml")
+    with pytest.raises(StageError, match="part_labels.txt has 19 lines for the 20 faces of part.ply") as err:
+        run(bad, out)
+    assert err.value.field == "part_labels.txt"
+    assert sorted(x.name for x in (out / "s").iterdir()) == ["metrics.json", "run.json"]  # the earlier result
+    assert count_faces(out / "s" / "metrics.json") is None and count_lines(out / "s" / "run.json") >= 1
+
+
+def test_input_labels_are_validated_and_reported(tmp_path):
+    from pathlib import Path
+
+    lblock = Path(__file__).resolve().parents[1] / "samples" / "lblock.obj"
+    text = spec(f"""
+        name: s
+        stages:
+          - type: load
+            path: {lblock}
+          - type: subdivide
+            method: midpoint
+          - type: graphcut
+          - type: export
+    """)
+    p, problems = parse_spec(text, "i.yaml")
+    assert not problems
+    run_dir = run(p, tmp_path / "out")
+    exp = json.loads((run_dir / "metrics.json").read_text())["export"]
+    assert exp["input_labels_file"] == "input_labels.txt"
+    assert isinstance(exp["input_valid"], bool) and exp["input_n_charts"] >= 1
+    assert exp["input_valid"] == (exp["input_invalid_charts"] + exp["input_invalid_boundaries"]
+                                  + exp["input_invalid_corners"] == 0)
+
+
+def test_the_final_warning_fires_on_invalid_input_labels(tmp_path):
+    from relupipe.cli import invalid_result
+
+    (tmp_path / "metrics.json").write_text(json.dumps({
+        "valid": True, "charts": {"valid": True},
+        "export": {"input_labels_file": "input_labels.txt", "input_valid": False, "input_invalid_charts": 15,
+                   "input_invalid_corners": 4, "input_invalid_boundaries": 0}}))
+    assert invalid_result(tmp_path) == ("input_labels.txt (the labels on the input mesh) is not valid: "
+                                        "15 invalid charts, 4 invalid corners")
+
+
+def test_input_labeling_report_sees_an_invalid_transfer():
+    import numpy as np
+
+    from plugins.stages.export import input_labeling_report
+    from relupipe.generators import icosphere
+
+    mesh = icosphere(1)
+    labels = np.zeros(mesh.n_faces, dtype=int)  # one +X chart over the whole sphere: no neighbours
+    r = input_labeling_report(mesh, labels)
+    assert r["input_valid"] is False and r["input_n_charts"] == 1 and r["input_invalid_charts"] == 1

@@ -74,12 +74,15 @@ class Charts(Stage):
                                    tiny_chart_fraction=cfg.tiny_chart_fraction)
         metrics["source"] = source
         if cfg.write:
-            from relupipe.atomic import write_json
+            from relupipe.atomic import write_json, write_lines
             from relupipe.colors import label_colors_u8
             from relupipe.io import write_mesh
 
             write_json(state.path("charts.json"), graph.to_json(cut))
             write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))
-            metrics["files"] = ["charts.json", "cut.ply"]
+            # with cut.ply, always: after a re-cut of changed labels the boundaries stage's
+            # cut_labels.txt described another cut (4 lines too many on two conjoined boxes)
+            write_lines(state.path("cut_labels.txt"), labels)
+            metrics["files"] = ["charts.json", "cut.ply", "cut_labels.txt"]
         state.metrics["charts"] = metrics
         state.metrics["valid"] = metrics["valid"]

@@ -74,6 +74,7 @@ class Export(Stage):
                 if cfg.input_labels_file:
                     write_lines(state.path(cfg.input_labels_file), in_labels)
                     info["input_labels_file"] = cfg.input_labels_file
+                    info.update(input_labeling_report(inp, in_labels))
             if cfg.input_filename:
                 im = inp.copy()
                 colors = None
@@ -83,6 +84,20 @@ class Export(Stage):
                 write_mesh(im, state.path(cfg.input_filename), face_colors=colors)
                 info["input_file"] = cfg.input_filename
         state.metrics["export"] = info
+
+
+def input_labeling_report(mesh, labels) -> dict:
+    """Validity of the labels transferred to the input mesh (the labeling the user gets on their
+    own mesh: a transfer can break what was valid on the remeshed one), as ``input_*`` keys."""
+    from relupipe.charts import chart_graph, label_fidelity
+    from relupipe.cut import cut_by_labels
+
+    cut = cut_by_labels(mesh, labels).mesh
+    graph = chart_graph(cut, cut.face_attributes["label"])
+    v = graph.validity
+    return {"input_valid": bool(graph.valid), "input_fidelity": float(label_fidelity(cut, cut.face_attributes["label"])),
+            "input_n_charts": int(graph.n_charts), "input_n_corners": int(graph.n_corners),
+            **{f"input_{k}": int(v[k]) for k in ("invalid_boundaries", "invalid_charts", "invalid_corners") if k in v}}
 
 
 def vertex_labels(mesh, labels):
