@@ -1,9 +1,10 @@
-"""The initializer-plugin contract: the ``optimize`` stage's start field, beside ``Stage`` and ``Loss``.
+"""The initializer contract, beside ``Stage`` and ``Loss``.
 
 An initializer is a class with a ``Config`` (pydantic, unknown keys rejected) and
 ``__call__(mesh, pins, *, rng, extras) -> (N, C) float64 array``; the pins' values must already
 be in place in the result. One initializer per module, registered under the
-``relupipe.initializers`` entry-point group and named by ``optimize``'s ``initializer`` option.
+``relupipe.initializers`` entry-point group and named by ``optimize``'s ``initializer`` option
+(its options: ``init_options``), both checked when the pipeline is validated.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from relupipe.stage import StageConfig
+from .stage import StageConfig
 
 
 class Initializer:

@@ -30,7 +30,7 @@ from pydantic import ValidationError
 from . import registry
 from .atomic import write_json
 from .errors import PipelineError, RelupipeError, StageError, did_you_mean
-from .stage import Stage
+from .stage import Stage, name_problem
 from .state import State
 
 # ---------------------------------------------------------------------------------------
@@ -47,8 +47,58 @@ class LineDict(dict):
         self.lines: dict[Any, int] = {}
 
 
-class _LineLoader(yaml.SafeLoader):
+#: libyaml's parser when PyYAML has it (PyPI's wheels do): 6x faster than the pure-Python one
+_BaseLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+#: A pipeline is small (the shipped ones have <= 200 nodes); a document is refused when it
+#: holds more nodes than this once aliases are expanded (``&a`` / ``*a``), or nests deeper.
+MAX_NODES = 20_000
+MAX_DEPTH = 50
+
+
+class _LineLoader(_BaseLoader):
     pass
+
+
+def check_yaml_size(text: str, file: str | None = None, what: str = "document") -> None:
+    """Refuse YAML that would expand past ``MAX_NODES`` nodes or nest deeper than ``MAX_DEPTH``,
+    before building anything: a single pass over the parser's events that counts each alias
+    as the size of what it stands for, and stops at the first excess (an alias bomb costs
+    milliseconds, not gigabytes). Syntax errors are left to the loader."""
+    total = 0
+    open_starts: list[tuple[int, str | None]] = []
+    sizes: dict[str, int] = {}
+    try:
+        for ev in yaml.parse(text, Loader=_BaseLoader):
+            if isinstance(ev, yaml.AliasEvent):
+                if ev.anchor not in sizes:
+                    if any(a == ev.anchor for _, a in open_starts):
+                        raise PipelineError(f"YAML alias '*{ev.anchor}' refers to a node that contains it "
+                                            "(a recursive structure)", file=file, line=ev.start_mark.line + 1)
+                    continue  # undefined: the loader reports it with its line
+                total += sizes[ev.anchor]
+            elif isinstance(ev, yaml.ScalarEvent):
+                total += 1
+                if ev.anchor:
+                    sizes[ev.anchor] = 1
+            elif isinstance(ev, (yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+                total += 1
+                open_starts.append((total - 1, ev.anchor))
+                if len(open_starts) > MAX_DEPTH:
+                    raise PipelineError(f"YAML nested deeper than {MAX_DEPTH} levels", file=file,
+                                        line=ev.start_mark.line + 1)
+            elif isinstance(ev, (yaml.SequenceEndEvent, yaml.MappingEndEvent)):
+                start, anchor = open_starts.pop()
+                if anchor:
+                    sizes[anchor] = total - start
+            else:
+                continue
+            if total > MAX_NODES:
+                raise PipelineError(
+                    f"YAML {what} too large: more than {MAX_NODES} nodes once its aliases (*name) are "
+                    "expanded (an alias bomb?)", file=file, line=ev.start_mark.line + 1)
+    except yaml.YAMLError:
+        return  # the loader reports it, with its line
 
 
 def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> LineDict:
@@ -57,6 +107,12 @@ def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> LineDict:
     out.line = node.start_mark.line + 1
     for key_node, value_node in node.value:
         key = loader.construct_object(key_node, deep=True)
+        try:
+            hash(key)
+        except TypeError:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"a mapping key must be a plain value, not a {type(key).__name__}",
+                key_node.start_mark) from None
         if key in out:
             raise yaml.constructor.ConstructorError(
                 None, None, f"duplicate key '{key}'", key_node.start_mark)
@@ -69,6 +125,7 @@ _LineLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _con
 
 
 def load_yaml(text: str, file: str | None = None) -> Any:
+    check_yaml_size(text, file)
     try:
         return yaml.load(text, Loader=_LineLoader)  # noqa: S506 - SafeLoader subclass
     except yaml.MarkedYAMLError as exc:
@@ -77,12 +134,15 @@ def load_yaml(text: str, file: str | None = None) -> Any:
         raise PipelineError(f"YAML syntax error: {exc.problem or exc}", file=file, line=line) from exc
     except yaml.YAMLError as exc:
         raise PipelineError(f"YAML error: {exc}", file=file) from exc
+    except RecursionError as exc:
+        raise PipelineError(f"YAML nested too deeply (more than {MAX_DEPTH} levels)", file=file) from exc
 
 
 def parse_value(text: str) -> Any:
     """A command-line value, read as YAML (``3``, ``0.5``, ``true``, ``[1, 2]``, ``name``)."""
+    check_yaml_size(text, what="value")
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=_BaseLoader)  # noqa: S506 - SafeLoader
     except yaml.YAMLError:
         return text
 
@@ -100,20 +160,63 @@ def parse_assignment(text: str, what: str) -> tuple[str, Any]:
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
 
-def substitute(value: Any, variables: dict[str, Any], file: str | None, line: int | None) -> Any:
+def value_size(value: Any, limit: int = MAX_NODES) -> int:
+    """Nodes in ``value`` counted as a tree (a list or mapping shared twice counts twice, as YAML
+    aliases construct shared objects); stops counting past ``limit``."""
+    n, todo = 0, [value]
+    while todo and n <= limit:
+        v = todo.pop()
+        n += 1
+        if isinstance(v, dict):
+            todo.extend(v.keys())
+            todo.extend(v.values())
+        elif isinstance(v, (list, tuple)):
+            todo.extend(v)
+        elif isinstance(v, str):
+            n += len(v) // 1000  # a long string costs like a few nodes
+    return n
+
+
+class _Budget:
+    """What variable substitution may still expand (``MAX_NODES`` for a whole spec)."""
+
+    def __init__(self, left: int = MAX_NODES) -> None:
+        self.left = left
+
+    def spend(self, value: Any, file, line) -> None:
+        self.left -= value_size(value, self.left)
+        if self.left < 0:
+            raise PipelineError(f"variables expand past {MAX_NODES} nodes (an alias or variable bomb?)",
+                                file=file, line=line)
+
+
+def substitute(value: Any, variables: dict[str, Any], file: str | None, line: int | None,
+               budget: _Budget | None = None) -> Any:
+    budget = budget or _Budget()
     if isinstance(value, str):
         whole = _VAR.fullmatch(value)
         if whole:
-            return _lookup(whole.group(1), variables, file, line)
-        return _VAR.sub(lambda m: str(_lookup(m.group(1), variables, file, line)), value)
+            out = _lookup(whole.group(1), variables, file, line)
+            budget.spend(out, file, line)
+            return out
+        if "${" not in value:
+            return value
+
+        def one(m):
+            text = str(_lookup(m.group(1), variables, file, line))
+            budget.spend(text, file, line)
+            return text
+
+        return _VAR.sub(one, value)
+    budget.spend(None, file, line)
     if isinstance(value, LineDict):
-        out = LineDict({k: substitute(v, variables, file, value.lines.get(k, line)) for k, v in value.items()})
+        out = LineDict({k: substitute(v, variables, file, value.lines.get(k, line), budget) for k, v in value.items()})
         out.line, out.lines = value.line, dict(value.lines)
         return out
     if isinstance(value, dict):
-        return {k: substitute(v, variables, file, line) for k, v in value.items()}
+        return {k: substitute(v, variables, file, line, budget) for k, v in value.items()}
     if isinstance(value, list):
-        return [substitute(v, variables, file, line) for v in value]
+        return [substitute(v, variables, file, line, budget) for v in value]
     return value
 
 
@@ -155,11 +258,28 @@ class Pipeline:
 
     @property
     def run_name(self) -> str:
-        """The run folder's name: the input mesh's stem when there is one."""
+        """The run folder's name: the input mesh's stem when there is one (made one safe path
+        component, ``safe_stem``), else the pipeline's ``name`` (checked by ``parse_spec``)."""
         value = self.vars.get("input")
         if value:
-            return Path(str(value)).stem
+            return safe_stem(Path(str(value)).stem)
         return self.name
+
+
+def safe_stem(stem: str) -> str:
+    """A file stem as a run folder name: one safe path component (``stage.name_problem``).
+
+    Control characters and separators become ``_``, leading dots too (``..`` -> ``__``),
+    an empty stem is ``_``, and a long one is cut to ``MAX_NAME_BYTES`` bytes."""
+    from .stage import MAX_NAME_BYTES
+
+    out = "".join("_" if ord(c) < 32 or ord(c) == 127 or c in "/\\" else c for c in str(stem))
+    dots = len(out) - len(out.lstrip("."))
+    out = "_" * dots + out[dots:]
+    raw = out.encode("utf-8", "surrogateescape")
+    if len(raw) > MAX_NAME_BYTES:
+        out = raw[:MAX_NAME_BYTES].decode("utf-8", "ignore")
+    return out or "_"
 
 
 def read_spec(
@@ -204,7 +324,15 @@ def parse_spec(
 
     entries, problems = stage_entries(stages_doc, file, overrides, variables=all_vars,
                                       line=lines.get("stages", 1))
-    pipeline = Pipeline(name=str(doc.get("name") or Path(file or "pipeline").stem), file=file,
+    if doc.get("name") is not None:
+        name = str(doc["name"])
+        problem = name_problem(name, "the pipeline's name (the run folder's name without an input)")
+        if problem:  # the run folder is OUT/<name>: it must stay inside OUT
+            problems.insert(0, PipelineError(problem, file=file, line=lines.get("name"), field="name"))
+            name = safe_stem(name)
+    else:
+        name = safe_stem(Path(file or "pipeline").stem)
+    pipeline = Pipeline(name=name, file=file,
                         vars=all_vars, stages=entries, description=str(doc.get("description") or ""))
     return pipeline, problems
 
@@ -217,6 +345,7 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
     stages; ``overrides`` as ``--set``. Returns the entries and every problem found."""
     problems: list[RelupipeError] = []
     entries: list[StageEntry] = []
+    budget = _Budget()
     for i, raw in enumerate(specs):
         at = getattr(raw, "line", line)
         if not isinstance(raw, dict) or "type" not in raw:
@@ -224,7 +353,7 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
             continue
         if variables is not None:
             try:
-                raw = substitute(raw, variables, file, at)
+                raw = substitute(raw, variables, file, at, budget)
             except PipelineError as exc:
                 problems.append(exc)
                 continue
@@ -402,11 +531,7 @@ def run(
     """
     log = log or (lambda msg: None)
     out_root = Path(out_root)
-    final = out_root / pipeline.run_name
-    partial = out_root / f".{pipeline.run_name}.partial-{os.getpid()}"
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir(parents=True)
+    final, partial = _prepare_out(out_root, pipeline.run_name)
     input_value = pipeline.vars.get("input")
     state = State(out_dir=partial, run_name=pipeline.run_name, device=device, seed=seed,
                   vars=dict(pipeline.vars), input_path=Path(str(input_value)) if input_value else None,
@@ -414,6 +539,10 @@ def run(
     timing: dict[str, float] = {}
     try:
         run_stages(pipeline.stages, state, timing, log)
+        from .outputs import check_outputs
+
+        check_outputs(partial, state.metrics,
+                      input_faces=getattr(state.input_mesh, "n_faces", None))  # before the swap
         state.metrics["timing_s"] = {**timing, "total": sum(timing.values())}
         state.metrics.setdefault("run", {}).update(
             {"pipeline": pipeline.name, "pipeline_file": pipeline.file, "device": device, "seed": seed,
@@ -427,8 +556,79 @@ def run(
     return final
 
 
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # ours, from an earlier run() in this process: not in use any more
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # someone else's live process (or cannot tell): leave its folder alone
+    return True
+
+
+def _leftovers(out_root: Path, run_name: str, kind: str) -> list[Path]:
+    """``.NAME.KIND-PID`` folders in ``out_root`` (real folders, not links) whose process is
+    gone, newest first."""
+    pattern = re.compile(rf"\.{re.escape(run_name)}\.{kind}-(\d+)")
+    found = []
+    try:
+        entries = list(os.scandir(out_root))
+    except OSError:
+        return []
+    for entry in entries:
+        m = pattern.fullmatch(entry.name)
+        if m and entry.is_dir(follow_symlinks=False) and not _pid_alive(int(m.group(1))):
+            found.append((entry.stat(follow_symlinks=False).st_mtime, Path(entry.path)))
+    return [p for _, p in sorted(found, reverse=True)]
+
+
+def _prepare_out(out_root: Path, run_name: str) -> tuple[Path, Path]:
+    """Check where a run will land, tidy what killed runs of this name left, make the partial
+    folder. Returns (final, partial); refuses (PipelineError) before any stage runs when the
+    result could not be swapped in safely."""
+    problem = name_problem(run_name, "run folder name")
+    if problem:
+        raise PipelineError(problem, field="name")
+    if out_root.exists() and not out_root.is_dir():
+        raise PipelineError(f"--out {out_root} is not a folder")
+    try:
+        out_root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PipelineError(f"cannot create the output folder {out_root}: {exc.strerror or exc}") from exc
+    final = out_root / run_name
+    # a kill between the swap's two renames leaves the last result displaced: put it back
+    olds = _leftovers(out_root, run_name, "old")
+    if olds and not os.path.lexists(final):
+        os.replace(olds[0], final)
+        olds = olds[1:]
+    for path in olds + _leftovers(out_root, run_name, "partial"):
+        shutil.rmtree(path, ignore_errors=True)
+    if final.is_symlink():
+        raise PipelineError(f"{final} is a symbolic link; refusing to replace it (remove it or choose "
+                            "another --out)")
+    if os.path.lexists(final) and not final.is_dir():
+        raise PipelineError(f"{final} exists and is not a run folder; refusing to replace it "
+                            "(remove it or choose another --out)")
+    partial = out_root / f".{run_name}.partial-{os.getpid()}"
+    if os.path.lexists(partial):
+        if partial.is_symlink() or not partial.is_dir():
+            partial.unlink()
+        else:
+            shutil.rmtree(partial)
+    partial.mkdir()
+    return final, partial
+
+
 def _swap_into_place(partial: Path, final: Path) -> None:
+    """Rename ``partial`` onto ``final`` (both inside the same output folder), the earlier
+    result aside first and removed after; never follows links."""
+    if partial.parent != final.parent:  # pragma: no cover - _prepare_out makes them siblings
+        raise PipelineError(f"internal: {partial} and {final} are not in the same folder")
     old = None
+    if final.is_symlink() or (os.path.lexists(final) and not final.is_dir()):
+        raise PipelineError(f"{final} is no longer a run folder; the result stays in {partial}")
     if final.exists():
         old = final.with_name(f".{final.name}.old-{os.getpid()}")
         os.replace(final, old)

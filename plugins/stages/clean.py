@@ -37,9 +37,14 @@ class Clean(Stage):
     writes = ("mesh", "metrics")
 
     def run(self, state) -> None:
+        from relupipe.errors import StageError
+
         mesh = state.require("mesh")
         c = self.config
         cleaned, report = clean_mesh(mesh, merge_tolerance=c.merge_tolerance,
                                      repair_non_manifold=c.repair_non_manifold, orient=c.orient)
+        if cleaned.n_faces == 0:
+            raise StageError(f"no faces left after clean: all {mesh.n_faces} faces were degenerate (zero area), "
+                             "duplicate or dangling", field="mesh")
         state.mesh = cleaned
         state.metrics["clean"] = report

@@ -10,7 +10,7 @@ import numpy as np
 from pydantic import Field
 
 from relupipe.polycube.charts import face_charts
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import OutputName, Stage, StageConfig
 
 
 def source_mesh(state):
@@ -44,13 +44,13 @@ class Polycube(Stage):
     """
 
     class Config(StageConfig):
-        iterations: int = Field(5, ge=0, description="ARAP local-global iterations after the first solve.")
-        max_iterations: int = Field(30, ge=0, description="Keep iterating up to this many while triangles are flipped or degenerate.")
+        iterations: int = Field(5, ge=0, le=10_000, description="ARAP local-global iterations after the first solve.")
+        max_iterations: int = Field(30, ge=0, le=10_000, description="Keep iterating up to this many while triangles are flipped or degenerate.")
         weights: Literal["cotan", "uniform"] = Field("cotan", description="Edge weights of the shape energy: per-triangle cotangents (clipped positive) or uniform.")
         init: Literal["rotate", "identity"] = Field("rotate", description="First targets: triangles rotated so their normal meets their label axis, or the input edges (plain Laplacian).")
-        regularization: float = Field(1e-9, ge=0, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
+        regularization: float = Field(1e-9, gt=0, le=1, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
         flip_reweight: float = Field(4.0, ge=1, description="Factor on the energy weight of triangles still flipped after an iteration (at most 100 in all); 1 disables.")
-        filename: str = Field("polycube.obj", description="Output file in the run folder ('' to skip the export).")
+        filename: OutputName(".obj") = Field("polycube.obj", description="Output file in the run folder ('' to skip the export).")
 
     reads = ("cut_mesh", "mesh", "labels")
     writes = ("polycube", "metrics")

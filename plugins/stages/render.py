@@ -16,7 +16,7 @@ from relupipe.render.scene import (
     scene_arrays,
     write_png,
 )
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import OutputName, Stage, StageConfig
 
 
 def labelled_mesh(state):
@@ -50,8 +50,8 @@ class Render(Stage):
         timeout: float = Field(60.0, gt=0, description="Seconds the offscreen renderer may take per picture before it counts as failed.")
         line_width: float = Field(2.0, gt=0, description="Boundary line width in pixels.")
         pin_radius: float = Field(0.02, ge=0, description="Pin sphere radius as a fraction of the mesh's bounding-sphere radius (0: no pins).")
-        labels_file: str = Field("render_labels.png", description="PNG of the labelled mesh ('' to skip).")
-        polycube_file: str = Field("render_polycube.png", description="PNG of the polycube ('' to skip).")
+        labels_file: OutputName(".png") = Field("render_labels.png", description="PNG of the labelled mesh ('' to skip).")
+        polycube_file: OutputName(".png") = Field("render_polycube.png", description="PNG of the polycube ('' to skip).")
 
     reads = ("cut_mesh", "mesh", "labels", "boundaries", "pins", "polycube")
     writes = ("metrics",)

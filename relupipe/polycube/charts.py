@@ -520,3 +520,16 @@ def labeling_metrics(mesh, labels, graph: ChartGraph | None = None, *, field_mes
         "area_fraction": {LABEL_NAMES[i]: float(frac[i]) for i in range(6)},
     }
     return out
+
+
+def input_labeling_report(mesh, labels) -> dict:
+    """Validity of the labels transferred to the input mesh (the labeling the user gets on their
+    own mesh: a transfer can break what was valid on the remeshed one), as ``input_*`` keys."""
+    from relupipe.field.cut import cut_by_labels
+
+    cut = cut_by_labels(mesh, labels).mesh
+    graph = chart_graph(cut, cut.face_attributes["label"])
+    v = graph.validity
+    return {"input_valid": bool(graph.valid), "input_fidelity": float(label_fidelity(cut, cut.face_attributes["label"])),
+            "input_n_charts": int(graph.n_charts), "input_n_corners": int(graph.n_corners),
+            **{f"input_{k}": int(v[k]) for k in ("invalid_boundaries", "invalid_charts", "invalid_corners") if k in v}}

@@ -145,7 +145,12 @@ class _AxisSolver:
         self.G = G
         A = (G.T.multiply(wk[None, :]) @ G).tocsc()
         diag = A.diagonal()
-        self.lam = reg * (float(diag.mean()) if n and diag.size else 1.0)
+        # the energy sees only differences, so each connected component of unknowns is anchored
+        # by lam * I alone; relative to the mean diagonal, lam is 0 when no edge joins two
+        # unknowns (an open patch lying in one chart of this axis: one unknown, no energy), and
+        # the matrix is exactly singular: such a component is anchored at unit scale instead
+        scale = float(diag.mean()) if n and diag.size else 1.0
+        self.lam = reg * (scale if scale > 0 else 1.0)
         # initial value of each unknown: mean coordinate of its vertices
         cnt = np.bincount(var, minlength=n).astype(float)
         self.z0 = np.bincount(var, weights=x0, minlength=n) / np.maximum(cnt, 1)
