@@ -324,6 +324,8 @@ def parse_spec(
 
     entries, problems = stage_entries(stages_doc, file, overrides, variables=all_vars,
                                       line=lines.get("stages", 1))
+    initial = set(INITIAL_STATE) | ({"input_path"} if all_vars.get("input") else set())
+    problems += check_dataflow(entries, initial, file)[0]
     if doc.get("name") is not None:
         name = str(doc["name"])
         problem = name_problem(name, "the pipeline's name (the run folder's name without an input)")
@@ -372,25 +374,179 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
     return entries, problems
 
 
+#: Where the stage now running is recorded (``run`` sets it: ``.stage`` in the partial folder),
+#: so whoever kills a run that ran out of time can say where it was; and the face limit.
+_RUN_CONTEXT: dict[str, Any] = {"stage_file": None, "stack": [], "max_faces": None}
+STAGE_FILE = ".stage"
+#: Peak memory per face of the largest mesh, for the default --max-faces: pipelines/polycube.yaml
+#: on trimesh's 81,920-face icosphere (subdivisions=6) peaked at 1.19 GB RSS (14.6 kB per face).
+BYTES_PER_FACE = 16_000
+
+
+def _record_stage() -> None:
+    path = _RUN_CONTEXT["stage_file"]
+    if path is not None:
+        try:
+            Path(path).write_text(" > ".join(_RUN_CONTEXT["stack"]))
+        except OSError:
+            pass
+
+
+def stage_of(partial: str | os.PathLike) -> str | None:
+    """The stage a run in ``partial`` was in (``outer > inner`` for stages inside best_of)."""
+    try:
+        return (Path(partial) / STAGE_FILE).read_text().strip() or None
+    except OSError:
+        return None
+
+
+def available_memory() -> int | None:
+    """Bytes this process may still use: MemAvailable, or the cgroup's limit when lower."""
+    avail = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                avail = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        used = int(Path("/sys/fs/cgroup/memory.current").read_text().strip())
+        if limit.isdigit():
+            left = int(limit) - used
+            avail = left if avail is None else min(avail, left)
+    except (OSError, ValueError):
+        pass
+    return avail
+
+
+def default_max_faces() -> int | None:
+    avail = available_memory()
+    return None if avail is None else max(1000, avail // BYTES_PER_FACE)
+
+
+def _check_faces(state: State, stage: str) -> None:
+    limit = _RUN_CONTEXT["max_faces"]
+    if not limit:
+        return
+    for attr in ("input_mesh", "mesh", "cut_mesh", "polycube"):
+        n = getattr(getattr(state, attr, None), "n_faces", 0) or 0
+        if n > limit:
+            need = n * BYTES_PER_FACE
+            need_text = f"{need / 2 ** 30:.1f} GB" if need >= 2 ** 29 else f"{need / 2 ** 20:.0f} MB"
+            raise StageError(f"{attr} has {n:,} faces, more than the limit of {limit:,} (--max-faces; the "
+                             f"default pipeline needs about {need_text} at this size); refusing before it "
+                             "runs out of memory", stage=stage, field="max_faces")
+
+
+# ---------------------------------------------------------------------------------------
+# The state contract: what each stage reads must have been written before
+
+
+#: State attributes every run starts with (``input_path`` too when ``${input}`` is set).
+INITIAL_STATE = ("out_dir", "run_name", "device", "seed", "vars", "metrics", "files", "extras",
+                 "current_stage", "log")
+
+
+def check_dataflow(entries: list[StageEntry], available: set[str], file: str | None = None,
+                   line: int | None = None) -> tuple[list[RelupipeError], set[str]]:
+    """Problems where a stage ``reads`` an attribute that no earlier stage ``writes`` (nor the
+    initial state has), stages inside ``nested_chains`` included (each chain from what is
+    available before the stage); returns them and what is available after ``entries``."""
+    problems: list[RelupipeError] = []
+    available = set(available)
+    for e in entries:
+        if e.cls is None or not e.enabled:
+            continue
+        for attr in e.cls.reads:
+            if attr not in available:
+                problems.append(PipelineError(
+                    f"reads '{attr}', which no earlier stage writes (add a stage that writes it before this one)",
+                    file=file, line=e.line or line, stage=e.name, field=attr))
+                available.add(attr)  # once
+        after_chains = None
+        for chain in e.cls.nested_chains(e.config) if e.config is not None else []:
+            inner, got = check_dataflow(chain, available, file, e.line or line)
+            problems += [p for p in inner if str(p) not in {str(q) for q in problems}]
+            after_chains = got if after_chains is None else after_chains & got
+        available |= set(e.cls.writes) | (after_chains or set())
+    return problems, available
+
+
+#: Attributes any stage may touch (the run's own bookkeeping), besides what it declares.
+_INFRASTRUCTURE = frozenset({"out_dir", "run_name", "device", "seed", "metrics", "files", "extras",
+                             "current_stage", "log"})
+_TRACK: dict[str, Any] = {"reads": None, "violations": []}
+
+
+def _tracked_getattribute(self, name):
+    reads = _TRACK["reads"]
+    if reads is not None and name in _STATE_FIELDS:
+        reads.add(name)
+    return object.__getattribute__(self, name)
+
+
+def _tracked_setattr(self, name, value):
+    writes = _TRACK.get("writes")
+    if writes is not None and name in _STATE_FIELDS:
+        writes.add(name)
+    object.__setattr__(self, name, value)
+
+
+_STATE_FIELDS = frozenset(State.__dataclass_fields__)
+_TrackedState = type("TrackedState", (State,), {"__getattribute__": _tracked_getattribute,
+                                                "__setattr__": _tracked_setattr})
+
+
+def undeclared_reads() -> list[tuple[str, str, list[str]]]:
+    """(stage name, stage type, attributes) read (or, as ``'wrote NAME'``, set) without being
+    declared, in the runs of this process made with ``RELUPIPE_CHECK_READS=1``."""
+    return list(_TRACK["violations"])
+
+
 def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float] | None = None,
                log: Callable[[str], None] | None = None) -> None:
     """Run validated stage entries on ``state`` in order; errors name the stage."""
     entries = [e for e in entries if e.enabled]
     n = len(entries)
+    stack = _RUN_CONTEXT["stack"]
     for k, entry in enumerate(entries, 1):
         stage = entry.build()
         state.current_stage = entry.name
         if log:
             log(f"[{k}/{n}] {entry.name}")
+        stack.append(entry.name)
+        _record_stage()
+        tracking = os.environ.get("RELUPIPE_CHECK_READS") == "1" and not entry.cls.nested_chains(entry.config)
+        if tracking:
+            if type(state) is State:
+                state.__class__ = _TrackedState
+            _TRACK["reads"], _TRACK["writes"] = set(), set()
         t0 = time.perf_counter()
         try:
             stage.run(state)
+            if tracking:
+                declared = set(entry.cls.reads) | set(entry.cls.reads_optional) | set(entry.cls.writes)
+                extra = sorted(_TRACK["reads"] - declared - _INFRASTRUCTURE)
+                extra += [f"wrote {w}" for w in sorted(_TRACK["writes"] - set(entry.cls.writes) - _INFRASTRUCTURE)]
+                if extra:
+                    _TRACK["violations"].append((entry.name, entry.type, extra))
+            _check_faces(state, entry.name)
         except RelupipeError as exc:
             raise exc.located(stage=entry.name)
         except (KeyboardInterrupt, SystemExit):
             raise
+        except MemoryError as exc:
+            raise StageError(f"out of memory ({exc or 'MemoryError'}); try --max-faces or a coarser mesh",
+                             stage=entry.name) from exc
         except Exception as exc:
             raise StageError(f"{type(exc).__name__}: {exc}", stage=entry.name) from exc
+        finally:
+            if tracking:
+                _TRACK["reads"] = _TRACK["writes"] = None
+            if stack and stack[-1] == entry.name:
+                stack.pop()
+            _record_stage()
         if timing is not None:
             # a repeated name gets its occurrence number, as --set name#k counts them
             key, j = entry.name, 1
@@ -488,16 +644,56 @@ def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
         entry.config = cls.Config.model_validate(options)
     except ValidationError as exc:
         return [pydantic_problem(err, cls.Config, file=file, stage=entry.name,
-                                 line_of=lambda k: entry.option_lines.get(k, entry.line))
+                                 line_of=lambda k: entry.option_lines.get(k, entry.line),
+                                 loc_line=lambda loc: nested_line(entry.options, loc,
+                                                                  entry.option_lines.get(loc[0], entry.line)))
                 for err in exc.errors()]
     return []
 
 
-def pydantic_problem(err: dict, config_cls, *, file, stage, line_of: Callable[[Any], int | None]):
-    """Turn one pydantic error into a one-line PipelineError with the YAML line."""
-    loc = [str(x) for x in err.get("loc", ())]
+def nested_line(options: Any, loc, default: int | None) -> int | None:
+    """The YAML line of the deepest key of ``loc`` found in ``options`` (LineDicts remember
+    their keys' lines; list items their own mapping's line)."""
+    line, node = default, options
+    for part in loc:
+        if isinstance(node, LineDict) and part in node:
+            line = node.lines.get(part, line)
+            node = node[part]
+        elif isinstance(node, dict) and part in node:
+            node = node[part]
+        elif isinstance(node, list) and isinstance(part, int) and 0 <= part < len(node):
+            node = node[part]
+            line = getattr(node, "line", line) or line
+        else:
+            break
+    return line
+
+
+def pydantic_problem(err: dict, config_cls, *, file, stage, line_of: Callable[[Any], int | None],
+                     loc_line: Callable[[tuple], int | None] | None = None):
+    """Turn one pydantic error into a one-line PipelineError with the YAML line (the nested
+    key's own line when ``loc_line`` can find it)."""
+    from .stage import COMPONENT_ERROR
+
+    raw_loc = tuple(err.get("loc", ()))
+    loc = [str(x) for x in raw_loc]
     field = ".".join(loc) if loc else None
     line = line_of(loc[0]) if loc else line_of(None)
+    if loc_line is not None and raw_loc:
+        line = loc_line(raw_loc) or line
+    if err.get("type") == COMPONENT_ERROR:  # inside a loss's / an initializer's own options
+        ctx = err.get("ctx") or {}
+        known = list(ctx.get("known") or [])
+        if ctx.get("is_type"):
+            msg = ctx.get("message", "unknown type")
+        elif ctx.get("inner") == "extra_forbidden":
+            hint = did_you_mean(loc[-1], known) if loc else ""
+            msg = (f"unknown option of {ctx.get('what')}{hint} (its options: {', '.join(known) or 'none'})")
+        else:
+            msg = f"{ctx.get('what')}: {ctx.get('message', 'invalid value')}"
+            if err.get("input") is not None:
+                msg += f" (got {err['input']!r})"
+        return PipelineError(msg, file=file, line=line, stage=stage, field=field)
     if err.get("type") == "extra_forbidden":
         known = list(config_cls.model_fields)
         options = f"; options: {', '.join(known) or '(none)'}"
@@ -523,15 +719,28 @@ def run(
     device: str = "cpu",
     seed: int = 0,
     log: Callable[[str], None] | None = None,
+    timeout: float | None = None,
+    max_faces: int | None = None,
 ) -> Path:
     """Run every stage; results land in ``out_root/<run_name>`` only if all stages succeed.
 
     The run writes into a hidden partial folder that replaces the final one at the end, so an
-    earlier result is never lost or mixed with a failed run's files.
+    earlier result is never lost or mixed with a failed run's files. ``timeout`` (seconds):
+    the run goes on in a child process that is killed when it runs longer (StageError naming
+    the stage it was in; its partial folder is removed). ``max_faces``: a StageError as soon as
+    a stage leaves a mesh with more faces (None: what the available memory holds at
+    ``BYTES_PER_FACE``; 0: no limit).
     """
+    if timeout:
+        return _run_with_timeout(pipeline, out_root, timeout, device=device, seed=seed, log=log,
+                                 max_faces=max_faces)
     log = log or (lambda msg: None)
     out_root = Path(out_root)
     final, partial = _prepare_out(out_root, pipeline.run_name)
+    saved = dict(_RUN_CONTEXT)
+    if max_faces is None:
+        max_faces = default_max_faces()
+    _RUN_CONTEXT.update(stage_file=partial / STAGE_FILE, stack=[], max_faces=max_faces or None)
     input_value = pipeline.vars.get("input")
     state = State(out_dir=partial, run_name=pipeline.run_name, device=device, seed=seed,
                   vars=dict(pipeline.vars), input_path=Path(str(input_value)) if input_value else None,
@@ -548,12 +757,97 @@ def run(
             {"pipeline": pipeline.name, "pipeline_file": pipeline.file, "device": device, "seed": seed,
              "input": str(input_value) if input_value else None})
         write_json(state.path("metrics.json"), state.metrics)
+        _RUN_CONTEXT["stage_file"] = None
+        (partial / STAGE_FILE).unlink(missing_ok=True)
         write_json(partial / "run.json", {"status": "complete", "files": sorted(set(state.files))})
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
+    finally:
+        _RUN_CONTEXT.update(saved)
     _swap_into_place(partial, final)
     return final
+
+
+def _error_payload(exc: BaseException) -> tuple:
+    if isinstance(exc, RelupipeError):
+        return ("relupipe", type(exc).__name__, exc.message, exc.file, exc.line, exc.stage, exc.field)
+    return ("other", type(exc).__name__, str(exc))
+
+
+def _raise_payload(payload: tuple):
+    from . import errors
+
+    if payload[0] == "relupipe":
+        _, cls_name, message, file, line, stage, field = payload
+        cls = getattr(errors, cls_name, RelupipeError)
+        raise cls(message, file=file, line=line, stage=stage, field=field)
+    _, cls_name, message = payload
+    if cls_name == "KeyboardInterrupt":
+        raise KeyboardInterrupt
+    raise RelupipeError(f"{cls_name}: {message}")
+
+
+def _run_with_timeout(pipeline: Pipeline, out_root, timeout: float, *, device, seed, log, max_faces) -> Path:
+    """``run`` in a forked child, killed (with everything it runs: C code, threads) past ``timeout``."""
+    import multiprocessing as mp
+    import signal as _signal
+
+    if "fork" not in mp.get_all_start_methods():  # pragma: no cover - Windows
+        raise PipelineError("--timeout needs the 'fork' start method (Linux, macOS)")
+    ctx = mp.get_context("fork")
+    receiver, sender = ctx.Pipe(duplex=False)
+
+    def child() -> None:
+        try:
+            path = run(pipeline, out_root, device=device, seed=seed, log=log, max_faces=max_faces)
+            sender.send(("ok", str(path)))
+        except BaseException as exc:  # noqa: BLE001 - reported to the parent
+            sender.send(("error", _error_payload(exc)))
+
+    proc = ctx.Process(target=child, name="relupipe-run")
+    proc.start()
+    sender.close()
+    partial = Path(out_root) / f".{pipeline.run_name}.partial-{proc.pid}"
+    try:
+        ready = receiver.poll(timeout)
+        message = None
+        if ready:
+            try:
+                message = receiver.recv()
+            except EOFError:
+                message = None
+        proc.join(5 if message else 1)
+        if message is None and proc.exitcode is None and not ready:  # out of time
+            where = stage_of(partial)
+            proc.kill()
+            proc.join()
+            shutil.rmtree(partial, ignore_errors=True)
+            raise StageError(f"timed out after {timeout:g} s (--timeout); the run was stopped and "
+                             "nothing of it was kept", stage=where)
+        if message is None:
+            where = stage_of(partial)
+            proc.join()
+            shutil.rmtree(partial, ignore_errors=True)
+            code = proc.exitcode
+            how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+            raise StageError(f"the run's process died ({how})", stage=where)
+        kind, value = message
+        if kind == "ok":
+            return Path(value)
+        _raise_payload(value)
+    except KeyboardInterrupt:
+        if proc.is_alive():
+            os.kill(proc.pid, _signal.SIGINT)  # it tidies its own partial folder
+            proc.join(10)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    finally:
+        receiver.close()
+    raise AssertionError("unreachable")  # pragma: no cover
 
 
 def _pid_alive(pid: int) -> bool:

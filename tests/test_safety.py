@@ -50,6 +50,13 @@ def spec(text):
     return textwrap.dedent(text).strip() + "\n"
 
 
+def parse(*args, **kwargs):
+    """parse_spec without the reads-before-writes problems of these deliberately partial
+    pipelines (checked in test_contracts.py)."""
+    pipeline, problems = parse_spec(*args, **kwargs)
+    return pipeline, [p for p in problems if "no earlier stage writes" not in str(p)]
+
+
 # --- 1. the run folder's name ----------------------------------------------------------------
 
 
@@ -61,7 +68,7 @@ def test_pipeline_name_that_would_leave_out_is_a_validation_error(plug, tmp_path
     (victim / "precious.txt").write_text("keep")
     name = name.replace("/ABS", str(tmp_path))
     text = f"description: d\nname: {json.dumps(name)}\nstages:\n  - type: {plug}:Note\n"
-    p, problems = parse_spec(text, "n.yaml")
+    p, problems = parse(text, "n.yaml")
     assert problems and problems[0].line == 2 and problems[0].field == "name", problems
     out = tmp_path / "out"
     out.mkdir()
@@ -86,7 +93,7 @@ def test_run_refuses_an_unsafe_run_name_even_when_not_validated(plug, tmp_path):
 @pytest.mark.parametrize("stem_file, expected", [("...obj", "__"), (".hidden.obj", "_hidden"),
                                                   ("a\nb.obj", "a_b"), (".obj", "_obj")])
 def test_input_stem_becomes_a_safe_run_folder(plug, tmp_path, stem_file, expected):
-    p, problems = parse_spec(f"name: n\nstages:\n  - type: {plug}:Note\n", "n.yaml",
+    p, problems = parse(f"name: n\nstages:\n  - type: {plug}:Note\n", "n.yaml",
                              variables={"input": str(tmp_path / stem_file)})
     assert not problems and p.run_name == expected
     run_dir = run(p, tmp_path / "out")
@@ -94,7 +101,7 @@ def test_input_stem_becomes_a_safe_run_folder(plug, tmp_path, stem_file, expecte
 
 
 def test_empty_input_variable_falls_back_to_the_checked_name(plug, tmp_path):
-    _, problems = parse_spec(f"name: ../up\nstages:\n  - type: {plug}:Note\n", "n.yaml", variables={"input": ""})
+    _, problems = parse(f"name: ../up\nstages:\n  - type: {plug}:Note\n", "n.yaml", variables={"input": ""})
     assert problems and "path separator" in str(problems[0]) and problems[0].line == 1
 
 
@@ -128,9 +135,9 @@ def test_out_symlink_and_file_targets_are_refused(plug, tmp_path):
 ])
 def test_export_file_names_are_single_safe_names(option, value, why):
     text = f"name: n\nstages:\n  - type: load\n    path: x.obj\n  - type: export\n    {option}: {json.dumps(value)}\n"
-    _, problems = parse_spec(text, "e.yaml")
+    _, problems = parse(text, "e.yaml")
     assert len(problems) == 1 and problems[0].line == 6 and why in str(problems[0]), problems
-    _, problems = parse_spec("name: n\nstages:\n  - type: export\n", "e.yaml", overrides=[(f"export.{option}", value)])
+    _, problems = parse("name: n\nstages:\n  - type: export\n", "e.yaml", overrides=[(f"export.{option}", value)])
     assert len(problems) == 1 and why in str(problems[0]), problems
 
 
@@ -139,12 +146,12 @@ def test_export_file_names_are_single_safe_names(option, value, why):
                                                    ("render", "labels_file", "/tmp/r.png"),
                                                    ("render", "polycube_file", "r.jpg")])
 def test_other_writers_file_names(stage, option, value):
-    _, problems = parse_spec(f"name: n\nstages:\n  - type: {stage}\n    {option}: {json.dumps(value)}\n", "w.yaml")
+    _, problems = parse(f"name: n\nstages:\n  - type: {stage}\n    {option}: {json.dumps(value)}\n", "w.yaml")
     assert len(problems) == 1 and problems[0].line == 4, problems
 
 
 def test_state_path_refuses_a_way_out(plug, tmp_path):
-    p, problems = parse_spec(f"name: n\nstages:\n  - type: {plug}:Sneaky\n", "s.yaml")
+    p, problems = parse(f"name: n\nstages:\n  - type: {plug}:Sneaky\n", "s.yaml")
     assert not problems
     with pytest.raises(StageError, match="refusing to write"):
         run(p, tmp_path / "out")
@@ -185,7 +192,7 @@ def test_alias_bomb_in_a_set_value_and_in_variables():
     # no alias at all: a modest list used by many stages
     v = "[" + ",".join(["1"] * 1000) + "]"
     stages = "".join(f"  - type: clean\n    name: c{i}\n    x: ${{v}}\n" for i in range(50))
-    _, problems = parse_spec(f"vars:\n  v: {v}\nstages:\n{stages}", "v.yaml")
+    _, problems = parse(f"vars:\n  v: {v}\nstages:\n{stages}", "v.yaml")
     assert any("variables expand past" in str(p) for p in problems)
 
 
@@ -288,7 +295,7 @@ def test_output_files_follow_the_umask(plug, tmp_path, mask):
     ("relupipe.stage:StageConfig", "not a relupipe Stage"), ("this:s", "standard-library module"),
 ])
 def test_bad_module_class_types_are_clean_errors_with_their_line(type_, why, capsys):
-    _, problems = parse_spec(f"name: n\nstages:\n  - type: clean\n  - type: {json.dumps(type_)}\n", "t.yaml")
+    _, problems = parse(f"name: n\nstages:\n  - type: clean\n  - type: {json.dumps(type_)}\n", "t.yaml")
     assert len(problems) == 1 and problems[0].line == 4 and why in str(problems[0]), problems
     assert "Zen of Python" not in capsys.readouterr().out  # nothing was imported to find out
 
@@ -322,7 +329,7 @@ def test_modules_in_the_working_directory_need_plugin_path(tmp_path):
 
 
 def test_degenerate_only_mesh_fails_in_clean(tmp_path):
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
     from relupipe.pipeline import run_stages, stage_entries
     from relupipe.state import State
 
@@ -340,7 +347,7 @@ def test_degenerate_only_mesh_fails_in_clean(tmp_path):
 @pytest.mark.parametrize("ext", [".mesh", ".vtk"])
 def test_random_bytes_in_text_formats_are_one_line_mesh_errors(tmp_path, ext):
     from relupipe.errors import MeshError
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     f = tmp_path / f"junk{ext}"
     f.write_bytes(bytes([0x87, 0xf1, 0xff, 0x00, 0x9c]) * 400)
@@ -357,7 +364,7 @@ def test_iteration_counts_are_bounded(key, value):
     from relupipe.pipeline import parse_value
 
     stage, option = key.split(".")
-    _, problems = parse_spec(f"name: n\nstages:\n  - type: {stage}\n", "i.yaml",
+    _, problems = parse(f"name: n\nstages:\n  - type: {stage}\n", "i.yaml",
                              overrides=[(key, parse_value(value))])  # as --set reads it
     assert len(problems) == 1 and problems[0].field == option, problems
 
@@ -368,7 +375,7 @@ def test_iteration_counts_are_bounded(key, value):
 def test_polycube_solve_of_a_patch_in_one_chart_is_not_singular():
     import numpy as np
 
-    from plugins.stages.polycube import polycube_deform
+    from relupipe.polycube.deform import polycube_deform
     from relupipe.mesh import Mesh
 
     square = Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]))
@@ -397,7 +404,7 @@ def test_open_square_runs_to_the_end_with_the_warning(tmp_path):
 CONSISTENCY_PLUGIN = '''
 import numpy as np
 from relupipe.atomic import write_lines
-from relupipe.io import write_mesh
+from relupipe.mesh.io import write_mesh
 from relupipe.stage import Stage, StageConfig
 
 
@@ -447,7 +454,7 @@ def test_charts_after_changed_labels_rewrites_cut_labels_with_cut_ply(cplug, tmp
           - type: {cplug}:FlipOne
           - type: charts
     """)
-    p, problems = parse_spec(text, "c.yaml")
+    p, problems = parse(text, "c.yaml")
     assert not problems
     run_dir = run(p, tmp_path / "out")
     lines = (run_dir / "cut_labels.txt").read_text().count("\n")
@@ -482,7 +489,7 @@ def test_input_labels_are_validated_and_reported(tmp_path):
           - type: graphcut
           - type: export
     """)
-    p, problems = parse_spec(text, "i.yaml")
+    p, problems = parse(text, "i.yaml")
     assert not problems
     run_dir = run(p, tmp_path / "out")
     exp = json.loads((run_dir / "metrics.json").read_text())["export"]
@@ -506,10 +513,109 @@ def test_the_final_warning_fires_on_invalid_input_labels(tmp_path):
 def test_input_labeling_report_sees_an_invalid_transfer():
     import numpy as np
 
-    from plugins.stages.export import input_labeling_report
-    from relupipe.generators import icosphere
+    from relupipe.polycube.charts import input_labeling_report
+    from relupipe.mesh.generators import icosphere
 
     mesh = icosphere(1)
     labels = np.zeros(mesh.n_faces, dtype=int)  # one +X chart over the whole sphere: no neighbours
     r = input_labeling_report(mesh, labels)
     assert r["input_valid"] is False and r["input_n_charts"] == 1 and r["input_invalid_charts"] == 1
+
+
+# --- 4. a run can be bounded in time and in size ---------------------------------------------
+
+SLOW_PLUGIN = '''
+import time
+from relupipe.atomic import write_text
+from relupipe.stage import Stage, StageConfig
+
+
+class Nap(Stage):
+    """Write a file, then sleep (a stage that takes too long)."""
+
+    class Config(StageConfig):
+        seconds: float = 60.0
+
+    def run(self, state):
+        write_text(state.path("half.txt"), "x")
+        time.sleep(self.config.seconds)
+'''
+
+
+@pytest.fixture
+def slowplug(tmp_path, monkeypatch):
+    (tmp_path / "rp_slowplug.py").write_text(SLOW_PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return "rp_slowplug"
+
+
+def test_run_timeout_stops_cleanly_and_names_the_stage(slowplug, tmp_path):
+    out = tmp_path / "out"
+    good, _ = parse_spec("name: s\nstages:\n  - type: icosphere\n    vertices: 12\n", "g.yaml")
+    run(good, out)
+    bad, problems = parse(spec(f"""
+        name: s
+        stages:
+          - type: icosphere
+            vertices: 12
+          - type: best_of
+            candidates:
+              - [{{type: {slowplug}:Nap, name: nap}}]
+    """), "t.yaml")
+    assert not problems
+    t0 = time.monotonic()
+    with pytest.raises(StageError, match=r"timed out after 1 s") as err:
+        run(bad, out, timeout=1)
+    assert time.monotonic() - t0 < 30
+    assert err.value.stage == "best_of > nap"
+    assert sorted(x.name for x in out.iterdir()) == ["s"]  # no partial folder left
+    assert sorted(x.name for x in (out / "s").iterdir()) == ["metrics.json", "run.json"]  # the earlier result
+    # a run that ends in time goes through the child and lands as usual
+    assert run(good, out, timeout=60) == out / "s"
+
+
+def test_cli_run_timeout(slowplug, tmp_path):
+    from click.testing import CliRunner
+
+    from relupipe.cli import main
+
+    (tmp_path / "p.yaml").write_text(f"name: s\nstages:\n  - type: {slowplug}:Nap\n")
+    r = CliRunner().invoke(main, ["run", str(tmp_path / "p.yaml"), "--out", str(tmp_path / "o"), "--timeout", "1"])
+    assert r.exit_code == 1
+    assert f"stage '{slowplug}:Nap'" in r.stderr and "timed out after 1 s" in r.stderr
+
+
+def test_max_faces_refuses_what_does_not_fit(tmp_path):
+    from click.testing import CliRunner
+
+    from relupipe.cli import main
+
+    (tmp_path / "p.yaml").write_text("name: s\nstages:\n  - type: icosphere\n    vertices: 642\n  - type: export\n")
+    r = CliRunner().invoke(main, ["run", str(tmp_path / "p.yaml"), "--out", str(tmp_path / "o"), "--max-faces", "1000",
+                                  "-q"])
+    assert r.exit_code == 1 and len(r.stderr.strip().splitlines()) == 1, r.output
+    assert "stage 'icosphere'" in r.stderr and "1,280 faces, more than the limit of 1,000" in r.stderr
+    assert not (tmp_path / "o" / "s").exists()
+    r = CliRunner().invoke(main, ["run", str(tmp_path / "p.yaml"), "--out", str(tmp_path / "o"), "--max-faces", "0"])
+    assert r.exit_code == 0, r.output
+
+
+def test_default_face_limit_follows_available_memory(monkeypatch):
+    from relupipe import pipeline
+
+    monkeypatch.setattr(pipeline, "available_memory", lambda: 4 * 2 ** 30)
+    assert pipeline.default_max_faces() == 4 * 2 ** 30 // pipeline.BYTES_PER_FACE
+
+
+def test_batch_timeout_names_the_stage(slowplug, tmp_path):
+    from relupipe import batch
+
+    src = tmp_path / "in"
+    src.mkdir()
+    (src / "tri.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    (tmp_path / "p.yaml").write_text(f"name: b\nstages:\n  - type: {slowplug}:Nap\n    name: nap\n")
+    result = batch.run_batch(src, tmp_path / "p.yaml", tmp_path / "out", workers=1, timeout=4, progress=False,
+                             preload=())
+    (row,) = result.rows
+    assert row["status"] == "failed" and row["error"] == "timed out after 4 s in stage 'nap' (worker killed)", row
+    assert not list((tmp_path / "out").glob(".*partial*"))
