@@ -476,10 +476,11 @@ def run_local(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Ca
                             w.stop()
                             pool.remove(w)
                 elif timeout and now - w.started >= timeout:
+                    where = _stage_of(out, task.name, w.proc.pid)
                     w.kill()
                     pool.remove(w)
                     _remove_partials(out, task.name, w.proc.pid)
-                    row = {"error": f"timed out after {timeout:g} s (worker killed)", "timed_out": True}
+                    row = {"error": f"timed out after {timeout:g} s{where} (worker killed)", "timed_out": True}
                 else:
                     continue
                 row.setdefault("input", str(task.path))
@@ -508,6 +509,14 @@ def _assign(w: _Worker, queue: deque, pool: list, payload, on_start) -> None:
         return
     if on_start:
         on_start(t)
+
+
+def _stage_of(out: Path, name: str, pid: int | None) -> str:
+    """' in stage \'X\'' for the run of ``name`` by ``pid`` (what its partial folder says), or ''."""
+    from .pipeline import stage_of
+
+    where = stage_of(Path(out) / f".{name}.partial-{pid}") if pid else None
+    return f" in stage '{where}'" if where else ""
 
 
 def _remove_partials(out: Path, name: str, pid: int | None = None) -> None:
@@ -609,8 +618,9 @@ def run_ray(tasks: list[Task], payload: Callable[[Task], tuple], on_result: Call
                             task, t0, t1 = entry
                             ray.cancel(ref, force=True)
                             inflight.pop(ref)
+                            where = _stage_of(out, task.name, _marker_pid(marks / task.name))
                             _remove_partials(out, task.name, _marker_pid(marks / task.name))
-                            row = {"error": f"timed out after {timeout:g} s (Ray task cancelled)",
+                            row = {"error": f"timed out after {timeout:g} s{where} (Ray task cancelled)",
                                    "timed_out": True, "seconds": round(now - (t1 or t0), 3)}
                             _finish_row(row, task)
                             on_result(task, row)

@@ -118,16 +118,23 @@ var_option = click.option("--var", "var", multiple=True, metavar="NAME=VALUE",
 @var_option
 @click.option("--device", default="cpu", show_default=True, help="Torch device: cpu, cuda, cuda:1 ...")
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed (runs are deterministic).")
+@click.option("--timeout", type=click.FloatRange(min=0), default=None, metavar="SECONDS",
+              help="Stop the run (every stage, C code included) when it takes longer; nothing of it is "
+                   "kept and the error names the stage it was in.")
+@click.option("--max-faces", type=click.IntRange(min=0), default=None, metavar="N",
+              help="Refuse, as soon as a stage produces it, a mesh with more faces (default: what the "
+                   "available memory holds, about 16 kB per face; 0: no limit).")
 @click.option("--quiet", "-q", is_flag=True, help="Print only where the results are.")
 @guarded
-def run(pipeline_file, input_path, out, sets, var, device, seed, quiet):
+def run(pipeline_file, input_path, out, sets, var, device, seed, timeout, max_faces, quiet):
     """Run PIPELINE on one mesh."""
     from .pipeline import run as run_pipeline
 
     pipeline = load_pipeline(pipeline_file, input_path, out, sets, var)
     check_device(device)
     log = (lambda m: None) if quiet else (lambda m: click.echo(m, err=True))
-    run_dir = run_pipeline(pipeline, out, device=device, seed=seed, log=log)
+    run_dir = run_pipeline(pipeline, out, device=device, seed=seed, log=log, timeout=timeout or None,
+                           max_faces=max_faces)
     click.echo(f"results: {run_dir}")
     problem = invalid_result(run_dir)
     if problem:

@@ -372,25 +372,101 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
     return entries, problems
 
 
+#: Where the stage now running is recorded (``run`` sets it: ``.stage`` in the partial folder),
+#: so whoever kills a run that ran out of time can say where it was; and the face limit.
+_RUN_CONTEXT: dict[str, Any] = {"stage_file": None, "stack": [], "max_faces": None}
+STAGE_FILE = ".stage"
+#: Peak memory per face of the largest mesh, for the default --max-faces: pipelines/polycube.yaml
+#: on trimesh's 81,920-face icosphere (subdivisions=6) peaked at 1.19 GB RSS (14.6 kB per face).
+BYTES_PER_FACE = 16_000
+
+
+def _record_stage() -> None:
+    path = _RUN_CONTEXT["stage_file"]
+    if path is not None:
+        try:
+            Path(path).write_text(" > ".join(_RUN_CONTEXT["stack"]))
+        except OSError:
+            pass
+
+
+def stage_of(partial: str | os.PathLike) -> str | None:
+    """The stage a run in ``partial`` was in (``outer > inner`` for stages inside best_of)."""
+    try:
+        return (Path(partial) / STAGE_FILE).read_text().strip() or None
+    except OSError:
+        return None
+
+
+def available_memory() -> int | None:
+    """Bytes this process may still use: MemAvailable, or the cgroup's limit when lower."""
+    avail = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                avail = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        used = int(Path("/sys/fs/cgroup/memory.current").read_text().strip())
+        if limit.isdigit():
+            left = int(limit) - used
+            avail = left if avail is None else min(avail, left)
+    except (OSError, ValueError):
+        pass
+    return avail
+
+
+def default_max_faces() -> int | None:
+    avail = available_memory()
+    return None if avail is None else max(1000, avail // BYTES_PER_FACE)
+
+
+def _check_faces(state: State, stage: str) -> None:
+    limit = _RUN_CONTEXT["max_faces"]
+    if not limit:
+        return
+    for attr in ("input_mesh", "mesh", "cut_mesh", "polycube"):
+        n = getattr(getattr(state, attr, None), "n_faces", 0) or 0
+        if n > limit:
+            need = n * BYTES_PER_FACE
+            need_text = f"{need / 2 ** 30:.1f} GB" if need >= 2 ** 29 else f"{need / 2 ** 20:.0f} MB"
+            raise StageError(f"{attr} has {n:,} faces, more than the limit of {limit:,} (--max-faces; the "
+                             f"default pipeline needs about {need_text} at this size); refusing before it "
+                             "runs out of memory", stage=stage, field="max_faces")
+
+
 def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float] | None = None,
                log: Callable[[str], None] | None = None) -> None:
     """Run validated stage entries on ``state`` in order; errors name the stage."""
     entries = [e for e in entries if e.enabled]
     n = len(entries)
+    stack = _RUN_CONTEXT["stack"]
     for k, entry in enumerate(entries, 1):
         stage = entry.build()
         state.current_stage = entry.name
         if log:
             log(f"[{k}/{n}] {entry.name}")
+        stack.append(entry.name)
+        _record_stage()
         t0 = time.perf_counter()
         try:
             stage.run(state)
+            _check_faces(state, entry.name)
         except RelupipeError as exc:
             raise exc.located(stage=entry.name)
         except (KeyboardInterrupt, SystemExit):
             raise
+        except MemoryError as exc:
+            raise StageError(f"out of memory ({exc or 'MemoryError'}); try --max-faces or a coarser mesh",
+                             stage=entry.name) from exc
         except Exception as exc:
             raise StageError(f"{type(exc).__name__}: {exc}", stage=entry.name) from exc
+        finally:
+            if stack and stack[-1] == entry.name:
+                stack.pop()
+            _record_stage()
         if timing is not None:
             # a repeated name gets its occurrence number, as --set name#k counts them
             key, j = entry.name, 1
@@ -523,15 +599,28 @@ def run(
     device: str = "cpu",
     seed: int = 0,
     log: Callable[[str], None] | None = None,
+    timeout: float | None = None,
+    max_faces: int | None = None,
 ) -> Path:
     """Run every stage; results land in ``out_root/<run_name>`` only if all stages succeed.
 
     The run writes into a hidden partial folder that replaces the final one at the end, so an
-    earlier result is never lost or mixed with a failed run's files.
+    earlier result is never lost or mixed with a failed run's files. ``timeout`` (seconds):
+    the run goes on in a child process that is killed when it runs longer (StageError naming
+    the stage it was in; its partial folder is removed). ``max_faces``: a StageError as soon as
+    a stage leaves a mesh with more faces (None: what the available memory holds at
+    ``BYTES_PER_FACE``; 0: no limit).
     """
+    if timeout:
+        return _run_with_timeout(pipeline, out_root, timeout, device=device, seed=seed, log=log,
+                                 max_faces=max_faces)
     log = log or (lambda msg: None)
     out_root = Path(out_root)
     final, partial = _prepare_out(out_root, pipeline.run_name)
+    saved = dict(_RUN_CONTEXT)
+    if max_faces is None:
+        max_faces = default_max_faces()
+    _RUN_CONTEXT.update(stage_file=partial / STAGE_FILE, stack=[], max_faces=max_faces or None)
     input_value = pipeline.vars.get("input")
     state = State(out_dir=partial, run_name=pipeline.run_name, device=device, seed=seed,
                   vars=dict(pipeline.vars), input_path=Path(str(input_value)) if input_value else None,
@@ -548,12 +637,97 @@ def run(
             {"pipeline": pipeline.name, "pipeline_file": pipeline.file, "device": device, "seed": seed,
              "input": str(input_value) if input_value else None})
         write_json(state.path("metrics.json"), state.metrics)
+        _RUN_CONTEXT["stage_file"] = None
+        (partial / STAGE_FILE).unlink(missing_ok=True)
         write_json(partial / "run.json", {"status": "complete", "files": sorted(set(state.files))})
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
+    finally:
+        _RUN_CONTEXT.update(saved)
     _swap_into_place(partial, final)
     return final
+
+
+def _error_payload(exc: BaseException) -> tuple:
+    if isinstance(exc, RelupipeError):
+        return ("relupipe", type(exc).__name__, exc.message, exc.file, exc.line, exc.stage, exc.field)
+    return ("other", type(exc).__name__, str(exc))
+
+
+def _raise_payload(payload: tuple):
+    from . import errors
+
+    if payload[0] == "relupipe":
+        _, cls_name, message, file, line, stage, field = payload
+        cls = getattr(errors, cls_name, RelupipeError)
+        raise cls(message, file=file, line=line, stage=stage, field=field)
+    _, cls_name, message = payload
+    if cls_name == "KeyboardInterrupt":
+        raise KeyboardInterrupt
+    raise RelupipeError(f"{cls_name}: {message}")
+
+
+def _run_with_timeout(pipeline: Pipeline, out_root, timeout: float, *, device, seed, log, max_faces) -> Path:
+    """``run`` in a forked child, killed (with everything it runs: C code, threads) past ``timeout``."""
+    import multiprocessing as mp
+    import signal as _signal
+
+    if "fork" not in mp.get_all_start_methods():  # pragma: no cover - Windows
+        raise PipelineError("--timeout needs the 'fork' start method (Linux, macOS)")
+    ctx = mp.get_context("fork")
+    receiver, sender = ctx.Pipe(duplex=False)
+
+    def child() -> None:
+        try:
+            path = run(pipeline, out_root, device=device, seed=seed, log=log, max_faces=max_faces)
+            sender.send(("ok", str(path)))
+        except BaseException as exc:  # noqa: BLE001 - reported to the parent
+            sender.send(("error", _error_payload(exc)))
+
+    proc = ctx.Process(target=child, name="relupipe-run")
+    proc.start()
+    sender.close()
+    partial = Path(out_root) / f".{pipeline.run_name}.partial-{proc.pid}"
+    try:
+        ready = receiver.poll(timeout)
+        message = None
+        if ready:
+            try:
+                message = receiver.recv()
+            except EOFError:
+                message = None
+        proc.join(5 if message else 1)
+        if message is None and proc.exitcode is None and not ready:  # out of time
+            where = stage_of(partial)
+            proc.kill()
+            proc.join()
+            shutil.rmtree(partial, ignore_errors=True)
+            raise StageError(f"timed out after {timeout:g} s (--timeout); the run was stopped and "
+                             "nothing of it was kept", stage=where)
+        if message is None:
+            where = stage_of(partial)
+            proc.join()
+            shutil.rmtree(partial, ignore_errors=True)
+            code = proc.exitcode
+            how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+            raise StageError(f"the run's process died ({how})", stage=where)
+        kind, value = message
+        if kind == "ok":
+            return Path(value)
+        _raise_payload(value)
+    except KeyboardInterrupt:
+        if proc.is_alive():
+            os.kill(proc.pid, _signal.SIGINT)  # it tidies its own partial folder
+            proc.join(10)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    finally:
+        receiver.close()
+    raise AssertionError("unreachable")  # pragma: no cover
 
 
 def _pid_alive(pid: int) -> bool:

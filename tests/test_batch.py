@@ -278,7 +278,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
         "truncated.mesh": "truncated.mesh",
         "more/crash_me.stl": r"worker crashed \(exit code 3\)",
         "more/segfault.stl": r"worker crashed \(exit code -11, killed by SIGSEGV\)",
-        "0_slow_one.stl": r"timed out after 10 s",
+        "0_slow_one.stl": r"timed out after 10 s in stage '[\w.]+:Sleep' \(worker killed\)",
     }
     import re
 
@@ -446,5 +446,5 @@ def test_ray_engine_matches_local(tmp_path, stages_dir, local_ray):
     rows = {r["input"]: r for r in result.rows}
     assert rows["quick.stl"]["status"] == "ok"
     assert rows["slow_one.stl"]["status"] == "failed"
-    assert rows["slow_one.stl"]["error"] == "timed out after 3 s (Ray task cancelled)"
+    assert rows["slow_one.stl"]["error"] == f"timed out after 3 s in stage '{STAGES_MODULE}:Sleep' (Ray task cancelled)"
     assert not list((tmp_path / "ray_slow").glob(".*partial*"))

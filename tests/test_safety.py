@@ -513,3 +513,102 @@ def test_input_labeling_report_sees_an_invalid_transfer():
     labels = np.zeros(mesh.n_faces, dtype=int)  # one +X chart over the whole sphere: no neighbours
     r = input_labeling_report(mesh, labels)
     assert r["input_valid"] is False and r["input_n_charts"] == 1 and r["input_invalid_charts"] == 1
+
+
+# --- 4. a run can be bounded in time and in size ---------------------------------------------
+
+SLOW_PLUGIN = '''
+import time
+from relupipe.atomic import write_text
+from relupipe.stage import Stage, StageConfig
+
+
+class Nap(Stage):
+    """Write a file, then sleep (a stage that takes too long)."""
+
+    class Config(StageConfig):
+        seconds: float = 60.0
+
+    def run(self, state):
+        write_text(state.path("half.txt"), "x")
+        time.sleep(self.config.seconds)
+'''
+
+
+@pytest.fixture
+def slowplug(tmp_path, monkeypatch):
+    (tmp_path / "rp_slowplug.py").write_text(SLOW_PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return "rp_slowplug"
+
+
+def test_run_timeout_stops_cleanly_and_names_the_stage(slowplug, tmp_path):
+    out = tmp_path / "out"
+    good, _ = parse_spec("name: s\nstages:\n  - type: icosphere\n    vertices: 12\n", "g.yaml")
+    run(good, out)
+    bad, problems = parse_spec(spec(f"""
+        name: s
+        stages:
+          - type: icosphere
+            vertices: 12
+          - type: best_of
+            candidates:
+              - [{{type: {slowplug}:Nap, name: nap}}]
+    """), "t.yaml")
+    assert not problems
+    t0 = time.monotonic()
+    with pytest.raises(StageError, match=r"timed out after 1 s") as err:
+        run(bad, out, timeout=1)
+    assert time.monotonic() - t0 < 30
+    assert err.value.stage == "best_of > nap"
+    assert sorted(x.name for x in out.iterdir()) == ["s"]  # no partial folder left
+    assert sorted(x.name for x in (out / "s").iterdir()) == ["metrics.json", "run.json"]  # the earlier result
+    # a run that ends in time goes through the child and lands as usual
+    assert run(good, out, timeout=60) == out / "s"
+
+
+def test_cli_run_timeout(slowplug, tmp_path):
+    from click.testing import CliRunner
+
+    from relupipe.cli import main
+
+    (tmp_path / "p.yaml").write_text(f"name: s\nstages:\n  - type: {slowplug}:Nap\n")
+    r = CliRunner().invoke(main, ["run", str(tmp_path / "p.yaml"), "--out", str(tmp_path / "o"), "--timeout", "1"])
+    assert r.exit_code == 1
+    assert f"stage '{slowplug}:Nap'" in r.stderr and "timed out after 1 s" in r.stderr
+
+
+def test_max_faces_refuses_what_does_not_fit(tmp_path):
+    from click.testing import CliRunner
+
+    from relupipe.cli import main
+
+    (tmp_path / "p.yaml").write_text("name: s\nstages:\n  - type: icosphere\n    vertices: 642\n  - type: export\n")
+    r = CliRunner().invoke(main, ["run", str(tmp_path / "p.yaml"), "--out", str(tmp_path / "o"), "--max-faces", "1000",
+                                  "-q"])
+    assert r.exit_code == 1 and len(r.stderr.strip().splitlines()) == 1, r.output
+    assert "stage 'icosphere'" in r.stderr and "1,280 faces, more than the limit of 1,000" in r.stderr
+    assert not (tmp_path / "o" / "s").exists()
+    r = CliRunner().invoke(main, ["run", str(tmp_path / "p.yaml"), "--out", str(tmp_path / "o"), "--max-faces", "0"])
+    assert r.exit_code == 0, r.output
+
+
+def test_default_face_limit_follows_available_memory(monkeypatch):
+    from relupipe import pipeline
+
+    monkeypatch.setattr(pipeline, "available_memory", lambda: 4 * 2 ** 30)
+    assert pipeline.default_max_faces() == 4 * 2 ** 30 // pipeline.BYTES_PER_FACE
+
+
+def test_batch_timeout_names_the_stage(slowplug, tmp_path):
+    from relupipe import batch
+
+    src = tmp_path / "in"
+    src.mkdir()
+    (src / "tri.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    (tmp_path / "p.yaml").write_text(f"name: b\nstages:\n  - type: {slowplug}:Nap\n    name: nap\n")
+    result = batch.run_batch(src, tmp_path / "p.yaml", tmp_path / "out", workers=1, timeout=4, progress=False,
+                             preload=())
+    (row,) = result.rows
+    assert row["status"] == "failed" and row["error"] == "timed out after 4 s in stage 'nap' (worker killed)", row
+    assert not list((tmp_path / "out").glob(".*partial*"))
