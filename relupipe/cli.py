@@ -220,8 +220,10 @@ def stages(name):
         if doc:
             click.echo("\n".join("  " + line.strip() for line in doc.splitlines()))
         reads, writes = getattr(cls, "reads", ()), getattr(cls, "writes", ())
-        if reads or writes:
-            click.echo(f"  reads: {', '.join(reads) or '-'}    writes: {', '.join(writes) or '-'}")
+        optional = getattr(cls, "reads_optional", ())
+        if reads or writes or optional:
+            extra = f" (when present: {', '.join(optional)})" if optional else ""
+            click.echo(f"  reads: {', '.join(reads) or '-'}{extra}    writes: {', '.join(writes) or '-'}")
         click.echo("options:")
         rows = options_table(cls.Config)
         if not rows:

@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 from pydantic import Field, model_validator
 
 from . import registry
-from .stage import StageConfig
+from .stage import StageConfig, check_component
 
 
 class Loss:
@@ -53,15 +53,8 @@ class LossSpec(StageConfig):
 
     @model_validator(mode="after")
     def _check_loss(self) -> "LossSpec":
-        from .errors import PipelineError
-
-        try:
-            cls = registry.resolve(self.type, "loss")
-        except PipelineError as exc:
-            raise ValueError(exc.message) from None
-        if not (isinstance(cls, type) and issubclass(cls, Loss)):
-            raise ValueError(f"'{self.type}' is not a relupipe Loss class")
-        cls.Config.model_validate(self.options)  # raises ValidationError with the loss's own locs
+        # errors at this spec's own 'type' / 'options.KEY', listing the loss's options
+        check_component("loss", self.type, self.options)
         return self
 
     def build(self) -> Loss:

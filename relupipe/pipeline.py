@@ -324,6 +324,8 @@ def parse_spec(
 
     entries, problems = stage_entries(stages_doc, file, overrides, variables=all_vars,
                                       line=lines.get("stages", 1))
+    initial = set(INITIAL_STATE) | ({"input_path"} if all_vars.get("input") else set())
+    problems += check_dataflow(entries, initial, file)[0]
     if doc.get("name") is not None:
         name = str(doc["name"])
         problem = name_problem(name, "the pipeline's name (the run folder's name without an input)")
@@ -437,6 +439,71 @@ def _check_faces(state: State, stage: str) -> None:
                              "runs out of memory", stage=stage, field="max_faces")
 
 
+# ---------------------------------------------------------------------------------------
+# The state contract: what each stage reads must have been written before
+
+
+#: State attributes every run starts with (``input_path`` too when ``${input}`` is set).
+INITIAL_STATE = ("out_dir", "run_name", "device", "seed", "vars", "metrics", "files", "extras",
+                 "current_stage", "log")
+
+
+def check_dataflow(entries: list[StageEntry], available: set[str], file: str | None = None,
+                   line: int | None = None) -> tuple[list[RelupipeError], set[str]]:
+    """Problems where a stage ``reads`` an attribute that no earlier stage ``writes`` (nor the
+    initial state has), stages inside ``nested_chains`` included (each chain from what is
+    available before the stage); returns them and what is available after ``entries``."""
+    problems: list[RelupipeError] = []
+    available = set(available)
+    for e in entries:
+        if e.cls is None or not e.enabled:
+            continue
+        for attr in e.cls.reads:
+            if attr not in available:
+                problems.append(PipelineError(
+                    f"reads '{attr}', which no earlier stage writes (add a stage that writes it before this one)",
+                    file=file, line=e.line or line, stage=e.name, field=attr))
+                available.add(attr)  # once
+        after_chains = None
+        for chain in e.cls.nested_chains(e.config) if e.config is not None else []:
+            inner, got = check_dataflow(chain, available, file, e.line or line)
+            problems += [p for p in inner if str(p) not in {str(q) for q in problems}]
+            after_chains = got if after_chains is None else after_chains & got
+        available |= set(e.cls.writes) | (after_chains or set())
+    return problems, available
+
+
+#: Attributes any stage may touch (the run's own bookkeeping), besides what it declares.
+_INFRASTRUCTURE = frozenset({"out_dir", "run_name", "device", "seed", "metrics", "files", "extras",
+                             "current_stage", "log"})
+_TRACK: dict[str, Any] = {"reads": None, "violations": []}
+
+
+def _tracked_getattribute(self, name):
+    reads = _TRACK["reads"]
+    if reads is not None and name in _STATE_FIELDS:
+        reads.add(name)
+    return object.__getattribute__(self, name)
+
+
+def _tracked_setattr(self, name, value):
+    writes = _TRACK.get("writes")
+    if writes is not None and name in _STATE_FIELDS:
+        writes.add(name)
+    object.__setattr__(self, name, value)
+
+
+_STATE_FIELDS = frozenset(State.__dataclass_fields__)
+_TrackedState = type("TrackedState", (State,), {"__getattribute__": _tracked_getattribute,
+                                                "__setattr__": _tracked_setattr})
+
+
+def undeclared_reads() -> list[tuple[str, str, list[str]]]:
+    """(stage name, stage type, attributes) read (or, as ``'wrote NAME'``, set) without being
+    declared, in the runs of this process made with ``RELUPIPE_CHECK_READS=1``."""
+    return list(_TRACK["violations"])
+
+
 def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float] | None = None,
                log: Callable[[str], None] | None = None) -> None:
     """Run validated stage entries on ``state`` in order; errors name the stage."""
@@ -450,9 +517,20 @@ def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float]
             log(f"[{k}/{n}] {entry.name}")
         stack.append(entry.name)
         _record_stage()
+        tracking = os.environ.get("RELUPIPE_CHECK_READS") == "1" and not entry.cls.nested_chains(entry.config)
+        if tracking:
+            if type(state) is State:
+                state.__class__ = _TrackedState
+            _TRACK["reads"], _TRACK["writes"] = set(), set()
         t0 = time.perf_counter()
         try:
             stage.run(state)
+            if tracking:
+                declared = set(entry.cls.reads) | set(entry.cls.reads_optional) | set(entry.cls.writes)
+                extra = sorted(_TRACK["reads"] - declared - _INFRASTRUCTURE)
+                extra += [f"wrote {w}" for w in sorted(_TRACK["writes"] - set(entry.cls.writes) - _INFRASTRUCTURE)]
+                if extra:
+                    _TRACK["violations"].append((entry.name, entry.type, extra))
             _check_faces(state, entry.name)
         except RelupipeError as exc:
             raise exc.located(stage=entry.name)
@@ -464,6 +542,8 @@ def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float]
         except Exception as exc:
             raise StageError(f"{type(exc).__name__}: {exc}", stage=entry.name) from exc
         finally:
+            if tracking:
+                _TRACK["reads"] = _TRACK["writes"] = None
             if stack and stack[-1] == entry.name:
                 stack.pop()
             _record_stage()
@@ -564,16 +644,56 @@ def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
         entry.config = cls.Config.model_validate(options)
     except ValidationError as exc:
         return [pydantic_problem(err, cls.Config, file=file, stage=entry.name,
-                                 line_of=lambda k: entry.option_lines.get(k, entry.line))
+                                 line_of=lambda k: entry.option_lines.get(k, entry.line),
+                                 loc_line=lambda loc: nested_line(entry.options, loc,
+                                                                  entry.option_lines.get(loc[0], entry.line)))
                 for err in exc.errors()]
     return []
 
 
-def pydantic_problem(err: dict, config_cls, *, file, stage, line_of: Callable[[Any], int | None]):
-    """Turn one pydantic error into a one-line PipelineError with the YAML line."""
-    loc = [str(x) for x in err.get("loc", ())]
+def nested_line(options: Any, loc, default: int | None) -> int | None:
+    """The YAML line of the deepest key of ``loc`` found in ``options`` (LineDicts remember
+    their keys' lines; list items their own mapping's line)."""
+    line, node = default, options
+    for part in loc:
+        if isinstance(node, LineDict) and part in node:
+            line = node.lines.get(part, line)
+            node = node[part]
+        elif isinstance(node, dict) and part in node:
+            node = node[part]
+        elif isinstance(node, list) and isinstance(part, int) and 0 <= part < len(node):
+            node = node[part]
+            line = getattr(node, "line", line) or line
+        else:
+            break
+    return line
+
+
+def pydantic_problem(err: dict, config_cls, *, file, stage, line_of: Callable[[Any], int | None],
+                     loc_line: Callable[[tuple], int | None] | None = None):
+    """Turn one pydantic error into a one-line PipelineError with the YAML line (the nested
+    key's own line when ``loc_line`` can find it)."""
+    from .stage import COMPONENT_ERROR
+
+    raw_loc = tuple(err.get("loc", ()))
+    loc = [str(x) for x in raw_loc]
     field = ".".join(loc) if loc else None
     line = line_of(loc[0]) if loc else line_of(None)
+    if loc_line is not None and raw_loc:
+        line = loc_line(raw_loc) or line
+    if err.get("type") == COMPONENT_ERROR:  # inside a loss's / an initializer's own options
+        ctx = err.get("ctx") or {}
+        known = list(ctx.get("known") or [])
+        if ctx.get("is_type"):
+            msg = ctx.get("message", "unknown type")
+        elif ctx.get("inner") == "extra_forbidden":
+            hint = did_you_mean(loc[-1], known) if loc else ""
+            msg = (f"unknown option of {ctx.get('what')}{hint} (its options: {', '.join(known) or 'none'})")
+        else:
+            msg = f"{ctx.get('what')}: {ctx.get('message', 'invalid value')}"
+            if err.get("input") is not None:
+                msg += f" (got {err['input']!r})"
+        return PipelineError(msg, file=file, line=line, stage=stage, field=field)
     if err.get("type") == "extra_forbidden":
         known = list(config_cls.model_fields)
         options = f"; options: {', '.join(known) or '(none)'}"

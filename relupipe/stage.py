@@ -4,7 +4,13 @@ A stage is a class with
 
 * ``Config``: a pydantic model (``extra="forbid"``) declaring every option once; it drives
   YAML parsing, defaults, ``relupipe stages NAME`` and validation;
-* ``reads`` / ``writes``: the names of the ``State`` attributes it consumes and produces;
+* ``reads`` / ``writes``: the names of the ``State`` attributes it needs and produces;
+  ``reads_optional``: those it uses when an earlier stage wrote them. ``relupipe validate``
+  checks that some earlier stage writes every ``reads`` (or the run starts with it:
+  ``pipeline.INITIAL_STATE``); ``RELUPIPE_CHECK_READS=1`` makes runs record any attribute a stage
+  reads without declaring it (``pipeline.undeclared_reads``);
+* ``nested_chains(config)``: for a stage that runs stages (``best_of``), its chains of
+  validated entries, checked the same way;
 * ``run(state)``: does the work, reading and writing only through ``state``.
 
 Modules defining stages import heavy libraries (torch, pymeshlab, open3d) inside ``run`` so
@@ -27,7 +33,13 @@ class StageConfig(BaseModel):
 class Stage:
     Config: ClassVar[type[StageConfig]] = StageConfig
     reads: ClassVar[tuple[str, ...]] = ()
+    reads_optional: ClassVar[tuple[str, ...]] = ()
     writes: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def nested_chains(cls, config) -> list[list]:
+        """The stage entries this stage runs, one list per chain (none for most stages)."""
+        return []
 
     def __init__(self, config: StageConfig | None = None, name: str | None = None) -> None:
         self.config = config if config is not None else self.Config()
@@ -102,6 +114,55 @@ def OutputName(*suffixes: str, allow_empty: bool = True):  # noqa: N802 - used a
 
 #: Files the engine writes itself in every run folder.
 RESERVED_FILES = ("run.json", "metrics.json")
+
+
+# ---------------------------------------------------------------------------------------
+# Components named inside a stage's options (losses, initializers)
+
+#: pydantic error type of a problem inside a component's own options; its context holds the
+#: component (``what``: "loss 'contour'") and its option names (``known``), so the engine
+#: reports it at the nested YAML line with that component's options listed.
+COMPONENT_ERROR = "relupipe_component"
+
+
+def check_component(kind: str, type_name: str | None, options: dict | None, *,
+                    type_loc: tuple = ("type",), options_loc: tuple = ("options",)) -> None:
+    """Validate a component a stage names (a loss, an initializer) and its options.
+
+    For pydantic model validators: raises a ValidationError whose errors sit at ``type_loc``
+    (unknown or wrong type) or ``options_loc + the option's own loc``, with type
+    ``COMPONENT_ERROR``. Importing the component's module is all it costs (no torch for the
+    built-ins)."""
+    from pydantic import ValidationError
+    from pydantic_core import PydanticCustomError
+
+    from . import registry
+    from .errors import PipelineError
+
+    if type_name is None:
+        return
+    if options is None:  # the type alone
+        options_loc = None
+    try:
+        cls = registry.resolve(type_name, kind)
+    except PipelineError as exc:
+        known = registry.names(kind)
+        raise ValidationError.from_exception_data("component", [{
+            "type": PydanticCustomError(COMPONENT_ERROR, "{message}", {
+                "message": exc.message, "what": f"{kind} '{type_name}'", "known": known, "is_type": True}),
+            "loc": type_loc, "input": type_name}]) from None
+    if options_loc is None:
+        return
+    try:
+        cls.Config.model_validate(options or {})
+    except ValidationError as exc:
+        known = list(cls.Config.model_fields)
+        raise ValidationError.from_exception_data("component", [{
+            "type": PydanticCustomError(COMPONENT_ERROR, "{message}", {
+                "message": err.get("msg", "invalid value"), "inner": err.get("type"),
+                "what": f"{kind} '{type_name}'", "known": known, "is_type": False}),
+            "loc": tuple(options_loc) + tuple(err.get("loc", ())), "input": err.get("input")}
+            for err in exc.errors()]) from None
 
 
 def options_table(config_cls: type[BaseModel]) -> list[dict[str, Any]]:

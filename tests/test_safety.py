@@ -50,6 +50,13 @@ def spec(text):
     return textwrap.dedent(text).strip() + "\n"
 
 
+def parse(*args, **kwargs):
+    """parse_spec without the reads-before-writes problems of these deliberately partial
+    pipelines (checked in test_contracts.py)."""
+    pipeline, problems = parse_spec(*args, **kwargs)
+    return pipeline, [p for p in problems if "no earlier stage writes" not in str(p)]
+
+
 # --- 1. the run folder's name ----------------------------------------------------------------
 
 
@@ -61,7 +68,7 @@ def test_pipeline_name_that_would_leave_out_is_a_validation_error(plug, tmp_path
     (victim / "precious.txt").write_text("keep")
     name = name.replace("/ABS", str(tmp_path))
     text = f"description: d\nname: {json.dumps(name)}\nstages:\n  - type: {plug}:Note\n"
-    p, problems = parse_spec(text, "n.yaml")
+    p, problems = parse(text, "n.yaml")
     assert problems and problems[0].line == 2 and problems[0].field == "name", problems
     out = tmp_path / "out"
     out.mkdir()
@@ -86,7 +93,7 @@ def test_run_refuses_an_unsafe_run_name_even_when_not_validated(plug, tmp_path):
 @pytest.mark.parametrize("stem_file, expected", [("...obj", "__"), (".hidden.obj", "_hidden"),
                                                   ("a\nb.obj", "a_b"), (".obj", "_obj")])
 def test_input_stem_becomes_a_safe_run_folder(plug, tmp_path, stem_file, expected):
-    p, problems = parse_spec(f"name: n\nstages:\n  - type: {plug}:Note\n", "n.yaml",
+    p, problems = parse(f"name: n\nstages:\n  - type: {plug}:Note\n", "n.yaml",
                              variables={"input": str(tmp_path / stem_file)})
     assert not problems and p.run_name == expected
     run_dir = run(p, tmp_path / "out")
@@ -94,7 +101,7 @@ def test_input_stem_becomes_a_safe_run_folder(plug, tmp_path, stem_file, expecte
 
 
 def test_empty_input_variable_falls_back_to_the_checked_name(plug, tmp_path):
-    _, problems = parse_spec(f"name: ../up\nstages:\n  - type: {plug}:Note\n", "n.yaml", variables={"input": ""})
+    _, problems = parse(f"name: ../up\nstages:\n  - type: {plug}:Note\n", "n.yaml", variables={"input": ""})
     assert problems and "path separator" in str(problems[0]) and problems[0].line == 1
 
 
@@ -128,9 +135,9 @@ def test_out_symlink_and_file_targets_are_refused(plug, tmp_path):
 ])
 def test_export_file_names_are_single_safe_names(option, value, why):
     text = f"name: n\nstages:\n  - type: load\n    path: x.obj\n  - type: export\n    {option}: {json.dumps(value)}\n"
-    _, problems = parse_spec(text, "e.yaml")
+    _, problems = parse(text, "e.yaml")
     assert len(problems) == 1 and problems[0].line == 6 and why in str(problems[0]), problems
-    _, problems = parse_spec("name: n\nstages:\n  - type: export\n", "e.yaml", overrides=[(f"export.{option}", value)])
+    _, problems = parse("name: n\nstages:\n  - type: export\n", "e.yaml", overrides=[(f"export.{option}", value)])
     assert len(problems) == 1 and why in str(problems[0]), problems
 
 
@@ -139,12 +146,12 @@ def test_export_file_names_are_single_safe_names(option, value, why):
                                                    ("render", "labels_file", "/tmp/r.png"),
                                                    ("render", "polycube_file", "r.jpg")])
 def test_other_writers_file_names(stage, option, value):
-    _, problems = parse_spec(f"name: n\nstages:\n  - type: {stage}\n    {option}: {json.dumps(value)}\n", "w.yaml")
+    _, problems = parse(f"name: n\nstages:\n  - type: {stage}\n    {option}: {json.dumps(value)}\n", "w.yaml")
     assert len(problems) == 1 and problems[0].line == 4, problems
 
 
 def test_state_path_refuses_a_way_out(plug, tmp_path):
-    p, problems = parse_spec(f"name: n\nstages:\n  - type: {plug}:Sneaky\n", "s.yaml")
+    p, problems = parse(f"name: n\nstages:\n  - type: {plug}:Sneaky\n", "s.yaml")
     assert not problems
     with pytest.raises(StageError, match="refusing to write"):
         run(p, tmp_path / "out")
@@ -185,7 +192,7 @@ def test_alias_bomb_in_a_set_value_and_in_variables():
     # no alias at all: a modest list used by many stages
     v = "[" + ",".join(["1"] * 1000) + "]"
     stages = "".join(f"  - type: clean\n    name: c{i}\n    x: ${{v}}\n" for i in range(50))
-    _, problems = parse_spec(f"vars:\n  v: {v}\nstages:\n{stages}", "v.yaml")
+    _, problems = parse(f"vars:\n  v: {v}\nstages:\n{stages}", "v.yaml")
     assert any("variables expand past" in str(p) for p in problems)
 
 
@@ -288,7 +295,7 @@ def test_output_files_follow_the_umask(plug, tmp_path, mask):
     ("relupipe.stage:StageConfig", "not a relupipe Stage"), ("this:s", "standard-library module"),
 ])
 def test_bad_module_class_types_are_clean_errors_with_their_line(type_, why, capsys):
-    _, problems = parse_spec(f"name: n\nstages:\n  - type: clean\n  - type: {json.dumps(type_)}\n", "t.yaml")
+    _, problems = parse(f"name: n\nstages:\n  - type: clean\n  - type: {json.dumps(type_)}\n", "t.yaml")
     assert len(problems) == 1 and problems[0].line == 4 and why in str(problems[0]), problems
     assert "Zen of Python" not in capsys.readouterr().out  # nothing was imported to find out
 
@@ -357,7 +364,7 @@ def test_iteration_counts_are_bounded(key, value):
     from relupipe.pipeline import parse_value
 
     stage, option = key.split(".")
-    _, problems = parse_spec(f"name: n\nstages:\n  - type: {stage}\n", "i.yaml",
+    _, problems = parse(f"name: n\nstages:\n  - type: {stage}\n", "i.yaml",
                              overrides=[(key, parse_value(value))])  # as --set reads it
     assert len(problems) == 1 and problems[0].field == option, problems
 
@@ -447,7 +454,7 @@ def test_charts_after_changed_labels_rewrites_cut_labels_with_cut_ply(cplug, tmp
           - type: {cplug}:FlipOne
           - type: charts
     """)
-    p, problems = parse_spec(text, "c.yaml")
+    p, problems = parse(text, "c.yaml")
     assert not problems
     run_dir = run(p, tmp_path / "out")
     lines = (run_dir / "cut_labels.txt").read_text().count("\n")
@@ -482,7 +489,7 @@ def test_input_labels_are_validated_and_reported(tmp_path):
           - type: graphcut
           - type: export
     """)
-    p, problems = parse_spec(text, "i.yaml")
+    p, problems = parse(text, "i.yaml")
     assert not problems
     run_dir = run(p, tmp_path / "out")
     exp = json.loads((run_dir / "metrics.json").read_text())["export"]
@@ -546,7 +553,7 @@ def test_run_timeout_stops_cleanly_and_names_the_stage(slowplug, tmp_path):
     out = tmp_path / "out"
     good, _ = parse_spec("name: s\nstages:\n  - type: icosphere\n    vertices: 12\n", "g.yaml")
     run(good, out)
-    bad, problems = parse_spec(spec(f"""
+    bad, problems = parse(spec(f"""
         name: s
         stages:
           - type: icosphere

@@ -13,7 +13,6 @@ from typing import Literal
 
 from pydantic import Field
 
-from relupipe.field import sparse_apply
 from relupipe.loss import Loss
 from relupipe.stage import StageConfig
 
@@ -68,6 +67,8 @@ class AreaBalance(Loss):
 
     def _loss(self, field, ctx):
         import torch
+
+        from relupipe.field import sparse_apply  # torch: not at import
 
         mt = ctx.mesh
         f = field.to(mt.dtype) if field.dtype != mt.dtype else field

@@ -6,7 +6,6 @@ from typing import Literal
 
 from pydantic import Field
 
-from relupipe.field import edge_difference_operator, edge_energy
 from relupipe.loss import Loss, LossContext
 from relupipe.stage import StageConfig
 
@@ -24,6 +23,8 @@ class Smoothness(Loss):
 
     def __call__(self, field, ctx: LossContext):
         import torch
+
+        from relupipe.field import edge_difference_operator, edge_energy  # torch: not at import
 
         mt = ctx.mesh
         E = mt.edges

@@ -186,7 +186,11 @@ class BestOf(Stage):
     """Run alternative stage chains on copies of the state; keep the best-ranked one."""
 
     Config = BestOfConfig
-    reads = ("mesh",)
+    reads = ()  # its chains' stages say what they read (nested_chains: checked at validate time)
+
+    @classmethod
+    def nested_chains(cls, config) -> list[list]:
+        return list(config._chains)
     writes = ("mesh", "field", "labels", "boundaries", "cut_mesh", "charts", "polycube", "pins",
               "metrics", "files", "extras")
 

@@ -40,7 +40,8 @@ class Boundaries(Stage):
     """
 
     Config = BoundariesConfig
-    reads = ("mesh", "field", "labels")
+    reads = ("mesh",)
+    reads_optional = ("field", "labels")  # source auto: the field if any, else the labels
     writes = ("cut_mesh", "boundaries", "labels", "metrics", "files")
 
     def run(self, state) -> None:

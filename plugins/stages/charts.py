@@ -32,7 +32,8 @@ class Charts(Stage):
     """
 
     Config = ChartsConfig
-    reads = ("cut_mesh", "mesh", "labels")
+    reads = ("mesh", "labels")
+    reads_optional = ("cut_mesh",)
     writes = ("cut_mesh", "charts", "boundaries", "metrics", "files")
 
     def run(self, state) -> None:

@@ -144,7 +144,8 @@ class Coarsen(Stage):
     """Simplify the mesh (quadric edge collapse) keeping the fine one for ``refine``; pins and labels follow."""
 
     Config = CoarsenConfig
-    reads = ("mesh", "pins", "labels", "field", "extras")
+    reads = ("mesh",)
+    reads_optional = ("pins", "labels", "field", "extras")
     writes = ("mesh", "pins", "labels", "field", "cut_mesh", "boundaries", "charts", "extras", "metrics")
 
     def run(self, state) -> None:

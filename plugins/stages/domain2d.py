@@ -130,7 +130,7 @@ class Domain2D(Stage):
 
     Config = Domain2DConfig
     reads = ("seed",)
-    writes = ("mesh", "metrics")
+    writes = ("input_mesh", "mesh", "metrics")
 
     def run(self, state) -> None:
         from relupipe.mesh import Mesh

@@ -28,16 +28,29 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from relupipe.errors import StageError
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import Stage, StageConfig, check_component
 
 
 class Evaluate2DConfig(StageConfig):
     initializer: str | None = Field("thesis", description="initializer optimize used, to recompute the initial field (null: skip 'before')")
     init_options: dict[str, Any] = Field(default_factory=dict, description="its options, as given to optimize")
     init_salt: int = Field(4, description="rng salt optimize draws its initial field with (state.rng(salt))")
+
+    @field_validator("initializer")
+    @classmethod
+    def _check_initializer(cls, value):
+        check_component("initializer", value, None, type_loc=())
+        return value
+
+    @field_validator("init_options")
+    @classmethod
+    def _check_init_options(cls, value, info):
+        if info.data.get("initializer"):  # absent: its own error is reported
+            check_component("initializer", info.data["initializer"], value, options_loc=())
+        return value
     write_mesh: bool = Field(True, description="write surface.ply with the field as a vertex attribute")
 
 
@@ -114,7 +127,8 @@ class Evaluate2D(Stage):
     """Exact metrics of a 2D two-region partition: area fraction, zero-set components, alignment, pins."""
 
     Config = Evaluate2DConfig
-    reads = ("mesh", "field", "pins", "extras", "seed")
+    reads = ("mesh", "field")
+    reads_optional = ("pins", "extras", "seed")
     writes = ("metrics", "files")
 
     def run(self, state) -> None:

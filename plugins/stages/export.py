@@ -36,7 +36,8 @@ class Export(Stage):
     """
 
     Config = ExportConfig
-    reads = ("mesh", "labels", "input_mesh")
+    reads = ("mesh",)
+    reads_optional = ("labels", "input_mesh")
     writes = ("files", "metrics")
 
     def run(self, state) -> None:

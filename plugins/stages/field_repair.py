@@ -72,7 +72,8 @@ class FieldRepair(Stage):
     """Patch the field where its cut is invalid (tie field of the repaired labeling there), re-cut."""
 
     Config = FieldRepairConfig
-    reads = ("mesh", "field", "cut_mesh", "labels", "extras")
+    reads = ("mesh", "field", "cut_mesh")
+    reads_optional = ("labels", "extras")
     writes = ("field", "cut_mesh", "boundaries", "labels", "extras", "metrics", "files")
 
     def run(self, state) -> None:

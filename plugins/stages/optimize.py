@@ -30,11 +30,11 @@ import time
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from relupipe.errors import StageError
 from relupipe.loss import LossSpec
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import Stage, StageConfig, check_component
 
 
 def _default_losses() -> list[dict[str, Any]]:
@@ -89,6 +89,19 @@ class OptimizeConfig(StageConfig):
     plot: bool = Field(True, description="write losses.png")
     evaluate: bool = Field(True, description="evaluate the result (exact areas, smoothness) into the metrics")
 
+    @field_validator("initializer")
+    @classmethod
+    def _check_initializer(cls, value):
+        check_component("initializer", value, None, type_loc=())
+        return value
+
+    @field_validator("init_options")
+    @classmethod
+    def _check_init_options(cls, value, info):
+        if info.data.get("initializer"):  # absent: its own error is reported
+            check_component("initializer", info.data["initializer"], value, options_loc=())
+        return value
+
 
 # ---------------------------------------------------------------------------------------
 # schedules
@@ -133,7 +146,8 @@ class Optimize(Stage):
     """Gradient descent on the vertex field over a weighted, scheduled sum of loss plugins."""
 
     Config = OptimizeConfig
-    reads = ("mesh", "pins", "field", "device", "seed", "extras")
+    reads = ("mesh", "pins")
+    reads_optional = ("field", "device", "seed", "extras")
     writes = ("field", "labels", "metrics", "files")
 
     def run(self, state) -> None:

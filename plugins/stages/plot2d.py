@@ -81,7 +81,8 @@ class Plot2D(Stage):
     """field.png (field, exact zero set, pins) and heaviside.png (per-pixel H(f)) of a 2D partition."""
 
     Config = Plot2DConfig
-    reads = ("mesh", "field", "pins", "extras")
+    reads = ("mesh", "field")
+    reads_optional = ("pins", "extras")
     writes = ("files",)
 
     def run(self, state) -> None:

@@ -469,7 +469,8 @@ class Polycube(Stage):
         flip_reweight: float = Field(4.0, ge=1, description="Factor on the energy weight of triangles still flipped after an iteration (at most 100 in all); 1 disables.")
         filename: OutputName(".obj") = Field("polycube.obj", description="Output file in the run folder ('' to skip the export).")
 
-    reads = ("cut_mesh", "mesh", "labels")
+    reads = ("mesh", "labels")
+    reads_optional = ("cut_mesh",)
     writes = ("polycube", "metrics")
 
     def run(self, state) -> None:

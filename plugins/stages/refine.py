@@ -28,7 +28,8 @@ class Refine(Stage):
     """Restore the fine mesh kept by ``coarsen``; the field follows by closest-point barycentric interpolation."""
 
     Config = StageConfig
-    reads = ("mesh", "pins", "field", "extras")
+    reads = ("mesh",)
+    reads_optional = ("pins", "field", "extras")
     writes = ("mesh", "pins", "field", "labels", "cut_mesh", "boundaries", "charts", "extras", "metrics", "files")
 
     def run(self, state) -> None:

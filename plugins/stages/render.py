@@ -501,7 +501,8 @@ class Render(Stage):
         labels_file: OutputName(".png") = Field("render_labels.png", description="PNG of the labelled mesh ('' to skip).")
         polycube_file: OutputName(".png") = Field("render_polycube.png", description="PNG of the polycube ('' to skip).")
 
-    reads = ("cut_mesh", "mesh", "labels", "boundaries", "pins", "polycube")
+    reads = ()
+    reads_optional = ("cut_mesh", "mesh", "labels", "boundaries", "pins", "polycube")
     writes = ("metrics",)
 
     def run(self, state) -> None:

@@ -549,7 +549,8 @@ class Repair(Stage):
     """Make a per-face labeling valid: remove opposite-label boundaries, small charts, bad corners."""
 
     Config = RepairConfig
-    reads = ("mesh", "labels", "cut_mesh", "extras")
+    reads = ("mesh", "labels")
+    reads_optional = ("cut_mesh", "extras")
     writes = ("labels", "cut_mesh", "boundaries", "extras", "metrics")
 
     def run(self, state) -> None:

@@ -263,7 +263,8 @@ class Straighten(Stage):
     """Set the field to each boundary's plane distance near it, where that costs little fidelity."""
 
     Config = StraightenConfig
-    reads = ("mesh", "field", "labels", "cut_mesh", "extras")
+    reads = ("mesh", "labels")
+    reads_optional = ("field", "cut_mesh", "extras")
     writes = ("field", "cut_mesh", "boundaries", "labels", "extras", "metrics", "files")
 
     def run(self, state) -> None:
