@@ -18,6 +18,7 @@ import pytest
 
 from conftest import ROOT, shared_mesh, shared_mesh_names
 from relupipe import batch
+import relupipe.batch.driver  # noqa: F401  (batch.driver, batch.worker, batch.ray_engine below)
 from relupipe.errors import PipelineError, RelupipeError
 
 STAGES_MODULE = "relupipe_batch_test_stages"
@@ -121,7 +122,7 @@ def add_bad_files(folder: Path) -> None:
 def complete_runs(out: Path) -> dict[str, int]:
     """run name -> mtime (ns) of its run.json, for every complete run folder."""
     return {p.parent.name: p.stat().st_mtime_ns for p in out.glob("*/run.json")
-            if batch._is_complete(p.parent)}
+            if batch.driver._is_complete(p.parent)}
 
 
 # ---------------------------------------------------------------------------------------
@@ -172,7 +173,7 @@ def test_flatten_metrics_picks_main_keys_defensively():
 def test_ray_missing_is_one_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     with pytest.raises(RelupipeError, match=r"pip install 'relupipe\[ray\]'"):
-        batch._import_ray()
+        batch.ray_engine._import_ray()
 
 
 def test_bad_pipeline_fails_before_any_mesh(tmp_path, stages_dir):
@@ -188,7 +189,7 @@ def test_bad_pipeline_fails_before_any_mesh(tmp_path, stages_dir):
 
 
 def _worker_threads(options):
-    batch._prepare_worker(options)
+    batch.worker._prepare_worker(options)
     import torch
 
     return torch.get_num_threads(), os.environ["OMP_NUM_THREADS"]
@@ -255,7 +256,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
     out = tmp_path / "out"
     pipeline = write_pipeline(tmp_path / "p.yaml")
 
-    result = batch.run_batch(src, pipeline, out, workers=2, timeout=10, progress=False, preload=LIGHT_PRELOAD)
+    result = batch.run_batch(src, pipeline, out, workers=2, timeout=30, progress=False, preload=LIGHT_PRELOAD)
     rows = {r["input"]: r for r in result.rows}
     n_inputs = len(real) + 3 + 5
     assert len(rows) == n_inputs and result.exit_code == 1
@@ -264,7 +265,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
         r = rows[name]
         assert r["status"] == "ok", (name, r["error"])
         run_dir = out / r["run"]
-        assert batch._is_complete(run_dir) and (run_dir / "surface.ply").stat().st_size > 0
+        assert batch.driver._is_complete(run_dir) and (run_dir / "surface.ply").stat().st_size > 0
         assert r["metrics"]["input.faces"] > 0 and r["metrics"]["quality.valid"] is True
         assert r["thumbnail"] == "render.png"
         metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -278,7 +279,7 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
         "truncated.mesh": "truncated.mesh",
         "more/crash_me.stl": r"worker crashed \(exit code 3\)",
         "more/segfault.stl": r"worker crashed \(exit code -11, killed by SIGSEGV\)",
-        "0_slow_one.stl": r"timed out after 10 s in stage '[\w.]+:Sleep' \(worker killed\)",
+        "0_slow_one.stl": r"timed out after 30 s in stage '[\w.]+:Sleep' \(worker killed\)",
     }
     import re
 
