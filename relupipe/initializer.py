@@ -13,7 +13,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .stage import StageConfig
+from pydantic import field_validator
+
+from .stage import StageConfig, check_component
 
 
 class Initializer:
@@ -29,3 +31,22 @@ class Initializer:
     def impose(field: np.ndarray, pins) -> np.ndarray:
         field[pins.vertices] = pins.values
         return field
+
+
+class InitializerOptions(StageConfig):
+    """Base of a stage config that names an initializer (``initializer``, a registered name) and
+    its options (``init_options``): both are checked at validate time, each error at its own
+    YAML line with the initializer's options listed. The subclass declares the two fields."""
+
+    @field_validator("initializer", check_fields=False)
+    @classmethod
+    def _check_initializer(cls, value):
+        check_component("initializer", value, None, type_loc=())
+        return value
+
+    @field_validator("init_options", check_fields=False)
+    @classmethod
+    def _check_init_options(cls, value, info):
+        if info.data.get("initializer"):  # absent: its own error is reported
+            check_component("initializer", info.data["initializer"], value, options_loc=())
+        return value

@@ -28,11 +28,12 @@ import time
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field
 
 from relupipe.errors import StageError
 from relupipe.loss import LossSpec
-from relupipe.stage import Stage, StageConfig, check_component
+from relupipe.initializer import InitializerOptions
+from relupipe.stage import Stage
 
 
 def _default_losses() -> list[dict[str, Any]]:
@@ -44,7 +45,7 @@ def _default_losses() -> list[dict[str, Any]]:
     ]
 
 
-class OptimizeConfig(StageConfig):
+class OptimizeConfig(InitializerOptions):
     iterations: int = Field(1000, ge=0, le=10_000_000, description="maximum number of optimizer steps")
     initializer: str = Field("thesis", description="registered initializer (thesis | laplace | normals | module:Class)")
     init_options: dict[str, Any] = Field(default_factory=dict, description="options of the initializer")
@@ -86,19 +87,6 @@ class OptimizeConfig(StageConfig):
     progress: bool = Field(True, description="show a progress bar on stderr when it is a terminal")
     plot: bool = Field(True, description="write losses.png")
     evaluate: bool = Field(True, description="evaluate the result (exact areas, smoothness) into the metrics")
-
-    @field_validator("initializer")
-    @classmethod
-    def _check_initializer(cls, value):
-        check_component("initializer", value, None, type_loc=())
-        return value
-
-    @field_validator("init_options")
-    @classmethod
-    def _check_init_options(cls, value, info):
-        if info.data.get("initializer"):  # absent: its own error is reported
-            check_component("initializer", info.data["initializer"], value, options_loc=())
-        return value
 
 
 class Optimize(Stage):

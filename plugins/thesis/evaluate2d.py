@@ -6,30 +6,18 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field
 
 from relupipe.errors import StageError
 from relupipe.field.evaluate2d import evaluate_partition, gradient_alignment_value
-from relupipe.stage import Stage, StageConfig, check_component
+from relupipe.initializer import InitializerOptions
+from relupipe.stage import Stage
 
 
-class Evaluate2DConfig(StageConfig):
+class Evaluate2DConfig(InitializerOptions):
     initializer: str | None = Field("thesis", description="initializer optimize used, to recompute the initial field (null: skip 'before')")
     init_options: dict[str, Any] = Field(default_factory=dict, description="its options, as given to optimize")
     init_salt: int = Field(4, description="rng salt optimize draws its initial field with (state.rng(salt))")
-
-    @field_validator("initializer")
-    @classmethod
-    def _check_initializer(cls, value):
-        check_component("initializer", value, None, type_loc=())
-        return value
-
-    @field_validator("init_options")
-    @classmethod
-    def _check_init_options(cls, value, info):
-        if info.data.get("initializer"):  # absent: its own error is reported
-            check_component("initializer", info.data["initializer"], value, options_loc=())
-        return value
     write_mesh: bool = Field(True, description="write surface.ply with the field as a vertex attribute")
 
 
