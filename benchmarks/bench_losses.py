@@ -1,16 +1,17 @@
 """Milliseconds per optimizer iteration of each 3D field loss, and of optimize's default objective.
 
-    python benchmarks/bench_losses.py [--faces 5120 50000 500000] [--device cpu cuda]
-        [--losses ...] [--runs 5] [--block 8] [--threads N] [--dense-max 60000] [--json out.json]
+    python benchmarks/bench_losses.py [--faces 5120 50000] [--large] [--device cpu cuda]
+        [--losses ...] [--beta 40] [--runs 3] [--block 8] [--threads N] [--dense-max 60000] [--json out.json]
 
-For geodesic spheres of about 5k, 50k and 500k faces (class-I subdivision of the icosahedron,
+For geodesic spheres of about 5k and 50k faces (``--large`` adds 500k; the defaults take about two
+minutes on 2 quiet cores) (class-I subdivision of the icosahedron,
 20 n^2 faces; n = 16 gives relupipe's level-4 icosphere), one iteration = forward + backward +
 AdamW step on a 6-channel field; a sample is the mean over ``--block`` consecutive steps (so the
 active set's refreshes, at most every 8 steps, are included), the table the median of ``--runs``
 samples after 2 warm-up iterations. The field is
-the normal-driven start (n . axis) plus N(0, 0.05^2) noise, at beta = 40 (the thesis's final
-sharpness): a field with boundaries where they will be, so the active set is what it is in
-the late phase of a run. ``contour (dense)`` is the thesis loss without the active set (skipped
+the normal-driven start (n . axis) plus N(0, 0.05^2) noise, at ``--beta`` (default 40, the thesis's
+final sharpness; the table says it): a field with boundaries where they will be, so the active set
+is what it is in the late phase of a run (a low beta, e.g. 5, measures the early, dense regime). ``contour (dense)`` is the thesis loss without the active set (skipped
 above ``--dense-max`` faces). Peak memory: CUDA ``max_memory_allocated``; on CPU the growth of
 the process's peak RSS (``ru_maxrss``) from the end of setup through the iterations (the
 working memory of an iteration on top of mesh and field), each case in a fresh subprocess
@@ -149,7 +150,8 @@ def geodesic_sphere(n: int):
     return Mesh(mesh.vertices, f, name=mesh.name)
 
 
-def run_case(faces: int, loss: str, device: str, runs: int, threads: int | None, block: int = 8) -> dict:
+def run_case(faces: int, loss: str, device: str, runs: int, threads: int | None, block: int = 8,
+             beta: float = 40.0) -> dict:
     import resource
 
     import numpy as np
@@ -176,7 +178,7 @@ def run_case(faces: int, loss: str, device: str, runs: int, threads: int | None,
     proj = mesh.vertices @ LABEL_AXES.T
     pins = Pins(np.argmax(proj, axis=0), -np.ones((6, 6)) + 2 * np.eye(6))
     mt = MeshTensors(mesh, device)
-    ctx = LossContext(mesh=mt, beta=40.0, progress=1.0, pins=pins, extras={"channel_axes": LABEL_AXES})
+    ctx = LossContext(mesh=mt, beta=beta, progress=1.0, pins=pins, extras={"channel_axes": LABEL_AXES})
     losses = [s.build() for s in specs] if ref is None else [ref]
     for l_ in losses:
         l_.setup(ctx)
@@ -222,15 +224,17 @@ def run_case(faces: int, loss: str, device: str, runs: int, threads: int | None,
         if a is not None and a.edges is not None:
             active = round(len(a.edges) / len(mesh.edges), 3)
     return {"faces": mesh.n_faces, "loss": loss, "device": device, "ms": 1000 * statistics.median(times),
-            "peak_mib": peak, "active_edges": active, "threads": torch.get_num_threads()}
+            "peak_mib": peak, "active_edges": active, "threads": torch.get_num_threads(), "beta": beta}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--faces", type=int, nargs="+", default=[5120, 50000, 500000])
+    ap.add_argument("--faces", type=int, nargs="+", default=[5120, 50000])
+    ap.add_argument("--large", action="store_true", help="also 500k faces (minutes per case on CPU)")
+    ap.add_argument("--beta", type=float, default=40.0, help="softmax sharpness of the measured steps")
     ap.add_argument("--device", nargs="+", default=None, help="cpu and/or cuda (default: cpu, plus cuda if present)")
     ap.add_argument("--losses", nargs="+", default=list(CASES), choices=list(CASES))
-    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--block", type=int, default=8, help="steps per timed sample (their mean)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     ap.add_argument("--dense-max", type=int, default=60000,
@@ -239,8 +243,11 @@ def main() -> None:
     ap.add_argument("--case", nargs=3, metavar=("FACES", "LOSS", "DEVICE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.case:
-        print(json.dumps(run_case(int(args.case[0]), args.case[1], args.case[2], args.runs, args.threads, args.block)))
+        print(json.dumps(run_case(int(args.case[0]), args.case[1], args.case[2], args.runs, args.threads, args.block,
+                                  args.beta)))
         return
+    if args.large and 500000 not in args.faces:
+        args.faces = [*args.faces, 500000]
     devices = args.device
     if devices is None:
         import torch
@@ -253,7 +260,7 @@ def main() -> None:
                 if loss in ("contour (dense)", "reference (naive thesis)") and faces > args.dense_max:
                     continue
                 cmd = [sys.executable, __file__, "--case", str(faces), loss, dev, "--runs", str(args.runs),
-                       "--block", str(args.block)]
+                       "--block", str(args.block), "--beta", str(args.beta)]
                 if args.threads:
                     cmd += ["--threads", str(args.threads)]
                 out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ))
@@ -263,7 +270,8 @@ def main() -> None:
                 r = json.loads(out.stdout.strip().splitlines()[-1])
                 rows.append(r)
                 print(f"  {dev:5s} {r['faces']:>8d} {loss:22s} {r['ms']:10.1f} ms {r['peak_mib']:9.1f} MiB", file=sys.stderr)
-    print(f"\n{'device':6s} {'faces':>8s}  {'loss':22s} {'ms/iter':>9s} {'peak MiB':>9s} {'active':>7s}")
+    print(f"\nbeta = {args.beta:g} (softmax sharpness of every measured step), runs = {args.runs}, block = {args.block}")
+    print(f"{'device':6s} {'faces':>8s}  {'loss':22s} {'ms/iter':>9s} {'peak MiB':>9s} {'active':>7s}")
     for r in rows:
         act = "" if r["active_edges"] is None else f"{r['active_edges']:.2f}"
         print(f"{r['device']:6s} {r['faces']:>8d}  {r['loss']:22s} {r['ms']:9.1f} {r['peak_mib']:9.1f} {act:>7s}")
