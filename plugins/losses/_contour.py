@@ -137,6 +137,7 @@ class ActiveSet:
         self.faces = None
         self.entries = None
         self.ref = self.betas = None
+        self.face_cache: dict = {}
 
     def _current(self, f, step: int, beta: float, triple_beta) -> bool:
         """Whether the set computed at ``self.step`` still bounds every dropped weight: same step,
@@ -200,7 +201,17 @@ class ActiveSet:
             cand = f >= (f.max(dim=1, keepdim=True).values - mt_)  # (N, C)
             self.faces = torch.nonzero(union_count(cand, mt.F) >= 3).reshape(-1)
         self.step, self.ref, self.betas = step, f.clone() if slack > 0 else None, (beta, triple_beta)
+        self.face_cache = {}
         return self.edges, self.faces
+
+    def face_rows(self, mt, V):
+        """The active faces' corner ids (M, 3) and corner positions ``V[faces]`` (M, 3, 3), kept
+        until the next refresh (all faces when the set has none)."""
+        key = id(V)
+        if key not in self.face_cache:
+            faces = mt.F if self.faces is None else mt.F.index_select(0, self.faces)
+            self.face_cache = {key: (faces, rows(V, faces))}
+        return self.face_cache[key]
 
 
 def pair_operators(c: int, pairs, dtype):
@@ -420,7 +431,7 @@ def top_triples(field, faces, c: int):
         for t, (a, b, d) in enumerate(combinations(range(c), 3)):
             lut[a, b, d] = t
         _LUT[key] = lut
-    score = field.detach()[faces].amax(dim=1)  # (M, C)
+    score = rows(field.detach(), faces).amax(dim=1)  # (M, C)
     top = score.topk(3, dim=1).indices.sort(dim=1).values
     return lut[top[:, 0], top[:, 1], top[:, 2]]
 
@@ -428,8 +439,9 @@ def top_triples(field, faces, c: int):
 _LUT: dict = {}
 
 
-def triple_crossings_top(field, V, faces, triples, tid, beta_t: float, sharpness: float, symmetric: bool):
-    """Like ``triple_crossings`` with one triple per face (``tid`` (M,)): weights and points (M, 1[, 3])."""
+def triple_crossings_top(field, V, faces, triples, tid, beta_t: float, sharpness: float, symmetric: bool, vf=None):
+    """Like ``triple_crossings`` with one triple per face (``tid`` (M,)): weights and points (M, 1[, 3]).
+    ``vf``: ``V[faces]`` (M, 3, 3) when the caller keeps it."""
     m = len(faces)
     fc = channels_first(field).index_select(1, faces.reshape(-1))  # (C, 3M): corner values, channel-major
     ch = triples[tid]  # (M, 3)
@@ -445,7 +457,8 @@ def triple_crossings_top(field, V, faces, triples, tid, beta_t: float, sharpness
     w = prob * inside
     ac, bc = a.clamp(-1.0, 2.0), b.clamp(-1.0, 2.0)
     gc = 1 - ac - bc
-    vf = V[faces]
+    if vf is None:
+        vf = rows(V, faces)
     pts = ac[:, None] * vf[:, 0] + bc[:, None] * vf[:, 1] + gc[:, None] * vf[:, 2]
     return w[:, None], pts[:, None, :]
 

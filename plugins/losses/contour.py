@@ -52,17 +52,17 @@ class Contour(ContourLoss):
         beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
         use_triples = cfg.triples != "none" and c >= 3
         om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
-        faces = mt.F
+        faces, vf = mt.F, None
         if self.active is not None and use_triples:
             self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
-            faces = mt.F[self.active.faces]
+            faces, vf = self.active.face_rows(mt, V)  # cached until the set's next refresh
         cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
         W, S1, S2 = cr.moments()  # float64
         if use_triples and cfg.triples == "top":
             tid = K.top_triples(f, faces, c)
             inc = K.pair_incidence(tp[tid], len(pairs), torch.float64)  # (M, P): the pairs of each face's triple
             wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
-                                            cfg.symmetric_triples)
+                                            cfg.symmetric_triples, vf=vf)
             W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, inc)
         elif use_triples:
             wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
