@@ -253,6 +253,19 @@ def test_argmax_areas_random_against_sampling_and_two_channels():
     np.testing.assert_allclose(tie, [0.5, 0, 0])
 
 
+def test_argmax_region_areas_clips_only_mixed_faces_with_the_same_areas():
+    # the areas clip only where a competitor cuts; argmax_regions clips everything: same numbers
+    rng = np.random.default_rng(7)
+    V, F = grid_mesh(8)
+    smooth = np.stack([V[:, 0], 1 - V[:, 0], V[:, 1], 1 - V[:, 1], 0.5 + 0 * V[:, 0], 0.2 + V[:, 0] * V[:, 1]], 1)
+    for f in (rng.normal(size=(len(V), 6)), smooth, np.round(rng.normal(size=(len(V), 4)))):
+        fast = fm.argmax_region_areas(V, F, f)
+        ref = fm.argmax_regions(V, F, f).areas
+        np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(fast.sum(1), fm.polygon_areas(V, F, np.eye(3)[None].repeat(len(F), 0)), atol=1e-15)
+    assert (fm.argmax_region_areas(V, F, smooth) > 0).sum(1).min() == 1  # uniform faces: one channel
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_autograd_finite_and_matches_finite_differences(device):
     rng = np.random.default_rng(6)
