@@ -55,7 +55,7 @@ def naive_loop(iterations: int, threads: int | None) -> dict:
     from relupipe.loss import LossContext
     from relupipe.pipeline import read_spec, run_stages
     from relupipe.state import State
-    from relupipe.tensors import MeshTensors
+    from relupipe.optim.tensors import MeshTensors
 
     if threads:
         torch.set_num_threads(threads)
