@@ -54,6 +54,8 @@ _BaseLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 #: holds more nodes than this once aliases are expanded (``&a`` / ``*a``), or nests deeper.
 MAX_NODES = 20_000
 MAX_DEPTH = 50
+#: Stages in a pipeline's list (the largest shipped one has 8, with 4 x 9 inside best_of).
+MAX_STAGES = 1000
 
 
 class _LineLoader(_BaseLoader):
@@ -321,6 +323,9 @@ def parse_spec(
     stages_doc = doc.get("stages")
     if not isinstance(stages_doc, list) or not stages_doc:
         raise PipelineError("'stages' must be a non-empty list", file=file, line=lines.get("stages", 1))
+    if len(stages_doc) > MAX_STAGES:
+        raise PipelineError(f"more than {MAX_STAGES} stages", file=file,
+                            line=getattr(stages_doc[MAX_STAGES], "line", None) or lines.get("stages"))
 
     entries, problems = stage_entries(stages_doc, file, overrides, variables=all_vars,
                                       line=lines.get("stages", 1))

@@ -203,6 +203,7 @@ def test_alias_bomb_in_a_set_value_and_in_variables():
     ("stages:\n" + "".join("  " * (i + 1) + f"- k{i}:\n" for i in range(100)), "nested deeper"),
     ("vars:\n  ? [1, 2]\n  : 3\nstages:\n  - type: clean\n", "plain value"),
     ("stages:\n" + "  - type: clean\n" * 11000, "too large"),
+    ("stages:\n" + "  - type: clean\n" * 1001, "more than 1000 stages"),
 ])
 def test_hostile_yaml_shapes_are_one_line_errors(text, why):
     with pytest.raises(PipelineError, match=why) as err:
