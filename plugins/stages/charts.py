@@ -75,15 +75,12 @@ class Charts(Stage):
                                    tiny_chart_fraction=cfg.tiny_chart_fraction)
         metrics["source"] = source
         if cfg.write:
-            from relupipe.atomic import write_json, write_lines
-            from relupipe.render.colors import label_colors_u8
-            from relupipe.mesh.io import write_mesh
+            from relupipe.atomic import write_json
+            from relupipe.polycube.cut_output import write_cut
 
             write_json(state.path("charts.json"), graph.to_json(cut))
-            write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))
-            # with cut.ply, always: after a re-cut of changed labels the boundaries stage's
-            # cut_labels.txt described another cut (4 lines too many on two conjoined boxes)
-            write_lines(state.path("cut_labels.txt"), labels)
-            metrics["files"] = ["charts.json", "cut.ply", "cut_labels.txt"]
+            # the cut's files, always: after a re-cut of changed labels the boundaries stage's
+            # cut_labels.txt and boundaries described another cut (4 lines too many on two conjoined boxes)
+            metrics["files"] = ["charts.json"] + write_cut(state, cut, graph.boundaries)
         state.metrics["charts"] = metrics
         state.metrics["valid"] = metrics["valid"]
