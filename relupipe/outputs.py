@@ -84,8 +84,9 @@ def _pairs(run_dir: Path, metrics: dict[str, Any], input_faces: int | None) -> l
             if (run_dir / (stem + ext)).is_file():
                 pairs.append((f.name, stem + ext, "labels"))
                 break
-    if (run_dir / "polycube.obj").is_file() and (run_dir / "cut.ply").is_file():
-        pairs.append(("polycube.obj", "cut.ply", "mesh"))
+    for poly in ("polycube.obj", "polycube.ply"):
+        if (run_dir / poly).is_file() and (run_dir / "cut.ply").is_file():
+            pairs.append((poly, "cut.ply", "mesh"))
     seen, out = set(), []
     for p in pairs:
         key = (p[0], p[1] if isinstance(p[1], str) else p[1][0])

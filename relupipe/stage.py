@@ -47,7 +47,7 @@ class Stage:
 #: hidden ``.NAME.partial-PID`` / atomic ``.NAME.XXXXXXXX.tmp`` names need room around it).
 MAX_NAME_BYTES = 200
 #: Mesh file types ``relupipe.io.write_mesh`` writes.
-MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
+MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".vtu", ".vtk")
 #: Picture types matplotlib writes by suffix.
 FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 

@@ -166,7 +166,7 @@ def test_geometry_round_trip(tmp_path, ext):
 
 def test_write_unsupported_format(tmp_path):
     with pytest.raises(MeshError, match="cannot write"):
-        write_mesh(lblock(n=1), tmp_path / "x.vtk")
+        write_mesh(lblock(n=1), tmp_path / "x.xyz")  # .vtk is written since #20 (meshio)
 
 
 # --- bad files ------------------------------------------------------------------------------

@@ -21,7 +21,7 @@ class BoundariesConfig(StageConfig):
     snap_value: float = Field(1e-6, ge=0, le=0.1, description="Edge points next to a vertex with |f_i - f_j| "
                                                              "below this times max|field| become that vertex.")
     retries: int = Field(3, ge=1, le=10, description="Tie-break patterns tried when a cut is not conforming.")
-    write: bool = Field(True, description="Write cut.ply, cut_labels.txt, boundaries.obj and boundaries.json.")
+    write: bool = Field(True, description="Write cut.ply, cut_labels.txt, boundaries.obj/.ply/.vtk and boundaries.json.")
 
 
 class Boundaries(Stage):

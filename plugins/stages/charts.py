@@ -75,11 +75,10 @@ class Charts(Stage):
         metrics["source"] = source
         if cfg.write:
             from relupipe.atomic import write_json, write_lines
-            from relupipe.render.colors import label_colors_u8
-            from relupipe.mesh.io import write_mesh
+            from relupipe.polycube.cut_output import write_labelled_mesh
 
             write_json(state.path("charts.json"), graph.to_json(cut))
-            write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))
+            write_labelled_mesh(cut, labels, state.path("cut.ply"))
             # with cut.ply, always: after a re-cut of changed labels the boundaries stage's
             # cut_labels.txt described another cut (4 lines too many on two conjoined boxes)
             write_lines(state.path("cut_labels.txt"), labels)

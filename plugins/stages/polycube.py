@@ -10,7 +10,7 @@ import numpy as np
 from pydantic import Field
 
 from relupipe.polycube.charts import face_charts
-from relupipe.stage import OutputName, Stage, StageConfig
+from relupipe.stage import MESH_SUFFIXES, OutputName, Stage, StageConfig
 
 
 def source_mesh(state):
@@ -38,7 +38,8 @@ class Polycube(Stage):
 
     Reads ``cut_mesh`` (face attributes 'label', optional 'chart'), or ``mesh`` + ``labels``
     when no cut mesh exists. Writes ``polycube`` (a Mesh with the same faces in the same
-    order), ``polycube.obj`` and ``metrics['polycube']``: Evocube's area / angle / isometric
+    order), ``polycube.obj`` (``filename``: its extension picks the format), ``polycube.ply``
+    (``labelled_filename``: with ``label`` and ``chart`` face properties) and ``metrics['polycube']``: Evocube's area / angle / isometric
     distortion and stretch (1 = isometry), flipped and degenerate triangles, chart flatness
     (largest spread of a chart along its axis / polycube bbox diagonal).
     """
@@ -50,13 +51,15 @@ class Polycube(Stage):
         init: Literal["rotate", "identity"] = Field("rotate", description="First targets: triangles rotated so their normal meets their label axis, or the input edges (plain Laplacian).")
         regularization: float = Field(1e-9, gt=0, le=1, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
         flip_reweight: float = Field(4.0, ge=1, description="Factor on the energy weight of triangles still flipped after an iteration (at most 100 in all); 1 disables.")
-        filename: OutputName(".obj") = Field("polycube.obj", description="Output file in the run folder ('' to skip the export).")
+        filename: OutputName(*MESH_SUFFIXES) = Field("polycube.obj", description="Output file in the run folder, in the format its extension names (.obj: exact doubles, geometry only; .ply / .vtu / .vtk: with the 'label' and 'chart' face properties and label colours; '' to skip the export).")
+        labelled_filename: OutputName(".ply", ".vtu", ".vtk") = Field("polycube.ply", description="Also the polycube with its 'label' and 'chart' face properties and label colours on faces and vertices ('' to skip).")
 
     reads = ("cut_mesh", "mesh", "labels")
     writes = ("polycube", "metrics")
 
     def run(self, state) -> None:
-        from relupipe.mesh.io import write_obj
+        from relupipe.mesh.io import write_mesh, write_obj
+        from relupipe.polycube.cut_output import write_labelled_mesh
         from relupipe.polycube.deform import polycube_deform
         from relupipe.polycube.quality import polycube_metrics
 
@@ -75,5 +78,10 @@ class Polycube(Stage):
         metrics = polycube_metrics(mesh.vertices, V, mesh.faces, labels, charts)
         metrics.update(iterations=info["iterations"], solve_s=round(elapsed, 4))
         state.metrics["polycube"] = metrics
-        if cfg.filename:
-            write_obj(state.path(cfg.filename), V, mesh.faces)
+        for name in dict.fromkeys(n for n in (cfg.filename, cfg.labelled_filename) if n):
+            if name.lower().endswith(".obj"):
+                write_obj(state.path(name), V, mesh.faces)
+            elif name.lower().endswith((".ply", ".vtu", ".vtk")):
+                write_labelled_mesh(poly, labels, state.path(name))
+            else:
+                write_mesh(poly, state.path(name))

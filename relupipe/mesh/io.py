@@ -21,7 +21,12 @@ vertices, no faces, unsupported extension) raises a one-line ``MeshError`` namin
 OFF with 10 decimals, STL in float32) and PLY with every attribute and exact doubles:
 per-vertex and per-face arrays become PLY properties (a 2D attribute ``a`` of width k becomes
 ``a_0 .. a_{k-1}``), an attribute named ``color`` (RGB or RGBA in [0, 1]) becomes
-``red green blue alpha``. All writes are atomic.
+``red green blue alpha``. A PLY with face properties is ASCII by default: meshio (5.3) reads
+binary PLY face elements as if they held only the vertex list, so binary face properties make
+it fail (``buffer size must be a multiple of element size``); its ASCII reader keeps them.
+VTU / VTK (meshio) hold triangles with every attribute as point / cell data (``color`` as
+uint8 RGBA). ``write_edges`` writes polylines as PLY ``edge`` elements or VTK lines.
+All writes are atomic.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ from relupipe.mesh.core import Mesh
 SURFACE_FORMATS = (".obj", ".off", ".ply", ".stl")
 VOLUME_FORMATS = (".mesh", ".vtk", ".vtu")
 READ_FORMATS = SURFACE_FORMATS + VOLUME_FORMATS
-WRITE_FORMATS = (".ply", ".obj", ".off", ".stl")
+WRITE_FORMATS = (".ply", ".obj", ".off", ".stl", ".vtu", ".vtk")
 
 # Faces of each volume cell type (meshio / VTK corner order). Orientation is fixed later
 # geometrically, so only the corner cycle of each face matters here.
@@ -273,23 +278,29 @@ def _triangulate(blocks: list[np.ndarray]) -> np.ndarray:
 
 
 def write_mesh(mesh: Mesh, path: str | os.PathLike, *, vertex_colors=None, face_colors=None,
-               attributes: bool = True, binary: bool = True) -> Path:
-    """Write ``mesh`` atomically; PLY keeps every attribute (see module docstring).
+               attributes: bool = True, binary: bool | None = None) -> Path:
+    """Write ``mesh`` atomically; PLY and VTU / VTK keep every attribute (see module docstring).
 
     ``vertex_colors`` / ``face_colors``: optional (N, 3|4) colours in [0, 1] (or uint8) that
-    override the mesh's ``color`` attributes.
+    override the mesh's ``color`` attributes. ``binary`` (PLY, VTU / VTK): None picks binary
+    unless a PLY has face properties (ASCII then, so that meshio reads them).
     """
     p = Path(path)
     ext = p.suffix.lower()
     if ext not in WRITE_FORMATS:
         raise MeshError(f"cannot write format '{p.suffix}' (writable: {', '.join(WRITE_FORMATS)})", file=str(p))
-    if ext == ".ply":
+    if ext in (".ply", ".vtu", ".vtk"):
         vattr = dict(mesh.vertex_attributes) if attributes else {}
         fattr = dict(mesh.face_attributes) if attributes else {}
         if vertex_colors is not None:
             vattr["color"] = np.asarray(vertex_colors)
         if face_colors is not None:
             fattr["color"] = np.asarray(face_colors)
+        if ext != ".ply":
+            _write_meshio(p, mesh.vertices, [("triangle", mesh.faces)], vattr, fattr, binary=binary is not False)
+            return p
+        if binary is None:
+            binary = not _ply_columns(fattr, len(mesh.faces))
         data = ply_bytes(mesh.vertices, mesh.faces, vattr, fattr, binary=binary)
         with atomic_open(p, "wb") as fh:
             fh.write(data)
@@ -362,14 +373,100 @@ def ply_bytes(vertices, faces, vertex_attributes=None, face_attributes=None, bin
         fa[n] = a
     if binary:
         return head + va.tobytes() + fa.tobytes()
-    lines = [" ".join(_fmt(row[n]) for n, _ in vdt) for row in va]
-    flines = ["3 " + " ".join(str(int(i)) for i in row["vertex_indices"]) +
-              "".join(" " + _fmt(row[n]) for n, _ in dtype_of(fcols)) for row in fa]
-    return head + ("\n".join(lines + flines) + "\n").encode("ascii")
+    lines = _ascii_rows([a for _, a in vcols])
+    flines = _ascii_rows([np.full(len(faces), 3)] + [faces[:, k] for k in range(faces.shape[1])]
+                         + [a for _, a in fcols]) if len(faces) else []
+    return head + ("".join(line + "\n" for line in lines + flines)).encode("ascii")
 
 
-def _fmt(x) -> str:
-    return repr(float(x)) if isinstance(x, np.floating) else str(x)
+def _ascii_rows(columns: list[np.ndarray]) -> list[str]:
+    """Rows of space-separated values: floats as Python's shortest exact repr, ints as ints."""
+    texts = []
+    for a in columns:
+        a = np.asarray(a)
+        if a.dtype.kind == "f":
+            texts.append([repr(float(x)) for x in a.astype(np.float64).tolist()])
+        else:
+            texts.append([str(int(x)) for x in a.tolist()])
+    return [" ".join(row) for row in zip(*texts)]
+
+
+def _meshio_data(attrs: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+    out = {}
+    for name, arr in attrs.items():
+        arr = np.asarray(arr)
+        if len(arr) != n:
+            raise MeshError(f"attribute has {len(arr)} rows for {n} elements", field=name)
+        if name == "color":
+            if arr.dtype.kind == "f":
+                arr = np.clip(np.round(arr * 255), 0, 255)
+            arr = arr.astype(np.uint8).reshape(n, -1)
+        elif arr.dtype.kind == "b":
+            arr = arr.astype(np.uint8)
+        elif arr.dtype.kind in "iu" and arr.dtype.itemsize == 8:
+            arr = arr.astype(np.int32 if arr.dtype.kind == "i" else np.uint32)
+        elif arr.dtype.kind not in "iuf":
+            continue
+        out[name] = arr
+    return out
+
+
+def _write_meshio(p: Path, points, cells: list[tuple[str, np.ndarray]], point_data, cell_data,
+                  binary: bool = True) -> None:
+    import meshio
+
+    points = np.asarray(points, dtype=np.float64)
+    n_cells = sum(len(c) for _, c in cells)
+    pdata = _meshio_data(point_data or {}, len(points))
+    cdata = {k: [v] for k, v in _meshio_data(cell_data or {}, n_cells).items()}
+    m = meshio.Mesh(points, [(t, np.asarray(c, dtype=np.int64)) for t, c in cells],
+                    point_data=pdata, cell_data=cdata)
+    fmt = {".vtu": "vtu", ".vtk": "vtk"}[p.suffix.lower()]
+    with atomic_path(p) as tmp, contextlib.redirect_stdout(io.StringIO()):
+        meshio.write(str(tmp), m, file_format=fmt, binary=binary)
+
+
+EDGE_FORMATS = (".ply", ".vtk", ".vtu")
+
+
+def write_edges(path: str | os.PathLike, points, edges, edge_attributes=None,
+                binary: bool | None = None) -> Path:
+    """Line segments ``edges`` (S, 2) between ``points`` (P, 3), written atomically as a PLY with
+    ``element edge`` (``vertex1 vertex2`` and one property per attribute; ASCII by default,
+    read as lines by trimesh, open3d and pymeshlab) or as VTK / VTU line cells (meshio)."""
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in EDGE_FORMATS:
+        raise MeshError(f"cannot write edges as '{p.suffix}' (writable: {', '.join(EDGE_FORMATS)})", file=str(p))
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    attrs = dict(edge_attributes or {})
+    if ext != ".ply":
+        _write_meshio(p, points, [("line", edges)], {}, attrs, binary=binary is not False)
+        return p
+    ecols = [("vertex1", edges[:, 0].astype(np.int32)), ("vertex2", edges[:, 1].astype(np.int32))]
+    ecols += _ply_columns(attrs, len(edges))
+    binary = bool(binary)
+    endian = "<"
+    header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
+              "comment written by relupipe", f"element vertex {len(points)}",
+              "property double x", "property double y", "property double z",
+              f"element edge {len(edges)}"]
+    header += [f"property {_PLY_TYPES[np.asarray(a).dtype.str[1:]]} {n}" for n, a in ecols]
+    header.append("end_header")
+    head = ("\n".join(header) + "\n").encode("ascii")
+    if binary:
+        edt = [(n, endian + np.asarray(a).dtype.str[1:]) for n, a in ecols]
+        ea = np.empty(len(edges), dtype=edt)
+        for n, a in ecols:
+            ea[n] = a
+        data = head + points.astype("<f8").tobytes() + ea.tobytes()
+    else:
+        rows = _ascii_rows([points[:, k] for k in range(3)]) + _ascii_rows([a for _, a in ecols])
+        data = head + "".join(r + "\n" for r in rows).encode("ascii")
+    with atomic_open(p, "wb") as fh:
+        fh.write(data)
+    return p
 
 
 def write_obj(path, V: np.ndarray, F: np.ndarray) -> None:

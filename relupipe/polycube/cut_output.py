@@ -1,7 +1,9 @@
 """The state's cut: take a re-cut of the field into the state, and write the cut's files
-(cut.ply, cut_labels.txt, boundaries.obj, boundaries.json)."""
+(cut.ply, cut_labels.txt, boundaries.obj / .ply / .vtk, boundaries.json)."""
 
 from __future__ import annotations
+
+import numpy as np
 
 
 def adopt_cut(state, res, graph) -> None:
@@ -17,17 +19,56 @@ def adopt_cut(state, res, graph) -> None:
 
 
 def write_cut(state, cut, boundaries) -> list[str]:
-    """cut.ply (label colours), cut_labels.txt, boundaries.obj and boundaries.json."""
+    """cut.ply (label colours on faces and vertices), cut_labels.txt, boundaries.obj / .ply /
+    .vtk and boundaries.json."""
     from relupipe.atomic import write_json, write_lines
-    from relupipe.render.colors import label_colors_u8
-    from relupipe.mesh.io import write_mesh
 
     labels = cut.face_attributes["label"]
-    write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))
+    write_labelled_mesh(cut, labels, state.path("cut.ply"))
     write_lines(state.path("cut_labels.txt"), labels)
     write_boundaries_obj(state.path("boundaries.obj"), boundaries)
+    write_boundary_edges(state.path("boundaries.ply"), boundaries)
+    write_boundary_edges(state.path("boundaries.vtk"), boundaries)
     write_json(state.path("boundaries.json"), boundaries.to_json())
-    return ["cut.ply", "cut_labels.txt", "boundaries.obj", "boundaries.json"]
+    return ["cut.ply", "cut_labels.txt", "boundaries.obj", "boundaries.ply", "boundaries.vtk", "boundaries.json"]
+
+
+def write_labelled_mesh(mesh, labels, path) -> None:
+    """``mesh`` with its attributes, faces coloured by label and vertices by the label with the
+    largest incident area (open3d and other viewers read vertex colours only)."""
+    from relupipe.mesh.graph import vertex_labels
+    from relupipe.mesh.io import write_mesh
+    from relupipe.render.colors import label_colors_u8
+
+    labels = np.asarray(labels, dtype=np.int64)
+    write_mesh(mesh, path, face_colors=label_colors_u8(labels),
+               vertex_colors=label_colors_u8(vertex_labels(mesh, labels)))
+
+
+def write_boundary_edges(path, boundaries) -> None:
+    """Every boundary segment as a line (PLY ``edge`` element or VTK line cell) with properties
+    ``boundary`` (its component), ``label_a`` / ``label_b`` (the two charts' labels), ``axis``
+    and a colour (red where ``axis`` is -1, between opposite labels; black else)."""
+    from relupipe.mesh.io import write_edges
+
+    points = np.asarray(boundaries.points, dtype=np.float64).reshape(-1, 3)
+    segs, comp = [], []
+    for b in range(len(boundaries)):
+        lo, hi = int(boundaries.offsets[b]), int(boundaries.offsets[b + 1])
+        idx = np.arange(lo, hi)
+        if boundaries.closed[b] and hi - lo > 2:
+            idx = np.append(idx, lo)
+        if len(idx) >= 2:
+            segs.append(np.column_stack([idx[:-1], idx[1:]]))
+            comp.append(np.full(len(idx) - 1, b))
+    edges = np.concatenate(segs) if segs else np.zeros((0, 2), dtype=np.int64)
+    comp = np.concatenate(comp) if comp else np.zeros(0, dtype=np.int64)
+    labels = np.asarray(boundaries.labels, dtype=np.int64).reshape(-1, 2)[comp]
+    axis = np.asarray(boundaries.axis, dtype=np.int64)[comp]
+    color = np.zeros((len(edges), 3), dtype=np.uint8)
+    color[axis < 0, 0] = 255
+    write_edges(path, points, edges, {"boundary": comp, "label_a": labels[:, 0], "label_b": labels[:, 1],
+                                      "axis": axis, "color": color})
 
 
 def write_boundaries_obj(path, boundaries) -> None:
