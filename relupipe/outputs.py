@@ -75,7 +75,10 @@ def _pairs(run_dir: Path, metrics: dict[str, Any], input_faces: int | None) -> l
         pairs.append((export["labels_file"], export["mesh_file"], "labels"))
     if input_faces is not None:
         if export.get("input_labels_file"):
-            pairs.append((export["input_labels_file"], ("the input mesh", input_faces), "labels"))
+            if isinstance(export.get("input_labels_faces"), int):  # the input file's own faces (a volume file)
+                pairs.append((export["input_labels_file"], ("the input file", export["input_labels_faces"]), "labels"))
+            else:
+                pairs.append((export["input_labels_file"], ("the input mesh", input_faces), "labels"))
         if export.get("input_file"):
             pairs.append((export["input_file"], ("the input mesh", input_faces), "mesh"))
     for f in sorted(run_dir.glob("*_labels.txt")):

@@ -135,7 +135,7 @@ def test_export_file_names_are_single_safe_names(option, value, why):
 
 
 @pytest.mark.parametrize("stage, option, value", [("polycube", "filename", "../p.obj"),
-                                                   ("polycube", "filename", "p.ply"),
+                                                   ("polycube", "filename", "p.xyz"),  # .ply is written since #20
                                                    ("render", "labels_file", "/tmp/r.png"),
                                                    ("render", "polycube_file", "r.jpg")])
 def test_other_writers_file_names(stage, option, value):
@@ -322,7 +322,7 @@ def test_modules_in_the_working_directory_need_plugin_path(tmp_path):
 
 
 def test_degenerate_only_mesh_fails_in_clean(tmp_path):
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
     from relupipe.pipeline import run_stages, stage_entries
     from relupipe.state import State
 
@@ -340,7 +340,7 @@ def test_degenerate_only_mesh_fails_in_clean(tmp_path):
 @pytest.mark.parametrize("ext", [".mesh", ".vtk"])
 def test_random_bytes_in_text_formats_are_one_line_mesh_errors(tmp_path, ext):
     from relupipe.errors import MeshError
-    from relupipe.io import read_mesh
+    from relupipe.mesh.io import read_mesh
 
     f = tmp_path / f"junk{ext}"
     f.write_bytes(bytes([0x87, 0xf1, 0xff, 0x00, 0x9c]) * 400)
@@ -368,7 +368,7 @@ def test_iteration_counts_are_bounded(key, value):
 def test_polycube_solve_of_a_patch_in_one_chart_is_not_singular():
     import numpy as np
 
-    from plugins.stages.polycube import polycube_deform
+    from relupipe.polycube.deform import polycube_deform
     from relupipe.mesh import Mesh
 
     square = Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]))
@@ -397,7 +397,7 @@ def test_open_square_runs_to_the_end_with_the_warning(tmp_path):
 CONSISTENCY_PLUGIN = '''
 import numpy as np
 from relupipe.atomic import write_lines
-from relupipe.io import write_mesh
+from relupipe.mesh.io import write_mesh
 from relupipe.stage import Stage, StageConfig
 
 
@@ -507,7 +507,7 @@ def test_input_labeling_report_sees_an_invalid_transfer():
     import numpy as np
 
     from plugins.stages.export import input_labeling_report
-    from relupipe.generators import icosphere
+    from relupipe.mesh.generators import icosphere
 
     mesh = icosphere(1)
     labels = np.zeros(mesh.n_faces, dtype=int)  # one +X chart over the whole sphere: no neighbours

@@ -17,7 +17,10 @@ class ExportConfig(StageConfig):
                                                        "line (written when labels exist; '' to skip).")
     input_labels_file: OutputName() = Field(
         "input_labels.txt", description="Labels transferred to the faces of the input mesh by closest point, "
-                                        "written when the mesh was cleaned or remeshed and labels exist ('' to skip).")
+                                        "written when the mesh was cleaned or remeshed and labels exist ('' to skip); "
+                                        "for a volume file, one label per face of its own Triangles / Quadrilaterals "
+                                        "in its order (else per boundary face of its cells, quads whole, written "
+                                        "as input_boundary.mesh beside it).")
     input_filename: OutputName(*MESH_SUFFIXES) = Field("", description="Also write the input mesh (coloured by the transferred labels) "
                                                 "under this name, e.g. input.ply ('' to skip).")
     vertex_colors: bool = Field(True, description="Also colour vertices (by the label with the largest incident "
@@ -70,11 +73,31 @@ class Export(Stage):
             write_lines(state.path(cfg.labels_file), labels)
             info["labels_file"] = cfg.labels_file
         inp = state.input_mesh
-        if inp is not None and _differs(inp, mesh):
+        ffaces = _file_faces(state, inp) if labels is not None and cfg.input_labels_file else None
+        if inp is not None and (_differs(inp, mesh) or ffaces is not None):
             in_labels = None
             if labels is not None and (cfg.input_labels_file or cfg.input_filename):
-                in_labels = transfer_face_labels(mesh, labels, inp, cfg.samples_per_face)
-                if cfg.input_labels_file:
+                in_labels = (transfer_face_labels(mesh, labels, inp, cfg.samples_per_face)
+                             if _differs(inp, mesh) else labels)
+                if cfg.input_labels_file and ffaces is not None:
+                    # the file's own faces, in its order: one label per Triangles / Quadrilaterals
+                    # entry (a hex boundary quad gets one label, not one per triangle)
+                    file_labels = ffaces.labels_from(inp, in_labels)
+                    write_lines(state.path(cfg.input_labels_file), file_labels)
+                    info["input_labels_file"] = cfg.input_labels_file
+                    info["input_labels_faces"] = ffaces.n_faces
+                    info["input_labels_order"] = ("the file's Triangles / Quadrilaterals" if ffaces.source == "file"
+                                                  else "the boundary of the file's cells, written as input_boundary.mesh")
+                    if ffaces.source == "boundary":
+                        from relupipe.mesh.io import write_medit_surface
+
+                        write_medit_surface(state.path("input_boundary.mesh"), ffaces.points, ffaces.blocks,
+                                            refs=file_labels)
+                        info["input_boundary_file"] = "input_boundary.mesh"
+                    if len(ffaces.unmatched):
+                        info["input_unmatched_faces"] = int(len(ffaces.unmatched))
+                    info.update(input_labeling_report(inp, ffaces.report_labels(inp, file_labels, in_labels)))
+                elif cfg.input_labels_file:
                     write_lines(state.path(cfg.input_labels_file), in_labels)
                     info["input_labels_file"] = cfg.input_labels_file
                     info.update(input_labeling_report(inp, in_labels))
@@ -87,6 +110,20 @@ class Export(Stage):
                 write_mesh(im, state.path(cfg.input_filename), face_colors=colors)
                 info["input_file"] = cfg.input_filename
         state.metrics["export"] = info
+
+
+def _file_faces(state, inp):
+    """The input file's own faces when they are not the input mesh's triangles in order
+    (a volume file: its Triangles / Quadrilaterals, or its cells' boundary quads)."""
+    from relupipe.mesh.io import file_faces
+
+    path = state.input_path
+    if inp is None or path is None:
+        return None
+    ff = file_faces(path, inp)
+    if ff is None or (ff.is_identity() and ff.source == "file"):
+        return None
+    return ff
 
 
 def _differs(a, b) -> bool:

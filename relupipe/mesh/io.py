@@ -214,11 +214,13 @@ def _read_volume(p: Path) -> Mesh:
     return Mesh(points[used], inverse.reshape(-1, 3), name=p.stem)
 
 
-def volume_boundary(points: np.ndarray, cells: list[tuple[str, np.ndarray]]) -> np.ndarray:
+def volume_boundary(points: np.ndarray, cells: list[tuple[str, np.ndarray]], return_polygons: bool = False):
     """Outward triangles of the faces used by exactly one cell (quads split in two).
 
     ``cells``: (meshio type, (K, corners) array) pairs. Each boundary face is oriented so that
-    its normal points away from the centroid of the one cell it belongs to.
+    its normal points away from the centroid of the one cell it belongs to. With
+    ``return_polygons``: also the boundary polygons (a list of (F_k, k) corner blocks, in the
+    order their triangles come) and, per triangle, the index of its polygon in that order.
     """
     polys: dict[int, list[np.ndarray]] = {}
     owners: dict[int, list[np.ndarray]] = {}
@@ -231,6 +233,7 @@ def volume_boundary(points: np.ndarray, cells: list[tuple[str, np.ndarray]]) -> 
             polys.setdefault(len(local), []).append(conn[:, list(local)])
             owners.setdefault(len(local), []).append(centroid)
     tris = []
+    blocks_out: list[np.ndarray] = []
     for k, blocks in polys.items():
         faces = np.concatenate(blocks)
         cent = np.concatenate(owners[k])
@@ -244,12 +247,157 @@ def volume_boundary(points: np.ndarray, cells: list[tuple[str, np.ndarray]]) -> 
         outward = np.einsum("ij,ij->i", normal, pts.mean(axis=1) - cent) >= 0
         faces = np.where(outward[:, None], faces, faces[:, ::-1])
         tris.append(_triangulate([faces]))
+        blocks_out.append(faces)
     if not tris:
-        return np.zeros((0, 3), dtype=np.int64)
+        empty = np.zeros((0, 3), dtype=np.int64)
+        return (empty, [], np.zeros(0, dtype=np.int64)) if return_polygons else empty
     out = np.concatenate(tris)
     if len(out) and _signed_volume(points, out) < 0:  # inverted cells everywhere: flip all
         out = out[:, ::-1].copy()
+        blocks_out = [b[:, ::-1].copy() for b in blocks_out]
+    if return_polygons:
+        # a k-gon gives k - 2 consecutive triangles (_triangulate keeps a quad's two adjacent)
+        start = np.cumsum([0] + [len(b) for b in blocks_out])
+        owner = np.concatenate([start[i] + np.repeat(np.arange(len(b)), b.shape[1] - 2)
+                                for i, b in enumerate(blocks_out)])
+        return out, blocks_out, owner
     return out
+
+
+class FileFaces:
+    """The faces of a volume mesh file as its user holds them, tied to the loaded boundary.
+
+    ``blocks``: (F_b, k) corner arrays in the file's numbering and order: the file's own
+    ``Triangles`` / ``Quadrilaterals`` (surface cells next to volume cells) when it has them
+    (``source = 'file'``), else the boundary faces of its cells, quads whole (``'boundary'``).
+    ``points``: the file's vertices. ``owner``: per triangle of the loaded mesh, the index of
+    its file face (-1: none, e.g. a boundary triangle the file's surface section lacks).
+    ``unmatched``: indices of the file faces that are no boundary face of the cells.
+    """
+
+    def __init__(self, points, blocks, owner, source, unmatched):
+        self.points = points
+        self.blocks = blocks
+        self.owner = owner
+        self.source = source
+        self.unmatched = unmatched
+
+    @property
+    def n_faces(self) -> int:
+        return int(sum(len(b) for b in self.blocks))
+
+    def polygons(self) -> list[np.ndarray]:
+        return [row for b in self.blocks for row in b]
+
+    def is_identity(self) -> bool:
+        """One file face per loaded triangle, in the same order."""
+        return self.n_faces == len(self.owner) and np.array_equal(self.owner, np.arange(len(self.owner)))
+
+    def labels_from(self, mesh: Mesh, labels) -> np.ndarray:
+        """Per file face: the label covering most of the area of its triangles in ``mesh`` (the
+        loaded mesh); unmatched faces get the label of the closest labelled point (centroids)."""
+        labels = np.asarray(labels, dtype=np.int64)
+        out = np.full(self.n_faces, -1, dtype=np.int64)
+        ok = self.owner >= 0
+        if ok.any():
+            acc = np.zeros((self.n_faces, 7))
+            lab = np.where((labels >= 0) & (labels < 6), labels, 6)
+            # areas, plus a tiny weight on the first triangle of each face so ties go to it
+            w = mesh.face_areas + 1e-300
+            np.add.at(acc, (self.owner[ok], lab[ok]), w[ok])
+            has = acc.sum(axis=1) > 0
+            best = acc.argmax(axis=1)
+            out[has] = np.where(best[has] == 6, -1, best[has])
+        if len(self.unmatched):
+            from relupipe.mesh.proximity import transfer_face_labels
+
+            tris = _triangulate([b for b in self.blocks])
+            face_of = np.concatenate([np.repeat(np.arange(len(b)) + s, b.shape[1] - 2)
+                                      for b, s in zip(self.blocks, np.cumsum([0] + [len(b) for b in self.blocks]))])
+            pick = np.isin(face_of, self.unmatched)
+            sub = tris[pick]
+            used, inv = np.unique(sub.reshape(-1), return_inverse=True)
+            target = Mesh(self.points[used], inv.reshape(-1, 3))
+            tl = transfer_face_labels(mesh, labels, target, 1)
+            out[face_of[pick]] = tl
+        return out
+
+    def report_labels(self, mesh: Mesh, face_labels, fallback) -> np.ndarray:
+        """Per triangle of the loaded mesh: the label of its file face (``fallback`` where it
+        has none), the labeling the file's faces give the boundary (for validity)."""
+        out = np.asarray(fallback, dtype=np.int64).copy()
+        ok = self.owner >= 0
+        out[ok] = np.asarray(face_labels)[self.owner[ok]]
+        return out
+
+
+def file_faces(path: str | os.PathLike, mesh: Mesh) -> FileFaces | None:
+    """The faces of the volume mesh file ``path`` (read as ``mesh`` by ``read_mesh``) as
+    ``FileFaces``; None for surface files (their faces are ``mesh``'s) or volume files without
+    cells. The boundary's vertices are matched to the file's numbering exactly as read."""
+    import meshio
+
+    p = Path(path)
+    if p.suffix.lower() not in VOLUME_FORMATS:
+        return None
+    fmt = {".mesh": "medit", ".vtk": "vtk", ".vtu": "vtu"}[p.suffix.lower()]
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+        m = meshio.read(str(p), file_format=fmt)
+    points = np.asarray(m.points, dtype=np.float64)
+    if points.ndim == 2 and points.shape[1] == 2:
+        points = np.column_stack([points, np.zeros(len(points))])
+    volume = [(c.type, np.asarray(c.data)) for c in m.cells if c.type in _CELL_CORNERS and len(c.data)]
+    if not volume:
+        return None
+    tris, polys, poly_of_tri = volume_boundary(points, volume, return_polygons=True)
+    used = np.unique(tris.reshape(-1))
+    if len(tris) != mesh.n_faces or not np.array_equal(used[mesh.faces], tris):
+        raise MeshError("the file's boundary differs from the loaded mesh (was the file changed?)", file=str(p))
+    surface = [np.asarray(c.data, dtype=np.int64)[:, : _SURFACE_CELLS[c.type]]
+               for c in m.cells if c.type in _SURFACE_CELLS and c.type != "polygon" and len(c.data)]
+    if not surface:
+        return FileFaces(points, polys, poly_of_tri, "boundary", np.zeros(0, dtype=np.int64))
+    # match each file face to the boundary polygon with the same corner set
+    key_to_poly: dict[tuple, int] = {}
+    start = 0
+    for b in polys:
+        for i, row in enumerate(np.sort(b, axis=1).tolist()):
+            key_to_poly[tuple(row)] = start + i
+        start += len(b)
+    poly_to_file = np.full(start, -1, dtype=np.int64)
+    unmatched, f = [], 0
+    for b in surface:
+        for row in np.sort(b, axis=1).tolist():
+            j = key_to_poly.get(tuple(row))
+            if j is None or poly_to_file[j] >= 0:
+                unmatched.append(f)
+            else:
+                poly_to_file[j] = f
+            f += 1
+    owner = poly_to_file[poly_of_tri]
+    return FileFaces(points, surface, owner, "file", np.asarray(unmatched, dtype=np.int64))
+
+
+def write_medit_surface(path: str | os.PathLike, points, blocks, refs=None) -> Path:
+    """A Medit ``.mesh`` of ``points`` (all of them, so the numbering stays a volume file's) and
+    the polygons ``blocks`` (Triangles / Quadrilaterals), ``refs`` (one integer per polygon, in
+    order: e.g. labels) as their references; written atomically with meshio."""
+    import meshio
+
+    kind = {3: "triangle", 4: "quad"}
+    cells, data, start = [], [], 0
+    refs = None if refs is None else np.asarray(refs, dtype=np.int64)
+    for b in blocks:
+        b = np.asarray(b, dtype=np.int64)
+        if b.shape[1] not in kind:
+            raise MeshError(f"Medit has no {b.shape[1]}-gons", file=str(path))
+        cells.append((kind[b.shape[1]], b))
+        data.append(refs[start:start + len(b)] if refs is not None else np.zeros(len(b), dtype=np.int64))
+        start += len(b)
+    m = meshio.Mesh(np.asarray(points, dtype=np.float64), cells, cell_data={"medit:ref": data})
+    with atomic_path(path) as tmp, contextlib.redirect_stdout(io.StringIO()):
+        meshio.write(str(tmp), m, file_format="medit")
+    return Path(path)
 
 
 def _signed_volume(points: np.ndarray, faces: np.ndarray) -> float:
@@ -320,7 +468,7 @@ def _ply_columns(attrs: dict[str, np.ndarray], n: int) -> list[tuple[str, np.nda
         if name == "color":
             if arr.dtype.kind == "f":
                 arr = np.clip(np.round(arr * 255), 0, 255)
-            arr = arr.astype(np.uint8).reshape(n, -1)
+            arr = arr.astype(np.uint8).reshape(n, arr.shape[1] if arr.ndim == 2 else -1)
             for k in range(arr.shape[1]):
                 cols.append((_COLOR_PROPS[k], arr[:, k]))
             continue
@@ -333,7 +481,7 @@ def _ply_columns(attrs: dict[str, np.ndarray], n: int) -> list[tuple[str, np.nda
         if arr.ndim == 1:
             cols.append((name, arr))
         else:
-            arr = arr.reshape(n, -1)
+            arr = arr.reshape(n, int(np.prod(arr.shape[1:])))
             cols.extend((f"{name}_{k}", arr[:, k]) for k in range(arr.shape[1]))
     return cols
 
@@ -400,7 +548,7 @@ def _meshio_data(attrs: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
         if name == "color":
             if arr.dtype.kind == "f":
                 arr = np.clip(np.round(arr * 255), 0, 255)
-            arr = arr.astype(np.uint8).reshape(n, -1)
+            arr = arr.astype(np.uint8).reshape(n, arr.shape[1] if arr.ndim == 2 else -1)
         elif arr.dtype.kind == "b":
             arr = arr.astype(np.uint8)
         elif arr.dtype.kind in "iu" and arr.dtype.itemsize == 8:
@@ -419,6 +567,8 @@ def _write_meshio(p: Path, points, cells: list[tuple[str, np.ndarray]], point_da
     n_cells = sum(len(c) for _, c in cells)
     pdata = _meshio_data(point_data or {}, len(points))
     cdata = {k: [v] for k, v in _meshio_data(cell_data or {}, n_cells).items()}
+    if n_cells == 0:  # meshio cannot write an empty cell block: no cells, no cell data
+        cells, cdata = [], {}
     m = meshio.Mesh(points, [(t, np.asarray(c, dtype=np.int64)) for t, c in cells],
                     point_data=pdata, cell_data=cdata)
     fmt = {".vtu": "vtu", ".vtk": "vtk"}[p.suffix.lower()]
