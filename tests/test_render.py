@@ -198,3 +198,45 @@ def test_viewer_loads_what_it_shows(tmp_path):
     assert len(view.segments) == len(R.label_edges(m, labels)) and view.pins.shape == (6, 3)
     geoms = geometries(view)
     assert len(geoms) == 2 + 6 + 1  # mesh, lines, six pins, polycube
+
+
+def test_losses_plot_is_linear_where_values_reach_zero_and_shows_beta_only_when_it_moves(tmp_path):
+    from relupipe.render.plots import plot_losses
+
+    st = np.arange(50.0)
+    header = ["step", "total", "beta", "a_weighted", "b_weighted"]
+    zero = np.column_stack([st, 1 / (st + 1), np.full(50, 20.0), 0.9 / (st + 1), np.where(st > 20, 0.0, 0.1 / (st + 1))])
+    assert plot_losses(tmp_path / "l1.png", header, zero, ["a", "b"]) == {"log": False, "beta_axis": False}
+    wide = zero.copy()
+    wide[:, 4] = 0.1 / (st + 1) ** 3
+    wide[:, 2] = np.linspace(1, 20, 50)
+    assert plot_losses(tmp_path / "l2.png", header, wide, ["a", "b"]) == {"log": True, "beta_axis": True}
+    assert (tmp_path / "l1.png").stat().st_size > 1000
+
+
+def test_raycast_shades_hatches_invalid_faces_and_draws_open_edges_red():
+    m, labels, sc = sphere_scene()
+    bare = dict(sc, segments=np.zeros((0, 2, 3)), pins=np.zeros((0, 3)))
+    (flat,) = R.render_raycast([bare], width=W, height=H)
+    half = m.face_centroids[:, 0] > 0 if hasattr(m, "face_centroids") else m.vertices[m.faces].mean(1)[:, 0] > 0
+    edge = np.array([[[0.0, -1.2, 0.0], [0.0, 1.2, 0.0]]])
+    (shaded,) = R.render_raycast([R.decorate_scene(bare, True)], width=W, height=H)
+    (marked,) = R.render_raycast([R.decorate_scene(bare, False, invalid=half, open_segments=edge)], width=W, height=H)
+    on = (flat != 255).any(axis=2)
+    assert (shaded[on].astype(int) <= flat[on].astype(int)).all()  # Lambert only darkens
+    assert (shaded[on] != flat[on]).any(axis=1).mean() > 0.3
+    assert colours_present(shaded, tol=3, min_pixels=5) >= 3  # faces turned to the camera keep their colour
+    dark = (marked[on].max(axis=1) < 90).sum()
+    assert dark > 50 and (flat[on].max(axis=1) < 90).sum() == 0  # the stripes
+    red = np.round(np.asarray(R.OPEN_COLOR) * 255).astype(np.uint8)
+    assert (marked.reshape(-1, 3) == red).all(axis=1).sum() > 10
+
+
+def test_overlay_draws_the_six_label_swatches_and_keeps_the_size():
+    from relupipe.render.overlay import annotate
+
+    m, _, sc = sphere_scene()
+    img = np.full((H, 3 * W, 3), 255, dtype=np.uint8)
+    out = annotate(img, R.view_bases(m.vertices), {"invalid": True, "open": True})
+    assert out.shape == img.shape
+    assert colours_present(out, tol=0, min_pixels=5) == 6  # the six swatches

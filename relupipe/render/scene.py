@@ -37,6 +37,9 @@ VIEW_DIRECTIONS = np.array([[1.0, -1.3, 0.9], [-1.0, 1.3, 0.9], [0.35, 0.5, -1.0
 BACKGROUND = (1.0, 1.0, 1.0)
 LINE_COLOR = (0.0, 0.0, 0.0)
 PIN_COLOR = (0.15, 0.15, 0.15)
+#: Colour of open (mesh border) edges, and the darkest a shaded face gets (fraction of its colour).
+OPEN_COLOR = (0.85, 0.0, 0.0)
+SHADE_AMBIENT = 0.5
 
 _OPEN3D_FAILED: str | None = None  # reason the offscreen renderer failed in this process
 
@@ -101,6 +104,29 @@ def scene_arrays(vertices, faces, labels, segments=None, pins=None) -> dict[str,
         "segments": np.zeros((0, 2, 3)) if segments is None else np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3),
         "pins": np.zeros((0, 3)) if pins is None else np.asarray(pins, dtype=np.float64).reshape(-1, 3),
     }
+
+
+def decorate_scene(scene: dict, shade: bool = True, invalid=None, open_segments=None) -> dict:
+    """``scene`` with the ray caster's optional keys: Lambert ``shade``, per-face ``invalid``
+    (hatched) and ``open_segments`` (drawn red); other backends ignore them."""
+    out = dict(scene, shade=np.array(bool(shade)))
+    if invalid is not None:
+        out["invalid"] = np.asarray(invalid, dtype=bool)
+    if open_segments is not None:
+        out["open_segments"] = np.asarray(open_segments, dtype=np.float64).reshape(-1, 2, 3)
+    return out
+
+
+def view_bases(V: np.ndarray, fov: float = 30.0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(right, up) screen directions of the three panels (for an axis triad)."""
+    out = []
+    for direction in VIEW_DIRECTIONS:
+        center, eye, up, _ = _camera(V, direction, fov)
+        f = (center - eye) / np.linalg.norm(center - eye)
+        r = np.cross(f, up)
+        r /= np.linalg.norm(r)
+        out.append((r, np.cross(r, f)))
+    return out
 
 
 def lift_segments(V: np.ndarray, F: np.ndarray, segments: np.ndarray, offset: float) -> np.ndarray:
@@ -274,7 +300,7 @@ def _pinhole(center, eye, up, fov_deg, width, height):
     return (f, r, u, t, aspect), rays
 
 
-def _draw_segments(img, depth, segs, eye, basis, width, height, line_width):
+def _draw_segments(img, depth, segs, eye, basis, width, height, line_width, color=LINE_COLOR):
     """Paint the visible parts of ``segs`` (depth-tested against the ray-cast ``depth``)."""
     f, r, u, t, aspect = basis
     if len(segs) == 0:
@@ -316,13 +342,18 @@ def _draw_segments(img, depth, segs, eye, basis, width, height, line_width):
             if di * di + dj * dj > rad * rad + 0.26:
                 continue
             ii, jj = np.clip(i + di, 0, height - 1), np.clip(j + dj, 0, width - 1)
-            img[ii, jj] = np.round(np.asarray(LINE_COLOR) * 255).astype(np.uint8)
+            img[ii, jj] = np.round(np.asarray(color) * 255).astype(np.uint8)
 
 
 def render_raycast(scenes: list[dict], width: int = 600, height: int = 600, line_width: float = 2.0,
                    pin_radius: float = 0.02, fov: float = 30.0) -> list[np.ndarray]:
     """The pictures by ray casting with open3d's ``RaycastingScene`` (one ray per pixel):
-    each pixel takes the exact colour of the face it hits; lines are depth-tested samples."""
+    each pixel takes the exact colour of the face it hits; lines are depth-tested samples.
+
+    Optional scene keys (``decorate_scene``): ``shade`` (Lambert shading from the hit normals
+    under a head light, two-sided, ``SHADE_AMBIENT`` + the rest times |n . l|: faces turned to
+    the camera keep their exact label colour), ``invalid`` (per-face bool: those faces are
+    hatched with dark diagonal stripes), ``open_segments`` (drawn in ``OPEN_COLOR``)."""
     import open3d as o3d
 
     from relupipe.render.colors import label_colors
@@ -355,9 +386,25 @@ def render_raycast(scenes: list[dict], width: int = 600, height: int = 600, line
             img[:] = bg
             on_mesh = np.isfinite(t_hit) & (gid == mesh_id)
             img[on_mesh] = colors[pid[on_mesh]]
+            if bool(np.asarray(sc.get("shade", False))) and on_mesh.any():
+                f_dir, r_dir, u_dir = basis[0], basis[1], basis[2]
+                light = -f_dir + 0.35 * u_dir - 0.25 * r_dir
+                light /= np.linalg.norm(light)
+                nrm = hit["primitive_normals"].numpy().astype(np.float64)[on_mesh]
+                lam = np.abs(nrm @ light) / np.maximum(np.linalg.norm(nrm, axis=1), 1e-300)
+                k = SHADE_AMBIENT + (1 - SHADE_AMBIENT) * np.clip(lam, 0, 1)
+                img[on_mesh] = np.round(img[on_mesh] * k[:, None]).astype(np.uint8)
+            invalid = np.asarray(sc.get("invalid", np.zeros(0, dtype=bool)), dtype=bool)
+            if len(invalid) == len(F) and invalid.any():
+                ii, jj = np.indices((height, width))
+                stripe = ((ii + jj) // 3) % 3 == 0
+                mark = on_mesh & stripe & invalid[np.where(on_mesh, pid, 0)]
+                img[mark] = np.round(img[mark] * 0.3).astype(np.uint8)
             on_pin = np.isfinite(t_hit) & (gid != mesh_id)
-            _draw_segments(img, np.where(np.isfinite(t_hit), t_hit, np.inf), segs, eye, basis,
-                           width, height, line_width)
+            depth = np.where(np.isfinite(t_hit), t_hit, np.inf)
+            _draw_segments(img, depth, segs, eye, basis, width, height, line_width)
+            open_segs = np.asarray(sc.get("open_segments", np.zeros((0, 2, 3))), dtype=np.float64).reshape(-1, 2, 3)
+            _draw_segments(img, depth, open_segs, eye, basis, width, height, line_width * 1.5, color=OPEN_COLOR)
             img[on_pin] = pin_c  # pins above the lines
             panels.append(img)
         out.append(np.concatenate(panels, axis=1))
