@@ -132,6 +132,36 @@ def run(pipeline_file, input_path, out, sets, var, device, seed, quiet):
     problem = invalid_result(run_dir)
     if problem:
         click.secho(f"warning: {run_dir.name}: {problem}", fg="yellow", err=True)
+    line = None if quiet else run_summary(run_dir)
+    if line:  # on stderr, with the log: stdout keeps the one 'results:' line scripts read
+        click.echo(line, err=True)
+
+
+def run_summary(run_dir: Path) -> str | None:
+    """One line from the run's metrics: valid, fidelity, charts, polycube flips, seconds
+    (a value the run did not measure reads '-')."""
+    import json
+
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+    def section(name):
+        v = metrics.get(name)
+        return v if isinstance(v, dict) else {}
+
+    def num(v, fmt):
+        return format(v, fmt) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"
+
+    valid = metrics.get("valid")
+    charts, poly = section("charts"), section("polycube")
+    parts = [f"valid={'yes' if valid is True else 'no' if valid is False else '-'}",
+             f"fidelity={num(charts.get('fidelity'), '.4f')}",
+             f"charts={num(charts.get('n_charts'), 'd')}",
+             f"polycube_flips={num(poly.get('flipped'), 'd')}",
+             f"seconds={num(section('timing_s').get('total'), '.1f')}"]
+    return f"summary: {run_dir.name}: " + " ".join(parts)
 
 
 def invalid_result(run_dir: Path) -> str | None:

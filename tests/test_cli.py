@@ -78,6 +78,8 @@ def test_run_default_pipeline(runner, tmp_path):
     r = invoke(runner, "run", PIPELINES / "polycube.yaml", "--out", out)
     assert r.exit_code == 0, r.output
     assert r.stdout.strip().splitlines()[-1] == f"results: {out / 'lblock'}"
+    assert re.fullmatch(r"summary: lblock: valid=yes fidelity=[01]\.\d{4} charts=\d+ polycube_flips=\d+ seconds=[\d.]+",
+                        r.stderr.strip().splitlines()[-1]), r.stderr
     run_dir = out / "lblock"
     assert {"surface.ply", "metrics.json", "run.json"} <= {p.name for p in run_dir.iterdir()}
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -389,3 +391,16 @@ def test_unimportable_plugin(runner, tmp_path):
           - type: no_such_module_xyz:Stage
     """)
     assert_one_line_error(invoke(runner, "run", spec, "--out", tmp_path / "runs"), "no_such_module_xyz", f"{spec}:2")
+
+
+def test_run_summary_line(tmp_path):
+    from relupipe.cli import run_summary
+
+    (tmp_path / "metrics.json").write_text(json.dumps({
+        "valid": False, "charts": {"fidelity": 0.85723, "n_charts": 93}, "polycube": {"flipped": 33},
+        "timing_s": {"total": 32.26}}))
+    assert run_summary(tmp_path) == (f"summary: {tmp_path.name}: valid=no fidelity=0.8572 charts=93 "
+                                     "polycube_flips=33 seconds=32.3")
+    (tmp_path / "metrics.json").write_text(json.dumps({"valid": True}))
+    assert run_summary(tmp_path).endswith("valid=yes fidelity=- charts=- polycube_flips=- seconds=-")
+    assert run_summary(tmp_path / "nowhere") is None
