@@ -142,7 +142,7 @@ def test_export_file_names_are_single_safe_names(option, value, why):
 
 
 @pytest.mark.parametrize("stage, option, value", [("polycube", "filename", "../p.obj"),
-                                                   ("polycube", "filename", "p.ply"),
+                                                   ("polycube", "filename", "p.xyz"),  # .ply is written since #20
                                                    ("render", "labels_file", "/tmp/r.png"),
                                                    ("render", "polycube_file", "r.jpg")])
 def test_other_writers_file_names(stage, option, value):

@@ -21,7 +21,12 @@ vertices, no faces, unsupported extension) raises a one-line ``MeshError`` namin
 OFF with 10 decimals, STL in float32) and PLY with every attribute and exact doubles:
 per-vertex and per-face arrays become PLY properties (a 2D attribute ``a`` of width k becomes
 ``a_0 .. a_{k-1}``), an attribute named ``color`` (RGB or RGBA in [0, 1]) becomes
-``red green blue alpha``. All writes are atomic.
+``red green blue alpha``. A PLY with face properties is ASCII by default: meshio (5.3) reads
+binary PLY face elements as if they held only the vertex list, so binary face properties make
+it fail (``buffer size must be a multiple of element size``); its ASCII reader keeps them.
+VTU / VTK (meshio) hold triangles with every attribute as point / cell data (``color`` as
+uint8 RGBA). ``write_edges`` writes polylines as PLY ``edge`` elements or VTK lines.
+All writes are atomic.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ from relupipe.mesh.core import Mesh
 SURFACE_FORMATS = (".obj", ".off", ".ply", ".stl")
 VOLUME_FORMATS = (".mesh", ".vtk", ".vtu")
 READ_FORMATS = SURFACE_FORMATS + VOLUME_FORMATS
-WRITE_FORMATS = (".ply", ".obj", ".off", ".stl")
+WRITE_FORMATS = (".ply", ".obj", ".off", ".stl", ".vtu", ".vtk")
 
 # Faces of each volume cell type (meshio / VTK corner order). Orientation is fixed later
 # geometrically, so only the corner cycle of each face matters here.
@@ -209,11 +214,13 @@ def _read_volume(p: Path) -> Mesh:
     return Mesh(points[used], inverse.reshape(-1, 3), name=p.stem)
 
 
-def volume_boundary(points: np.ndarray, cells: list[tuple[str, np.ndarray]]) -> np.ndarray:
+def volume_boundary(points: np.ndarray, cells: list[tuple[str, np.ndarray]], return_polygons: bool = False):
     """Outward triangles of the faces used by exactly one cell (quads split in two).
 
     ``cells``: (meshio type, (K, corners) array) pairs. Each boundary face is oriented so that
-    its normal points away from the centroid of the one cell it belongs to.
+    its normal points away from the centroid of the one cell it belongs to. With
+    ``return_polygons``: also the boundary polygons (a list of (F_k, k) corner blocks, in the
+    order their triangles come) and, per triangle, the index of its polygon in that order.
     """
     polys: dict[int, list[np.ndarray]] = {}
     owners: dict[int, list[np.ndarray]] = {}
@@ -226,6 +233,7 @@ def volume_boundary(points: np.ndarray, cells: list[tuple[str, np.ndarray]]) -> 
             polys.setdefault(len(local), []).append(conn[:, list(local)])
             owners.setdefault(len(local), []).append(centroid)
     tris = []
+    blocks_out: list[np.ndarray] = []
     for k, blocks in polys.items():
         faces = np.concatenate(blocks)
         cent = np.concatenate(owners[k])
@@ -239,12 +247,157 @@ def volume_boundary(points: np.ndarray, cells: list[tuple[str, np.ndarray]]) -> 
         outward = np.einsum("ij,ij->i", normal, pts.mean(axis=1) - cent) >= 0
         faces = np.where(outward[:, None], faces, faces[:, ::-1])
         tris.append(_triangulate([faces]))
+        blocks_out.append(faces)
     if not tris:
-        return np.zeros((0, 3), dtype=np.int64)
+        empty = np.zeros((0, 3), dtype=np.int64)
+        return (empty, [], np.zeros(0, dtype=np.int64)) if return_polygons else empty
     out = np.concatenate(tris)
     if len(out) and _signed_volume(points, out) < 0:  # inverted cells everywhere: flip all
         out = out[:, ::-1].copy()
+        blocks_out = [b[:, ::-1].copy() for b in blocks_out]
+    if return_polygons:
+        # a k-gon gives k - 2 consecutive triangles (_triangulate keeps a quad's two adjacent)
+        start = np.cumsum([0] + [len(b) for b in blocks_out])
+        owner = np.concatenate([start[i] + np.repeat(np.arange(len(b)), b.shape[1] - 2)
+                                for i, b in enumerate(blocks_out)])
+        return out, blocks_out, owner
     return out
+
+
+class FileFaces:
+    """The faces of a volume mesh file as its user holds them, tied to the loaded boundary.
+
+    ``blocks``: (F_b, k) corner arrays in the file's numbering and order: the file's own
+    ``Triangles`` / ``Quadrilaterals`` (surface cells next to volume cells) when it has them
+    (``source = 'file'``), else the boundary faces of its cells, quads whole (``'boundary'``).
+    ``points``: the file's vertices. ``owner``: per triangle of the loaded mesh, the index of
+    its file face (-1: none, e.g. a boundary triangle the file's surface section lacks).
+    ``unmatched``: indices of the file faces that are no boundary face of the cells.
+    """
+
+    def __init__(self, points, blocks, owner, source, unmatched):
+        self.points = points
+        self.blocks = blocks
+        self.owner = owner
+        self.source = source
+        self.unmatched = unmatched
+
+    @property
+    def n_faces(self) -> int:
+        return int(sum(len(b) for b in self.blocks))
+
+    def polygons(self) -> list[np.ndarray]:
+        return [row for b in self.blocks for row in b]
+
+    def is_identity(self) -> bool:
+        """One file face per loaded triangle, in the same order."""
+        return self.n_faces == len(self.owner) and np.array_equal(self.owner, np.arange(len(self.owner)))
+
+    def labels_from(self, mesh: Mesh, labels) -> np.ndarray:
+        """Per file face: the label covering most of the area of its triangles in ``mesh`` (the
+        loaded mesh); unmatched faces get the label of the closest labelled point (centroids)."""
+        labels = np.asarray(labels, dtype=np.int64)
+        out = np.full(self.n_faces, -1, dtype=np.int64)
+        ok = self.owner >= 0
+        if ok.any():
+            acc = np.zeros((self.n_faces, 7))
+            lab = np.where((labels >= 0) & (labels < 6), labels, 6)
+            # areas, plus a tiny weight on the first triangle of each face so ties go to it
+            w = mesh.face_areas + 1e-300
+            np.add.at(acc, (self.owner[ok], lab[ok]), w[ok])
+            has = acc.sum(axis=1) > 0
+            best = acc.argmax(axis=1)
+            out[has] = np.where(best[has] == 6, -1, best[has])
+        if len(self.unmatched):
+            from relupipe.mesh.proximity import transfer_face_labels
+
+            tris = _triangulate([b for b in self.blocks])
+            face_of = np.concatenate([np.repeat(np.arange(len(b)) + s, b.shape[1] - 2)
+                                      for b, s in zip(self.blocks, np.cumsum([0] + [len(b) for b in self.blocks]))])
+            pick = np.isin(face_of, self.unmatched)
+            sub = tris[pick]
+            used, inv = np.unique(sub.reshape(-1), return_inverse=True)
+            target = Mesh(self.points[used], inv.reshape(-1, 3))
+            tl = transfer_face_labels(mesh, labels, target, 1)
+            out[face_of[pick]] = tl
+        return out
+
+    def report_labels(self, mesh: Mesh, face_labels, fallback) -> np.ndarray:
+        """Per triangle of the loaded mesh: the label of its file face (``fallback`` where it
+        has none), the labeling the file's faces give the boundary (for validity)."""
+        out = np.asarray(fallback, dtype=np.int64).copy()
+        ok = self.owner >= 0
+        out[ok] = np.asarray(face_labels)[self.owner[ok]]
+        return out
+
+
+def file_faces(path: str | os.PathLike, mesh: Mesh) -> FileFaces | None:
+    """The faces of the volume mesh file ``path`` (read as ``mesh`` by ``read_mesh``) as
+    ``FileFaces``; None for surface files (their faces are ``mesh``'s) or volume files without
+    cells. The boundary's vertices are matched to the file's numbering exactly as read."""
+    import meshio
+
+    p = Path(path)
+    if p.suffix.lower() not in VOLUME_FORMATS:
+        return None
+    fmt = {".mesh": "medit", ".vtk": "vtk", ".vtu": "vtu"}[p.suffix.lower()]
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+        m = meshio.read(str(p), file_format=fmt)
+    points = np.asarray(m.points, dtype=np.float64)
+    if points.ndim == 2 and points.shape[1] == 2:
+        points = np.column_stack([points, np.zeros(len(points))])
+    volume = [(c.type, np.asarray(c.data)) for c in m.cells if c.type in _CELL_CORNERS and len(c.data)]
+    if not volume:
+        return None
+    tris, polys, poly_of_tri = volume_boundary(points, volume, return_polygons=True)
+    used = np.unique(tris.reshape(-1))
+    if len(tris) != mesh.n_faces or not np.array_equal(used[mesh.faces], tris):
+        raise MeshError("the file's boundary differs from the loaded mesh (was the file changed?)", file=str(p))
+    surface = [np.asarray(c.data, dtype=np.int64)[:, : _SURFACE_CELLS[c.type]]
+               for c in m.cells if c.type in _SURFACE_CELLS and c.type != "polygon" and len(c.data)]
+    if not surface:
+        return FileFaces(points, polys, poly_of_tri, "boundary", np.zeros(0, dtype=np.int64))
+    # match each file face to the boundary polygon with the same corner set
+    key_to_poly: dict[tuple, int] = {}
+    start = 0
+    for b in polys:
+        for i, row in enumerate(np.sort(b, axis=1).tolist()):
+            key_to_poly[tuple(row)] = start + i
+        start += len(b)
+    poly_to_file = np.full(start, -1, dtype=np.int64)
+    unmatched, f = [], 0
+    for b in surface:
+        for row in np.sort(b, axis=1).tolist():
+            j = key_to_poly.get(tuple(row))
+            if j is None or poly_to_file[j] >= 0:
+                unmatched.append(f)
+            else:
+                poly_to_file[j] = f
+            f += 1
+    owner = poly_to_file[poly_of_tri]
+    return FileFaces(points, surface, owner, "file", np.asarray(unmatched, dtype=np.int64))
+
+
+def write_medit_surface(path: str | os.PathLike, points, blocks, refs=None) -> Path:
+    """A Medit ``.mesh`` of ``points`` (all of them, so the numbering stays a volume file's) and
+    the polygons ``blocks`` (Triangles / Quadrilaterals), ``refs`` (one integer per polygon, in
+    order: e.g. labels) as their references; written atomically with meshio."""
+    import meshio
+
+    kind = {3: "triangle", 4: "quad"}
+    cells, data, start = [], [], 0
+    refs = None if refs is None else np.asarray(refs, dtype=np.int64)
+    for b in blocks:
+        b = np.asarray(b, dtype=np.int64)
+        if b.shape[1] not in kind:
+            raise MeshError(f"Medit has no {b.shape[1]}-gons", file=str(path))
+        cells.append((kind[b.shape[1]], b))
+        data.append(refs[start:start + len(b)] if refs is not None else np.zeros(len(b), dtype=np.int64))
+        start += len(b)
+    m = meshio.Mesh(np.asarray(points, dtype=np.float64), cells, cell_data={"medit:ref": data})
+    with atomic_path(path) as tmp, contextlib.redirect_stdout(io.StringIO()):
+        meshio.write(str(tmp), m, file_format="medit")
+    return Path(path)
 
 
 def _signed_volume(points: np.ndarray, faces: np.ndarray) -> float:
@@ -273,23 +426,29 @@ def _triangulate(blocks: list[np.ndarray]) -> np.ndarray:
 
 
 def write_mesh(mesh: Mesh, path: str | os.PathLike, *, vertex_colors=None, face_colors=None,
-               attributes: bool = True, binary: bool = True) -> Path:
-    """Write ``mesh`` atomically; PLY keeps every attribute (see module docstring).
+               attributes: bool = True, binary: bool | None = None) -> Path:
+    """Write ``mesh`` atomically; PLY and VTU / VTK keep every attribute (see module docstring).
 
     ``vertex_colors`` / ``face_colors``: optional (N, 3|4) colours in [0, 1] (or uint8) that
-    override the mesh's ``color`` attributes.
+    override the mesh's ``color`` attributes. ``binary`` (PLY, VTU / VTK): None picks binary
+    unless a PLY has face properties (ASCII then, so that meshio reads them).
     """
     p = Path(path)
     ext = p.suffix.lower()
     if ext not in WRITE_FORMATS:
         raise MeshError(f"cannot write format '{p.suffix}' (writable: {', '.join(WRITE_FORMATS)})", file=str(p))
-    if ext == ".ply":
+    if ext in (".ply", ".vtu", ".vtk"):
         vattr = dict(mesh.vertex_attributes) if attributes else {}
         fattr = dict(mesh.face_attributes) if attributes else {}
         if vertex_colors is not None:
             vattr["color"] = np.asarray(vertex_colors)
         if face_colors is not None:
             fattr["color"] = np.asarray(face_colors)
+        if ext != ".ply":
+            _write_meshio(p, mesh.vertices, [("triangle", mesh.faces)], vattr, fattr, binary=binary is not False)
+            return p
+        if binary is None:
+            binary = not _ply_columns(fattr, len(mesh.faces))
         data = ply_bytes(mesh.vertices, mesh.faces, vattr, fattr, binary=binary)
         with atomic_open(p, "wb") as fh:
             fh.write(data)
@@ -309,7 +468,7 @@ def _ply_columns(attrs: dict[str, np.ndarray], n: int) -> list[tuple[str, np.nda
         if name == "color":
             if arr.dtype.kind == "f":
                 arr = np.clip(np.round(arr * 255), 0, 255)
-            arr = arr.astype(np.uint8).reshape(n, -1)
+            arr = arr.astype(np.uint8).reshape(n, arr.shape[1] if arr.ndim == 2 else -1)
             for k in range(arr.shape[1]):
                 cols.append((_COLOR_PROPS[k], arr[:, k]))
             continue
@@ -322,7 +481,7 @@ def _ply_columns(attrs: dict[str, np.ndarray], n: int) -> list[tuple[str, np.nda
         if arr.ndim == 1:
             cols.append((name, arr))
         else:
-            arr = arr.reshape(n, -1)
+            arr = arr.reshape(n, int(np.prod(arr.shape[1:])))
             cols.extend((f"{name}_{k}", arr[:, k]) for k in range(arr.shape[1]))
     return cols
 
@@ -362,14 +521,102 @@ def ply_bytes(vertices, faces, vertex_attributes=None, face_attributes=None, bin
         fa[n] = a
     if binary:
         return head + va.tobytes() + fa.tobytes()
-    lines = [" ".join(_fmt(row[n]) for n, _ in vdt) for row in va]
-    flines = ["3 " + " ".join(str(int(i)) for i in row["vertex_indices"]) +
-              "".join(" " + _fmt(row[n]) for n, _ in dtype_of(fcols)) for row in fa]
-    return head + ("\n".join(lines + flines) + "\n").encode("ascii")
+    lines = _ascii_rows([a for _, a in vcols])
+    flines = _ascii_rows([np.full(len(faces), 3)] + [faces[:, k] for k in range(faces.shape[1])]
+                         + [a for _, a in fcols]) if len(faces) else []
+    return head + ("".join(line + "\n" for line in lines + flines)).encode("ascii")
 
 
-def _fmt(x) -> str:
-    return repr(float(x)) if isinstance(x, np.floating) else str(x)
+def _ascii_rows(columns: list[np.ndarray]) -> list[str]:
+    """Rows of space-separated values: floats as Python's shortest exact repr, ints as ints."""
+    texts = []
+    for a in columns:
+        a = np.asarray(a)
+        if a.dtype.kind == "f":
+            texts.append([repr(float(x)) for x in a.astype(np.float64).tolist()])
+        else:
+            texts.append([str(int(x)) for x in a.tolist()])
+    return [" ".join(row) for row in zip(*texts)]
+
+
+def _meshio_data(attrs: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+    out = {}
+    for name, arr in attrs.items():
+        arr = np.asarray(arr)
+        if len(arr) != n:
+            raise MeshError(f"attribute has {len(arr)} rows for {n} elements", field=name)
+        if name == "color":
+            if arr.dtype.kind == "f":
+                arr = np.clip(np.round(arr * 255), 0, 255)
+            arr = arr.astype(np.uint8).reshape(n, arr.shape[1] if arr.ndim == 2 else -1)
+        elif arr.dtype.kind == "b":
+            arr = arr.astype(np.uint8)
+        elif arr.dtype.kind in "iu" and arr.dtype.itemsize == 8:
+            arr = arr.astype(np.int32 if arr.dtype.kind == "i" else np.uint32)
+        elif arr.dtype.kind not in "iuf":
+            continue
+        out[name] = arr
+    return out
+
+
+def _write_meshio(p: Path, points, cells: list[tuple[str, np.ndarray]], point_data, cell_data,
+                  binary: bool = True) -> None:
+    import meshio
+
+    points = np.asarray(points, dtype=np.float64)
+    n_cells = sum(len(c) for _, c in cells)
+    pdata = _meshio_data(point_data or {}, len(points))
+    cdata = {k: [v] for k, v in _meshio_data(cell_data or {}, n_cells).items()}
+    if n_cells == 0:  # meshio cannot write an empty cell block: no cells, no cell data
+        cells, cdata = [], {}
+    m = meshio.Mesh(points, [(t, np.asarray(c, dtype=np.int64)) for t, c in cells],
+                    point_data=pdata, cell_data=cdata)
+    fmt = {".vtu": "vtu", ".vtk": "vtk"}[p.suffix.lower()]
+    with atomic_path(p) as tmp, contextlib.redirect_stdout(io.StringIO()):
+        meshio.write(str(tmp), m, file_format=fmt, binary=binary)
+
+
+EDGE_FORMATS = (".ply", ".vtk", ".vtu")
+
+
+def write_edges(path: str | os.PathLike, points, edges, edge_attributes=None,
+                binary: bool | None = None) -> Path:
+    """Line segments ``edges`` (S, 2) between ``points`` (P, 3), written atomically as a PLY with
+    ``element edge`` (``vertex1 vertex2`` and one property per attribute; ASCII by default,
+    read as lines by trimesh, open3d and pymeshlab) or as VTK / VTU line cells (meshio)."""
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in EDGE_FORMATS:
+        raise MeshError(f"cannot write edges as '{p.suffix}' (writable: {', '.join(EDGE_FORMATS)})", file=str(p))
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    attrs = dict(edge_attributes or {})
+    if ext != ".ply":
+        _write_meshio(p, points, [("line", edges)], {}, attrs, binary=binary is not False)
+        return p
+    ecols = [("vertex1", edges[:, 0].astype(np.int32)), ("vertex2", edges[:, 1].astype(np.int32))]
+    ecols += _ply_columns(attrs, len(edges))
+    binary = bool(binary)
+    endian = "<"
+    header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
+              "comment written by relupipe", f"element vertex {len(points)}",
+              "property double x", "property double y", "property double z",
+              f"element edge {len(edges)}"]
+    header += [f"property {_PLY_TYPES[np.asarray(a).dtype.str[1:]]} {n}" for n, a in ecols]
+    header.append("end_header")
+    head = ("\n".join(header) + "\n").encode("ascii")
+    if binary:
+        edt = [(n, endian + np.asarray(a).dtype.str[1:]) for n, a in ecols]
+        ea = np.empty(len(edges), dtype=edt)
+        for n, a in ecols:
+            ea[n] = a
+        data = head + points.astype("<f8").tobytes() + ea.tobytes()
+    else:
+        rows = _ascii_rows([points[:, k] for k in range(3)]) + _ascii_rows([a for _, a in ecols])
+        data = head + "".join(r + "\n" for r in rows).encode("ascii")
+    with atomic_open(p, "wb") as fh:
+        fh.write(data)
+    return p
 
 
 def write_obj(path, V: np.ndarray, F: np.ndarray) -> None:
