@@ -1,0 +1,398 @@
+"""A foldover-free map of the cut mesh onto its target polycube.
+
+The target (:mod:`relupipe.polycube.target`) fixes, for every vertex, the coordinates along the
+axes of the charts it touches: an interior vertex of a chart keeps two coordinates free (it moves
+in the chart's plane), a boundary vertex one (it slides along its polycube edge), a corner none.
+Every face then lies in its chart's plane and is measured there, in 2D coordinates ordered so
+that a correctly oriented face (normal along its label's axis) has a positive determinant.
+
+1. **start**: boundary vertices at their arc-length position between their two corners, chart
+   interiors by a Tutte-like uniform Laplacian solve with those boundaries fixed (a convex chart
+   is then embedded; a non-convex one may fold);
+2. **untangle and smooth**: Garanzha et al. 2021 ("Foldover-free maps in 50 lines of code"):
+   minimize over all free coordinates at once (boundary slides included) the area-weighted sum of
+
+       f_eps(J) = ((1 - theta) tr(J^T J) + theta (det J^2 + 1)) / chi(det J, eps),
+       chi(D, eps) = (D + sqrt(eps^2 + D^2)) / 2,
+
+   ``J`` the 2x2 Jacobian from the input face (scaled to the polycube's total area) to its image,
+   with L-BFGS, decreasing ``eps`` by their rule until no face is inverted; at ``eps -> 0`` the
+   two terms are twice the angle and twice the area distortion that the metrics report, and the
+   energy is a barrier: a step that would invert a face costs more than it could save;
+3. the result is checked by :mod:`relupipe.polycube.quality` (flips, collapsed faces,
+   self-intersections), never assumed.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .target import Target
+
+
+def _face_frames(V, F, labels):
+    """(M,) in-plane axes (u, w) of each face: e_u x e_w = the label's outward axis."""
+    d = labels // 2
+    u = (d + 1) % 3
+    w = (d + 2) % 3
+    neg = labels % 2 == 1
+    return np.where(neg, w, u), np.where(neg, u, w)
+
+
+def _reference_gradients(V0, F, scale):
+    """(M, 3, 2) per-corner gradient rows g_k with J = sum_k q_k g_k^T, and (M,) reference areas."""
+    e1 = V0[F[:, 1]] - V0[F[:, 0]]
+    e2 = V0[F[:, 2]] - V0[F[:, 0]]
+    n = np.cross(e1, e2)
+    area2 = np.linalg.norm(n, axis=1)
+    n = n / np.maximum(area2, 1e-300)[:, None]
+    l1 = np.linalg.norm(e1, axis=1)
+    a1 = e1 / np.maximum(l1, 1e-300)[:, None]
+    a2 = np.cross(n, a1)
+    r00 = l1 * scale
+    r01 = np.einsum("ij,ij->i", e2, a1) * scale
+    r11 = np.einsum("ij,ij->i", e2, a2) * scale
+    # slivers (the exact cuts leave some) get an equilateral reference of their area, floored at
+    # 1e-4 of the mean: they carry almost no weight in the distortion, but must keep a finite
+    # inverse and a barrier against inversion
+    sq = (l1 ** 2 + np.einsum("ij,ij->i", e2, e2) + np.einsum("ij,ij->i", e2 - e1, e2 - e1)) * scale ** 2
+    area = 0.5 * r00 * r11
+    quality = 4.0 * np.sqrt(3.0) * area / np.maximum(sq, 1e-300)
+    sliver = quality < 0.05
+    if sliver.any():
+        a = np.maximum(area[sliver], 1e-4 * float(area.mean()))
+        side = np.sqrt(4.0 * a / np.sqrt(3.0))
+        r00[sliver], r01[sliver], r11[sliver] = side, 0.5 * side, 0.5 * np.sqrt(3.0) * side
+    det = r00 * r11
+    # Rinv = [[r11, -r01], [0, r00]] / det ; J = D Rinv, D = [q1 - q0, q2 - q0]
+    g1 = np.stack([r11 / det, -r01 / det], 1)  # row 0 of Rinv
+    g2 = np.stack([np.zeros_like(det), r00 / det], 1)  # row 1
+    G = np.stack([-(g1 + g2), g1, g2], 1)
+    return G, 0.5 * det
+
+
+class _Energy:
+    """Garanzha's f_eps summed over the faces, as a function of the free coordinates."""
+
+    def __init__(self, P_fixed, free, F, labels, G, weight, theta):
+        self.P = P_fixed.copy()
+        self.free = free
+        u, w = _face_frames(None, F, labels)
+        self.iu = F * 3 + u[:, None]  # (M, 3) flat indices into P.ravel()
+        self.iw = F * 3 + w[:, None]
+        self.n = int(free.sum())
+        self.slots = np.flatnonzero(free.ravel())
+        flat = np.full(P_fixed.size, self.n, np.int64)  # fixed coordinates -> a dummy slot
+        flat[self.slots] = np.arange(self.n)
+        self.xu = flat[self.iu].T.ravel()  # corner-major: (3 M,)
+        self.xw = flat[self.iw].T.ravel()
+        self.g = [(np.ascontiguousarray(G[:, k, 0]), np.ascontiguousarray(G[:, k, 1])) for k in range(3)]
+        self.wt = weight
+        self.theta = theta
+        self.eps = 1.0
+        self.Pf = self.P.ravel().copy()
+
+    def positions(self, x):
+        P = self.P.copy()
+        P[self.free] = x
+        return P
+
+    def jac(self, x):
+        Pf = self.Pf
+        Pf[self.slots] = x
+        a = b = c = d = 0.0
+        for k in range(3):
+            qu, qw = Pf[self.iu[:, k]], Pf[self.iw[:, k]]
+            g0, g1 = self.g[k]
+            a = a + qu * g0
+            b = b + qu * g1
+            c = c + qw * g0
+            d = d + qw * g1
+        return a, b, c, d
+
+    def det(self, x):
+        a, b, c, d = self.jac(x)
+        return a * d - b * c
+
+    def __call__(self, x, grad=True):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            return self._eval(x, grad)
+
+    def _eval(self, x, grad):
+        a, b, c, d = self.jac(x)
+        D = a * d - b * c
+        eps, th = self.eps, self.theta
+        r = np.sqrt(eps * eps + D * D)
+        chi = 0.5 * (D + r)
+        tr = a * a + b * b + c * c + d * d
+        N = (1 - th) * tr + th * (D * D + 1.0)
+        inv = self.wt / chi
+        E = _dot(N, inv)
+        if not grad:
+            return E
+        dchi = 0.5 * (1.0 + D / r)
+        k1 = inv * (2.0 * (1 - th))
+        k2 = inv * (th * 2.0 * D - N * dchi / chi)
+        ga = k1 * a + k2 * d
+        gb = k1 * b - k2 * c
+        gc = k1 * c - k2 * b
+        gd = k1 * d + k2 * a
+        wu = np.concatenate([ga * g0 + gb * g1 for g0, g1 in self.g])
+        ww = np.concatenate([gc * g0 + gd * g1 for g0, g1 in self.g])
+        gr = np.bincount(self.xu, weights=wu, minlength=self.n + 1)
+        gr += np.bincount(self.xw, weights=ww, minlength=self.n + 1)
+        return E, gr[:self.n]
+
+
+def _dot(a, b) -> float:
+    # not np.dot: BLAS threads spinning on a busy machine made a 30k-element dot take 28 ms
+    return float(np.einsum("i,i->", a, b))
+
+
+def lbfgs(fun, x, *, max_iter: int = 200, m: int = 10, gtol: float = 1e-8, ftol: float = 1e-10,
+          deadline: float = float("inf")):
+    """Plain L-BFGS with a backtracking Armijo line search that rejects non-finite energies
+    (``fun(x) -> (E, grad)``). Returns (x, E, iterations, evaluations)."""
+    E, g = fun(x)
+    S, Y = [], []
+    evals = 1
+    it = 0
+    for it in range(1, max_iter + 1):
+        q = g.copy()
+        alpha = []
+        for s_, y_ in zip(reversed(S), reversed(Y)):
+            a_ = _dot(s_, q) / _dot(y_, s_)
+            alpha.append(a_)
+            q -= a_ * y_
+        if S:
+            q *= _dot(S[-1], Y[-1]) / _dot(Y[-1], Y[-1])
+        for (s_, y_), a_ in zip(zip(S, Y), reversed(alpha)):
+            q += s_ * (a_ - _dot(y_, q) / _dot(y_, s_))
+        p = -q
+        slope = _dot(p, g)
+        if slope >= 0:  # not a descent direction: restart along the gradient
+            S, Y = [], []
+            p, slope = -g, -_dot(g, g)
+        t = 1.0
+        while True:
+            xn = x + t * p
+            En, gn = fun(xn)
+            evals += 1
+            if np.isfinite(En) and En <= E + 1e-4 * t * slope:
+                break
+            t *= 0.5
+            if t < 1e-20:
+                return x, E, it, evals
+        s_, y_ = xn - x, gn - g
+        if _dot(s_, y_) > 1e-300:
+            S.append(s_), Y.append(y_)
+            if len(S) > m:
+                S.pop(0), Y.pop(0)
+        done = abs(E - En) <= ftol * max(abs(E), 1e-300) or np.max(np.abs(gn)) <= gtol
+        x, E, g = xn, En, gn
+        if done or time.perf_counter() > deadline:
+            break
+    return x, E, it, evals
+
+
+def start_positions(mesh, target: Target, graph) -> np.ndarray:
+    """(N, 3) start: fixed coordinates from the target, boundary vertices at their arc-length
+    position between their corners, chart interiors by a uniform Laplacian (Tutte-like)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import spsolve
+
+    V0 = np.asarray(mesh.vertices, float)
+    F = np.asarray(mesh.faces, np.int64)
+    mask, val = target.fixed()
+    P = np.where(mask, val, V0)
+    known = mask.copy()
+    b = graph.boundaries
+    for i in range(len(b)):
+        e = int(b.axis[i])
+        if e < 0 or b.closed[i]:
+            continue
+        pv = b.polyline_vertices(i)
+        if not (mask[pv[0], e] and mask[pv[-1], e]):
+            continue
+        seg = np.linalg.norm(np.diff(V0[pv], axis=0), axis=1)
+        t = np.r_[0.0, np.cumsum(seg)]
+        t = t / t[-1] if t[-1] > 0 else np.linspace(0, 1, len(pv))
+        inner = pv[1:-1]
+        free_e = ~mask[inner, e]
+        P[inner[free_e], e] = (1 - t[1:-1][free_e]) * P[pv[0], e] + t[1:-1][free_e] * P[pv[-1], e]
+        known[inner[free_e], e] = True
+    n = len(V0)
+    E = mesh.edges
+    A = coo_matrix((np.ones(2 * len(E)), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n)).tocsr()
+    deg = np.asarray(A.sum(1)).ravel()
+    from scipy.sparse import diags
+
+    L = (diags(deg) - A).tocsr()
+    for d in range(3):
+        unk = np.flatnonzero(~known[:, d])
+        if not len(unk):
+            continue
+        kn = np.flatnonzero(known[:, d])
+        rhs = -L[unk][:, kn] @ P[kn, d]
+        Luu = L[unk][:, unk].tocsc()
+        # a component with no known coordinate (should not happen) keeps its input position
+        Luu = Luu + diags(np.full(len(unk), 1e-12 * max(deg.mean(), 1.0)))
+        P[unk, d] = spsolve(Luu, rhs + 1e-12 * max(deg.mean(), 1.0) * V0[unk, d])
+    return P, mask
+
+
+def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None,
+          max_outer: int = 40, max_iter: int = 300, time_limit: float = 8.0) -> tuple[np.ndarray, dict]:
+    """(N, 3) polycube positions of ``mesh`` on ``target`` and an info dict (module docstring).
+
+    ``start``: optional (N, 3) start positions for the free coordinates (default the Tutte-like
+    start); ``theta`` weighs the area term against the angle term; ``time_limit`` (seconds)
+    bounds the optimization (it stops between L-BFGS runs).
+    """
+    t0 = time.perf_counter()
+    V0 = np.asarray(mesh.vertices, float)
+    F = np.asarray(mesh.faces, np.int64)
+    labels = np.asarray(labels, np.int64)
+    P0, mask = start_positions(mesh, target, graph)
+    if start is not None:
+        P0 = np.where(mask, P0, np.asarray(start, float))
+    free = ~mask
+    # polycube total area: every face's area in its plane, from the (straight) chart polygons;
+    # the start has it exactly when no face is folded, so measure it there
+    u, w = _face_frames(None, F, labels)
+    A_in = float(mesh.face_areas.sum())
+    q = P0[F]
+    r = np.arange(len(F))[:, None]
+    qu, qw = q[r, np.arange(3)[None], u[:, None]], q[r, np.arange(3)[None], w[:, None]]
+    signed = 0.5 * ((qu[:, 1] - qu[:, 0]) * (qw[:, 2] - qw[:, 0]) - (qu[:, 2] - qu[:, 0]) * (qw[:, 1] - qw[:, 0]))
+    A_poly = float(signed.sum())  # exact polycube area: signed areas sum to the chart polygons'
+    scale = np.sqrt(max(A_poly, 1e-300) / A_in)
+    G, ref_area = _reference_gradients(V0, F, scale)
+    weight = ref_area / ref_area.sum()
+    en = _Energy(P0, free, F, labels, G, weight, theta)
+    x = P0[free].copy()
+    detmin = float(en.det(x).min()) if len(x) else 1.0
+    en.eps = float(np.sqrt(1e-12 + 0.04 * min(detmin, 0.0) ** 2)) if detmin <= 0 else 1e-10
+    E_prev = en(x)[0]
+    outer = 0
+    evals = 0
+    history = []
+    for outer in range(1, max_outer + 1):
+        x, E, _, ne = lbfgs(en, x, max_iter=max_iter, deadline=t0 + time_limit)
+        evals += ne
+        dets = en.det(x)
+        detmin = float(dets.min())
+        history.append((float(en.eps), float(E), detmin, int((dets <= 0).sum())))
+        sigma = max(1.0 - E / E_prev, 1e-1) if E_prev > 0 else 1e-1
+        chi = 0.5 * (detmin + np.sqrt(en.eps ** 2 + detmin ** 2))
+        mu = (1.0 - sigma) * chi
+        converged = detmin > 0 and abs(E_prev - E) / max(E, 1e-300) < 1e-6
+        if detmin < mu:
+            en.eps = float(2.0 * np.sqrt(mu * (mu - detmin)))
+        else:
+            en.eps = 1e-10
+        E_prev = en(x)[0]
+        if converged or time.perf_counter() - t0 > time_limit:
+            break
+    P = en.positions(x)
+    return P, {"outer": outer, "evaluations": evals, "inverted": int((en.det(x) <= 0).sum()),
+               "det_min": detmin, "seconds": time.perf_counter() - t0, "history": history[-5:]}
+
+
+# ----------------------------------------------------------------------------------------------
+# refinement: no face may have all its corners on chart boundaries
+# ----------------------------------------------------------------------------------------------
+def split_boundary_chords(mesh, face_chart, extra=None):
+    """Split every edge inside a chart that joins two boundary vertices at its midpoint.
+
+    Such an edge (a "chord") forces a face with three boundary corners, which the polycube pins
+    onto its chart polygon's outline: degenerate when the three lie on one polycube edge, inverted
+    at a reflex corner. Splitting gives each such face an interior vertex. The new vertices lie
+    on the input surface (edge midpoints), new faces inherit their face's attributes, old faces
+    keep their index (the second halves are appended). ``extra``: optional (N, k) per-vertex
+    arrays (a start map) interpolated the same way. Returns (mesh, extra, number of splits).
+    """
+    from relupipe.mesh import Mesh
+
+    V = np.asarray(mesh.vertices, float)
+    F = np.asarray(mesh.faces, np.int64).copy()
+    fc = np.asarray(face_chart, np.int64).copy()
+    fattr = {k: np.asarray(v).copy() for k, v in mesh.face_attributes.items()}
+    X = None if extra is None else np.asarray(extra, float).copy()
+    total = 0
+    for _ in range(8):
+        m = Mesh(V, F)
+        ed, ef = m.edges, m.edge_faces
+        nch = np.zeros(len(V), np.int64)
+        pairs = np.unique(np.stack([F.ravel(), np.repeat(fc, 3)], 1), axis=0)
+        np.add.at(nch, pairs[:, 0], 1)
+        onb = nch >= 2
+        inner = ef[:, 1] >= 0
+        cand = inner & (fc[ef[:, 0]] == fc[np.maximum(ef[:, 1], 0)]) & onb[ed[:, 0]] & onb[ed[:, 1]]
+        if not cand.any():
+            break
+        # one split per face per round: an edge goes when it is the lowest candidate of both faces
+        fe = m.face_edges  # (M, 3) edge ids
+        big = len(ed)
+        ce = np.where(cand[fe], fe, big)
+        low = ce.min(1)
+        c_ids = np.flatnonzero(cand)
+        sel = c_ids[(low[ef[c_ids, 0]] == c_ids) & (low[ef[c_ids, 1]] == c_ids)]
+        nv = len(V)
+        mid = np.arange(nv, nv + len(sel))
+        a, b = ed[sel, 0], ed[sel, 1]
+        V = np.concatenate([V, 0.5 * (V[a] + V[b])])
+        if X is not None:
+            X = np.concatenate([X, 0.5 * (X[a] + X[b])])
+        new_faces, new_src = [], []
+        for side in range(2):
+            f = ef[sel, side]
+            slot = np.argmax(fe[f] == sel[:, None], axis=1)  # edge k joins corners k, k+1
+            p, q, r = F[f, slot], F[f, (slot + 1) % 3], F[f, (slot + 2) % 3]
+            F[f] = np.stack([p, mid, r], 1)
+            new_faces.append(np.stack([mid, q, r], 1))
+            new_src.append(f)
+        src = np.concatenate(new_src)
+        F = np.concatenate([F] + new_faces)
+        fc = np.concatenate([fc, fc[src]])
+        for k in fattr:
+            fattr[k] = np.concatenate([fattr[k], fattr[k][src]])
+        total += len(sel)
+    out = Mesh(V, F, face_attributes=fattr, name=mesh.name)
+    if total == 0:
+        out = mesh
+    return out, fc, X, total
+
+
+def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
+                   time_limit: float = 8.0, refine: bool = True):
+    """The whole construction: refine chords, solve the target LP, map foldover-free.
+
+    Returns ``(mesh, labels, charts, V, info)``: the (possibly refined) source mesh with its
+    labels and charts, the polycube positions (None when no target exists) and an info dict
+    (``feasible``, ``reason``, ``splits``, LP and optimizer figures).
+    """
+    from relupipe.charts import chart_graph
+
+    from .target import solve_target
+
+    labels = np.asarray(labels, np.int64)
+    splits = 0
+    if refine:
+        mesh, face_chart, start, splits = split_boundary_chords(mesh, face_chart, start)
+        if splits:
+            labels = np.asarray(mesh.face_attributes["label"], np.int64) if "label" in mesh.face_attributes \
+                else labels[:0]
+    if refine and splits and len(labels) != mesh.n_faces:
+        raise ValueError("the refined mesh lost its 'label' face attribute")
+    graph = chart_graph(mesh, labels)
+    target = solve_target(mesh, labels, graph.face_chart, graph, targets=start)
+    info = {"splits": int(splits), "feasible": bool(target.feasible), "reason": target.reason,
+            "lp_constraints": target.n_constraints, "edge_length_min": target.edge_length_min}
+    if not target.feasible:
+        return mesh, labels, graph.face_chart, None, info
+    V, oinfo = embed(mesh, labels, target, graph, theta=theta, start=start, time_limit=time_limit)
+    info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min")})
+    return mesh, labels, graph.face_chart, V, info

@@ -1,0 +1,275 @@
+"""Is a polycube map an embedding, and how distorted is it? Honest counts over all faces.
+
+* **flipped**: the face's normal points against its label's axis (for a polycube, where every
+  face lies in its chart's axis plane, this is an inversion relative to the input);
+* **collapsed**: after scaling the polycube to the input's total area, the face keeps less than
+  ``COLLAPSED_RATIO`` of its input area (or has float-noise area, below ``1e-14`` of the
+  bounding-box diagonal squared);
+* **self-intersecting pairs**: two faces whose *interiors* meet: a point of the relative
+  interior of one lies in the other. Faces that merely touch along a shared edge or vertex, or
+  coplanar neighbours side by side (a polycube is full of them), are not counted; coplanar
+  faces count when their interiors overlap (a separating-axis test in their plane), others when
+  the open chord of one across the other's plane meets the other (exact interval test on the
+  planes' common line). Candidates come from a uniform-grid broad phase over bounding boxes;
+* **distortion** (Evocube's ``distortion.cpp``): per face, the Jacobian singular values
+  ``s1 >= s2`` between the input face and the polycube face (scaled to equal total area):
+  area ``(s1 s2 + 1/(s1 s2)) / 2``, angle ``(s1/s2 + s2/s1) / 2``, isometric ``max(s1, 1/s2)``,
+  area-weighted means over **all** faces, collapsed and flipped ones included (a flipped face
+  has a negative determinant, which the per-face value treats as a collapse), each per-face
+  value capped at ``CAP`` as Evocube caps it; the largest per-face values are reported too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from relupipe.state import LABEL_AXES
+
+#: a face keeping less than this fraction of its input area (after equal-area scaling) is collapsed
+COLLAPSED_RATIO = 1e-6
+#: per-face cap of the distortion measures (Evocube's integrateDistortion)
+CAP = 1e8
+
+
+def _cross(V, F):
+    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+
+
+def face_jacobian_sv(V1, V2, F) -> tuple[np.ndarray, np.ndarray]:
+    """(s1, s2): singular values of each face's map ``V1[F] -> V2[F]``, each triangle in its own
+    2D frame (so an inversion is not seen here: :func:`flipped_collapsed` sees it)."""
+    def frames(V):
+        e1 = V[F[:, 1]] - V[F[:, 0]]
+        e2 = V[F[:, 2]] - V[F[:, 0]]
+        n = np.cross(e1, e2)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        l1 = np.linalg.norm(e1, axis=1)
+        a1 = e1 / np.maximum(l1, 1e-300)[:, None]
+        a2 = np.cross(n, a1)
+        A = np.zeros((len(F), 2, 2))
+        A[:, 0, 0] = l1
+        A[:, 0, 1] = np.einsum("ij,ij->i", e2, a1)
+        A[:, 1, 1] = np.einsum("ij,ij->i", e2, a2)
+        return A
+
+    A1, A2 = frames(V1), frames(V2)
+    det1 = A1[:, 0, 0] * A1[:, 1, 1]
+    ok = np.abs(det1) > 0
+    inv = np.zeros_like(A1)
+    inv[ok, 0, 0] = A1[ok, 1, 1] / det1[ok]
+    inv[ok, 0, 1] = -A1[ok, 0, 1] / det1[ok]
+    inv[ok, 1, 1] = A1[ok, 0, 0] / det1[ok]
+    J = A2 @ inv
+    a, b, c, d = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]
+    fro2 = a * a + b * b + c * c + d * d
+    det = np.abs(a * d - b * c)
+    root = np.sqrt(np.maximum(fro2 * fro2 - 4.0 * det * det, 0.0))
+    s1 = np.sqrt(np.maximum(0.5 * (fro2 + root), 0.0))
+    s2 = np.divide(det, s1, out=np.zeros_like(s1), where=s1 > 0)
+    return s1, s2
+
+
+def face_distortion(V1, V2, F, bad=None) -> dict[str, np.ndarray]:
+    """Per-face area, angle and isometric distortion of ``V1 -> V2`` (``V2`` scaled to the total
+    area of ``V1``), capped at ``CAP``; faces in the boolean mask ``bad`` (flipped, collapsed)
+    get ``CAP``. Also the per-face input weights (area fractions)."""
+    V1 = np.asarray(V1, float)
+    V2 = np.asarray(V2, float)
+    F = np.asarray(F, np.int64)
+    A1 = 0.5 * np.linalg.norm(_cross(V1, F), axis=1)
+    A2 = 0.5 * np.linalg.norm(_cross(V2, F), axis=1)
+    if A2.sum() > 0:
+        V2 = V2 * np.sqrt(A1.sum() / A2.sum())
+    s1, s2 = face_jacobian_sv(V1, V2, F)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        p = s1 * s2
+        area = np.where(p > 0, 0.5 * (p + 1.0 / p), np.inf)
+        angle = np.where(s2 > 0, 0.5 * (s1 / s2 + s2 / s1), np.inf)
+        iso = np.where(s2 > 0, np.maximum(s1, 1.0 / s2), np.inf)
+    out = {"area": area, "angle": angle, "isometric": iso}
+    for k in out:
+        v = np.minimum(np.nan_to_num(out[k], nan=CAP, posinf=CAP), CAP)
+        if bad is not None:
+            v = np.where(bad, CAP, v)
+        out[k] = v
+    out["weight"] = A1 / A1.sum() if A1.sum() > 0 else np.full(len(F), 1.0 / max(len(F), 1))
+    return out
+
+
+def flipped_collapsed(V0, V, F, labels) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean masks (flipped, collapsed) of the polycube ``V`` of ``V0`` (module docstring)."""
+    V0 = np.asarray(V0, float)
+    V = np.asarray(V, float)
+    F = np.asarray(F, np.int64)
+    c = _cross(V, F)
+    signed = np.einsum("ij,ij->i", c, LABEL_AXES[np.asarray(labels, np.int64)])  # 2 A along the axis
+    A0 = np.linalg.norm(_cross(V0, F), axis=1)
+    A = np.linalg.norm(c, axis=1)
+    scale = A0.sum() / A.sum() if A.sum() > 0 else 1.0
+    diag = float(np.linalg.norm(V.max(0) - V.min(0))) if len(V) else 1.0
+    collapsed = (A * scale <= COLLAPSED_RATIO * A0) | (A <= 2e-14 * diag * diag)
+    flipped = (signed < 0) & ~collapsed
+    return flipped, collapsed
+
+
+# ----------------------------------------------------------------------------------------------
+# self-intersections
+# ----------------------------------------------------------------------------------------------
+def candidate_pairs(V, F, max_pairs: int = 50_000_000) -> np.ndarray:
+    """(P, 2) face pairs (i < j) whose bounding boxes overlap (uniform-grid broad phase)."""
+    P = V[F]
+    lo, hi = P.min(1), P.max(1)
+    ext = (hi - lo).max(1)
+    h = max(float(np.median(ext)), 1e-12 * float(np.linalg.norm(V.max(0) - V.min(0)) or 1.0))
+    origin = lo.min(0)
+    c0 = np.floor((lo - origin) / h).astype(np.int64)
+    c1 = np.floor((hi - origin) / h).astype(np.int64)
+    n = c1 - c0 + 1
+    cnt = n.prod(1)
+    face = np.repeat(np.arange(len(F)), cnt)
+    k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    nx, ny = n[face, 0], n[face, 1]
+    ix = c0[face, 0] + k % nx
+    iy = c0[face, 1] + (k // nx) % ny
+    iz = c0[face, 2] + k // (nx * ny)
+    dims = c1.max(0) + 2
+    key = (ix * dims[1] + iy) * dims[2] + iz
+    order = np.argsort(key, kind="stable")
+    key, face = key[order], face[order]
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    size = np.diff(np.r_[start, len(key)])
+    grp_start = np.repeat(start, size)
+    grp_end = grp_start + np.repeat(size, size)
+    pos = np.arange(len(key))
+    m = grp_end - pos - 1  # partners after this one in its cell
+    total = int(m.sum())
+    if total > max_pairs:
+        raise MemoryError(f"{total} candidate pairs")
+    a = np.repeat(pos, m)
+    b = a + 1 + (np.arange(total) - np.repeat(np.cumsum(m) - m, m))
+    fa, fb = face[a], face[b]
+    i, j = np.minimum(fa, fb), np.maximum(fa, fb)
+    ok = (i != j) & np.all(lo[i] <= hi[j], 1) & np.all(lo[j] <= hi[i], 1)
+    u = np.unique(i[ok] * len(F) + j[ok])
+    return np.stack([u // len(F), u % len(F)], 1)
+
+
+def _max3(a):
+    return np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])
+
+
+def _min3(a):
+    return np.minimum(np.minimum(a[:, 0], a[:, 1]), a[:, 2])
+
+
+def _coplanar_overlap(Pa, Pb, normal, tol):
+    """Interiors of coplanar triangle pairs overlap (2D separating-axis test)."""
+    drop = np.argmax(np.abs(normal), axis=1)
+    u = np.array([1, 0, 0])[drop]
+    w = np.array([2, 2, 1])[drop]
+    r = np.arange(len(Pa))
+    Au, Aw = Pa[r, :, u], Pa[r, :, w]  # (K, 3) in-plane coordinates
+    Bu, Bw = Pb[r, :, u], Pb[r, :, w]
+    separated = np.zeros(len(Pa), bool)
+    for Tu, Tw in ((Au, Aw), (Bu, Bw)):
+        for e in range(3):
+            du = Tu[:, (e + 1) % 3] - Tu[:, e]
+            dw = Tw[:, (e + 1) % 3] - Tw[:, e]
+            ln = np.maximum(np.hypot(du, dw), 1e-300)
+            xu, xw = -dw / ln, du / ln
+            pa = Au * xu[:, None] + Aw * xw[:, None]
+            pb = Bu * xu[:, None] + Bw * xw[:, None]
+            separated |= (_max3(pa) <= _min3(pb) + tol) | (_max3(pb) <= _min3(pa) + tol)
+    return ~separated
+
+
+def _chord(P, s, D, tol):
+    """Interval along ``D`` of each triangle ``P`` (K, 3, 3) cut by the plane where the signed
+    distances ``s`` (K, 3) vanish: (lo, hi, crosses) where ``crosses`` says the plane strictly
+    cuts the triangle's interior."""
+    t = np.einsum("kvi,ki->kv", P, D)
+    lo = np.full(len(P), np.inf)
+    hi = np.full(len(P), -np.inf)
+    on = np.abs(s) <= tol
+    lo = np.minimum(lo, _min3(np.where(on, t, np.inf)))
+    hi = np.maximum(hi, _max3(np.where(on, t, -np.inf)))
+    for e in range(3):
+        i, j = e, (e + 1) % 3
+        si, sj = s[:, i], s[:, j]
+        cut = ((si < -tol) & (sj > tol)) | ((si > tol) & (sj < -tol))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = t[:, i] + si / (si - sj) * (t[:, j] - t[:, i])
+        lo = np.where(cut, np.minimum(lo, tt), lo)
+        hi = np.where(cut, np.maximum(hi, tt), hi)
+    crosses = (_min3(s) < -tol) & (_max3(s) > tol)
+    return lo, hi, crosses
+
+
+def self_intersecting_pairs(V, F, skip=None, *, tol: float | None = None) -> np.ndarray:
+    """(P, 2) face pairs whose interiors meet (module docstring); faces in ``skip`` (collapsed)
+    are left out (they are counted on their own)."""
+    V = np.asarray(V, float)
+    F = np.asarray(F, np.int64)
+    diag = float(np.linalg.norm(V.max(0) - V.min(0))) or 1.0
+    tol = 1e-9 * diag if tol is None else tol
+    pairs = candidate_pairs(V, F)
+    if skip is not None and len(pairs):
+        pairs = pairs[~(skip[pairs[:, 0]] | skip[pairs[:, 1]])]
+    if not len(pairs):
+        return pairs
+    if len(pairs):
+        # two faces sharing an edge, coplanar and with the same orientation, lie on opposite
+        # sides of that edge: their interiors cannot overlap
+        fa, fb = F[pairs[:, 0]], F[pairs[:, 1]]
+        shared = (fa[:, :, None] == fb[:, None, :]).sum((1, 2))
+        nc = _cross(V, F)
+        same = np.einsum("ij,ij->i", nc[pairs[:, 0]], nc[pairs[:, 1]])
+        par = np.linalg.norm(np.cross(nc[pairs[:, 0]], nc[pairs[:, 1]]), axis=1) <= 1e-12 * np.abs(same)
+        pairs = pairs[~((shared == 2) & (same > 0) & par)]
+    n = _cross(V, F)
+    nn = np.linalg.norm(n, axis=1)
+    n = n / np.maximum(nn, 1e-300)[:, None]
+    hits = np.zeros(len(pairs), bool)
+    for s0 in range(0, len(pairs), 500_000):
+        pr = pairs[s0:s0 + 500_000]
+        i, j = pr[:, 0], pr[:, 1]
+        Pa, Pb = V[F[i]], V[F[j]]
+        na, nb = n[i], n[j]
+        sb = np.einsum("kvi,ki->kv", Pb - Pa[:, :1], na)  # b's vertices against a's plane
+        sa = np.einsum("kvi,ki->kv", Pa - Pb[:, :1], nb)
+        cop = (_max3(np.abs(sb)) <= tol) & (_max3(np.abs(sa)) <= tol)
+        h = np.zeros(len(pr), bool)
+        if cop.any():
+            h[cop] = _coplanar_overlap(Pa[cop], Pb[cop], na[cop], tol)
+        g = ~cop
+        if g.any():
+            D = np.cross(na[g], nb[g])
+            dn = np.linalg.norm(D, axis=1)
+            par = dn < 1e-12
+            D = D / np.maximum(dn, 1e-300)[:, None]
+            loa, hia, cra = _chord(Pa[g], sa[g], D, tol)  # a cut by b's plane
+            lob, hib, crb = _chord(Pb[g], sb[g], D, tol)
+            hit = (cra & (lob < hia - tol) & (hib > loa + tol)) | (crb & (loa < hib - tol) & (hia > lob + tol))
+            h[g] = hit & ~par & np.isfinite(loa) & np.isfinite(lob)
+        hits[s0:s0 + 500_000] = h
+    return pairs[hits]
+
+
+def polycube_quality(V0, V, F, labels, *, intersections: bool = True) -> dict:
+    """Embedding checks and distortion of the polycube ``V`` of ``V0`` over all faces."""
+    F = np.asarray(F, np.int64)
+    flipped, collapsed = flipped_collapsed(V0, V, F, labels)
+    d = face_distortion(V0, V, F, bad=flipped | collapsed)
+    w = d["weight"]
+    out = {
+        "flipped": int(flipped.sum()),
+        "collapsed": int(collapsed.sum()),
+    }
+    if intersections:
+        out["self_intersections"] = int(len(self_intersecting_pairs(V, F, skip=collapsed)))
+    for k in ("area", "angle", "isometric"):
+        out[f"{k}_distortion"] = float(np.sum(w * d[k]))
+        out[f"{k}_distortion_max"] = float(d[k].max()) if len(F) else 0.0
+    out["embedding"] = bool(out["flipped"] == 0 and out["collapsed"] == 0
+                            and out.get("self_intersections", 0) == 0)
+    return out
