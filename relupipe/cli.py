@@ -126,20 +126,29 @@ def run(pipeline_file, input_path, out, sets, var, device, seed, quiet):
 
 
 def invalid_result(run_dir: Path) -> str | None:
-    """'the result is not valid: 4 invalid charts' when the run's metrics say ``valid: false``."""
+    """'the result is not valid: 4 invalid charts' when the run's metrics say ``valid: false``, and
+    'the polycube is not an embedding: 3 flipped' when ``polycube.embedding`` is false."""
     import json
 
     try:
         metrics = json.loads((run_dir / "metrics.json").read_text())
     except (OSError, ValueError):
         return None
-    if metrics.get("valid") is not False:
-        return None
-    counts = [f"{v} invalid {k.removeprefix('invalid_').replace('_', ' ')}"
-              for section in metrics.values() if isinstance(section, dict) and section.get("valid") is False
-              for k, v in section.items() if k.startswith("invalid_") and isinstance(v, int) and v and
-              not k.endswith("_strict")]
-    return "the result is not valid" + (f": {', '.join(counts)}" if counts else "")
+    problems = []
+    if metrics.get("valid") is False:
+        counts = [f"{v} invalid {k.removeprefix('invalid_').replace('_', ' ')}"
+                  for section in metrics.values() if isinstance(section, dict) and section.get("valid") is False
+                  for k, v in section.items() if k.startswith("invalid_") and isinstance(v, int) and v and
+                  not k.endswith("_strict")]
+        problems.append("the result is not valid" + (f": {', '.join(counts)}" if counts else ""))
+    poly = metrics.get("polycube")
+    if not problems and isinstance(poly, dict) and poly.get("embedding") is False:  # valid labeling, folded map
+        parts = [f"{poly[k]} {name}" for k, name in (("flipped", "flipped"), ("collapsed", "collapsed"),
+                 ("self_intersections", "self-intersecting pairs")) if poly.get(k)]
+        if poly.get("feasible") is False:
+            parts.insert(0, "no polycube with positive edge lengths exists for this labeling")
+        problems.append("the polycube is not an embedding" + (f": {', '.join(parts)}" if parts else ""))
+    return "; ".join(problems) or None
 
 
 @main.command()

@@ -462,10 +462,14 @@ class Polycube(Stage):
         init: Literal["rotate", "identity"] = Field("rotate", description="First targets: triangles rotated so their normal meets their label axis, or the input edges (plain Laplacian).")
         regularization: float = Field(1e-9, ge=0, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
         flip_reweight: float = Field(4.0, ge=1, description="Factor on the energy weight of triangles still flipped after an iteration (at most 100 in all); 1 disables.")
-        filename: str = Field("polycube.obj", description="Output file in the run folder ('' to skip the export).")
+        method: Literal["embed", "deform"] = Field("embed", description="'embed': a deformation that is not an embedding is the start of a foldover-free map onto a target polycube solved by LP (relupipe.polycube), kept when it measures better; 'deform': the deformation alone.")
+        time_limit: float = Field(8.0, gt=0, description="Seconds the foldover-free optimization may take (it stops between L-BFGS runs).")
+        theta: float = Field(0.5, ge=0, le=1, description="Weight of the area term against the angle term of the untangling energy.")
+        self_intersections: bool = Field(True, description="Count self-intersecting face pairs (an exact test; part of 'embedding').")
+        filename: str = Field("polycube.obj", description="Output file in the run folder ('' to skip the export); a .ply keeps the 'label' and 'chart' face properties.")
 
     reads = ("cut_mesh", "mesh", "labels")
-    writes = ("polycube", "metrics")
+    writes = ("polycube", "metrics", "cut_mesh")
 
     def run(self, state) -> None:
         from relupipe.mesh import Mesh
@@ -477,13 +481,63 @@ class Polycube(Stage):
                                   max_iterations=cfg.max_iterations, weights=cfg.weights,
                                   init=cfg.init, regularization=cfg.regularization,
                                   flip_reweight=cfg.flip_reweight)
+        from relupipe.polycube.quality import polycube_quality
+
+        quality = polycube_quality(mesh.vertices, V, mesh.faces, labels, intersections=cfg.self_intersections)
+        extra = {"method": "deform"}
+        if cfg.method == "embed" and not quality["embedding"]:  # an embedding already is kept
+            from relupipe.polycube.embed import build_polycube
+
+            m2, l2, c2, V2, binfo = build_polycube(mesh, labels, charts, start=V, theta=cfg.theta,
+                                                   time_limit=cfg.time_limit)
+            extra = {"method": "deform", "feasible": binfo["feasible"], "splits": binfo["splits"],
+                     "deform": {k: quality[k] for k in ("flipped", "collapsed", "self_intersections",
+                                                       "area_distortion", "angle_distortion",
+                                                       "isometric_distortion") if k in quality}}
+            if not binfo["feasible"]:
+                extra["reason"] = binfo["reason"]
+            else:
+                extra.update(edge_length_min=binfo["edge_length_min"], outer=binfo["outer"])
+                q2 = polycube_quality(m2.vertices, V2, m2.faces, l2, intersections=cfg.self_intersections)
+
+                def rank(q):
+                    bad = q["flipped"] + q["collapsed"] + q.get("self_intersections", 0)
+                    return (not q["embedding"], bad, q["area_distortion"] + q["angle_distortion"])
+
+                if rank(q2) < rank(quality):
+                    extra["method"] = "embed"
+                    if m2 is not mesh:  # chords split: the cut mesh gains the new vertices
+                        m2.face_attributes["chart"] = c2
+                        state.cut_mesh = m2
+                        _rewrite_cut(state, m2, l2)
+                    mesh, labels, charts, V, quality = m2, l2, c2, V2, q2
         elapsed = time.perf_counter() - t0
         poly = mesh.copy(vertices=V, name=f"{mesh.name}_polycube")
         poly.face_attributes["label"] = labels
         poly.face_attributes["chart"] = charts
         state.polycube = poly
         metrics = polycube_metrics(mesh.vertices, V, mesh.faces, labels, charts)
+        metrics.update(quality)  # flips, collapsed, self-intersections; distortion over all faces
+        metrics.update(extra)
         metrics.update(iterations=info["iterations"], solve_s=round(elapsed, 4))
         state.metrics["polycube"] = metrics
         if cfg.filename:
-            write_obj(state.path(cfg.filename), V, mesh.faces)
+            if cfg.filename.lower().endswith(".obj"):
+                write_obj(state.path(cfg.filename), V, mesh.faces)
+            else:
+                from relupipe.io import write_mesh
+
+                write_mesh(poly, state.path(cfg.filename))
+
+
+def _rewrite_cut(state, cut, labels) -> None:
+    """cut.ply and cut_labels.txt again, when the polycube refined the cut mesh (the polycube's
+    faces stay those of cut.ply, in the same order)."""
+    from relupipe.atomic import write_lines
+    from relupipe.colors import label_colors_u8
+    from relupipe.io import write_mesh
+
+    if state.out_dir is None or not (state.path("cut.ply")).exists():
+        return
+    write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))
+    write_lines(state.path("cut_labels.txt"), labels)

@@ -257,7 +257,10 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     labels = np.asarray(labels, np.int64)
     P0, mask = start_positions(mesh, target, graph)
     if start is not None:
-        P0 = np.where(mask, P0, np.asarray(start, float))
+        # chart interiors from ``start``; boundary vertices keep their arc-length position, in
+        # order between their corners (vertices cannot pass each other along a line untangled)
+        interior = (~mask).sum(1) == 2
+        P0[interior] = np.where(mask[interior], P0[interior], np.asarray(start, float)[interior])
     free = ~mask
     # polycube total area: every face's area in its plane, from the (straight) chart polygons;
     # the start has it exactly when no face is folded, so measure it there
@@ -268,6 +271,8 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     qu, qw = q[r, np.arange(3)[None], u[:, None]], q[r, np.arange(3)[None], w[:, None]]
     signed = 0.5 * ((qu[:, 1] - qu[:, 0]) * (qw[:, 2] - qw[:, 0]) - (qu[:, 2] - qu[:, 0]) * (qw[:, 1] - qw[:, 0]))
     A_poly = float(signed.sum())  # exact polycube area: signed areas sum to the chart polygons'
+    if A_poly <= 0:  # the target's charts are inverted (labels against the input's orientation)
+        A_poly = float(np.abs(signed).sum()) or A_in
     scale = np.sqrt(max(A_poly, 1e-300) / A_in)
     G, ref_area = _reference_gradients(V0, F, scale)
     weight = ref_area / ref_area.sum()
@@ -381,12 +386,13 @@ def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
     labels = np.asarray(labels, np.int64)
     splits = 0
     if refine:
-        mesh, face_chart, start, splits = split_boundary_chords(mesh, face_chart, start)
+        src = mesh
+        if not np.array_equal(np.asarray(mesh.face_attributes.get("label", [])), labels):
+            src = mesh.copy()
+            src.face_attributes["label"] = labels
+        out, face_chart, start, splits = split_boundary_chords(src, face_chart, start)
         if splits:
-            labels = np.asarray(mesh.face_attributes["label"], np.int64) if "label" in mesh.face_attributes \
-                else labels[:0]
-    if refine and splits and len(labels) != mesh.n_faces:
-        raise ValueError("the refined mesh lost its 'label' face attribute")
+            mesh, labels = out, np.asarray(out.face_attributes["label"], np.int64)
     graph = chart_graph(mesh, labels)
     target = solve_target(mesh, labels, graph.face_chart, graph, targets=start)
     info = {"splits": int(splits), "feasible": bool(target.feasible), "reason": target.reason,

@@ -1,0 +1,146 @@
+"""The polycube as an embedding: target LP, foldover-free map, honest quality counts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import SAMPLES
+from relupipe.charts import chart_graph, face_charts
+from relupipe.io import read_mesh
+from relupipe.mesh import Mesh
+from relupipe.polycube.embed import build_polycube, split_boundary_chords
+from relupipe.polycube.quality import flipped_collapsed, polycube_quality, self_intersecting_pairs
+from relupipe.polycube.target import solve_target
+from relupipe.state import LABEL_AXES
+
+
+def argmax_labels(mesh):
+    return np.argmax(mesh.face_normals @ LABEL_AXES.T, axis=1)
+
+
+def subdivided_box(levels=2, extents=(1, 1, 1)):
+    tm = trimesh.creation.box(extents=extents)
+    for _ in range(levels):
+        tm = tm.subdivide()
+    return Mesh(tm.vertices, tm.faces)
+
+
+def assert_embedding(q):
+    assert q["flipped"] == 0 and q["collapsed"] == 0 and q["self_intersections"] == 0, q
+    assert q["embedding"]
+
+
+# --- quality -------------------------------------------------------------------------------
+def test_quality_counts_a_fold_a_collapse_and_a_crossing():
+    m = subdivided_box(1)
+    labels = argmax_labels(m)
+    V = m.vertices.copy()
+    assert_embedding(polycube_quality(m.vertices, V, m.faces, labels))
+    # pull one top vertex through the bottom: its faces flip and cross the bottom's faces
+    top = np.flatnonzero(np.isclose(V[:, 2], 0.5) & (np.abs(V[:, 0]) < 0.4) & (np.abs(V[:, 1]) < 0.4))
+    W = V.copy()
+    W[top[0], 2] = -1.0
+    q = polycube_quality(m.vertices, W, m.faces, labels)
+    assert q["self_intersections"] > 0 and not q["embedding"]
+    # collapse a face onto a segment: counted, and its distortion is in the mean (capped)
+    f = 0
+    W = V.copy()
+    W[m.faces[f, 2]] = 0.5 * (W[m.faces[f, 0]] + W[m.faces[f, 1]])
+    flipped, collapsed = flipped_collapsed(m.vertices, W, m.faces, labels)
+    assert collapsed[f] and collapsed.sum() >= 1
+    q = polycube_quality(m.vertices, W, m.faces, labels)
+    assert q["collapsed"] >= 1 and q["area_distortion"] > 1e4 and not q["embedding"]
+
+
+def test_coplanar_neighbours_that_touch_are_not_intersections_but_overlaps_are():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0.2, 0.2, 0], [0.6, 0.2, 0], [0.2, 0.6, 0]])
+    F = np.array([[0, 1, 2], [1, 3, 2]])
+    assert len(self_intersecting_pairs(V, F)) == 0  # two halves of a square
+    F2 = np.array([[0, 1, 2], [1, 3, 2], [4, 5, 6]])  # a third triangle inside the first
+    pairs = self_intersecting_pairs(V, F2)
+    assert pairs.tolist() == [[0, 2]]
+    # perpendicular faces meeting along an edge (a polycube's convex edge) touch only
+    V3 = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    assert len(self_intersecting_pairs(V3, np.array([[0, 1, 2], [0, 3, 1]]))) == 0
+    # ... and a face piercing another through its interior is counted
+    V4 = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0.2, 0.2, -0.5], [0.3, 0.2, 0.5], [0.2, 0.3, 0.5]])
+    assert len(self_intersecting_pairs(V4, np.array([[0, 1, 2], [3, 4, 5]]))) == 1
+
+
+# --- target --------------------------------------------------------------------------------
+def test_unit_cube_labeling_maps_to_the_cube():
+    m = subdivided_box(2)
+    labels = argmax_labels(m)
+    charts = face_charts(m, labels)[0]
+    mesh, lab, ch, V, info = build_polycube(m, labels, charts)  # Tutte-like start, no deformation
+    assert info["feasible"] and V is not None
+    q = polycube_quality(mesh.vertices, V, mesh.faces, lab)
+    assert_embedding(q)
+    assert q["area_distortion"] == pytest.approx(1.0, abs=1e-3) and q["angle_distortion"] == pytest.approx(1.0, abs=1e-3)
+    np.testing.assert_allclose(V.min(0), [-0.5] * 3, atol=1e-9)  # the planes stay where they were
+    np.testing.assert_allclose(V.max(0), [0.5] * 3, atol=1e-9)
+
+
+def test_a_labeling_whose_edge_runs_both_ways_has_no_polycube():
+    # the +X/+Z and +X/-Z boundaries both run from the -Y to the +Y chart; move one corner so
+    # that the first runs the other way: no polycube with positive edge lengths exists
+    m = subdivided_box(1)
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    assert g.valid
+    V = m.vertices.copy()
+    c = np.flatnonzero(np.all(np.isclose(V, [0.5, -0.5, 0.5]), axis=1))[0]
+    V[c, 1] = 1.5
+    bent = Mesh(V, m.faces)
+    t = solve_target(bent, labels, g.face_chart, chart_graph(bent, labels))
+    assert not t.feasible and "infeasible" in t.reason
+    assert solve_target(m, labels, g.face_chart, g).feasible
+
+
+# --- the map -------------------------------------------------------------------------------
+def test_chord_splitting_leaves_no_face_with_three_boundary_corners():
+    m = subdivided_box(0)  # 12 faces: every face has three corner vertices
+    labels = argmax_labels(m)
+    charts = face_charts(m, labels)[0]
+    m.face_attributes["label"] = labels
+    out, fc, _, n = split_boundary_chords(m, charts)
+    assert n == 6 and out.n_faces == 24 and np.all(out.face_attributes["label"][:12] == labels)
+    nch = np.zeros(out.n_vertices, int)
+    pairs = np.unique(np.stack([out.faces.ravel(), np.repeat(fc, 3)], 1), axis=0)
+    np.add.at(nch, pairs[:, 0], 1)
+    assert not np.any((nch[out.faces] >= 2).all(1))
+    np.testing.assert_allclose(out.area, m.area)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_seeded_icosphere_labelings_give_embeddings(seed):
+    from relupipe.cut import cut_by_field
+
+    rng = np.random.default_rng(seed)
+    R = trimesh.transformations.random_rotation_matrix(rng.random(3))[:3, :3]
+    s = Mesh.from_trimesh(trimesh.creation.icosphere(2))
+    W = s.vertices @ R.T * [1.0, 0.8, 1.2]  # a rotated, stretched sphere: the cuts fall anywhere
+    field = np.stack([W[:, 0], -W[:, 0], W[:, 1], -W[:, 1], W[:, 2], -W[:, 2]], 1)
+    cut = cut_by_field(Mesh(W, s.faces), field).mesh
+    labels = cut.face_attributes["label"]
+    assert chart_graph(cut, labels).valid
+    mesh, lab, ch, V, info = build_polycube(cut, labels, face_charts(cut, labels)[0], time_limit=20)
+    assert info["feasible"]
+    q = polycube_quality(mesh.vertices, V, mesh.faces, lab)
+    assert_embedding(q)
+    assert q["isometric_distortion"] < 2.0
+
+
+@pytest.mark.parametrize("name", ["stepblock.obj", "lblock.obj"])
+def test_bundled_samples_noisy_give_embeddings(name):
+    m = read_mesh(SAMPLES / name)
+    labels = argmax_labels(m)
+    rng = np.random.default_rng(7)
+    noisy = Mesh(m.vertices + rng.normal(scale=0.02, size=m.vertices.shape), m.faces)  # charts not flat
+    mesh, lab, ch, V, info = build_polycube(noisy, labels, face_charts(noisy, labels)[0], time_limit=20)
+    assert info["feasible"]
+    q = polycube_quality(mesh.vertices, V, mesh.faces, lab)
+    assert_embedding(q)
+    assert q["area_distortion"] < 1.1 and q["angle_distortion"] < 1.1
