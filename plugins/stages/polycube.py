@@ -463,7 +463,7 @@ class Polycube(Stage):
         regularization: float = Field(1e-9, ge=0, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
         flip_reweight: float = Field(4.0, ge=1, description="Factor on the energy weight of triangles still flipped after an iteration (at most 100 in all); 1 disables.")
         method: Literal["embed", "deform"] = Field("embed", description="'embed': a deformation that is not an embedding is the start of a foldover-free map onto a target polycube solved by LP (relupipe.polycube), kept when it measures better; 'deform': the deformation alone.")
-        time_limit: float = Field(8.0, gt=0, description="Seconds the foldover-free optimization may take (it stops between L-BFGS runs).")
+        time_limit: float = Field(60.0, gt=0, description="Seconds after which the foldover-free optimization stops early (a safety: its budget is counted in iterations, so results do not depend on the machine's load).")
         theta: float = Field(0.5, ge=0, le=1, description="Weight of the area term against the angle term of the untangling energy.")
         self_intersections: bool = Field(True, description="Count self-intersecting face pairs (an exact test; part of 'embedding').")
         filename: str = Field("polycube.obj", description="Output file in the run folder ('' to skip the export); a .ply keeps the 'label' and 'chart' face properties.")
@@ -537,7 +537,9 @@ def _rewrite_cut(state, cut, labels) -> None:
     from relupipe.colors import label_colors_u8
     from relupipe.io import write_mesh
 
-    if state.out_dir is None or not (state.path("cut.ply")).exists():
+    from pathlib import Path
+
+    if state.out_dir is None or not (Path(state.out_dir) / "cut.ply").exists():
         return
     write_mesh(cut, state.path("cut.ply"), face_colors=label_colors_u8(labels))
     write_lines(state.path("cut_labels.txt"), labels)

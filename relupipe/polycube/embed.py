@@ -244,7 +244,7 @@ def start_positions(mesh, target: Target, graph) -> np.ndarray:
 
 
 def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None,
-          max_outer: int = 40, max_iter: int = 300, time_limit: float = 8.0) -> tuple[np.ndarray, dict]:
+          max_outer: int = 4, max_iter: int = 100, time_limit: float = 60.0) -> tuple[np.ndarray, dict]:
     """(N, 3) polycube positions of ``mesh`` on ``target`` and an info dict (module docstring).
 
     ``start``: optional (N, 3) start positions for the free coordinates (default the Tutte-like
@@ -276,16 +276,56 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     scale = np.sqrt(max(A_poly, 1e-300) / A_in)
     G, ref_area = _reference_gradients(V0, F, scale)
     weight = ref_area / ref_area.sum()
+    deadline = t0 + time_limit
+    # phase 1: boundary vertices held at their arc-length positions (a fixed, simple outline
+    # per chart: the classic untangling problem); phase 2: they slide along their edges too,
+    # from the untangled map, where the barrier keeps every face positive
+    onb = (~mask).sum(1) == 1
+    # budgets are counts of outer rounds and L-BFGS iterations (the result does not depend on
+    # the machine's load); ``time_limit`` only stops a run that takes far too long
+    P, info1 = _untangle(P0, mask | onb[:, None], F, labels, G, weight, theta, 3, max_iter, deadline)
+    info = {"phase1_inverted": info1["inverted"]}
+    P, info2 = _untangle(P, mask, F, labels, G, weight, theta, max_outer, max_iter, deadline)
+    info.update(info2)
+    info["evaluations"] += info1["evaluations"]
+    # phase 3: faces still inverted are untangled locally, on a few rings around them only (the
+    # same energy on a small problem: many more iterations for the same time)
+    rings = 3
+    local_rounds = 0
+    while info["inverted"] and time.perf_counter() < deadline and local_rounds < 12:
+        local_rounds += 1
+        en = _Energy(P, ~mask, F, labels, G, weight, theta)
+        bad = en.det(P[~mask]) <= 0
+        region = np.zeros(len(P), bool)
+        region[F[bad].ravel()] = True
+        for _ in range(rings):
+            region[F[region[F].any(1)].ravel()] = True
+        faces = np.flatnonzero(region[F].any(1))
+        fixed = mask | ~region[:, None]
+        P, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 3 * max_outer,
+                          2 * max_iter, deadline)
+        en = _Energy(P, ~mask, F, labels, G, weight, theta)
+        info["inverted"] = int((en.det(P[~mask]) <= 0).sum())
+        info["evaluations"] += li["evaluations"]
+        rings *= 2
+    info["local_rounds"] = local_rounds
+    info["seconds"] = time.perf_counter() - t0
+    return P, info
+
+
+def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadline):
+    """Garanzha's loop: L-BFGS on f_eps, then eps by their rule, until untangled and converged."""
+    free = ~fixed
     en = _Energy(P0, free, F, labels, G, weight, theta)
     x = P0[free].copy()
-    detmin = float(en.det(x).min()) if len(x) else 1.0
+    detmin = float(en.det(x).min()) if len(F) else 1.0
     en.eps = float(np.sqrt(1e-12 + 0.04 * min(detmin, 0.0) ** 2)) if detmin <= 0 else 1e-10
     E_prev = en(x)[0]
     outer = 0
     evals = 0
     history = []
     for outer in range(1, max_outer + 1):
-        x, E, _, ne = lbfgs(en, x, max_iter=max_iter, deadline=t0 + time_limit)
+        x, E, _, ne = lbfgs(en, x, max_iter=max_iter, deadline=deadline)
         evals += ne
         dets = en.det(x)
         detmin = float(dets.min())
@@ -299,11 +339,11 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         else:
             en.eps = 1e-10
         E_prev = en(x)[0]
-        if converged or time.perf_counter() - t0 > time_limit:
+        if converged or time.perf_counter() > deadline:
             break
     P = en.positions(x)
     return P, {"outer": outer, "evaluations": evals, "inverted": int((en.det(x) <= 0).sum()),
-               "det_min": detmin, "seconds": time.perf_counter() - t0, "history": history[-5:]}
+               "det_min": detmin, "history": history[-5:]}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -372,7 +412,7 @@ def split_boundary_chords(mesh, face_chart, extra=None):
 
 
 def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
-                   time_limit: float = 8.0, refine: bool = True):
+                   time_limit: float = 60.0, refine: bool = True):
     """The whole construction: refine chords, solve the target LP, map foldover-free.
 
     Returns ``(mesh, labels, charts, V, info)``: the (possibly refined) source mesh with its
