@@ -159,6 +159,7 @@ def lbfgs(fun, x, *, max_iter: int = 200, m: int = 10, gtol: float = 1e-8, ftol:
     S, Y = [], []
     evals = 1
     it = 0
+    small = 0
     for it in range(1, max_iter + 1):
         q = g.copy()
         alpha = []
@@ -190,7 +191,9 @@ def lbfgs(fun, x, *, max_iter: int = 200, m: int = 10, gtol: float = 1e-8, ftol:
             S.append(s_), Y.append(y_)
             if len(S) > m:
                 S.pop(0), Y.pop(0)
-        done = abs(E - En) <= ftol * max(abs(E), 1e-300) or np.max(np.abs(gn)) <= gtol
+        # a barrier makes single steps tiny now and then: stop after 5 small ones in a row
+        small = small + 1 if abs(E - En) <= ftol * max(abs(E), 1e-300) else 0
+        done = small >= 5 or np.max(np.abs(gn)) <= gtol
         x, E, g = xn, En, gn
         if done or time.perf_counter() > deadline:
             break
@@ -319,7 +322,10 @@ def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadl
     en = _Energy(P0, free, F, labels, G, weight, theta)
     x = P0[free].copy()
     detmin = float(en.det(x).min()) if len(F) else 1.0
-    en.eps = float(np.sqrt(1e-12 + 0.04 * min(detmin, 0.0) ** 2)) if detmin <= 0 else 1e-10
+    # a start with nearly collapsed faces is treated as tangled (a barrier at det ~ 1e-11 makes
+    # the first steps hopelessly small); eps then decreases by the rule below
+    en.eps = float(np.sqrt(1e-12 + 0.04 * min(detmin, 0.0) ** 2)) if detmin <= 0 else \
+        (0.1 if detmin < 1e-3 else 1e-10)
     E_prev = en(x)[0]
     outer = 0
     evals = 0
