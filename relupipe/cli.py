@@ -172,7 +172,8 @@ def run_summary(run_dir: Path) -> str | None:
 
 
 def invalid_result(run_dir: Path) -> str | None:
-    """'the result is not valid: 4 invalid charts' when the run's metrics say ``valid: false``."""
+    """'the result is not valid: 4 invalid charts' when the run's metrics say ``valid: false``, and
+    'the polycube is not an embedding: 3 flipped' when ``polycube.embedding`` is false."""
     import json
 
     try:
@@ -186,6 +187,13 @@ def invalid_result(run_dir: Path) -> str | None:
                   for k, v in section.items() if k.startswith("invalid_") and isinstance(v, int) and v and
                   not k.endswith("_strict")]
         problems.append("the result is not valid" + (f": {', '.join(counts)}" if counts else ""))
+    poly = metrics.get("polycube")
+    if not problems and isinstance(poly, dict) and poly.get("embedding") is False:  # valid labeling, folded map
+        parts = [f"{poly[k]} {name}" for k, name in (("flipped", "flipped"), ("collapsed", "collapsed"),
+                 ("self_intersections", "self-intersecting pairs")) if poly.get(k)]
+        if poly.get("feasible") is False:
+            parts.insert(0, "no polycube with positive edge lengths exists for this labeling")
+        problems.append("the polycube is not an embedding" + (f": {', '.join(parts)}" if parts else ""))
     export = metrics.get("export") if isinstance(metrics.get("export"), dict) else {}
     if export.get("input_valid") is False:  # the labels transferred to the user's own mesh
         counts = [f"{v} invalid {k.removeprefix('input_invalid_').replace('_', ' ')}"

@@ -88,3 +88,16 @@ def write_boundaries_obj(path, boundaries) -> None:
         lines.append(f"o boundary_{b}_{la}_{lb}")
         lines.append("l " + " ".join(map(str, idx)))
     write_text(path, "\n".join(lines) + "\n")
+
+
+def rewrite_cut_mesh(state, cut, labels) -> None:
+    """cut.ply and cut_labels.txt again, when the polycube refined the cut mesh (the polycube's
+    faces stay those of cut.ply, in the same order); nothing when no cut.ply was written."""
+    from pathlib import Path
+
+    from relupipe.atomic import write_lines
+
+    if state.out_dir is None or not (Path(state.out_dir) / "cut.ply").exists():
+        return
+    write_labelled_mesh(cut, labels, state.path("cut.ply"))
+    write_lines(state.path("cut_labels.txt"), labels)
