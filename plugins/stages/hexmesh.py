@@ -1,0 +1,72 @@
+"""``hexmesh``: all-hex mesh from the volumetric polycube map (quantize, grid, map back, smooth)."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from relupipe.stage import Stage, StageConfig
+
+
+class HexMesh(Stage):
+    """Extract hexahedra: chart planes quantized to a cell size (``scipy.optimize.milp``), the
+    integer grid inside the quantized polycube mapped back through the volume map, boundary
+    vertices projected onto the input surface, smoothed without inverting a hex.
+
+    Reads ``extras['tet_mesh']``, ``extras['volume_map']``, ``polycube`` (its face labels and
+    charts) and the surface ``mesh``; writes ``hex.mesh`` (Medit ``Hexahedra``), ``hex.vtk``,
+    ``extras['hex_mesh']`` and ``metrics['hexmesh']``: hexes, scaled Jacobian min / mean /
+    histogram, inverted hexes, distance of the hex boundary to the surface (max two-sided,
+    mean, over the bbox diagonal), volume ratio, and a warning when any hex is inverted or the
+    surface polycube was folded.
+    """
+
+    class Config(StageConfig):
+        size: float = Field(0.04, gt=0, description="Cell size as a fraction of the polycube's bbox diagonal (when cells is 0).")
+        cells: int = Field(0, ge=0, description="Target number of hexes (0: use size).")
+        smooth_iterations: int = Field(20, ge=0, description="Laplacian smoothing iterations with rollback.")
+        keep_above: float = Field(0.5, le=1.0, description="A smoothing move may not lower a hex's scaled Jacobian below both its previous value and this.")
+        filename: str = Field("hex", description="Stem of hex.mesh and hex.vtk ('' to skip the files).")
+
+    reads = ("extras", "polycube", "mesh", "metrics")
+    writes = ("extras", "metrics")
+
+    def run(self, state) -> None:
+        from relupipe.errors import StageError
+        from relupipe.volume.hexmesh import hex_mesh, hex_metrics
+        from relupipe.volume.io import write_cells
+        from relupipe.volume.volume_map import untangle_fixed_boundary
+
+        cfg = self.config
+        tm, X = state.extras.get("tet_mesh"), state.extras.get("volume_map")
+        if tm is None or X is None:
+            raise StageError("needs a volume map: run tetrahedralize and volume_map first", field="extras")
+        poly = state.require("polycube")
+        surface = state.mesh if state.mesh is not None else state.require("cut_mesh")
+        P, T, nb = tm["points"], tm["tets"], tm["n_boundary"]
+        labels = np.asarray(poly.face_attributes["label"], np.int64)
+        charts = np.asarray(poly.face_attributes["chart"], np.int64)
+
+        def untangle_fn(Xq):
+            return untangle_fixed_boundary(P, T, nb, Xq)
+
+        V, H, info = hex_mesh(P, T, X, nb, poly.faces, labels, charts, surface.vertices, surface.faces,
+                              size=cfg.size, cells=cfg.cells, smooth_iterations=cfg.smooth_iterations,
+                              keep_above=cfg.keep_above, untangle_fn=untangle_fn)
+        metrics = hex_metrics(V, H, surface.vertices, surface.faces, abs(surface.signed_volume))
+        vm = state.metrics.get("volume_map", {})
+        folded = int(vm.get("polycube_folded_faces", 0))
+        metrics.update(info, polycube_folded_faces=folded, tets_inverted=int(vm.get("inverted", 0)))
+        metrics["valid"] = metrics["inverted"] == 0
+        state.metrics["hexmesh"] = metrics
+        state.extras["hex_mesh"] = {"vertices": V, "hexes": H}
+        if (metrics["inverted"] or folded or metrics["tets_inverted"]) and state.log:
+            state.log(f"warning: hexmesh: {metrics['inverted']} inverted hexes; the surface polycube has "
+                      f"{folded} flipped or collapsed triangles and the volume map {metrics['tets_inverted']} "
+                      "inverted tets")
+        if cfg.filename:
+            from relupipe.volume.hexmesh import scaled_jacobian
+
+            write_cells(state.path(f"{cfg.filename}.mesh"), V, "hexahedron", H, file_format="medit")
+            write_cells(state.path(f"{cfg.filename}.vtk"), V, "hexahedron", H, file_format="vtk",
+                        cell_data={"scaled_jacobian": scaled_jacobian(V, H)})

@@ -1,0 +1,1 @@
+"""Volume meshing after the polycube: tetrahedralization, volumetric polycube map, hex extraction."""

@@ -1,0 +1,503 @@
+"""All-hex mesh from a volumetric polycube map: quantize the charts, fill the integer grid,
+map it back, project onto the surface, smooth without inverting.
+
+Steps (``hex_mesh``):
+
+1. the cell size ``h`` (polycube units) comes from a target hex count or a fraction of the
+   polycube's bbox diagonal;
+2. every chart is flat along its label's axis at height ``z_c``; integer heights ``q_c``
+   minimize ``sum area_c |q_c h - z_c|`` (``scipy.optimize.milp``) under: along each axis the
+   order of the chart planes is kept (``z_a < z_b -> q_a <= q_b``, equal planes stay equal),
+   and for every chart and every other axis, the charts of that axis around it stay at least
+   one cell apart (each chart keeps at least one cell of extent);
+3. the volume map is moved onto the quantized polycube by the monotone piecewise-linear
+   map of each axis through (z_c, q_c h) and untangled again with its boundary fixed;
+4. the integer grid cells whose centres lie in the quantized tets are the hexes; every grid
+   vertex is located in a tet (cKDTree on tet centroids + barycentric test) and mapped back
+   to the input by the same barycentric coordinates of the tet's input corners; boundary
+   vertices lie on boundary tet faces, which are input surface triangles;
+5. boundary hex vertices are projected onto the input surface, then vertices are smoothed
+   (Laplacian; boundary ones tangentially and reprojected, feature ones, on two or three
+   planes, kept), a move being undone on every hex whose scaled Jacobian it lowers below its
+   previous value and below ``keep_above``, so no hex gets inverted.
+
+Hex corner order is VTK's (and Medit's): bottom 0-1-2-3 counter-clockwise seen from the
+top, top 4-5-6-7 above them; a positive hex has positive corner Jacobians.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from relupipe.errors import MeshError
+
+#: corner -> its three edge neighbours, in right-handed order (VTK hexahedron)
+HEX_CORNER_NEIGHBOURS = np.array([[1, 3, 4], [2, 0, 5], [3, 1, 6], [0, 2, 7],
+                                  [7, 5, 0], [4, 6, 1], [5, 7, 2], [6, 4, 3]])
+#: the six quad faces of a VTK hexahedron, outward
+HEX_FACES = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]])
+HEX_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
+                      [0, 4], [1, 5], [2, 6], [3, 7]])
+
+
+# ----------------------------------------------------------------------------------------------
+# hex quality
+# ----------------------------------------------------------------------------------------------
+def corner_jacobians(V: np.ndarray, H: np.ndarray, scaled: bool = True) -> np.ndarray:
+    """(K, 8) corner Jacobian determinants of hexes ``H`` (edges normalized when ``scaled``)."""
+    P = V[H]  # (K, 8, 3)
+    nb = P[:, HEX_CORNER_NEIGHBOURS] - P[:, :, None, :]  # (K, 8, 3, 3): edge vectors
+    if scaled:
+        nb = nb / np.maximum(np.linalg.norm(nb, axis=3, keepdims=True), 1e-300)
+    a, b, c = nb[..., 0, :], nb[..., 1, :], nb[..., 2, :]
+    return np.einsum("kci,kci->kc", np.cross(a, b), c)
+
+
+def scaled_jacobian(V: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """Per-hex scaled Jacobian: the smallest normalized corner Jacobian (1 = cube, <= 0 inverted)."""
+    if len(H) == 0:
+        return np.zeros(0)
+    return corner_jacobians(V, H).min(axis=1)
+
+
+def hex_boundary_quads(H: np.ndarray) -> np.ndarray:
+    """Quads used by one hex only, outward for positive hexes."""
+    Q = H[:, HEX_FACES].reshape(-1, 4)
+    key = np.sort(Q, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return Q[cnt[inv.reshape(-1)] == 1]
+
+
+def quads_volume(V: np.ndarray, Q: np.ndarray) -> float:
+    """Volume enclosed by outward quads (each split into two triangles)."""
+    tris = np.concatenate([Q[:, [0, 1, 2]], Q[:, [0, 2, 3]]])
+    p = V[tris]
+    return float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# closest points on a triangle surface
+# ----------------------------------------------------------------------------------------------
+def closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest points of ``p`` on triangles (a, b, c), row by row (Ericson, vectorized)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = vb / denom
+        w = vc / denom
+        out = a + ab * v[:, None] + ac * w[:, None]
+        # edge regions
+        t_ab = d1 / (d1 - d3)
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        out[m] = (a + ab * t_ab[:, None])[m]
+        t_ac = d2 / (d2 - d6)
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        out[m] = (a + ac * t_ac[:, None])[m]
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+        out[m] = (b + (c - b) * t_bc[:, None])[m]
+    # vertex regions
+    m = (d1 <= 0) & (d2 <= 0)
+    out[m] = a[m]
+    m = (d3 >= 0) & (d4 <= d3)
+    out[m] = b[m]
+    m = (d6 >= 0) & (d5 <= d6)
+    out[m] = c[m]
+    bad = ~np.isfinite(out).all(axis=1)
+    out[bad] = a[bad]
+    return out
+
+
+class SurfaceProjector:
+    """Closest points on a triangle mesh: candidates from a cKDTree of triangle centroids and
+    vertices, exact point-triangle distances among them."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray, k: int = 12) -> None:
+        from scipy.spatial import cKDTree
+
+        self.V, self.F, self.k = np.asarray(V, float), np.asarray(F, np.int64), k
+        P = self.V[self.F]
+        self.centroid_tree = cKDTree(P.mean(axis=1))
+        # vertex -> one incident face, so a query near a vertex of a fan of slivers finds it
+        self.vertex_face = np.zeros(len(self.V), np.int64)
+        self.vertex_face[self.F.ravel()] = np.repeat(np.arange(len(self.F)), 3)
+        self.vertex_tree = cKDTree(self.V)
+        self.radius = float(np.linalg.norm(P - P.mean(axis=1, keepdims=True), axis=2).max())
+
+    def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(closest points, distances) of the rows of ``X``."""
+        X = np.asarray(X, float)
+        if len(X) == 0:
+            return X.copy(), np.zeros(0)
+        k = min(self.k, len(self.F))
+        _, fi = self.centroid_tree.query(X, k=k)
+        fi = fi.reshape(len(X), -1)
+        _, vi = self.vertex_tree.query(X, k=min(4, len(self.V)))
+        vi = vi.reshape(len(X), -1)
+        cand = np.concatenate([fi, self.vertex_face[vi]], axis=1)
+        n, m = cand.shape
+        p = np.repeat(X, m, axis=0)
+        tri = self.F[cand.ravel()]
+        q = closest_on_triangles(p, self.V[tri[:, 0]], self.V[tri[:, 1]], self.V[tri[:, 2]])
+        d = np.linalg.norm(q - p, axis=1).reshape(n, m)
+        best = np.argmin(d, axis=1)
+        return q.reshape(n, m, 3)[np.arange(n), best], d[np.arange(n), best]
+
+
+# ----------------------------------------------------------------------------------------------
+# quantization
+# ----------------------------------------------------------------------------------------------
+def chart_planes(V: np.ndarray, F: np.ndarray, labels: np.ndarray, charts: np.ndarray):
+    """Per chart: axis, height (mean coordinate of its vertices along the axis), area, and the
+    set of neighbouring charts (sharing a surface edge)."""
+    n = int(charts.max()) + 1
+    axis = np.zeros(n, np.int64)
+    axis[charts] = labels // 2
+    coord = V[F, axis[charts][:, None]].mean(axis=1)
+    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    z = np.bincount(charts, weights=coord * np.maximum(area, 1e-300), minlength=n) / np.maximum(
+        np.bincount(charts, weights=np.maximum(area, 1e-300), minlength=n), 1e-300)
+    A = np.bincount(charts, weights=area, minlength=n)
+    # chart adjacency from shared edges
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    fc = np.tile(charts, 3)
+    key = np.sort(E, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    ks, cs = key[order], fc[order]
+    same = np.all(ks[1:] == ks[:-1], axis=1) & (cs[1:] != cs[:-1])
+    pairs = np.unique(np.sort(np.stack([cs[:-1][same], cs[1:][same]], axis=1), axis=1), axis=0)
+    nbrs = [set() for _ in range(n)]
+    for a, b in pairs:
+        nbrs[a].add(int(b))
+        nbrs[b].add(int(a))
+    return axis, z, A, nbrs
+
+
+def quantize_planes(axis: np.ndarray, z: np.ndarray, area: np.ndarray, nbrs: list[set[int]], h: float,
+                    *, tol: float = 1e-6, time_limit: float = 20.0) -> tuple[np.ndarray, dict]:
+    """Integer heights ``q`` (in cells of size ``h``) of the chart planes (module docstring)."""
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import coo_matrix
+
+    n = len(z)
+    rows, cols, vals, lo = [], [], [], []
+
+    def add(i, j, lb, r):  # q_j - q_i >= lb
+        rows.extend([r, r])
+        cols.extend([j, i])
+        vals.extend([1.0, -1.0])
+        lo.append(lb)
+
+    r = 0
+    eq_pairs = []
+    scale = tol * max(float(np.ptp(z)) if n else 1.0, h)
+    for d in range(3):
+        idx = np.flatnonzero(axis == d)
+        idx = idx[np.argsort(z[idx], kind="stable")]
+        for a, b in zip(idx[:-1], idx[1:]):
+            if z[b] - z[a] <= scale:
+                eq_pairs.append((a, b))
+            else:
+                add(a, b, 0.0, r)
+                r += 1
+    extent = set()
+    for c in range(n):
+        for d in range(3):
+            if d == axis[c]:
+                continue
+            around = sorted((z[o], o) for o in nbrs[c] if axis[o] == d)
+            for (za, a), (zb, b) in zip(around[:-1], around[1:]):
+                if zb - za > scale and (a, b) not in extent:
+                    extent.add((a, b))
+                    add(a, b, 1.0, r)
+                    r += 1
+    n_ineq = r
+    up = [np.inf] * n_ineq
+    for a, b in eq_pairs:
+        add(a, b, 0.0, r)
+        up.append(0.0)
+        r += 1
+    # variables: q (n, integer), t (n, continuous) with t >= |q h - z|
+    for c in range(n):
+        rows.extend([r, r]); cols.extend([n + c, c]); vals.extend([1.0, -h]); lo.append(-z[c]); up.append(np.inf); r += 1
+        rows.extend([r, r]); cols.extend([n + c, c]); vals.extend([1.0, h]); lo.append(z[c]); up.append(np.inf); r += 1
+    Amat = coo_matrix((vals, (rows, cols)), shape=(r, 2 * n)).tocsr()
+    c_obj = np.concatenate([np.zeros(n), area / max(area.sum(), 1e-300)])
+    q0 = np.round(z / h)
+    span = n + 2
+    bounds = Bounds(np.concatenate([q0 - span, np.zeros(n)]), np.concatenate([q0 + span, np.full(n, np.inf)]))
+    res = milp(c_obj, constraints=LinearConstraint(Amat, np.asarray(lo, float), np.asarray(up, float)),
+               integrality=np.concatenate([np.ones(n), np.zeros(n)]), bounds=bounds,
+               options={"time_limit": time_limit})
+    if res.x is None:
+        raise MeshError(f"chart quantization found no integer solution ({res.message})")
+    q = np.round(res.x[:n]).astype(np.int64)
+    return q, {"charts": int(n), "extent_constraints": len(extent), "order_constraints": n_ineq - len(extent),
+               "max_shift": float(np.max(np.abs(q * h - z))) if n else 0.0, "status": int(res.status)}
+
+
+def axis_maps(axis: np.ndarray, z: np.ndarray, q: np.ndarray, h: float):
+    """Per axis, the knots (x, y) of the monotone piecewise-linear map z_c -> q_c h."""
+    maps = []
+    for d in range(3):
+        idx = np.flatnonzero(axis == d)
+        if len(idx) == 0:
+            maps.append((np.array([0.0]), np.array([0.0])))
+            continue
+        zs, ys = z[idx], q[idx] * h
+        o = np.argsort(zs, kind="stable")
+        zs, ys = zs[o], ys[o]
+        # merge equal heights (they have equal q)
+        keep = np.ones(len(zs), bool)
+        keep[1:] = np.diff(zs) > 0
+        maps.append((zs[keep], ys[keep]))
+    return maps
+
+
+def apply_axis_maps(X: np.ndarray, maps) -> np.ndarray:
+    Y = np.empty_like(X)
+    for d, (xs, ys) in enumerate(maps):
+        x = X[:, d]
+        y = np.interp(x, xs, ys)
+        # beyond the end planes: slope 1
+        y = np.where(x < xs[0], ys[0] + (x - xs[0]), y)
+        y = np.where(x > xs[-1], ys[-1] + (x - xs[-1]), y)
+        Y[:, d] = y
+    return Y
+
+
+# ----------------------------------------------------------------------------------------------
+# point location
+# ----------------------------------------------------------------------------------------------
+def locate(points: np.ndarray, X: np.ndarray, T: np.ndarray, *, k: int = 24, tol: float = 1e-7):
+    """Tet and barycentric coordinates of every point in the tet mesh (X, T).
+
+    Returns (tet, bary (n, 4), inside): the tet with the largest smallest barycentric
+    coordinate among the ``k`` (then 8 k) nearest by centroid; ``inside`` when that
+    coordinate is >= -tol. Barycentrics are clamped to >= 0 and renormalized.
+    """
+    from scipy.spatial import cKDTree
+
+    P = X[T]
+    E = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]], axis=2)
+    det = np.linalg.det(E)
+    ok = det > 1e-14 * np.abs(det).max()
+    Einv = np.zeros_like(E)
+    Einv[ok] = np.linalg.inv(E[ok])
+    tree = cKDTree(P.mean(axis=1))
+    n = len(points)
+    best_t = np.zeros(n, np.int64)
+    best_b = np.zeros((n, 4))
+    best_m = np.full(n, -np.inf)
+    todo = np.arange(n)
+    for kk in (k, 8 * k):
+        if len(todo) == 0:
+            break
+        kk = min(kk, len(T))
+        _, cand = tree.query(points[todo], k=kk)
+        cand = cand.reshape(len(todo), -1)
+        rel = points[todo][:, None, :] - P[cand, 0]  # (n, kk, 3)
+        l123 = np.einsum("nkij,nkj->nki", Einv[cand], rel)
+        bary = np.concatenate([1.0 - l123.sum(axis=2, keepdims=True), l123], axis=2)
+        mins = np.where(ok[cand], bary.min(axis=2), -np.inf)
+        j = np.argmax(mins, axis=1)
+        r = np.arange(len(todo))
+        better = mins[r, j] > best_m[todo]
+        sel = todo[better]
+        best_m[sel] = mins[r, j][better]
+        best_t[sel] = cand[r, j][better]
+        best_b[sel] = bary[r, j][better]
+        todo = todo[best_m[todo] < -tol]
+    inside = best_m >= -tol
+    b = np.clip(best_b, 0.0, None)
+    b /= np.maximum(b.sum(axis=1, keepdims=True), 1e-300)
+    return best_t, b, inside
+
+
+# ----------------------------------------------------------------------------------------------
+# smoothing
+# ----------------------------------------------------------------------------------------------
+def smooth_hexes(V, H, movable, boundary, projector, *, iterations=20, step=0.5, keep_above=0.5):
+    """Laplacian smoothing with rollback: no hex's scaled Jacobian drops below both its
+    previous value and ``keep_above`` (so none gets inverted). Boundary vertices move along
+    their boundary neighbours and are projected back; ``movable`` False ones stay."""
+    from scipy.sparse import coo_matrix
+
+    n = len(V)
+    Eh = np.unique(np.sort(H[:, HEX_EDGES].reshape(-1, 2), axis=1), axis=0)
+    Qb = hex_boundary_quads(H)
+    Eb = np.unique(np.sort(np.concatenate([Qb[:, [0, 1]], Qb[:, [1, 2]], Qb[:, [2, 3]], Qb[:, [3, 0]]]), axis=1), axis=0)
+    # interior vertices average over all hex edges; boundary ones over boundary edges
+    def adjacency(E):
+        A = coo_matrix((np.ones(2 * len(E)), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n)).tocsr()
+        deg = np.asarray(A.sum(axis=1)).ravel()
+        return A, deg
+    Ai, di = adjacency(Eh)
+    Ab, db = adjacency(Eb)
+    vh_rows = np.repeat(np.arange(len(H)), 8)
+    V2H = coo_matrix((np.ones(len(vh_rows)), (H.ravel(), vh_rows)), shape=(n, len(H))).tocsr()
+    q = scaled_jacobian(V, H)
+    accepted = 0
+    for _ in range(iterations):
+        target = np.where(boundary[:, None], (Ab @ V) / np.maximum(db, 1)[:, None], (Ai @ V) / np.maximum(di, 1)[:, None])
+        Vn = V.copy()
+        mv = movable & ((boundary & (db > 0)) | (~boundary & (di > 0)))
+        Vn[mv] = V[mv] + step * (target[mv] - V[mv])
+        bm = mv & boundary
+        if bm.any() and projector is not None:
+            Vn[bm] = projector.project(Vn[bm])[0]
+        moved = mv.copy()
+        for _r in range(20):
+            qn = scaled_jacobian(Vn, H)
+            worse = (qn < q) & (qn < keep_above)
+            if not worse.any():
+                break
+            back = np.asarray(V2H[:, np.flatnonzero(worse)].sum(axis=1)).ravel() > 0
+            back &= moved
+            if not back.any():
+                break
+            Vn[back] = V[back]
+            moved &= ~back
+        qn = scaled_jacobian(Vn, H)
+        if np.min(qn) < min(np.min(q), keep_above) - 1e-12:
+            break
+        accepted += int(moved.sum())
+        V, q = Vn, qn
+    return V, {"smoothing_iterations": iterations, "vertex_moves": accepted}
+
+
+# ----------------------------------------------------------------------------------------------
+# the whole extraction
+# ----------------------------------------------------------------------------------------------
+def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np.ndarray, labels: np.ndarray,
+             charts: np.ndarray, surface_V: np.ndarray, surface_F: np.ndarray, *, size: float = 0.04,
+             cells: int = 0, smooth_iterations: int = 20, keep_above: float = 0.5, untangle_fn=None,
+             log=None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Hex mesh (vertices, hexes) of the tet mesh (P, T) with polycube positions X.
+
+    ``F``, ``labels``, ``charts``: the cut surface (its vertices are X[:n_boundary]);
+    ``surface_V``, ``surface_F``: the surface to project onto and measure against.
+    ``cells`` > 0: aim at that many hexes; else the cell is ``size`` x the polycube diagonal.
+    ``untangle_fn(Xq, fixed_count) -> (X, info)``: re-untangles the quantized map (None: skip).
+    """
+    times = {}
+    t0 = time.perf_counter()
+    Xb = X[:n_boundary]
+    from .tetrahedralize import tet_volumes
+
+    vol_pc = float(tet_volumes(X, T).sum())
+    diag_pc = float(np.linalg.norm(Xb.max(0) - Xb.min(0)))
+    h = (vol_pc / cells) ** (1.0 / 3.0) if cells > 0 else size * diag_pc
+    axis, z, area, nbrs = chart_planes(Xb, F, labels, charts)
+    q, qinfo = quantize_planes(axis, z, area, nbrs, h)
+    maps = axis_maps(axis, z, q, h)
+    Xq = apply_axis_maps(X, maps)
+    # chart vertices exactly on their planes
+    for c_axis in range(3):
+        on = (labels // 2) == c_axis
+        fv = F[on]
+        Xq[fv.ravel(), c_axis] = (q[charts[on]] * h).repeat(3)
+    times["quantize_s"] = time.perf_counter() - t0
+    from .volume_map import det3, jacobians, reference_gradients
+
+    G, _ = reference_gradients(P, T)
+    D = det3(jacobians(Xq, T, G))
+    info_u = {}
+    if (D <= 0).any() and untangle_fn is not None:
+        Xq, info_u = untangle_fn(Xq)
+        D = det3(jacobians(Xq, T, G))
+    times["requantized_map_s"] = time.perf_counter() - t0 - times["quantize_s"]
+    # the grid
+    t1 = time.perf_counter()
+    lo = np.floor(Xq.min(0) / h + 1e-9).astype(np.int64)
+    hi = np.ceil(Xq.max(0) / h - 1e-9).astype(np.int64)
+    dims = hi - lo  # cells per axis
+    if np.prod(dims) > 5_000_000:
+        raise MeshError(f"the grid has {int(np.prod(dims))} cells: use a larger cell size")
+    ii, jj, kk = np.meshgrid(*[np.arange(d) for d in dims], indexing="ij")
+    cidx = np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1)
+    centres = (cidx + lo + 0.5) * h
+    _, _, inside = locate(centres, Xq, T)
+    cidx = cidx[inside]
+    if len(cidx) == 0:
+        raise MeshError("no grid cell lies inside the polycube: use a smaller cell size")
+    corner_off = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]])
+    corners = (cidx[:, None, :] + corner_off[None]).reshape(-1, 3)
+    nd = dims + 1
+    lin = (corners[:, 0] * nd[1] + corners[:, 1]) * nd[2] + corners[:, 2]
+    ulin, inv = np.unique(lin, return_inverse=True)
+    H = inv.reshape(-1, 8).astype(np.int64)
+    gp = np.stack([ulin // (nd[1] * nd[2]), (ulin // nd[2]) % nd[1], ulin % nd[2]], axis=1)
+    grid_pts = (gp + lo) * h
+    tet, bary, ok = locate(grid_pts, Xq, T)
+    V = np.einsum("nk,nkd->nd", bary, P[T[tet]])
+    times["grid_s"] = time.perf_counter() - t1
+    # projection onto the input surface and smoothing
+    t2 = time.perf_counter()
+    Qb = hex_boundary_quads(H)
+    boundary = np.zeros(len(V), bool)
+    boundary[Qb.ravel()] = True
+    proj = SurfaceProjector(surface_V, surface_F)
+    V[boundary] = proj.project(V[boundary])[0]
+    # feature vertices: on two or three boundary planes of the grid (polycube edges, corners)
+    # -> the normals of their boundary quads in grid space span more than one axis
+    qn_axis = _quad_axes(gp, Qb)
+    nax = np.zeros((len(V), 3), bool)
+    for k in range(4):
+        nax[Qb[:, k], qn_axis] = True
+    feature = nax.sum(axis=1) >= 2
+    sj0 = scaled_jacobian(V, H)
+    V, sinfo = smooth_hexes(V, H, ~feature, boundary, proj, iterations=smooth_iterations, keep_above=keep_above)
+    times["smooth_s"] = time.perf_counter() - t2
+    sj = scaled_jacobian(V, H)
+    info = {"cell_size": float(h), "cell_size_rel": float(h / diag_pc) if diag_pc else float("nan"),
+            "grid": [int(x) for x in dims], "quantization": qinfo,
+            "requantized_inverted_tets": int(np.sum(D <= 0)), "requantize_untangle": info_u,
+            "unlocated_vertices": int(np.sum(~ok)), "scaled_jacobian_min_before_smoothing": float(sj0.min()),
+            **sinfo, **{k: round(v, 3) for k, v in times.items()}}
+    return V, H, info
+
+
+def _quad_axes(gp: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Axis (0, 1, 2) each boundary quad of the integer grid is perpendicular to."""
+    e1 = gp[Q[:, 1]] - gp[Q[:, 0]]
+    e2 = gp[Q[:, 3]] - gp[Q[:, 0]]
+    return np.argmax(np.abs(np.cross(e1, e2)), axis=1)
+
+
+def hex_metrics(V, H, surface_V, surface_F, input_volume: float) -> dict:
+    """Hexes, scaled Jacobian min / mean / histogram, inverted hexes, two-sided distance of
+    the hex boundary to the surface (over its bbox diagonal), volume ratio."""
+    sj = scaled_jacobian(V, H)
+    Qb = hex_boundary_quads(H)
+    bverts = np.unique(Qb)
+    diag = float(np.linalg.norm(surface_V.max(0) - surface_V.min(0))) or 1.0
+    proj = SurfaceProjector(surface_V, surface_F)
+    _, d_hex = proj.project(V[bverts])
+    # other way: input vertices to the hex boundary (quads as two triangles)
+    tris = np.concatenate([Qb[:, [0, 1, 2]], Qb[:, [0, 2, 3]]])
+    back = SurfaceProjector(V, tris)
+    _, d_in = back.project(surface_V)
+    edges = np.linspace(-1.0, 1.0, 21)
+    hist, _ = np.histogram(np.clip(sj, -1, 1), bins=edges)
+    vol = quads_volume(V, Qb)
+    return {
+        "hexes": int(len(H)), "vertices": int(len(V)),
+        "scaled_jacobian_min": float(sj.min()), "scaled_jacobian_mean": float(sj.mean()),
+        "scaled_jacobian_histogram": {"edges": [round(float(e), 2) for e in edges], "counts": [int(c) for c in hist]},
+        "inverted": int(np.sum(sj <= 0)),
+        "distance_max": float(max(d_hex.max(), d_in.max()) / diag),
+        "distance_mean": float(d_hex.mean() / diag),
+        "distance_input_to_hex_max": float(d_in.max() / diag),
+        "volume_ratio": float(vol / input_volume) if input_volume else float("nan"),
+    }

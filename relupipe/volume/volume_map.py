@@ -1,0 +1,267 @@
+"""Volumetric polycube map: boundary fixed on the surface polycube, interior harmonic, then
+untangled and made less distorted without inverting a tet.
+
+The untangling is Garanzha, Kaporin, Kudryavtseva, Protais, Ray, Sokolov 2021, "Foldover-free
+maps in 50 lines of code" (ACM TOG 40(4)): per tet with Jacobian ``J`` (deformed tet against
+its reference shape), ``chi(D, eps) = (D + sqrt(eps^2 + D^2)) / 2`` with ``D = det J``,
+
+    f(J) = (1 - theta) * tr(J^T J) / chi^(2/3)  +  theta * (D^2 + 1) / chi,
+
+summed with the reference volumes as weights and minimized by L-BFGS over the interior
+vertices; ``eps`` follows the paper's schedule (from the smallest determinant and the energy
+decrease), so the minimizer is driven into the set of maps with every ``D > 0``. As
+``eps -> 0`` the energy is a barrier: later iterations only reduce distortion (the first term
+is the conformal distortion, the second the volume distortion) and cannot invert a tet.
+
+The reference shapes are the input tets scaled to the polycube's volume, so an isometry up to
+one global scale has ``J = R`` and f = 1 per tet.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+
+def reference_gradients(V: np.ndarray, T: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 4, 3) gradients of the four linear basis functions of every tet of ``V * scale``,
+    and the (K,) reference volumes. ``J = X^T G`` for the (4, 3) corner positions ``X``."""
+    P = V[T] * scale
+    E = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]], axis=2)  # columns
+    vol = np.linalg.det(E) / 6.0
+    Einv = np.linalg.inv(E)  # rows: gradients of barycentrics 1..3
+    G = np.empty((len(T), 4, 3))
+    G[:, 1:] = Einv
+    G[:, 0] = -Einv.sum(axis=1)
+    return G, vol
+
+
+def jacobians(X: np.ndarray, T: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) Jacobians of the maps of the reference tets onto ``X[T]``.
+
+    ``J = [x1 - x0, x2 - x0, x3 - x0] G[:, 1:]`` (edge vectors as columns; ``G[:, 0]`` is minus
+    the sum of the other rows)."""
+    X0 = X[T[:, 0]]
+    Ed = np.stack([X[T[:, 1]] - X0, X[T[:, 2]] - X0, X[T[:, 3]] - X0], axis=2)
+    return np.matmul(Ed, G[:, 1:])
+
+
+def det3(J: np.ndarray) -> np.ndarray:
+    """Determinants of a (K, 3, 3) stack, closed form (faster than LAPACK for small blocks)."""
+    return (J[:, 0, 0] * (J[:, 1, 1] * J[:, 2, 2] - J[:, 1, 2] * J[:, 2, 1])
+            - J[:, 0, 1] * (J[:, 1, 0] * J[:, 2, 2] - J[:, 1, 2] * J[:, 2, 0])
+            + J[:, 0, 2] * (J[:, 1, 0] * J[:, 2, 1] - J[:, 1, 1] * J[:, 2, 0]))
+
+
+def _chi(D, eps):
+    """``(D + sqrt(eps^2 + D^2)) / 2``, without the cancellation at D < 0."""
+    r = np.sqrt(eps * eps + D * D)
+    neg = D < 0
+    return np.where(neg, eps * eps / (2.0 * np.where(neg, r - D, 1.0)), 0.5 * (D + r))
+
+
+def _chi_d(D, eps):
+    """d chi / d D = chi / sqrt(eps^2 + D^2)."""
+    return _chi(D, eps) / np.sqrt(eps * eps + D * D)
+
+
+def scatter_matrix(T: np.ndarray, n: int):
+    """Sparse (n, 4K) matrix summing per-corner rows into their vertices."""
+    from scipy.sparse import csr_matrix
+
+    idx = T.ravel()
+    return csr_matrix((np.ones(len(idx)), (idx, np.arange(len(idx)))), shape=(n, len(idx)))
+
+
+def untangle_energy(X, T, G, w, eps, theta, want_grad=True, S=None):
+    """Energy, gradient (N, 3) and determinants of the foldover-free energy at ``X``.
+
+    ``S``: the tets' :func:`scatter_matrix` (built when not given)."""
+    J = jacobians(X, T, G)
+    D = det3(J)
+    c = _chi(D, eps)
+    cd = _chi_d(D, eps)
+    tr = np.einsum("kij,kij->k", J, J)
+    c23 = c ** (-2.0 / 3.0)
+    f = tr * c23
+    g = (D * D + 1.0) / c
+    E = float(np.dot(w, (1 - theta) * f + theta * g))
+    if not want_grad:
+        return E, None, D
+    # cofactor matrix = d det / dJ
+    cof = np.empty_like(J)
+    cof[:, 0] = np.cross(J[:, 1], J[:, 2])
+    cof[:, 1] = np.cross(J[:, 2], J[:, 0])
+    cof[:, 2] = np.cross(J[:, 0], J[:, 1])
+    a = w * (1 - theta) * 2.0 * c23
+    b = w * ((1 - theta) * (-(2.0 / 3.0) * tr * c23 / c * cd) + theta * (2.0 * D / c - (D * D + 1.0) / (c * c) * cd))
+    dE = a[:, None, None] * J + b[:, None, None] * cof  # (K, 3, 3)
+    # J_ij = sum_a X[T[k, a], i] G[k, a, j]  ->  dE/dX[T[k, a], i] = sum_j dE_ij G[k, a, j]
+    gE = np.matmul(dE, G[:, 1:].transpose(0, 2, 1))  # d/d(edge vectors), columns
+    gX = np.empty((len(T), 4, 3))
+    gX[:, 1:] = gE.transpose(0, 2, 1)
+    gX[:, 0] = -gX[:, 1:].sum(axis=1)
+    if S is None:
+        S = scatter_matrix(T, len(X))
+    grad = S @ gX.reshape(-1, 3)
+    return E, grad, D
+
+
+def harmonic_interior(P_ref: np.ndarray, T: np.ndarray, fixed: np.ndarray, X_fixed: np.ndarray,
+                      scale: float = 1.0) -> np.ndarray:
+    """Positions of every vertex: ``fixed`` ones given, the others ``scale * P_ref`` plus the
+    graph-harmonic extension of the boundary displacement ``X_fixed - scale * P_ref[fixed]``
+    (a harmonic displacement keeps the tet mesh's grading where a harmonic position would
+    pull every interior vertex to its neighbours' mean)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import splu
+
+    n = len(P_ref)
+    pairs = np.concatenate([T[:, [a, b]] for a in range(4) for b in range(a + 1, 4)])
+    pairs = np.unique(np.sort(pairs, axis=1), axis=0)
+    W = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    W = (W + W.T).tocsr()
+    L = (coo_matrix((np.asarray(W.sum(axis=1)).ravel(), (np.arange(n), np.arange(n))), shape=(n, n)) - W).tocsr()
+    X = np.zeros((n, 3))
+    X[fixed] = X_fixed
+    free = np.setdiff1d(np.arange(n), fixed)
+    if len(free):
+        Lff = L[free][:, free].tocsc()
+        U_fixed = X_fixed - scale * P_ref[fixed]
+        rhs = -(L[free][:, fixed] @ U_fixed)
+        X[free] = scale * P_ref[free] + splu(Lff).solve(np.ascontiguousarray(rhs))
+    return X
+
+
+def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iterations=60,
+             final_iterations=100, tol=1e-7, log=None):
+    """Garanzha et al.'s untangling of ``X0`` (only rows ``free`` move): returns X and info."""
+    from scipy.optimize import minimize
+
+    X = X0.copy()
+    w = w / w.sum()
+    S = scatter_matrix(T, len(X))[free]  # gradient rows of the free vertices only
+    _, _, D = untangle_energy(X, T, G, w, 1.0, theta, want_grad=False)
+    mindet = float(D.min())
+    eps = np.sqrt(1e-12 + 0.04 * min(mindet, 0.0) ** 2)
+    E_prev = None
+    history = []
+    inner = inner_iterations
+    for outer in range(max_outer):
+        def fun(z, eps=eps):
+            X[free] = z.reshape(-1, 3)
+            E, g, _ = untangle_energy(X, T, G, w, eps, theta, S=S)
+            return E, g.ravel()
+
+        z0 = X[free].ravel().copy()
+        res = minimize(fun, z0, jac=True, method="L-BFGS-B",
+                       options={"maxiter": inner, "maxcor": 10, "gtol": 1e-12, "ftol": 1e-14})
+        X[free] = res.x.reshape(-1, 3)
+        E, _, D = untangle_energy(X, T, G, w, eps, theta, want_grad=False)
+        mindet = float(D.min())
+        n_inv = int(np.sum(D <= 0))
+        history.append({"eps": float(eps), "energy": E, "min_det": mindet, "inverted": n_inv, "iters": int(res.nit)})
+        if log:
+            log(f"untangle {outer}: eps {eps:.2e} E {E:.6g} min det {mindet:.3g} inverted {n_inv} "
+                f"({res.nit} iterations)")
+        if n_inv == 0 and (eps <= 1e-10 or (E_prev is not None and abs(E_prev - E) <= tol * abs(E))):
+            break
+        if n_inv == 0:
+            # untangled: the last solve, with the barrier (eps ~ 0), only lowers distortion
+            eps = 1e-10
+            inner = final_iterations
+            continue
+        sigma = max(1.0 - E / E_prev, 0.1) if E_prev is not None and E_prev > 0 else 0.1
+        mu = (1.0 - sigma) * _chi(mindet, eps)
+        eps = 2.0 * np.sqrt(mu * (mu - mindet)) if mindet < mu else 1e-10
+        E_prev = E
+    return X, {"outer": len(history), "history": history}
+
+
+def tet_quality(X: np.ndarray, T: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """Conformal quality ``3 D^(2/3) / tr(J^T J)`` per tet (1: similarity, <= 0: inverted)."""
+    J = jacobians(X, T, G)
+    D = np.linalg.det(J)
+    tr = np.einsum("kij,kij->k", J, J)
+    q = 3.0 * np.cbrt(np.abs(D)) ** 2 / np.maximum(tr, 1e-300)
+    return np.where(D > 0, q, -q)
+
+
+def mean_ratio(X: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Mean-ratio shape quality of the tets ``X[T]`` (1: regular, <= 0: inverted / flat)."""
+    P = X[T]
+    E = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]], axis=2)
+    # map from the regular tet with unit edges
+    W = np.array([[1.0, 0.5, 0.5], [0.0, np.sqrt(3) / 2, np.sqrt(3) / 6], [0.0, 0.0, np.sqrt(2.0 / 3.0)]])
+    J = E @ np.linalg.inv(W)
+    D = np.linalg.det(J)
+    tr = np.einsum("kij,kij->k", J, J)
+    q = 3.0 * np.cbrt(np.abs(D)) ** 2 / np.maximum(tr, 1e-300)
+    return np.where(D > 0, q, np.where(D < 0, -q, 0.0))
+
+
+def volume_map(P: np.ndarray, T: np.ndarray, boundary: np.ndarray, X_boundary: np.ndarray, *,
+               theta: float = 1.0 / 128, max_outer: int = 40, inner_iterations: int = 60,
+               final_iterations: int = 100, log=None) -> tuple[np.ndarray, dict]:
+    """Polycube positions of every vertex of the tet mesh (P, T) with ``boundary`` vertices
+    fixed at ``X_boundary``; returns (X, info) with inversion counts and timings."""
+    from .tetrahedralize import tet_volumes
+
+    t0 = time.perf_counter()
+    vol_in = float(tet_volumes(P, T).sum())
+    X_h = harmonic_interior(P, T, boundary, X_boundary)
+    vol_pc = float(tet_volumes(X_h, T).sum())  # boundary fixed: the same for every interior
+    scale = np.cbrt(vol_pc / vol_in) if vol_in > 0 and vol_pc > 0 else 1.0
+    X_h = harmonic_interior(P, T, boundary, X_boundary, scale)
+    t_h = time.perf_counter() - t0
+    G, w = reference_gradients(P, T, scale)
+    free = np.setdiff1d(np.arange(len(P)), boundary)
+    # tets with every corner on the boundary are fixed by the surface polycube: they take no
+    # part in the solve (one the surface polycube collapses, at a degenerate triangle, would
+    # hold the epsilon schedule for ever) and are counted apart
+    on_b = np.zeros(len(P), bool)
+    on_b[boundary] = True
+    pinned = on_b[T].all(axis=1)
+    moving = ~pinned
+    D_h = det3(jacobians(X_h, T, G))
+    X = X_h
+    uinfo = {"outer": 0, "history": []}
+    if moving.any():
+        X, uinfo = untangle(X_h, T[moving], G[moving], w[moving], free, theta=theta, max_outer=max_outer,
+                            inner_iterations=inner_iterations, final_iterations=final_iterations, log=log)
+    D = det3(jacobians(X, T, G))
+    q = tet_quality(X, T, G)
+    info = {
+        "tets": int(len(T)), "vertices": int(len(P)), "interior_vertices": int(len(free)),
+        "harmonic_inverted": int(np.sum(D_h <= 0)),
+        "inverted": int(np.sum(D <= 0)),
+        "inverted_pinned": int(np.sum((D <= 0) & pinned)),
+        "min_det": float(D.min()),
+        "quality_min": float(q.min()), "quality_mean": float(q.mean()),
+        "volume_ratio": float(vol_pc / vol_in) if vol_in > 0 else float("nan"),
+        "untangle_outer": uinfo["outer"],
+        "untangle_history": uinfo["history"],
+        "harmonic_s": round(t_h, 3), "untangle_s": round(time.perf_counter() - t0 - t_h, 3),
+    }
+    return X, info
+
+
+def untangle_fixed_boundary(P: np.ndarray, T: np.ndarray, n_boundary: int, X0: np.ndarray, **kw):
+    """Untangle ``X0`` with its first ``n_boundary`` rows fixed (e.g. after moving the boundary);
+    returns (X, info)."""
+    from .tetrahedralize import tet_volumes
+
+    vol_in = float(tet_volumes(P, T).sum())
+    vol = float(tet_volumes(X0, T).sum())
+    scale = np.cbrt(vol / vol_in) if vol_in > 0 and vol > 0 else 1.0
+    G, w = reference_gradients(P, T, scale)
+    on_b = np.zeros(len(P), bool)
+    on_b[:n_boundary] = True
+    moving = ~on_b[T].all(axis=1)
+    free = np.flatnonzero(~on_b)
+    X, info = untangle(X0, T[moving], G[moving], w[moving], free, **kw)
+    D = det3(jacobians(X, T, G))
+    info.pop("history", None)
+    info["inverted"] = int(np.sum(D <= 0))
+    return X, info

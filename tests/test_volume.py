@@ -1,0 +1,128 @@
+"""Tets, volumetric polycube map and hex extraction (relupipe.volume), on small meshes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from relupipe.charts import face_charts
+from relupipe.io import read_mesh
+from relupipe.state import LABEL_AXES
+from relupipe.volume.hexmesh import hex_mesh, hex_metrics, scaled_jacobian
+from relupipe.volume.io import write_cells
+from relupipe.volume.tetrahedralize import split_boundary_edges, tet_boundary, tet_volumes, tetrahedralize
+from relupipe.volume.volume_map import untangle_fixed_boundary, volume_map
+
+from conftest import SAMPLES
+
+
+def _axis_aligned(mesh):
+    labels = np.argmax(mesh.face_normals @ LABEL_AXES.T, axis=1)
+    charts, _ = face_charts(mesh, labels)
+    return labels, np.asarray(charts)
+
+
+def _pipeline(V, F, labels, charts, Xb, size):
+    P, T, info = tetrahedralize(V, F)
+    assert info["boundary_kept"] and np.array_equal(P[: len(V)], V)
+    P, T, _ = split_boundary_edges(P, T, len(V))
+    assert len(tet_boundary(T)) == len(F)
+    X, vinfo = volume_map(P, T, np.arange(len(V)), Xb)
+    assert vinfo["inverted"] == 0
+    Vh, H, hinfo = hex_mesh(P, T, X, len(V), F, labels, charts, V, F, size=size,
+                            untangle_fn=lambda Xq: untangle_fixed_boundary(P, T, len(V), Xq))
+    return Vh, H, vinfo, hinfo
+
+
+def _box(ex=(2.0, 1.0, 1.0)):
+    import trimesh
+
+    from relupipe.mesh import Mesh
+
+    m = trimesh.creation.box(extents=ex).subdivide().subdivide()
+    return Mesh(m.vertices, m.faces)
+
+
+def test_box_gives_a_perfect_grid():
+    mesh = _box()
+    labels, charts = _axis_aligned(mesh)
+    Vh, H, vinfo, hinfo = _pipeline(mesh.vertices, mesh.faces, labels, charts, mesh.vertices, 0.1)
+    assert vinfo["quality_min"] > 0.999999
+    m = hex_metrics(Vh, H, mesh.vertices, mesh.faces, abs(mesh.signed_volume))
+    assert m["hexes"] == 8 * 4 * 4
+    assert m["scaled_jacobian_min"] == pytest.approx(1.0, abs=1e-9)
+    assert m["inverted"] == 0
+    assert m["volume_ratio"] == pytest.approx(1.0, abs=1e-9)
+    assert m["distance_max"] < 1e-9
+
+
+def test_lblock_through_a_stretched_polycube_has_only_positive_jacobians():
+    mesh = read_mesh(SAMPLES / "lblock.obj")
+    labels, charts = _axis_aligned(mesh)
+    V = mesh.vertices
+    # a polycube that is not the shape: stretched and shifted, so the volume map is not the identity
+    Xb = V * np.array([1.3, 0.8, 1.1]) + np.array([0.2, -0.1, 0.05])
+    Vh, H, vinfo, hinfo = _pipeline(V, mesh.faces, labels, charts, Xb, 0.05)
+    sj = scaled_jacobian(Vh, H)
+    assert len(H) > 100
+    assert sj.min() > 0.0
+    m = hex_metrics(Vh, H, V, mesh.faces, abs(mesh.signed_volume))
+    assert m["inverted"] == 0
+    assert m["distance_max"] < 0.01
+    assert abs(m["volume_ratio"] - 1.0) < 0.03
+    assert hinfo["quantization"]["extent_constraints"] > 0
+
+
+def test_tetrahedralize_keeps_the_surface():
+    mesh = _box((1.0, 1.0, 1.0))
+    P, T, info = tetrahedralize(mesh.vertices, mesh.faces)
+    assert np.array_equal(P[: mesh.n_vertices], mesh.vertices)
+    assert (tet_volumes(P, T) > 0).all()
+    assert tet_volumes(P, T).sum() == pytest.approx(1.0)
+    bnd = np.sort(tet_boundary(T), axis=1)
+    assert {tuple(f) for f in bnd} == {tuple(f) for f in np.sort(mesh.faces, axis=1)}
+
+
+def _medit_hexahedra(path):
+    """Independent parse of a Medit file's Vertices and Hexahedra (1-based, with a ref column)."""
+    tokens = path.read_text().split()
+    i = tokens.index("Vertices")
+    n = int(tokens[i + 1])
+    verts = np.array(tokens[i + 2: i + 2 + 4 * n], float).reshape(n, 4)[:, :3]
+    j = tokens.index("Hexahedra")
+    k = int(tokens[j + 1])
+    hexes = np.array(tokens[j + 2: j + 2 + 9 * k], int).reshape(k, 9)[:, :8] - 1
+    return verts, hexes
+
+
+@pytest.mark.parametrize("fmt,suffix", [("medit", ".mesh"), ("vtk", ".vtk")])
+def test_hex_files_round_trip_through_meshio(tmp_path, fmt, suffix):
+    import meshio
+
+    # two unit cubes side by side, VTK/Medit order
+    V = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1, 2)], float)
+    idx = lambda x, y, z: x + 3 * y + 6 * z  # noqa: E731
+    H = np.array([[idx(x, 0, 0), idx(x + 1, 0, 0), idx(x + 1, 1, 0), idx(x, 1, 0),
+                   idx(x, 0, 1), idx(x + 1, 0, 1), idx(x + 1, 1, 1), idx(x, 1, 1)] for x in (0, 1)])
+    assert (scaled_jacobian(V, H) == 1.0).all()
+    path = tmp_path / f"hex{suffix}"
+    write_cells(path, V, "hexahedron", H, file_format=fmt)
+    m = meshio.read(str(path), file_format=fmt)
+    blocks = [c for c in m.cells if c.type == "hexahedron"]
+    assert len(blocks) == 1
+    np.testing.assert_array_equal(blocks[0].data, H)
+    np.testing.assert_allclose(m.points, V)
+    if fmt == "medit":
+        pv, ph = _medit_hexahedra(path)
+        np.testing.assert_allclose(pv, V)
+        np.testing.assert_array_equal(ph, H)
+        assert (scaled_jacobian(pv, ph) > 0).all()
+
+
+def test_medit_hex_convention_matches_a_published_hex_mesh(shared_meshes_dir):
+    """The HexaLab-style hex_mambo_B0.mesh reads with positive corner Jacobians in our order."""
+    import meshio
+
+    m = meshio.read(str(shared_meshes_dir / "hex_mambo_B0.mesh"), file_format="medit")
+    H = next(c.data for c in m.cells if c.type == "hexahedron")
+    assert (scaled_jacobian(np.asarray(m.points, float), np.asarray(H, np.int64)) > 0).all()
