@@ -48,7 +48,7 @@ class HexMesh(Stage):
         charts = np.asarray(poly.face_attributes["chart"], np.int64)
 
         def untangle_fn(Xq):
-            return untangle_fixed_boundary(P, T, nb, Xq)
+            return untangle_fixed_boundary(P, T, nb, Xq, rings=1, final_iterations=0)
 
         V, H, info = hex_mesh(P, T, X, nb, poly.faces, labels, charts, surface.vertices, surface.faces,
                               size=cfg.size, cells=cfg.cells, smooth_iterations=cfg.smooth_iterations,

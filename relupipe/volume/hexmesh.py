@@ -412,6 +412,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
 
     G, _ = reference_gradients(P, T)
     D = det3(jacobians(Xq, T, G))
+    n_inv_q = int(np.sum(D <= 0))
     info_u = {}
     if (D <= 0).any() and untangle_fn is not None:
         Xq, info_u = untangle_fn(Xq)
@@ -462,7 +463,8 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     sj = scaled_jacobian(V, H)
     info = {"cell_size": float(h), "cell_size_rel": float(h / diag_pc) if diag_pc else float("nan"),
             "grid": [int(x) for x in dims], "quantization": qinfo,
-            "requantized_inverted_tets": int(np.sum(D <= 0)), "requantize_untangle": info_u,
+            "requantized_inverted_tets": n_inv_q, "requantized_inverted_tets_after": int(np.sum(D <= 0)),
+            "requantize_untangle": info_u,
             "unlocated_vertices": int(np.sum(~ok)), "scaled_jacobian_min_before_smoothing": float(sj0.min()),
             **sinfo, **{k: round(v, 3) for k, v in times.items()}}
     return V, H, info

@@ -23,4 +23,4 @@ def write_cells(path, points: np.ndarray, cell_type: str, cells: np.ndarray, *, 
         if file_format == "medit":
             # meshio's Medit writer wants an int reference column per cell; 0 = none
             m.cell_data = {"medit:ref": [np.zeros(len(cells), dtype=np.int64)]}
-        meshio.write(str(tmp), m, file_format=file_format, **({"binary": False} if file_format == "vtk" else {}))
+        meshio.write(str(tmp), m, file_format=file_format)

@@ -135,7 +135,7 @@ def harmonic_interior(P_ref: np.ndarray, T: np.ndarray, fixed: np.ndarray, X_fix
 
 
 def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iterations=60,
-             final_iterations=100, tol=1e-7, log=None):
+             final_iterations=100, tol=1e-7, min_decrease=0.3, log=None):
     """Garanzha et al.'s untangling of ``X0`` (only rows ``free`` move): returns X and info."""
     from scipy.optimize import minimize
 
@@ -172,10 +172,60 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
             eps = 1e-10
             inner = final_iterations
             continue
-        sigma = max(1.0 - E / E_prev, 0.1) if E_prev is not None and E_prev > 0 else 0.1
+        sigma = max(1.0 - E / E_prev, min_decrease) if E_prev is not None and E_prev > 0 else min_decrease
         mu = (1.0 - sigma) * _chi(mindet, eps)
         eps = 2.0 * np.sqrt(mu * (mu - mindet)) if mindet < mu else 1e-10
         E_prev = E
+    return X, {"outer": len(history), "history": history}
+
+
+def untangle_local(X, T, G, w, free_mask, *, rings=3, final_iterations=100, log=None, **kw):
+    """Untangle where it is needed: the interior vertices within ``rings`` tet rings of the
+    inverted tets move (the ring count doubles while inversions remain, up to the whole mesh),
+    then one barrier solve (eps ~ 0) over every interior vertex lowers the distortion, which
+    cannot invert a tet. Returns (X, info) with the schedule's history."""
+    from scipy.optimize import minimize
+
+    X = X.copy()
+    history = []
+    D = det3(jacobians(X, T, G))
+    r = rings
+    n_free = int(free_mask.sum())
+    while (D <= 0).any():
+        region = np.zeros(len(X), bool)
+        region[T[D <= 0].ravel()] = True
+        for _ in range(r):
+            region[T[region[T].any(axis=1)].ravel()] = True
+        fr = region & free_mask
+        tets = fr[T].any(axis=1)
+        X, info = untangle(X, T[tets], G[tets], w[tets], np.flatnonzero(fr), final_iterations=0, log=log, **kw)
+        history.extend(dict(h, region_vertices=int(fr.sum())) for h in info["history"])
+        D = det3(jacobians(X, T, G))
+        if fr.sum() >= n_free:
+            break
+        r *= 2
+    if final_iterations and not (D <= 0).any() and n_free:
+        free = np.flatnonzero(free_mask)
+        S = scatter_matrix(T, len(X))[free]
+        wn = w / w.sum()
+        theta = kw.get("theta", 1.0 / 128)
+
+        def fun(z):
+            X[free] = z.reshape(-1, 3)
+            E, g, _ = untangle_energy(X, T, G, wn, 1e-10, theta, S=S)
+            return E, g.ravel()
+
+        res = minimize(fun, X[free].ravel().copy(), jac=True, method="L-BFGS-B",
+                       options={"maxiter": final_iterations, "maxcor": 10, "gtol": 1e-12, "ftol": 1e-12})
+        Xn = X.copy()
+        Xn[free] = res.x.reshape(-1, 3)
+        Dn = det3(jacobians(Xn, T, G))
+        if not (Dn <= 0).any():  # the barrier keeps it so; checked all the same
+            X, D = Xn, Dn
+        history.append({"eps": 1e-10, "energy": float(res.fun), "min_det": float(D.min()),
+                        "inverted": int(np.sum(D <= 0)), "iters": int(res.nit), "region_vertices": n_free})
+        if log:
+            log(f"untangle: barrier pass, {res.nit} iterations, min det {D.min():.3g}")
     return X, {"outer": len(history), "history": history}
 
 
@@ -228,8 +278,10 @@ def volume_map(P: np.ndarray, T: np.ndarray, boundary: np.ndarray, X_boundary: n
     X = X_h
     uinfo = {"outer": 0, "history": []}
     if moving.any():
-        X, uinfo = untangle(X_h, T[moving], G[moving], w[moving], free, theta=theta, max_outer=max_outer,
-                            inner_iterations=inner_iterations, final_iterations=final_iterations, log=log)
+        free_mask = ~on_b
+        X, uinfo = untangle_local(X_h, T[moving], G[moving], w[moving], free_mask, theta=theta,
+                                  max_outer=max_outer, inner_iterations=inner_iterations,
+                                  final_iterations=final_iterations, log=log)
     D = det3(jacobians(X, T, G))
     q = tet_quality(X, T, G)
     info = {
@@ -259,8 +311,7 @@ def untangle_fixed_boundary(P: np.ndarray, T: np.ndarray, n_boundary: int, X0: n
     on_b = np.zeros(len(P), bool)
     on_b[:n_boundary] = True
     moving = ~on_b[T].all(axis=1)
-    free = np.flatnonzero(~on_b)
-    X, info = untangle(X0, T[moving], G[moving], w[moving], free, **kw)
+    X, info = untangle_local(X0, T[moving], G[moving], w[moving], ~on_b, **kw)
     D = det3(jacobians(X, T, G))
     info.pop("history", None)
     info["inverted"] = int(np.sum(D <= 0))
