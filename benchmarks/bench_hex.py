@@ -1,6 +1,6 @@
 """Hex meshes of ../shared/meshes with pipelines/hex.yaml: quality, fidelity, seconds per stage.
 
-    python benchmarks/bench_hex.py [--meshes DIR] [--pattern GLOB] [--timeout S]
+    python benchmarks/bench_hex.py [--meshes DIR] [--pattern GLOB ...] [--timeout S]
         [--set STAGE.OPTION=V ...] [--json results.json]
 
 Each mesh runs ``relupipe run pipelines/hex.yaml`` in its own process (a time-out or crash is
@@ -76,12 +76,13 @@ def fmt(v) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--meshes", type=Path, default=ROOT.parent / "shared" / "meshes")
-    ap.add_argument("--pattern", default="*")
+    ap.add_argument("--pattern", action="append", help="glob of mesh names (repeatable; default: all)")
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--set", dest="sets", action="append", default=[])
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    meshes = sorted(p for p in args.meshes.glob(args.pattern) if p.suffix.lower() in EXTS)
+    patterns = args.pattern or ["*"]
+    meshes = sorted({p for pat in patterns for p in args.meshes.glob(pat) if p.suffix.lower() in EXTS})
     if not meshes:
         print(f"no meshes matching {args.pattern} in {args.meshes}", file=sys.stderr)
         return 1

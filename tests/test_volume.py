@@ -126,3 +126,32 @@ def test_medit_hex_convention_matches_a_published_hex_mesh(shared_meshes_dir):
     m = meshio.read(str(shared_meshes_dir / "hex_mambo_B0.mesh"), file_format="medit")
     H = next(c.data for c in m.cells if c.type == "hexahedron")
     assert (scaled_jacobian(np.asarray(m.points, float), np.asarray(H, np.int64)) > 0).all()
+
+
+def test_volume_stages_write_hex_files(tmp_path):
+    """tetrahedralize -> volume_map -> hexmesh as stages on a box whose polycube is itself."""
+    import meshio
+
+    from relupipe.pipeline import parse_spec, run_stages
+    from relupipe.state import State
+
+    mesh = _box()
+    labels, charts = _axis_aligned(mesh)
+    cut = mesh.copy()
+    cut.face_attributes.update(label=labels, chart=charts)
+    state = State(out_dir=tmp_path)
+    state.mesh, state.cut_mesh, state.polycube = mesh, cut, cut.copy()
+    state.metrics["polycube"] = {"flipped": 0, "degenerate": 0}
+    pipe, problems = parse_spec("stages:\n  - type: tetrahedralize\n  - type: volume_map\n"
+                                "  - type: hexmesh\n    size: 0.1\n")
+    assert not problems
+    run_stages(pipe.stages, state)
+    hm = state.metrics["hexmesh"]
+    assert hm["hexes"] == 128 and hm["inverted"] == 0 and hm["valid"]
+    assert state.metrics["volume_map"]["inverted"] == 0
+    pv, ph = _medit_hexahedra(tmp_path / "hex.mesh")
+    assert len(ph) == 128 and (scaled_jacobian(pv, ph) > 0.999).all()
+    vt = meshio.read(str(tmp_path / "hex.vtk"))
+    assert vt.cells[0].type == "hexahedron" and len(vt.cells[0].data) == 128
+    tets = meshio.read(str(tmp_path / "volume_map.vtk"))
+    assert tets.cells[0].type == "tetra"
