@@ -179,7 +179,7 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
     return X, {"outer": len(history), "history": history}
 
 
-def untangle_local(X, T, G, w, free_mask, *, rings=3, final_iterations=100, log=None, **kw):
+def untangle_local(X, T, G, w, free_mask, *, rings=1, final_iterations=100, log=None, **kw):
     """Untangle where it is needed: the interior vertices within ``rings`` tet rings of the
     inverted tets move (the ring count doubles while inversions remain, up to the whole mesh),
     then one barrier solve (eps ~ 0) over every interior vertex lowers the distortion, which
