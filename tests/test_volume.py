@@ -155,3 +155,16 @@ def test_volume_stages_write_hex_files(tmp_path):
     assert vt.cells[0].type == "hexahedron" and len(vt.cells[0].data) == 128
     tets = meshio.read(str(tmp_path / "volume_map.vtk"))
     assert tets.cells[0].type == "tetra"
+
+
+def test_a_folded_surface_polycube_is_reported_not_hidden():
+    mesh = _box((1.0, 1.0, 1.0))
+    V = mesh.vertices
+    Xb = V.copy()
+    top = np.flatnonzero(np.isclose(V[:, 2], 0.5) & (np.abs(V[:, 0]) < 0.3) & (np.abs(V[:, 1]) < 0.3))
+    Xb[top, 2] = -0.9  # pushed through the bottom face: the boundary folds over itself
+    P, T, _ = tetrahedralize(V, mesh.faces)
+    P, T, _ = split_boundary_edges(P, T, len(V))
+    X, info = volume_map(P, T, np.arange(len(V)), Xb, max_outer=4, inner_iterations=20, final_iterations=0)
+    assert info["inverted"] > 0
+    assert info["untangle_outer"] >= 1

@@ -18,7 +18,8 @@ class HexMesh(Stage):
     ``extras['hex_mesh']`` and ``metrics['hexmesh']``: hexes, scaled Jacobian min / mean /
     histogram, inverted hexes, distance of the hex boundary to the surface (max two-sided,
     mean, over the bbox diagonal), volume ratio, and a warning when any hex is inverted or the
-    surface polycube was folded.
+    surface polycube was folded; inverted hexes also make the run's ``metrics['valid']`` false,
+    so ``relupipe run`` warns even when quiet.
     """
 
     class Config(StageConfig):
@@ -58,7 +59,10 @@ class HexMesh(Stage):
         folded = int(vm.get("polycube_folded_faces", 0))
         metrics.update(info, polycube_folded_faces=folded, tets_inverted=int(vm.get("inverted", 0)))
         metrics["valid"] = metrics["inverted"] == 0
+        metrics["invalid_hexes"] = metrics["inverted"]
         state.metrics["hexmesh"] = metrics
+        if not metrics["valid"]:  # the run's result is not valid: relupipe run warns, batch counts it
+            state.metrics["valid"] = False
         state.extras["hex_mesh"] = {"vertices": V, "hexes": H}
         if (metrics["inverted"] or folded or metrics["tets_inverted"]) and state.log:
             state.log(f"warning: hexmesh: {metrics['inverted']} inverted hexes; the surface polycube has "

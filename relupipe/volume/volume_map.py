@@ -13,6 +13,13 @@ decrease), so the minimizer is driven into the set of maps with every ``D > 0``.
 ``eps -> 0`` the energy is a barrier: later iterations only reduce distortion (the first term
 is the conformal distortion, the second the volume distortion) and cannot invert a tet.
 
+Departures from the paper, for speed on 2 cores: the start is the input tet mesh plus the
+harmonic extension of the boundary displacement (fewer inversions than harmonic positions);
+only the interior vertices near inverted tets move while some are inverted (one tet ring,
+doubled while inversions remain); eps decreases by at least 30% per step (the paper: 10%);
+the schedule stops when 8 steps bring no fewer inverted tets (a folded surface polycube can
+force some); once untangled, one barrier solve over every interior vertex lowers distortion.
+
 The reference shapes are the input tets scaled to the polycube's volume, so an isometry up to
 one global scale has ``J = R`` and f = 1 per tet.
 """
@@ -135,7 +142,7 @@ def harmonic_interior(P_ref: np.ndarray, T: np.ndarray, fixed: np.ndarray, X_fix
 
 
 def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iterations=60,
-             final_iterations=100, tol=1e-7, min_decrease=0.3, log=None):
+             final_iterations=100, tol=1e-7, min_decrease=0.3, stall=8, log=None):
     """Garanzha et al.'s untangling of ``X0`` (only rows ``free`` move): returns X and info."""
     from scipy.optimize import minimize
 
@@ -167,6 +174,8 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
                 f"({res.nit} iterations)")
         if n_inv == 0 and (eps <= 1e-10 or (E_prev is not None and abs(E_prev - E) <= tol * abs(E))):
             break
+        if len(history) > stall and n_inv >= min(h["inverted"] for h in history[:-stall]):
+            break  # no fewer inverted tets for ``stall`` steps: what is left is not untangleable here
         if n_inv == 0:
             # untangled: the last solve, with the barrier (eps ~ 0), only lowers distortion
             eps = 1e-10
