@@ -141,6 +141,22 @@ def harmonic_interior(P_ref: np.ndarray, T: np.ndarray, fixed: np.ndarray, X_fix
     return X
 
 
+def boundary_forced(X: np.ndarray, T: np.ndarray, fixed: np.ndarray) -> np.ndarray:
+    """Tets the fixed vertices alone decide: all four corners fixed, or three fixed on a
+    triangle of zero area (a collapsed face of the surface polycube): no interior position
+    gives these a positive volume, so the untangling leaves them out (they are counted)."""
+    nfix = fixed[T].sum(axis=1)
+    forced = nfix == 4
+    sel = np.flatnonzero(nfix == 3)
+    if len(sel):
+        Ts = T[sel]
+        tri = Ts[fixed[Ts]].reshape(-1, 3)
+        cr = np.linalg.norm(np.cross(X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]]), axis=1)
+        span = float(np.ptp(X, axis=0).max()) or 1.0
+        forced[sel] = cr <= 1e-12 * span * span
+    return forced
+
+
 def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iterations=60,
              final_iterations=100, tol=1e-7, min_decrease=0.3, stall=8, log=None):
     """Garanzha et al.'s untangling of ``X0`` (only rows ``free`` move): returns X and info."""
@@ -281,7 +297,7 @@ def volume_map(P: np.ndarray, T: np.ndarray, boundary: np.ndarray, X_boundary: n
     # hold the epsilon schedule for ever) and are counted apart
     on_b = np.zeros(len(P), bool)
     on_b[boundary] = True
-    pinned = on_b[T].all(axis=1)
+    pinned = boundary_forced(X_h, T, on_b)
     moving = ~pinned
     D_h = det3(jacobians(X_h, T, G))
     X = X_h
@@ -319,7 +335,7 @@ def untangle_fixed_boundary(P: np.ndarray, T: np.ndarray, n_boundary: int, X0: n
     G, w = reference_gradients(P, T, scale)
     on_b = np.zeros(len(P), bool)
     on_b[:n_boundary] = True
-    moving = ~on_b[T].all(axis=1)
+    moving = ~boundary_forced(X0, T, on_b)
     X, info = untangle_local(X0, T[moving], G[moving], w[moving], ~on_b, **kw)
     D = det3(jacobians(X, T, G))
     info.pop("history", None)
