@@ -204,9 +204,10 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
     return X, {"outer": len(history), "history": history}
 
 
-def untangle_local(X, T, G, w, free_mask, *, rings=1, final_iterations=100, log=None, **kw):
+def untangle_local(X, T, G, w, free_mask, *, rings=1, max_outer=40, final_iterations=100, log=None, **kw):
     """Untangle where it is needed: the interior vertices within ``rings`` tet rings of the
-    inverted tets move (the ring count doubles while inversions remain, up to the whole mesh),
+    inverted tets move (the ring count doubles while inversions remain, up to the whole mesh;
+    ``max_outer`` epsilon steps in all),
     then one barrier solve (eps ~ 0) over every interior vertex lowers the distortion, which
     cannot invert a tet. Returns (X, info) with the schedule's history."""
     from scipy.optimize import minimize
@@ -223,10 +224,12 @@ def untangle_local(X, T, G, w, free_mask, *, rings=1, final_iterations=100, log=
             region[T[region[T].any(axis=1)].ravel()] = True
         fr = region & free_mask
         tets = fr[T].any(axis=1)
-        X, info = untangle(X, T[tets], G[tets], w[tets], np.flatnonzero(fr), final_iterations=0, log=log, **kw)
+        budget = max_outer - len(history)  # epsilon steps over all rounds, not per round
+        X, info = untangle(X, T[tets], G[tets], w[tets], np.flatnonzero(fr), final_iterations=0, log=log,
+                           max_outer=budget, **kw)
         history.extend(dict(h, region_vertices=int(fr.sum())) for h in info["history"])
         D = det3(jacobians(X, T, G))
-        if fr.sum() >= n_free:
+        if fr.sum() >= n_free or len(history) >= max_outer:
             break
         r *= 2
     if final_iterations and not (D <= 0).any() and n_free:
