@@ -132,7 +132,7 @@ def test_volume_stages_write_hex_files(tmp_path):
     """tetrahedralize -> volume_map -> hexmesh as stages on a box whose polycube is itself."""
     import meshio
 
-    from relupipe.pipeline import parse_spec, run_stages
+    from relupipe.pipeline import run_stages, stage_entries
     from relupipe.state import State
 
     mesh = _box()
@@ -142,10 +142,11 @@ def test_volume_stages_write_hex_files(tmp_path):
     state = State(out_dir=tmp_path)
     state.mesh, state.cut_mesh, state.polycube = mesh, cut, cut.copy()
     state.metrics["polycube"] = {"flipped": 0, "degenerate": 0}
-    pipe, problems = parse_spec("stages:\n  - type: tetrahedralize\n  - type: volume_map\n"
-                                "  - type: hexmesh\n    size: 0.1\n")
+    # the stages alone, on a state prepared here (a whole pipeline would need its earlier stages)
+    entries, problems = stage_entries([{"type": "tetrahedralize"}, {"type": "volume_map"},
+                                       {"type": "hexmesh", "size": 0.1}])
     assert not problems
-    run_stages(pipe.stages, state)
+    run_stages(entries, state)
     hm = state.metrics["hexmesh"]
     assert hm["hexes"] == 128 and hm["inverted"] == 0 and hm["valid"]
     assert state.metrics["volume_map"]["inverted"] == 0
