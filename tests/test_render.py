@@ -193,8 +193,10 @@ def test_viewer_loads_what_it_shows(tmp_path):
 
     m, labels = make_run(tmp_path)
     view = load_run(tmp_path)
-    assert view.mesh.n_faces == m.n_faces and view.polycube.n_faces == m.n_faces
-    np.testing.assert_array_equal(view.polycube_labels, labels)
+    assert view.mesh.n_faces == m.n_faces
+    # the polycube (whose map may split faces of the mesh) comes with one label per face of its own
+    assert view.sources[-1] == "polycube.ply" and len(view.polycube_labels) == view.polycube.n_faces
+    assert set(view.polycube_labels.tolist()) == set(labels.tolist())
     assert len(view.segments) == len(R.label_edges(m, labels)) and view.pins.shape == (6, 3)
     geoms = geometries(view)
     assert len(geoms) == 2 + 6 + 1  # mesh, lines, six pins, polycube

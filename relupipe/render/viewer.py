@@ -3,7 +3,8 @@
 Side by side: the labelled mesh (``cut.ply`` + ``cut_labels.txt``, else ``surface.ply`` +
 ``labels.txt``) with its boundaries (``boundaries.obj`` polylines, else the mesh edges between
 differently labelled faces) and pins (``metrics.json`` ``pins.positions``), and the polycube
-(``polycube.obj``, same faces as the cut mesh, so it takes the same labels).
+(``polycube.ply`` with its labels, else ``polycube.obj``, which has the cut mesh's faces and so
+takes its labels).
 
 Opening a window needs a display; without one (no ``DISPLAY`` / ``WAYLAND_DISPLAY``) ``show``
 raises a one-line error before touching GLFW, which would otherwise abort or hang.
@@ -79,11 +80,17 @@ def load_run(run_dir) -> RunView:
             view.labels = _read_labels(run / labels_name, view.mesh.n_faces)
             view.sources.append(mesh_name)
             break
-    if (run / "polycube.obj").exists():
+    if (run / "polycube.ply").exists():  # the polycube with its own 'label' face property
+        view.polycube = read_mesh(run / "polycube.ply")
+        view.sources.append("polycube.ply")
+        labels = view.polycube.face_attributes.get("label")
+        view.polycube_labels = None if labels is None else np.asarray(labels, dtype=np.int64)
+    elif (run / "polycube.obj").exists():
         view.polycube = read_mesh(run / "polycube.obj")
         view.sources.append("polycube.obj")
-        if view.labels is not None and view.mesh.n_faces == view.polycube.n_faces:
-            view.polycube_labels = view.labels
+    if view.polycube is not None and view.polycube_labels is None and view.labels is not None \
+            and view.mesh.n_faces == view.polycube.n_faces:  # same faces as the cut mesh
+        view.polycube_labels = view.labels
     if view.mesh is None and view.polycube is None:
         raise RelupipeError("no cut.ply, surface.ply or polycube.obj in this folder; is it a relupipe run?",
                             file=str(run))
