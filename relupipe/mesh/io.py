@@ -459,6 +459,13 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike, *, vertex_colors=None, face_
     return p
 
 
+def _color_u8(arr: np.ndarray, n: int) -> np.ndarray:
+    """(n, k) uint8 colour channels from float colours in [0, 1] or integer ones."""
+    if arr.dtype.kind == "f":
+        arr = np.clip(np.round(arr * 255), 0, 255)
+    return arr.astype(np.uint8).reshape(n, arr.shape[1] if arr.ndim == 2 else -1)
+
+
 def _ply_columns(attrs: dict[str, np.ndarray], n: int) -> list[tuple[str, np.ndarray]]:
     cols: list[tuple[str, np.ndarray]] = []
     for name, arr in attrs.items():
@@ -466,9 +473,7 @@ def _ply_columns(attrs: dict[str, np.ndarray], n: int) -> list[tuple[str, np.nda
         if len(arr) != n:
             raise MeshError(f"attribute has {len(arr)} rows for {n} elements", field=name)
         if name == "color":
-            if arr.dtype.kind == "f":
-                arr = np.clip(np.round(arr * 255), 0, 255)
-            arr = arr.astype(np.uint8).reshape(n, arr.shape[1] if arr.ndim == 2 else -1)
+            arr = _color_u8(arr, n)
             for k in range(arr.shape[1]):
                 cols.append((_COLOR_PROPS[k], arr[:, k]))
             continue
@@ -546,9 +551,7 @@ def _meshio_data(attrs: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
         if len(arr) != n:
             raise MeshError(f"attribute has {len(arr)} rows for {n} elements", field=name)
         if name == "color":
-            if arr.dtype.kind == "f":
-                arr = np.clip(np.round(arr * 255), 0, 255)
-            arr = arr.astype(np.uint8).reshape(n, arr.shape[1] if arr.ndim == 2 else -1)
+            arr = _color_u8(arr, n)
         elif arr.dtype.kind == "b":
             arr = arr.astype(np.uint8)
         elif arr.dtype.kind in "iu" and arr.dtype.itemsize == 8:

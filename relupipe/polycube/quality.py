@@ -55,21 +55,7 @@ def _cross(V, F):
 def face_jacobian_sv(V1, V2, F) -> tuple[np.ndarray, np.ndarray]:
     """(s1, s2): singular values of each face's map ``V1[F] -> V2[F]``, each triangle in its own
     2D frame (so an inversion is not seen here: :func:`flipped_collapsed` sees it)."""
-    def frames(V):
-        e1 = V[F[:, 1]] - V[F[:, 0]]
-        e2 = V[F[:, 2]] - V[F[:, 0]]
-        n = np.cross(e1, e2)
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        l1 = np.linalg.norm(e1, axis=1)
-        a1 = e1 / np.maximum(l1, 1e-300)[:, None]
-        a2 = np.cross(n, a1)
-        A = np.zeros((len(F), 2, 2))
-        A[:, 0, 0] = l1
-        A[:, 0, 1] = np.einsum("ij,ij->i", e2, a1)
-        A[:, 1, 1] = np.einsum("ij,ij->i", e2, a2)
-        return A
-
-    A1, A2 = frames(V1), frames(V2)
+    A1, A2 = _local_frames(V1, F), _local_frames(V2, F)
     det1 = A1[:, 0, 0] * A1[:, 1, 1]
     ok = np.abs(det1) > 0
     inv = np.zeros_like(A1)
