@@ -55,21 +55,7 @@ def _cross(V, F):
 def face_jacobian_sv(V1, V2, F) -> tuple[np.ndarray, np.ndarray]:
     """(s1, s2): singular values of each face's map ``V1[F] -> V2[F]``, each triangle in its own
     2D frame (so an inversion is not seen here: :func:`flipped_collapsed` sees it)."""
-    A1, A2 = _local_frames(V1, F), _local_frames(V2, F)
-    det1 = A1[:, 0, 0] * A1[:, 1, 1]
-    ok = np.abs(det1) > 0
-    inv = np.zeros_like(A1)
-    inv[ok, 0, 0] = A1[ok, 1, 1] / det1[ok]
-    inv[ok, 0, 1] = -A1[ok, 0, 1] / det1[ok]
-    inv[ok, 1, 1] = A1[ok, 0, 0] / det1[ok]
-    J = A2 @ inv
-    a, b, c, d = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]
-    fro2 = a * a + b * b + c * c + d * d
-    det = np.abs(a * d - b * c)
-    root = np.sqrt(np.maximum(fro2 * fro2 - 4.0 * det * det, 0.0))
-    s1 = np.sqrt(np.maximum(0.5 * (fro2 + root), 0.0))
-    s2 = np.divide(det, s1, out=np.zeros_like(s1), where=s1 > 0)
-    return s1, s2
+    return jacobian_singular_values(V1, V2, F)
 
 
 def face_distortion(V1, V2, F, bad=None) -> dict[str, np.ndarray]:
