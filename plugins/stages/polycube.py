@@ -52,7 +52,7 @@ class Polycube(Stage):
         regularization: float = Field(1e-9, gt=0, le=1, description="Tikhonov weight (relative to the mean matrix diagonal) pulling unknowns to their input values; fixes the translation.")
         flip_reweight: float = Field(4.0, ge=1, description="Factor on the energy weight of triangles still flipped after an iteration (at most 100 in all); 1 disables.")
         method: Literal["embed", "deform"] = Field("embed", description="'embed': a deformation that is not an embedding is the start of a foldover-free map onto a target polycube solved by LP (relupipe.polycube), kept when it measures better; 'deform': the deformation alone.")
-        time_limit: float = Field(60.0, gt=0, description="Seconds after which the foldover-free optimization stops early (a safety: its budget is counted in iterations, so results do not depend on the machine's load).")
+        time_limit: float = Field(600.0, gt=0, description="Seconds after which the foldover-free optimization stops early (a safety against a runaway: its budget is counted in iterations, so results do not depend on the machine's load; metrics time_limit_reached says when it stopped a run).")
         theta: float = Field(0.5, ge=0, le=1, description="Weight of the area term against the angle term of the untangling energy.")
         self_intersections: bool = Field(True, description="Count self-intersecting face pairs (an exact test; part of 'embedding').")
         filename: OutputName(*MESH_SUFFIXES) = Field("polycube.obj", description="Output file in the run folder, in the format its extension names (.obj: exact doubles, geometry only; .ply / .vtu / .vtk: with the 'label' and 'chart' face properties and label colours; '' to skip the export).")
@@ -91,7 +91,8 @@ class Polycube(Stage):
             if not binfo["feasible"]:
                 extra["reason"] = binfo["reason"]
             else:
-                extra.update(edge_length_min=binfo["edge_length_min"], outer=binfo["outer"])
+                extra.update(edge_length_min=binfo["edge_length_min"], outer=binfo["outer"],
+                             time_limit_reached=binfo["time_limit_reached"])
                 q2 = polycube_quality(m2.vertices, V2, m2.faces, l2, intersections=cfg.self_intersections)
 
                 def rank(q):

@@ -177,13 +177,15 @@ def polycube_deform(
     init: str = "rotate",
     regularization: float = 1e-9,
     flip_reweight: float = 4.0,
+    patience: int = 8,
 ) -> tuple[np.ndarray, dict]:
     """Polycube vertex positions (N, 3) of ``mesh`` for per-face ``labels`` and ``charts``.
 
     ``flip_reweight``: after each iteration that leaves triangles flipped, their energy weight
     is multiplied by this factor (up to 100 in all; the axes are refactorized), so they follow
     their rotated, correctly oriented targets more closely (1 disables). The iterate with the
-    fewest flipped + degenerate triangles is returned.
+    fewest flipped + degenerate triangles is returned; iterating stops after ``patience``
+    iterations past ``iterations`` without fewer.
 
     Returns the positions and an info dict (``iterations`` run, flip/degenerate counts).
     """
@@ -231,13 +233,18 @@ def polycube_deform(
     it = 0
     history = []
     best = None
+    best_it = 0
     while True:
         chk = orientation_check(V, F, labels, diag)
         bad = int(chk["flipped"].sum() + chk["degenerate"].sum())
         history.append(bad)
+        if best is None or bad < best[0]:
+            best_it = it
         if best is None or bad <= best[0]:
             best = (bad, V, chk)
-        if it >= max_iterations or (it >= iterations and bad == 0):
+        # past ``iterations``: stop at no bad triangle, or after ``patience`` iterations without
+        # fewer (faces with every corner on one polycube edge stay degenerate however long it runs)
+        if it >= max_iterations or (it >= iterations and (bad == 0 or it - best_it >= patience)):
             break
         flipped = chk["flipped"]
         if flip_reweight > 1 and flipped.any():

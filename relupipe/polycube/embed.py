@@ -220,6 +220,9 @@ def start_positions(mesh, target: Target, graph) -> np.ndarray:
         if not (mask[pv[0], e] and mask[pv[-1], e]):
             continue
         seg = np.linalg.norm(np.diff(V0[pv], axis=0), axis=1)
+        # coincident vertices along a boundary (an exact cut through a corner leaves some) get
+        # distinct positions: every segment counts at least 1% of the mean
+        seg = np.maximum(seg, 1e-2 * (seg.mean() if len(seg) else 0.0))
         t = np.r_[0.0, np.cumsum(seg)]
         t = t / t[-1] if t[-1] > 0 else np.linspace(0, 1, len(pv))
         inner = pv[1:-1]
@@ -247,7 +250,7 @@ def start_positions(mesh, target: Target, graph) -> np.ndarray:
 
 
 def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None,
-          max_outer: int = 4, max_iter: int = 100, time_limit: float = 60.0) -> tuple[np.ndarray, dict]:
+          max_outer: int = 4, max_iter: int = 100, time_limit: float = 600.0) -> tuple[np.ndarray, dict]:
     """(N, 3) polycube positions of ``mesh`` on ``target`` and an info dict (module docstring).
 
     ``start``: optional (N, 3) start positions for the free coordinates (default the Tutte-like
@@ -258,13 +261,14 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     V0 = np.asarray(mesh.vertices, float)
     F = np.asarray(mesh.faces, np.int64)
     labels = np.asarray(labels, np.int64)
-    P0, mask = start_positions(mesh, target, graph)
+    P_tutte, mask = start_positions(mesh, target, graph)
+    P0 = P_tutte
     if start is not None:
         # chart interiors from ``start``; boundary vertices keep their arc-length position, in
         # order between their corners (vertices cannot pass each other along a line untangled)
         interior = (~mask).sum(1) == 2
+        P0 = P_tutte.copy()
         P0[interior] = np.where(mask[interior], P0[interior], np.asarray(start, float)[interior])
-    free = ~mask
     # polycube total area: every face's area in its plane, from the (straight) chart polygons;
     # the start has it exactly when no face is folded, so measure it there
     u, w = _face_frames(None, F, labels)
@@ -286,11 +290,24 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     onb = (~mask).sum(1) == 1
     # budgets are counts of outer rounds and L-BFGS iterations (the result does not depend on
     # the machine's load); ``time_limit`` only stops a run that takes far too long
-    P, info1 = _untangle(P0, mask | onb[:, None], F, labels, G, weight, theta, 3, max_iter, deadline)
-    info = {"phase1_inverted": info1["inverted"]}
-    P, info2 = _untangle(P, mask, F, labels, G, weight, theta, max_outer, max_iter, deadline)
-    info.update(info2)
-    info["evaluations"] += info1["evaluations"]
+
+    def global_untangle(P0):
+        P, info1 = _untangle(P0, mask | onb[:, None], F, labels, G, weight, theta, 3, max_iter, deadline)
+        P, info = _untangle(P, mask, F, labels, G, weight, theta, max_outer, max_iter, deadline)
+        info.update(phase1_inverted=info1["inverted"], evaluations=info["evaluations"] + info1["evaluations"])
+        return P, info
+
+    P, info = global_untangle(P0)
+    info["start"] = "given" if start is not None else "tutte"
+    if info["inverted"] and start is not None and time.perf_counter() < deadline:
+        # the given start can hold the barrier in a stiff corner (an interior vertex on its
+        # chart's outline, faces collapsed there): the Tutte-like start is tried too
+        P2, info2 = global_untangle(P_tutte)
+        info2["evaluations"] += info["evaluations"]
+        if info2["inverted"] < info["inverted"]:
+            P, info = P2, dict(info2, start="tutte")
+        else:
+            info["evaluations"] = info2["evaluations"]
     # phase 3: faces still inverted are untangled locally, on a few rings around them only (the
     # same energy on a small problem: many more iterations for the same time)
     rings = 3
@@ -313,6 +330,7 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         rings *= 2
     info["local_rounds"] = local_rounds
     info["seconds"] = time.perf_counter() - t0
+    info["time_limit_reached"] = bool(time.perf_counter() > deadline)
     return P, info
 
 
@@ -418,7 +436,7 @@ def split_boundary_chords(mesh, face_chart, extra=None):
 
 
 def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
-                   time_limit: float = 60.0, refine: bool = True):
+                   time_limit: float = 600.0, refine: bool = True):
     """The whole construction: refine chords, solve the target LP, map foldover-free.
 
     Returns ``(mesh, labels, charts, V, info)``: the (possibly refined) source mesh with its
@@ -446,5 +464,5 @@ def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
     if not target.feasible:
         return mesh, labels, graph.face_chart, None, info
     V, oinfo = embed(mesh, labels, target, graph, theta=theta, start=start, time_limit=time_limit)
-    info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min")})
+    info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min", "time_limit_reached")})
     return mesh, labels, graph.face_chart, V, info
