@@ -1,8 +1,9 @@
 name: polycube
 description: >
   The default chain, load to export, for real shapes (CAD and organic). best_of runs the
-  labeling chain on four candidates and keeps the first by validity, then fidelity (within
-  0.001), then boundary planarity: the surface midpoint-subdivided until no edge is longer
+  labeling chain on four candidates and keeps the first by validity, then whether its target
+  polycube exists (relupipe.polycube.target's LP), then fidelity (within 0.001), then boundary
+  planarity: the surface midpoint-subdivided until no edge is longer
   than 2% of the bbox diagonal (every input edge kept: a CAD tessellation's lines, on which
   planar boundaries lie), with the field optimized or not used (the valid labeling, cut along
   its edges, competes), or remeshed isotropically at 2% or 1% (well-shaped triangles, feature
@@ -59,6 +60,11 @@ stages:
       - type: repair
         name: repair_final
       - type: charts
+    rank:  # a valid labeling first, then one whose target polycube exists (else the next candidate)
+      - {metric: charts.valid}
+      - {metric: charts.polycube_target}
+      - {metric: charts.fidelity, tolerance: 0.001}
+      - {metric: charts.planarity_rms_mean, order: min}
   - type: straighten  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS
   - type: charts
   - type: polycube

@@ -99,6 +99,30 @@ def test_a_labeling_whose_edge_runs_both_ways_has_no_polycube():
     assert solve_target(m, labels, g.face_chart, g).feasible
 
 
+def test_charts_stage_says_whether_the_target_polycube_exists(tmp_path):
+    """metrics charts.polycube_target: what best_of ranks on, so that a labeling with no
+    polycube loses to the next valid candidate."""
+    from relupipe.pipeline import run_stages, stage_entries
+    from relupipe.state import State
+
+    m = subdivided_box(1)
+    labels = argmax_labels(m)
+    V = m.vertices.copy()
+    V[np.flatnonzero(np.all(np.isclose(V, [0.5, -0.5, 0.5]), axis=1))[0], 1] = 1.5
+    found = {}
+    for name, mesh in (("box", m), ("bent", Mesh(V, m.faces))):
+        state = State(out_dir=tmp_path)
+        state.mesh, state.labels = mesh, labels
+        entries, problems = stage_entries([{"type": "charts", "write": False}])
+        assert not problems
+        run_stages(entries, state)
+        found[name] = state.metrics["charts"]
+    assert found["box"]["valid"] and found["box"]["polycube_target"]
+    assert "polycube_target_reason" not in found["box"]
+    assert found["bent"]["valid"] and not found["bent"]["polycube_target"]
+    assert "infeasible" in found["bent"]["polycube_target_reason"]
+
+
 # --- the map -------------------------------------------------------------------------------
 def test_chord_splitting_leaves_no_face_with_three_boundary_corners():
     m = subdivided_box(0)  # 12 faces: every face has three corner vertices

@@ -16,6 +16,9 @@ class ChartsConfig(StageConfig):
     tiny_chart_fraction: float = Field(1e-3, ge=0, le=1, description="Charts with less than this fraction of "
                                                                      "the total area count as tiny.")
     write: bool = Field(True, description="Write charts.json (and cut.ply again, with a 'chart' face property).")
+    polycube_target: bool = Field(True, description="Also solve the target polycube's LP (relupipe.polycube.target): "
+                                                    "metrics polycube_target says whether a polycube with these charts "
+                                                    "exists (best_of can rank on it), with the reason when not.")
 
 
 class Charts(Stage):
@@ -28,7 +31,9 @@ class Charts(Stage):
     ``metrics['charts']``: fidelity (area-weighted mean of n . axis; Evocube's and
     validity-first's unweighted forms), chart / tiny chart / boundary / corner counts,
     validity counts and ``valid``, boundary planarity RMS per boundary component over the
-    bounding-box diagonal, area fraction per label. ``metrics['valid']`` repeats the flag.
+    bounding-box diagonal, area fraction per label, and (``polycube_target``) whether the target
+    polycube exists for a valid labeling (``polycube_target_reason`` when not).
+    ``metrics['valid']`` repeats the flag.
     """
 
     Config = ChartsConfig
@@ -74,6 +79,13 @@ class Charts(Stage):
         metrics = labeling_metrics(cut, labels, graph, field_mesh=field_mesh, field_labels=field_labels,
                                    tiny_chart_fraction=cfg.tiny_chart_fraction)
         metrics["source"] = source
+        if cfg.polycube_target:
+            from relupipe.polycube.target import solve_target
+
+            target = solve_target(cut, labels, graph.face_chart, graph) if metrics["valid"] else None
+            metrics["polycube_target"] = bool(target is not None and target.feasible)
+            if target is None or not target.feasible:
+                metrics["polycube_target_reason"] = target.reason if target is not None else "invalid labeling"
         if cfg.write:
             from relupipe.atomic import write_json
             from relupipe.polycube.cut_output import write_cut
