@@ -156,6 +156,21 @@ def test_volume_stages_write_hex_files(tmp_path):
     assert vt.cells[0].type == "hexahedron" and len(vt.cells[0].data) == 128
     tets = meshio.read(str(tmp_path / "volume_map.vtk"))
     assert tets.cells[0].type == "tetra"
+    # the hex render: boundary quads in the colour of a perfect hex (viridis at 1), none inverted
+    entries, problems = stage_entries([{"type": "render", "backend": "raycast", "labels_file": "",
+                                        "polycube_file": "", "width": 200, "height": 200,
+                                        "shading": "flat"}])
+    assert not problems
+    run_stages(entries, state)
+    from PIL import Image
+
+    from relupipe.render.colors import INVERTED_COLOR, quality_colors
+
+    img = np.asarray(Image.open(tmp_path / "render_hex.png").convert("RGB")).astype(int)
+    assert img.shape == (200, 600, 3) and state.metrics["render"]["files"] == ["render_hex.png"]
+    near = lambda rgb, tol: (np.abs(img - np.round(np.asarray(rgb) * 255)).max(axis=2) <= tol)  # noqa: E731
+    assert near(quality_colors([1.0])[0], 8).mean() > 0.2  # unshaded: the exact colour
+    assert not near(INVERTED_COLOR, 8)[:160].any()  # above the legend strip: no inverted hex
 
 
 def test_a_folded_surface_polycube_is_reported_not_hidden():

@@ -11,6 +11,7 @@ from pydantic import Field
 from relupipe.render.scene import (
     boundary_polylines,
     decorate_scene,
+    hex_scene,
     label_edges,
     polylines_to_segments,
     render_scenes,
@@ -56,7 +57,8 @@ class Render(Stage):
     """PNG renders: the labelled mesh (boundaries, pins; three views) and the polycube.
 
     Writes ``render_labels.png`` when labels exist (cut mesh, or mesh + labels) and
-    ``render_polycube.png`` when a polycube exists; each holds three views side by side,
+    ``render_polycube.png`` when a polycube exists, ``render_hex.png`` when a ``hexmesh`` stage
+    made a hex mesh (boundary quads coloured by scaled Jacobian, magenta when inverted); each holds three views side by side,
     in label colours (Lambert-shaded by default), invalid charts hatched, open boundaries red,
     with a legend and axis triads (``relupipe.render.overlay``). ``metrics['render']`` records which backend drew (and why an
     earlier one in 'auto' order did not).
@@ -73,9 +75,10 @@ class Render(Stage):
         pin_radius: float = Field(0.02, ge=0, description="Pin sphere radius as a fraction of the mesh's bounding-sphere radius (0: no pins).")
         labels_file: OutputName(".png") = Field("render_labels.png", description="PNG of the labelled mesh ('' to skip).")
         polycube_file: OutputName(".png") = Field("render_polycube.png", description="PNG of the polycube ('' to skip).")
+        hex_file: OutputName(".png") = Field("render_hex.png", description="PNG of the hex mesh (after a hexmesh stage): its boundary quads coloured by their hex's scaled Jacobian ('' to skip).")
 
     reads = ()
-    reads_optional = ("cut_mesh", "mesh", "labels", "boundaries", "pins", "polycube")
+    reads_optional = ("cut_mesh", "mesh", "labels", "boundaries", "pins", "polycube", "extras")
     writes = ("metrics",)
 
     def run(self, state) -> None:
@@ -101,6 +104,9 @@ class Render(Stage):
                 jobs.append((cfg.polycube_file, decorate_scene(
                     scene_arrays(poly.vertices, poly.faces, plabels, label_edges(poly, plabels)),
                     cfg.shading == "lambert", invalid_faces(state, poly), open_segments(poly))))
+        hexes = state.extras.get("hex_mesh")
+        if cfg.hex_file and hexes is not None and len(hexes["hexes"]):
+            jobs.append((cfg.hex_file, hex_scene(hexes["vertices"], hexes["hexes"], cfg.shading == "lambert")))
         if not jobs:
             raise StageError("nothing to render: no labels (cut_mesh, or mesh + labels) and no polycube",
                              stage=state.current_stage, field="labels")
@@ -113,7 +119,13 @@ class Render(Stage):
 
                 marks = {"invalid": bool(np.asarray(sc.get("invalid", [])).any()),
                          "open": len(sc.get("open_segments", [])) > 0}
-                img = annotate(img, view_bases(sc["vertices"]), marks)
+                bar = None
+                if "scaled_jacobian" in sc:
+                    from relupipe.render.colors import quality_colors
+
+                    marks["inverted"] = bool((sc["scaled_jacobian"] <= 0).any())
+                    bar = ("scaled Jacobian", 0.0, 1.0, quality_colors)
+                img = annotate(img, view_bases(sc["vertices"]), marks, colorbar=bar)
             write_png(state.path(name), img)
         info = {"backend": used, "files": [j[0] for j in jobs]}
         if why:

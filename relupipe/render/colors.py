@@ -25,6 +25,8 @@ LABEL_COLORS = np.array(
 UNLABELED_COLOR = np.array([0.6, 0.6, 0.6])
 #: Colour of an unlabeled surface.
 SURFACE_COLOR = np.array([0.8, 0.8, 0.8])
+#: Colour of inverted cells (quality <= 0) in quality pictures.
+INVERTED_COLOR = np.array([0.85, 0.0, 0.85])
 
 
 def label_colors(labels, alpha: bool = False) -> np.ndarray:
@@ -41,3 +43,15 @@ def label_colors(labels, alpha: bool = False) -> np.ndarray:
 def label_colors_u8(labels) -> np.ndarray:
     """RGBA uint8 of each label (for PLY / trimesh face colours)."""
     return np.round(label_colors(labels, alpha=True) * 255).astype(np.uint8)
+
+
+def quality_colors(values, lo: float = 0.0, hi: float = 1.0) -> np.ndarray:
+    """RGB in [0, 1] of quality ``values`` (a scaled Jacobian: 1 best) on matplotlib's viridis
+    from ``lo`` (dark) to ``hi`` (yellow); values <= 0 (inverted) get ``INVERTED_COLOR``."""
+    from matplotlib import colormaps
+
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    t = np.clip((v - lo) / max(hi - lo, 1e-300), 0.0, 1.0)
+    out = np.asarray(colormaps["viridis"](t))[:, :3]
+    out[v <= 0] = INVERTED_COLOR
+    return out

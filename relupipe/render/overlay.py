@@ -22,11 +22,13 @@ def _font(size: int):
         return ImageFont.load_default()
 
 
-def annotate(image: np.ndarray, bases, marks: dict[str, bool] | None = None) -> np.ndarray:
+def annotate(image: np.ndarray, bases, marks: dict[str, bool] | None = None, colorbar=None) -> np.ndarray:
     """``image`` (H, 3W, 3) with an axis triad in the lower left corner of each of its panels
     (``bases``: (right, up) screen directions per panel, ``relupipe.render.scene.view_bases``)
     and a legend strip along the bottom: the six label colours (+X .. -Z) and, when ``marks`` says so,
-    the hatched (invalid chart) and red (open boundary) marks."""
+    the hatched (invalid chart) and red (open boundary) marks. ``colorbar``: ``(title, lo, hi,
+    colors)`` (``colors(values) -> RGB in [0, 1]``) draws that scale in the strip instead of the
+    label colours, with the inverted colour's key when ``marks['inverted']``."""
     from PIL import Image, ImageDraw
 
     from relupipe.render.colors import LABEL_COLORS
@@ -56,6 +58,25 @@ def annotate(image: np.ndarray, bases, marks: dict[str, bool] | None = None) -> 
     # legend strip
     x, y0 = 10 * scale, h - strip + 7 * scale
     sw = 18 * scale
+    if colorbar is not None:
+        title, lo, hi, colors = colorbar
+        draw.text((x, y0), f"{title}  {lo:g}", fill=(0, 0, 0), font=font)
+        x += draw.textlength(f"{title}  {lo:g}", font=font) + 6 * scale
+        n_steps = int(240 * scale)
+        rgb = np.round(np.asarray(colors(np.linspace(lo, hi, n_steps) + 1e-12)) * 255).astype(int)
+        for k in range(n_steps):
+            draw.line([(x + k, y0), (x + k, y0 + sw)], fill=tuple(rgb[k]))
+        draw.rectangle([x, y0, x + n_steps, y0 + sw], outline=(0, 0, 0))
+        x += n_steps + 6 * scale
+        draw.text((x, y0), f"{hi:g}", fill=(0, 0, 0), font=font)
+        x += 40 * scale
+        if (marks or {}).get("inverted"):
+            from relupipe.render.colors import INVERTED_COLOR
+
+            col = tuple(int(round(c * 255)) for c in INVERTED_COLOR)
+            draw.rectangle([x, y0, x + sw, y0 + sw], fill=col, outline=(0, 0, 0))
+            draw.text((x + sw + 4 * scale, y0), "inverted", fill=(0, 0, 0), font=font)
+        return np.asarray(canvas)
     for lab, name in enumerate(LABEL_NAMES):
         col = tuple(int(round(c * 255)) for c in LABEL_COLORS[lab])
         draw.rectangle([x, y0, x + sw, y0 + sw], fill=col, outline=(0, 0, 0))

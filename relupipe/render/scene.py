@@ -106,6 +106,37 @@ def scene_arrays(vertices, faces, labels, segments=None, pins=None) -> dict[str,
     }
 
 
+def face_colors(scene: dict) -> np.ndarray:
+    """(F, 3) RGB in [0, 1] of the scene's faces: its ``face_colors`` when given, else the label colours."""
+    from relupipe.render.colors import label_colors
+
+    given = scene.get("face_colors")
+    if given is not None and len(given) == len(scene["faces"]):
+        return np.asarray(given, dtype=np.float64)
+    return label_colors(scene["labels"])
+
+
+def hex_scene(V, H, shade: bool = True) -> dict:
+    """The boundary quads of hex mesh ``(V, H)`` (two triangles each) coloured by their hex's
+    scaled Jacobian (``relupipe.render.colors.quality_colors``), with the quad edges as thin lines
+    (``line_scale``); ``scaled_jacobian`` holds the per-hex values (for the colour bar)."""
+    from relupipe.render.colors import quality_colors
+    from relupipe.volume.hexmesh import hex_boundary_quads, scaled_jacobian
+
+    V = np.asarray(V, dtype=np.float64)
+    H = np.asarray(H, dtype=np.int64)
+    Q, owner = hex_boundary_quads(H, owners=True)
+    sj = scaled_jacobian(V, H)
+    tris = np.concatenate([Q[:, [0, 1, 2]], Q[:, [0, 2, 3]]])
+    edges = np.sort(np.stack([Q, np.roll(Q, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
+    edges = np.unique(edges, axis=0)
+    sc = scene_arrays(V, tris, np.full(len(tris), -1), V[edges])
+    sc["face_colors"] = np.tile(quality_colors(sj[owner]), (2, 1))
+    sc["scaled_jacobian"] = sj
+    sc["line_scale"] = np.array(1.0 / 3.0)  # the grid thinner than chart boundaries
+    return decorate_scene(sc, shade)
+
+
 def decorate_scene(scene: dict, shade: bool = True, invalid=None, open_segments=None) -> dict:
     """``scene`` with the ray caster's optional keys: Lambert ``shade``, per-face ``invalid``
     (hatched) and ``open_segments`` (drawn red); other backends ignore them."""
@@ -182,8 +213,6 @@ def _render_open3d_inprocess(scenes: list[dict], width: int, height: int, line_w
     import open3d as o3d
     from open3d.visualization import rendering
 
-    from relupipe.render.colors import label_colors
-
     r = rendering.OffscreenRenderer(width, height)
     r.scene.set_background([*BACKGROUND, 1.0])
     r.scene.view.set_post_processing(False)
@@ -199,7 +228,7 @@ def _render_open3d_inprocess(scenes: list[dict], width: int, height: int, line_w
         # one triangle soup (per-face colours need vertices per face) holding the pins too:
         # Filament on llvmpipe has hung when several unlit geometries shared the scene
         pts = [V[F].reshape(-1, 3)]
-        cols = [np.repeat(label_colors(sc["labels"]), 3, axis=0)]
+        cols = [np.repeat(face_colors(sc), 3, axis=0)]
         if len(pins):
             ball = o3d.geometry.TriangleMesh.create_sphere(radius=pin_radius * radius, resolution=10)
             bv, bf = np.asarray(ball.vertices), np.asarray(ball.triangles)
@@ -233,7 +262,8 @@ def _worker(npz_path: str, out_prefix: str) -> None:
     """Child-process entry: render the scenes of ``npz_path`` into ``out_prefix<i>.npy``."""
     data = np.load(npz_path, allow_pickle=False)
     n = int(data["n_scenes"])
-    scenes = [{k: data[f"{i}_{k}"] for k in ("vertices", "faces", "labels", "segments", "pins")} for i in range(n)]
+    scenes = [{k: data[f"{i}_{k}"] for k in ("vertices", "faces", "labels", "segments", "pins", "face_colors")
+               if f"{i}_{k}" in data} for i in range(n)]
     imgs = _render_open3d_inprocess(scenes, int(data["width"]), int(data["height"]),
                                     float(data["line_width"]), float(data["pin_radius"]))
     for i, img in enumerate(imgs):
@@ -356,14 +386,12 @@ def render_raycast(scenes: list[dict], width: int = 600, height: int = 600, line
     hatched with dark diagonal stripes), ``open_segments`` (drawn in ``OPEN_COLOR``)."""
     import open3d as o3d
 
-    from relupipe.render.colors import label_colors
-
     bg = np.round(np.asarray(BACKGROUND) * 255).astype(np.uint8)
     pin_c = np.round(np.asarray(PIN_COLOR) * 255).astype(np.uint8)
     out = []
     for sc in scenes:
         V, F, segs, pins = sc["vertices"], sc["faces"], sc["segments"], sc["pins"]
-        colors = np.round(label_colors(sc["labels"]) * 255).astype(np.uint8)
+        colors = np.round(face_colors(sc) * 255).astype(np.uint8)
         _, _, _, radius = _camera(V, VIEW_DIRECTIONS[0], fov)
         scene = o3d.t.geometry.RaycastingScene()
         mesh_id = scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)),
@@ -402,7 +430,8 @@ def render_raycast(scenes: list[dict], width: int = 600, height: int = 600, line
                 img[mark] = np.round(img[mark] * 0.3).astype(np.uint8)
             on_pin = np.isfinite(t_hit) & (gid != mesh_id)
             depth = np.where(np.isfinite(t_hit), t_hit, np.inf)
-            _draw_segments(img, depth, segs, eye, basis, width, height, line_width)
+            _draw_segments(img, depth, segs, eye, basis, width, height,
+                           line_width * float(np.asarray(sc.get("line_scale", 1.0))))
             open_segs = np.asarray(sc.get("open_segments", np.zeros((0, 2, 3))), dtype=np.float64).reshape(-1, 2, 3)
             _draw_segments(img, depth, open_segs, eye, basis, width, height, line_width * 1.5, color=OPEN_COLOR)
             img[on_pin] = pin_c  # pins above the lines
@@ -423,15 +452,13 @@ def render_matplotlib(scenes: list[dict], width: int = 600, height: int = 600, l
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
-    from relupipe.render.colors import label_colors
-
     dpi = 100
     out = []
     for sc in scenes:
         V, F = sc["vertices"], sc["faces"]
         fig = plt.figure(figsize=(3 * width / dpi, height / dpi), dpi=dpi)
         fig.patch.set_facecolor(BACKGROUND)
-        colors = label_colors(sc["labels"])
+        colors = face_colors(sc)
         lo, hi = V.min(0), V.max(0)
         center, ext = 0.5 * (lo + hi), (hi - lo)
         half = 0.5 * float(np.max(ext)) or 1.0

@@ -62,12 +62,16 @@ def scaled_jacobian(V: np.ndarray, H: np.ndarray) -> np.ndarray:
     return corner_jacobians(V, H).min(axis=1)
 
 
-def hex_boundary_quads(H: np.ndarray) -> np.ndarray:
-    """Quads used by one hex only, outward for positive hexes."""
+def hex_boundary_quads(H: np.ndarray, owners: bool = False):
+    """Quads used by one hex only, outward for positive hexes (and, with ``owners``, the index
+    of the hex each belongs to)."""
     Q = H[:, HEX_FACES].reshape(-1, 4)
     key = np.sort(Q, axis=1)
     _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return Q[cnt[inv.reshape(-1)] == 1]
+    once = cnt[inv.reshape(-1)] == 1
+    if owners:
+        return Q[once], np.flatnonzero(once) // len(HEX_FACES)
+    return Q[once]
 
 
 def quads_volume(V: np.ndarray, Q: np.ndarray) -> float:
