@@ -48,7 +48,11 @@ CASES = {
 class NaiveThesisObjective:
     """A straightforward vectorized torch version of the thesis's 3D objective, for comparison on
     the same machine at the same time: explicit (E, P, 3) crossing points with raw weights, all
-    C(C,3) triples on every face, einsum moments, eigh normals; 4-sample area balance; smoothness."""
+    C(C,3) triples on every face (``triples``; without them the edge crossings alone, the plain
+    chapter-4 loss), einsum moments, eigh normals; 4-sample area balance; smoothness."""
+
+    def __init__(self, triples: bool = True):
+        self.triples = triples
 
     def setup(self, ctx):
         import torch
@@ -76,6 +80,17 @@ class NaiveThesisObjective:
         al = da.abs() / (da.abs() + db.abs() + 1e-8)
         p = V[E[:, 0]][:, None] + al[..., None] * (V[E[:, 1]] - V[E[:, 0]])[:, None]  # (E, P, 3)
         fv = f[F]
+        if not self.triples:
+            W = w.sum(0)
+            mu = torch.einsum("ep,epk->pk", w, p) / (W[:, None] + 1e-8)
+            cov = torch.einsum("ep,epk,epl->pkl", w, p - mu[None], p - mu[None]) / (W[:, None, None] + 1e-8)
+            n = torch.linalg.eigh(cov.detach())[1][..., 0]
+            r = ((p - mu[None]) * n[None]).sum(-1)
+            total = ((w * r * r).sum(0) / (W + 1e-8)).sum()
+            fs = torch.einsum("sk,mkc->msc", self.B, fv)
+            pr = (torch.softmax(beta * fs, -1).mean(1) * mt.face_areas[:, None]).sum(0) / mt.face_areas.sum()
+            dd = f[E[:, 0]] - f[E[:, 1]]
+            return total + (pr - 1 / 6).abs().sum() + 0.01 * (dd * dd).sum()
         c0, c1, c2 = self.trip.T
         h1, h2 = fv[:, :, c0] - fv[:, :, c1], fv[:, :, c0] - fv[:, :, c2]
         A1, B1, X1 = h1[:, 0] - h1[:, 2], h1[:, 1] - h1[:, 2], -h1[:, 2]

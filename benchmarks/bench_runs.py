@@ -5,6 +5,9 @@
 
 Each sample is a fresh subprocess (imports included in ``wall s``):
 
+* ``naive_edges``: the same loop without the triple points (the plain chapter-4 loss: softmax
+  area balance at 4 samples, edge smoothness, per-pair edge crossings with a covariance plane
+  fit, AdamW): the baseline the ratios are taken against when it runs;
 * ``naive``: 100 AdamW steps of a plain vectorized torch version of the thesis's chapter-4
   objective (``bench_losses.NaiveThesisObjective``: per-pair edge crossings with raw weights, all
   C(C,3) triple points, weighted covariance plane fit by ``eigh``, softmax area balance at 4
@@ -21,7 +24,7 @@ convergence checks included; for polycube the sum over best_of's candidates' opt
 ``ms/it`` its ``ms_per_iteration`` (for polycube the kept candidate's, when it optimized), ``run s`` the
 pipeline's ``timing_s.total``. The table gives medians of ``--runs`` samples, the cases
 interleaved (naive, then each case, repeated) so that a changing load shifts them alike, and
-ratios against the naive loop's median: ``loop / naive100`` (the whole optimization against the
+ratios against the baseline's median (``naive_edges`` when it runs, else ``naive``): ``loop / naive100`` (the whole optimization against the
 naive loop's 100 steps) and ``it / naive`` (cost per iteration). On a shared machine, quote
 these ratios and say the load (the 1-minute load average is printed with each sample).
 """
@@ -43,7 +46,7 @@ MESHES = ROOT.parent / "shared" / "meshes"
 DEFAULT_MESHES = ["org_spot.obj", "cad_fandisk.obj", "org_bunny.off"]
 
 
-def naive_loop(iterations: int, threads: int | None) -> dict:
+def naive_loop(iterations: int, threads: int | None, triples: bool = True) -> dict:
     """The naive thesis loop on sphere.yaml's mesh, pins and thesis start; seconds of its steps."""
     import numpy as np
     import torch
@@ -72,7 +75,7 @@ def naive_loop(iterations: int, threads: int | None) -> dict:
     torch.manual_seed(0)
     mt = MeshTensors(mesh, "cpu", torch.float32)
     ctx = LossContext(mesh=mt, beta=oc.beta_start, progress=0.0, step=0, pins=pins, extras={})
-    loss = NaiveThesisObjective()
+    loss = NaiveThesisObjective(triples=triples)
     loss.setup(ctx)
     field = torch.nn.Parameter(torch.tensor(f0, dtype=torch.float32))
     pin_idx = torch.as_tensor(pins.vertices)
@@ -147,8 +150,8 @@ def case_args(case: str) -> list[str]:
 
 
 def run_one(case: str, threads: int | None) -> dict:
-    if case == "naive":
-        cmd = [sys.executable, __file__, "--one", "naive"] + (["--threads", str(threads)] if threads else [])
+    if case in ("naive", "naive_edges"):
+        cmd = [sys.executable, __file__, "--one", case] + (["--threads", str(threads)] if threads else [])
         t0 = time.perf_counter()
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=_env(threads))
         if res.returncode != 0:
@@ -164,8 +167,8 @@ def main() -> None:
     global MESHES
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3, help="samples per case (medians)")
-    ap.add_argument("--cases", nargs="+", default=["naive", "sphere_thesis", "sphere", "polycube"],
-                    help="naive, sphere_thesis, sphere, polycube (each of --meshes)")
+    ap.add_argument("--cases", nargs="+", default=["naive_edges", "naive", "sphere_thesis", "sphere", "polycube"],
+                    help="naive_edges, naive, sphere_thesis, sphere, polycube (each of --meshes)")
     ap.add_argument("--meshes", nargs="+", default=DEFAULT_MESHES, help="shared meshes for polycube")
     ap.add_argument("--mesh-dir", default=None, help=f"folder of the shared meshes (default {MESHES})")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -175,8 +178,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.mesh_dir:
         MESHES = Path(args.mesh_dir)
-    if args.one == "naive":
-        print(json.dumps(naive_loop(args.iterations, args.threads)))
+    if args.one in ("naive", "naive_edges"):
+        print(json.dumps(naive_loop(args.iterations, args.threads, triples=args.one == "naive")))
         return
     cases = []
     for c in args.cases:
@@ -187,8 +190,9 @@ def main() -> None:
             cases += [f"polycube:{m}" for m in args.meshes]
         else:
             cases.append(c)
-    if "naive" not in cases:
-        cases.insert(0, "naive")
+    if "naive" not in cases and "naive_edges" not in cases:
+        cases.insert(0, "naive_edges")
+    base = "naive_edges" if "naive_edges" in cases else "naive"
     samples: dict[str, list[dict]] = {c: [] for c in cases}
     for k in range(args.runs):
         for c in cases:
@@ -204,9 +208,10 @@ def main() -> None:
             print(f"  run {k + 1} {c:34s} wall {r['wall_s']:7.1f} s  loop {r['loop_s']:7.2f} s  "
                   f"{r['iterations']:5d} it  {r['ms_it']:8.1f} ms/it  load {load:.1f}{extra}", file=sys.stderr)
     med = lambda c, key: statistics.median(s[key] for s in samples[c]) if samples[c] else float("nan")  # noqa: E731
-    naive_loop_s, naive_it = med("naive", "loop_s"), med("naive", "ms_it")
-    print(f"\n{'case':34s} {'n':>2s} {'wall s':>8s} {'run s':>8s} {'loop s':>8s} {'iters':>6s} {'ms/it':>8s} "
-          f"{'loop/naive100':>13s} {'it/naive':>8s}")
+    naive_loop_s, naive_it = med(base, "loop_s"), med(base, "ms_it")
+    print(f"\nratios against {base}")
+    print(f"{'case':34s} {'n':>2s} {'wall s':>8s} {'run s':>8s} {'loop s':>8s} {'iters':>6s} {'ms/it':>8s} "
+          f"{'loop/base100':>13s} {'it/base':>8s}")
     rows = []
     for c in cases:
         if not samples[c]:

@@ -325,8 +325,11 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         P, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 3 * max_outer,
                           2 * max_iter, deadline)
         en = _Energy(P, ~mask, F, labels, G, weight, theta)
+        before = info["inverted"]
         info["inverted"] = int((en.det(P[~mask]) <= 0).sum())
         info["evaluations"] += li["evaluations"]
+        if len(faces) == len(F) and info["inverted"] >= before:
+            break  # the whole mesh again, with no gain: more rings cannot help
         rings *= 2
     info["local_rounds"] = local_rounds
     info["seconds"] = time.perf_counter() - t0
