@@ -311,7 +311,7 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     # phase 3: faces still inverted are untangled locally, on a few rings around them only (the
     # same energy on a small problem: many more iterations for the same time)
     rings = 3
-    local_rounds = 0
+    local_rounds = stalled = 0
     while info["inverted"] and time.perf_counter() < deadline and local_rounds < 12:
         local_rounds += 1
         en = _Energy(P, ~mask, F, labels, G, weight, theta)
@@ -328,8 +328,9 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         before = info["inverted"]
         info["inverted"] = int((en.det(P[~mask]) <= 0).sum())
         info["evaluations"] += li["evaluations"]
-        if len(faces) == len(F) and info["inverted"] >= before:
-            break  # the whole mesh again, with no gain: more rings cannot help
+        stalled = stalled + 1 if info["inverted"] >= before else 0
+        if stalled >= 2 or (len(faces) == len(F) and stalled):
+            break  # two rounds (or the whole mesh) without fewer inverted faces: more rings do not help
         rings *= 2
     info["local_rounds"] = local_rounds
     info["seconds"] = time.perf_counter() - t0
