@@ -33,6 +33,24 @@ def labels_state(mesh, labels, tmp_path, **cut) -> State:
     return state
 
 
+def test_chart_planes_make_every_sphere_boundary_planar_up_to_its_corners(sphere, tmp_path):
+    """One linear function per chart: the sphere's six charts meet on exact planes (only the
+    cut's snapping left), which per-boundary planes cannot give at the corners."""
+    import trimesh
+
+    fine = Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=4))
+    state = labels_state(fine, normal_labels(fine), tmp_path, snap=0.001, snap_value=0.01)
+    state.current_stage = "straighten"
+    Straighten(name="straighten").run(state)
+    report = state.metrics["straighten"]
+    assert report["method"] == "chart planes"
+    cut = state.cut_mesh
+    after = labeling_metrics(cut, cut.face_attributes["label"])
+    assert after["valid"] and (after["n_charts"], after["n_boundaries"]) == (6, 12)
+    assert after["planarity_rms_mean"] < 1e-4  # of the diagonal; per-boundary planes: ~1e-3
+    assert report["planarity_after"] == pytest.approx(after["planarity_rms_mean"])
+
+
 def test_zig_zag_boundaries_become_planar_and_the_labeling_stays_valid(sphere, tmp_path):
     labels = normal_labels(sphere)
     state = labels_state(sphere, labels, tmp_path, snap=0.001, snap_value=0.01)

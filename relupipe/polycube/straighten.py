@@ -314,9 +314,152 @@ def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | Non
         return grow(kept, more[len(more) // 2:])
 
     chosen = grow([], chosen)
-    report.update(cuts=n_cuts, straightened=len(chosen))
+    report.update(cuts=n_cuts, straightened=len(chosen), method="boundary planes")
+    best = (m0["planarity_rms_mean"], m0["fidelity"])
     if last is not None:
         f, res, graph = last
         m1 = labeling_metrics(res.mesh, res.mesh.face_attributes["label"], graph)
         report.update(fidelity_after=m1["fidelity"], planarity_after=m1["planarity_rms_mean"])
+        best = (m1["planarity_rms_mean"], m1["fidelity"])
+    # one linear function per chart: planar up to the corners (kept when it is valid, keeps the
+    # charts, beats the per-boundary planes and pays the same fidelity per planarity)
+    graph_in = chart_graph(mesh, labels)
+    for r in sorted({rings, rings + 1, 2 * rings}):
+        planes = chart_plane_field(mesh, labels, graph_in, field, r)
+        if planes is None:
+            continue
+        f2, band_faces = planes
+        where = np.zeros(mesh.n_faces, dtype=bool)
+        where[band_faces] = True
+        res = cut_by_field(mesh, f2, **options) if has_field else cut_where(mesh, f2, labels, where, options)[0]
+        n_cuts += 1
+        graph = chart_graph(res.mesh, res.mesh.face_attributes["label"])
+        if not (graph.valid and res.nonconforming_edges == 0 and len(graph.chart_label) == len(graph0.chart_label)
+                and len(graph.boundaries) == len(graph0.boundaries)):
+            continue
+        m2 = labeling_metrics(res.mesh, res.mesh.face_attributes["label"], graph)
+        gain = m0["planarity_rms_mean"] - m2["planarity_rms_mean"]
+        cost = m0["fidelity"] - m2["fidelity"]
+        if m2["planarity_rms_mean"] < best[0] and gain > 0 and cost <= max_cost * gain:
+            last = (f2, res, graph)
+            best = (m2["planarity_rms_mean"], m2["fidelity"])
+            report.update(method="chart planes", chart_plane_rings=r, fidelity_after=m2["fidelity"],
+                          planarity_after=m2["planarity_rms_mean"])
+    report["cuts"] = n_cuts
     return report, last
+
+
+# ----------------------------------------------------------------------------------------------
+# one linear function per chart: every boundary planar up to its corners
+# ----------------------------------------------------------------------------------------------
+def chart_linear_functions(mesh, graph, near, rings: int) -> np.ndarray:
+    """(K, 4) one linear function ``f_c(x) = a_c . x + b_c`` per chart, fitted by least squares
+    so that across every boundary between charts A and B the difference ``f_A - f_B`` is the
+    signed distance to the boundary's least-squares plane at the vertices near both (``near``:
+    (N, K) bool). Boundaries are then the planes ``f_A = f_B``, and three of them meet where
+    three functions are equal: planar up to their corners, where per-boundary planes cannot
+    agree. A tiny ridge term fixes the gauge (a linear function added to every chart)."""
+    from scipy.sparse import coo_matrix, diags
+    from scipy.sparse.linalg import spsolve
+
+    V = mesh.vertices
+    B = graph.boundaries
+    K = graph.n_charts
+    rows, cols, vals, rhs = [], [], [], []
+    r = 0
+    for b in range(len(B)):
+        vb = B.vertices[B.offsets[b]:B.offsets[b + 1]]
+        if len(vb) < 3 or B.axis[b] < 0:
+            continue
+        ca, cb = (int(c) for c in B.charts[b])
+        p = V[vb]
+        centre = p.mean(axis=0)
+        n = np.linalg.eigh((p - centre).T @ (p - centre))[1][:, 0]
+        both = np.flatnonzero(near[:, ca] & near[:, cb])
+        only_a = np.flatnonzero(near[:, ca] & ~near[:, cb])  # orient n towards A, where f_A wins
+        if len(only_a) and np.mean((V[only_a] - centre) @ n) < 0:
+            n = -n
+        x = V[both]
+        k = len(both)
+        rr = r + np.arange(k)
+        # (a_A - a_B) . x + (b_A - b_B) = n . (x - centre)
+        for j in range(3):
+            rows += [rr, rr]
+            cols += [np.full(k, 4 * ca + j), np.full(k, 4 * cb + j)]
+            vals += [x[:, j], -x[:, j]]
+        rows += [rr, rr]
+        cols += [np.full(k, 4 * ca + 3), np.full(k, 4 * cb + 3)]
+        vals += [np.ones(k), -np.ones(k)]
+        rhs.append((x - centre) @ n)
+        r += k
+    if not r:
+        return np.zeros((K, 4))
+    A = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r, 4 * K)).tocsr()
+    y = np.concatenate(rhs)
+    N = (A.T @ A).tocsc()
+    ridge = 1e-9 * max(float(N.diagonal().max()), 1e-300)
+    z = spsolve(N + diags(np.full(4 * K, ridge)), A.T @ y)
+    return z.reshape(K, 4)
+
+
+def chart_plane_field(mesh, labels: np.ndarray, graph, field: np.ndarray, rings: int):
+    """``field`` with the vertices within ``rings`` rings of a boundary set to the chart linear
+    functions (``chart_linear_functions``) of the charts near them, shifted per vertex so the top
+    one is 0 and scaled by ``rings`` mean edges (clipped at -1): the differences between
+    channels, hence the cut, are the functions' own. Returns ``(field, band faces)``, or None when
+    a band vertex on the rim would change label (the planes leave the band)."""
+    import scipy.sparse as sp
+
+    from relupipe.mesh.graph import ring_grow
+
+    F = mesh.faces
+    N, M, K = mesh.n_vertices, mesh.n_faces, graph.n_charts
+    fc = graph.face_chart
+    inc = sp.coo_matrix((np.ones(3 * M), (F.ravel(), np.repeat(np.arange(M), 3))), shape=(N, M)).tocsr()
+    touch = (inc @ sp.coo_matrix((np.ones(M), (np.arange(M), fc)), shape=(M, K)).tocsr()) > 0
+    n_touch = np.asarray(touch.sum(axis=1)).ravel()
+    on_boundary = n_touch >= 2
+    seeds = np.flatnonzero(on_boundary[F].any(axis=1))
+    band_faces = ring_grow(mesh, seeds, np.ones(M, dtype=bool), rings)
+    in_band = np.zeros(N, dtype=bool)
+    in_band[F[band_faces].ravel()] = True
+    # charts near a vertex: those of the faces within ``rings`` rings of it
+    adj = (inc @ inc.T) > 0
+    near = touch.copy()
+    for _ in range(rings - 1):
+        near = (adj @ near) > 0
+    near = np.asarray(near.todense()) & in_band[:, None]
+    # and only charts that share a boundary with every chart the vertex touches (or touch it):
+    # a linear function carried past its neighbours would win islands there
+    pairs = np.asarray(graph.boundaries.charts, dtype=np.int64).reshape(-1, 2)
+    nb = np.eye(K, dtype=bool)
+    nb[pairs[:, 0], pairs[:, 1]] = nb[pairs[:, 1], pairs[:, 0]] = True
+    t = np.asarray(touch.todense())
+    ok = (t.astype(np.int64) @ (~nb).astype(np.int64)) == 0  # (N, K): no touched chart is not a neighbour
+    near &= ok | t
+    lin = chart_linear_functions(mesh, graph, near, rings)
+    V = mesh.vertices
+    vals = np.where(near, V @ lin[:, :3].T + lin[:, 3][None], -np.inf)  # (N, K)
+    chan = np.full((N, 6), -np.inf)
+    lab = np.asarray(graph.chart_label, dtype=np.int64)
+    for L in range(6):
+        cs = np.flatnonzero(lab == L)
+        if len(cs):
+            chan[:, L] = vals[:, cs].max(axis=1)
+    top = chan.max(axis=1, keepdims=True)
+    g = np.clip((chan - np.where(np.isfinite(top), top, 0.0)) / (rings * mesh.mean_edge_length), -1.0, 0.0)
+    g[~np.isfinite(g)] = -1.0
+    # rim: band vertices on faces outside the band keep their own (single) chart's label
+    outside = np.ones(M, dtype=bool)
+    outside[band_faces] = False
+    rim = np.zeros(N, dtype=bool)
+    rim[F[outside].ravel()] = True
+    rim &= in_band
+    own = np.full(N, -1)
+    own[F.ravel()] = np.repeat(np.asarray(labels, dtype=np.int64), 3)
+    rv = np.flatnonzero(rim & (n_touch == 1))
+    if len(rv) and (np.argmax(g[rv], axis=1) != own[rv]).any():
+        return None
+    out = np.asarray(field, dtype=np.float64).copy()
+    out[in_band] = g[in_band]
+    return out, band_faces
