@@ -8,6 +8,8 @@ description: >
   0.005 of 1/6 (metrics: optimize.iterations, optimize.evaluation). For the thesis's start use
   --set optimize.initializer=thesis. Swap the contour term by changing its 'type' (see
   sphere_plane_offsets.yaml, sphere_adjacency_direction.yaml, sphere_contour_compact.yaml).
+  Then the field's argmax boundaries cut the mesh (straight inside triangles), the charts are
+  measured, rendered (render_labels.png) and the cut mesh written with its labels (surface.ply).
 stages:
   - type: icosphere
     vertices: 5000
@@ -27,3 +29,8 @@ stages:
       - {type: contour, weight: 1.0, ramp: 0.2}
       - {type: area_balance, weight: 1.0, ramp: 0.2}
       - {type: smoothness, weight: 0.01}
+  # the field's exact argmax boundaries, the charts, pictures and the labelled mesh
+  - type: boundaries
+  - type: charts
+  - type: render
+  - type: export

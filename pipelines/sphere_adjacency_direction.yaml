@@ -27,3 +27,8 @@ stages:
       - {type: adjacency_direction, weight: 1.0, ramp: 0.2}   # the one line that differs from sphere.yaml
       - {type: area_balance, weight: 1.0, ramp: 0.2}
       - {type: smoothness, weight: 0.01}
+  # the field's exact argmax boundaries, the charts, pictures and the labelled mesh
+  - type: boundaries
+  - type: charts
+  - type: render
+  - type: export

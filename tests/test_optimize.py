@@ -95,17 +95,23 @@ def test_swap_contour_loss_by_yaml(contour, tmp_path):
 def test_shipped_sphere_pipelines_validate(name):
     pipeline, problems = read_spec(PIPELINES / f"{name}.yaml")
     assert not problems
-    assert [e.type for e in pipeline.stages] == ["icosphere", "pins", "optimize"]
+    assert [e.type for e in pipeline.stages] == ["icosphere", "pins", "optimize", "boundaries", "charts", "render",
+                                                 "export"]
 
 
 def test_sphere_six_connected_charts_equal_areas(tmp_path):
     pipeline, problems = read_spec(PIPELINES / "sphere.yaml", overrides=[("icosphere.subdivisions", 3), ("optimize.threads", 1)])
     assert not problems
-    m = json.loads((run(pipeline, tmp_path) / "metrics.json").read_text())["optimize"]
+    out = run(pipeline, tmp_path)
+    metrics = json.loads((out / "metrics.json").read_text())
+    m = metrics["optimize"]
     ev = m["evaluation"]
     assert ev["all_regions_connected"] and set(ev["components"].values()) == {1}
     assert ev["max_area_deviation"] <= 0.005
     assert m["iterations"] <= 1000 and m["stop_reason"] == "converged"
+    # the mesh and a picture of the field's charts, as a user opens them
+    assert metrics["charts"]["valid"] and metrics["charts"]["n_charts"] == 6
+    assert {"surface.ply", "render_labels.png", "labels.txt", "cut.ply"} <= {p.name for p in out.iterdir()}
 
 
 def test_thesis_init_reaches_six_charts_on_small_sphere(tmp_path):
