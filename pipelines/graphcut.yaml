@@ -5,7 +5,7 @@ description: >
   two expansion sweeps) on the cleaned input mesh, then its charts, validity and polycube.
   Boundaries follow mesh edges (they zig-zag), which is what the field pipelines improve on.
 vars:
-  input: samples/lblock.obj
+  input: ../samples/lblock.obj
 stages:
   - type: load
     path: ${input}

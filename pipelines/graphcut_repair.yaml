@@ -7,7 +7,7 @@ description: >
   then charts, polycube, renders and exports. The fast, valid baseline (16/16 valid on the
   shared meshes, at most 4.1 s each) that polycube.yaml refines.
 vars:
-  input: samples/lblock.obj
+  input: ../samples/lblock.obj
 stages:
   - type: load
     path: ${input}

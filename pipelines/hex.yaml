@@ -8,7 +8,7 @@ description: >
   vertices projected onto the surface, smoothed without inverting a hex; writes hex.mesh
   (Medit Hexahedra, as HexaLab opens it), hex.vtk and volume_map.vtk.
 vars:
-  input: samples/lblock.obj
+  input: ../samples/lblock.obj
 stages:
   - type: load
     path: ${input}

@@ -19,7 +19,7 @@ description: >
   gained and the labeling stays valid.
   Every option is scale-free (bbox diagonal, edge-weight sums), none is tuned per mesh.
 vars:
-  input: samples/lblock.obj
+  input: ../samples/lblock.obj
 stages:
   - type: load
     path: ${input}

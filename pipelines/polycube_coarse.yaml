@@ -14,7 +14,7 @@ description: >
   2-2.5x cheaper than a fine one at these sizes (overheads), so 200 + 30 iterations cost about 1.3x
   polycube.yaml's 100 (single-thread loop time): it pays for long optimizations on large meshes, not for this short refinement.
 vars:
-  input: samples/lblock.obj
+  input: ../samples/lblock.obj
 stages:
   - type: load
     path: ${input}

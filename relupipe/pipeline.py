@@ -3,7 +3,7 @@
 A spec is a YAML mapping::
 
     name: polycube
-    vars: {input: samples/lblock.obj}
+    vars: {input: ../samples/lblock.obj}   # input paths in the file: from its folder
     stages:
       - type: load            # registered name, or package.module:Class
         path: ${input}
@@ -30,7 +30,7 @@ from pydantic import ValidationError
 from . import registry
 from .atomic import write_json
 from .errors import PipelineError, RelupipeError, StageError, did_you_mean
-from .stage import Stage, name_problem
+from .stage import Stage, input_fields, name_problem
 from .state import State
 
 # ---------------------------------------------------------------------------------------
@@ -245,6 +245,11 @@ class StageEntry:
     cls: type[Stage] | None = None
     config: Any = None
     enabled: bool = True  # the reserved option ``enabled: false`` keeps a stage in the spec but skips it
+    #: the pipeline file's folder: relative ``InputPath`` options written in the file are read from there
+    base_dir: str | None = None
+    #: options whose value is a path as given, not read from ``base_dir``: set by ``--set``, or the whole
+    #: value a ``${VAR}`` from the command line (``--var``, ``--input``) or the file's own ``${input}``
+    as_given: set[str] = dc_field(default_factory=set)
 
     def build(self) -> Stage:
         return self.cls(self.config, name=self.name)
@@ -319,6 +324,9 @@ def parse_spec(
     spec_vars = doc.get("vars") or {}
     if not isinstance(spec_vars, dict):
         raise PipelineError("'vars' must be a mapping", file=file, line=lines.get("vars"))
+    base_dir = os.path.dirname(file) if file else None
+    if isinstance(spec_vars.get("input"), str):  # the file's input mesh: relative to the file's folder
+        spec_vars = {**spec_vars, "input": relative_to(base_dir, spec_vars["input"])}
     all_vars = {**spec_vars, **(variables or {})}
     stages_doc = doc.get("stages")
     if not isinstance(stages_doc, list) or not stages_doc:
@@ -328,7 +336,8 @@ def parse_spec(
                             line=getattr(stages_doc[MAX_STAGES], "line", None) or lines.get("stages"))
 
     entries, problems = stage_entries(stages_doc, file, overrides, variables=all_vars,
-                                      line=lines.get("stages", 1))
+                                      line=lines.get("stages", 1), base_dir=base_dir,
+                                      as_given_vars=set(variables or {}) | {"input"})
     initial = set(INITIAL_STATE) | ({"input_path"} if all_vars.get("input") else set())
     problems += check_dataflow(entries, initial, file)[0]
     if doc.get("name") is not None:
@@ -344,12 +353,26 @@ def parse_spec(
     return pipeline, problems
 
 
+def relative_to(base_dir: str | None, value: str) -> str:
+    """``value`` (a path) read from ``base_dir`` when it is relative: ``base_dir/value``, made
+    shorter (``pipelines/../samples`` -> ``samples``) where that names the same file."""
+    if not value or not base_dir or os.path.isabs(value):
+        return value
+    joined = os.path.join(base_dir, value)
+    short = os.path.normpath(joined)
+    return short if os.path.realpath(short) == os.path.realpath(joined) else joined
+
+
 def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[str, Any]] | None = None, *,
                   variables: dict[str, Any] | None = None, line: int | None = None,
+                  base_dir: str | None = None, as_given_vars: set[str] | frozenset = frozenset(),
                   ) -> tuple[list[StageEntry], list[RelupipeError]]:
     """Resolve and validate a list of stage mappings (``{type, name?, options...}``): a spec's
     ``stages`` (``${VAR}`` replaced from ``variables``), or the chains of a stage that runs
-    stages; ``overrides`` as ``--set``. Returns the entries and every problem found."""
+    stages; ``overrides`` as ``--set``. Relative ``InputPath`` options are read from ``base_dir``
+    (the pipeline file's folder) unless set by ``--set`` or their whole value is a ``${VAR}`` of
+    ``as_given_vars`` (the command line's, and ``input``, which ``parse_spec`` already read from
+    the file's folder). Returns the entries and every problem found."""
     problems: list[RelupipeError] = []
     entries: list[StageEntry] = []
     budget = _Budget()
@@ -358,6 +381,8 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
         if not isinstance(raw, dict) or "type" not in raw:
             problems.append(PipelineError(f"stage #{i + 1} must be a mapping with a 'type'", file=file, line=at))
             continue
+        as_given = {k for k, v in raw.items() if isinstance(v, str) and _VAR.fullmatch(v)
+                    and _VAR.fullmatch(v).group(1) in as_given_vars}
         if variables is not None:
             try:
                 raw = substitute(raw, variables, file, at, budget)
@@ -367,7 +392,8 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
         opts = {k: v for k, v in raw.items() if k not in ("type", "name")}
         entries.append(StageEntry(
             index=i, type=str(raw["type"]), name=str(raw.get("name") or raw["type"]), options=opts,
-            line=at, option_lines=dict(getattr(raw, "lines", {})),
+            line=at, option_lines=dict(getattr(raw, "lines", {})), base_dir=base_dir,
+            as_given=as_given,
         ))
     for key, value in overrides or []:
         try:
@@ -605,6 +631,7 @@ def _apply_override(entries: list[StageEntry], key: str, value: Any) -> None:
         raise PipelineError(f"--set {key}: {len(matches)} stages are named '{target}'; use {target}#1, {target}#2, ...")
     entry = matches[0]
     _set_option(entry.options, option, value, key, stage=entry.name)
+    entry.as_given.add(option.split(".")[0])  # a command-line path: from the working directory
 
 
 def _set_option(options: dict, option: str, value: Any, key: str, *, stage: str,
@@ -653,6 +680,10 @@ def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
                                  loc_line=lambda loc: nested_line(entry.options, loc,
                                                                   entry.option_lines.get(loc[0], entry.line)))
                 for err in exc.errors()]
+    for name in input_fields(cls.Config):  # input files written in the pipeline: from its folder
+        value = getattr(entry.config, name)
+        if isinstance(value, str) and value and name not in entry.as_given:
+            setattr(entry.config, name, relative_to(entry.base_dir, value))
     return []
 
 

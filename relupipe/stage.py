@@ -116,6 +116,39 @@ def OutputName(*suffixes: str, allow_empty: bool = True):  # noqa: N802 - used a
 RESERVED_FILES = ("run.json", "metrics.json")
 
 
+class _InputFile:
+    """The mark ``InputPath`` puts on an option's type."""
+
+    def __repr__(self) -> str:
+        return "InputPath"
+
+
+INPUT_FILE = _InputFile()
+
+
+def InputPath():  # noqa: N802 - used as a type
+    """The type of an option naming a file the stage reads (``path: InputPath() | None``).
+
+    The engine resolves a relative value written in the pipeline file against the file's
+    folder (one given on the command line, ``--set`` or a ``${VAR}`` from ``--var`` /
+    ``--input``, stays relative to the working directory) and checks, when the pipeline is
+    validated, that the file exists; an empty value stands for the pipeline's ``${input}``.
+    """
+    return Annotated[str, INPUT_FILE]
+
+
+def input_fields(config_cls: type[BaseModel]) -> list[str]:
+    """The options of ``config_cls`` typed ``InputPath`` (alone or in a union, ``| None``)."""
+    from typing import get_args
+
+    def marked(ann) -> bool:
+        return any(m is INPUT_FILE for m in getattr(ann, "__metadata__", ())) or any(
+            marked(a) for a in get_args(ann))
+
+    return [name for name, info in config_cls.model_fields.items()
+            if any(m is INPUT_FILE for m in info.metadata) or marked(info.annotation)]
+
+
 # ---------------------------------------------------------------------------------------
 # Components named inside a stage's options (losses, initializers)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import textwrap
 
@@ -10,13 +11,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from conftest import PIPELINES, ROOT, shared_mesh
+from conftest import PIPELINES, ROOT, SAMPLES, shared_mesh
 from relupipe.cli import main
 
 
 @pytest.fixture
 def runner(monkeypatch):
-    monkeypatch.chdir(ROOT)  # pipelines name samples/ relative to the repository root
+    monkeypatch.chdir(ROOT)  # command-line paths (samples/...) are relative to the repository root
     return CliRunner()
 
 
@@ -46,8 +47,10 @@ def assert_one_line_error(result, *needles):
     return lines[0]
 
 
-PREP = """
-vars: {input: samples/lblock.obj}
+LBLOCK = SAMPLES / "lblock.obj"  # pipelines written in tmp_path name it whole (theirs would be read from tmp_path)
+
+PREP = f"""
+vars: {{input: {LBLOCK}}}
 stages:
   - type: load
   - type: clean
@@ -133,8 +136,8 @@ def test_run_prep_pipeline(runner, tmp_path):
 
 def test_run_volume_mesh_with_input_and_set(runner, tmp_path):
     out = tmp_path / "runs"
-    spec = write(tmp_path / "p.yaml", """
-        vars: {input: samples/lblock.obj}
+    spec = write(tmp_path / "p.yaml", f"""
+        vars: {{input: {LBLOCK}}}
         stages:
           - type: load
           - type: remesh
@@ -167,12 +170,60 @@ def test_icosphere_pipeline(runner, tmp_path):
     assert m["input"]["vertices"] == 2562 and m["subdivide"]["faces"] == [5120, 20480]
 
 
+def test_pipeline_paths_are_read_from_the_pipeline_folder(runner, tmp_path, monkeypatch):
+    """A path written in the pipeline (vars.input, load's path, a ${VAR} of the file) is read from the
+    file's folder; --input, --set and --var paths from the working directory."""
+    import shutil
+
+    from relupipe.pipeline import read_spec
+
+    (tmp_path / "pipes").mkdir()
+    (tmp_path / "meshes").mkdir()
+    work = tmp_path / "work" / "sub"  # ../meshes from here is not the pipeline's ../meshes
+    work.mkdir(parents=True)
+    shutil.copy(LBLOCK, tmp_path / "meshes" / "block.obj")
+    shutil.copy(LBLOCK, work / "here.obj")
+    spec = write(tmp_path / "pipes" / "p.yaml", """
+        vars: {input: ../meshes/block.obj}
+        stages:
+          - type: load
+          - type: export
+    """)
+    monkeypatch.chdir(work)
+    r = invoke(runner, "run", "../../pipes/p.yaml", "--out", tmp_path / "runs", "-q")
+    assert r.exit_code == 0, r.output
+    metrics = json.loads((tmp_path / "runs" / "block" / "metrics.json").read_text())
+    assert metrics["input"]["faces"] == 1792
+    # the command line's paths stay relative to the working directory
+    r = invoke(runner, "run", "../../pipes/p.yaml", "--input", "here.obj", "--out", tmp_path / "runs", "-q")
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "runs" / "here" / "run.json").exists()
+    # a load path written in the file, plain or through a variable of the file; overridden by --set / --var
+    spec.write_text("vars: {mesh: ../meshes/block.obj}\nstages:\n  - {type: load, path: ../meshes/block.obj}\n"
+                    "  - {type: load, name: again, path: '${mesh}'}\n")
+    p, problems = read_spec("../../pipes/p.yaml", {}, [("again.path", "here.obj")])
+    assert not problems and os.path.samefile(p.stages[0].config.path, tmp_path / "meshes" / "block.obj")
+    assert p.stages[1].config.path == "here.obj"
+    p, problems = read_spec("../../pipes/p.yaml", {"mesh": "here.obj"})
+    assert not problems and os.path.samefile(p.stages[0].config.path, tmp_path / "meshes" / "block.obj")
+    assert p.stages[1].config.path == "here.obj"
+    p, _ = read_spec("../../pipes/p.yaml")
+    assert os.path.samefile(p.stages[1].config.path, tmp_path / "meshes" / "block.obj")
+    # the shipped pipelines' sample from the repository root and from any other folder
+    for cwd in (ROOT, work):
+        monkeypatch.chdir(cwd)
+        p, problems = read_spec(os.path.relpath(PIPELINES / "polycube.yaml"))
+        assert not problems and os.path.samefile(p.vars["input"], LBLOCK)
+    monkeypatch.chdir(ROOT)
+    assert read_spec("pipelines/polycube.yaml")[0].vars["input"] == "samples/lblock.obj"
+
+
 # --- validate and stages --------------------------------------------------------------------
 
 
 def test_validate_reports_every_problem_with_lines(runner, tmp_path):
-    spec = write(tmp_path / "bad.yaml", """
-        vars: {input: samples/lblock.obj}
+    spec = write(tmp_path / "bad.yaml", f"""
+        vars: {{input: {LBLOCK}}}
         stages:
           - type: load
           - type: claen
@@ -313,7 +364,7 @@ SPEC_ERRORS = {
 def test_bad_spec_one_line_error(runner, tmp_path, case):
     text, needles = SPEC_ERRORS[case]
     spec = tmp_path / "p.yaml"
-    spec.write_text("vars: {input: samples/lblock.obj}\n" + text)
+    spec.write_text(f"vars: {{input: {LBLOCK}}}\n" + text)
     out = tmp_path / "runs"
     line = assert_one_line_error(invoke(runner, "run", spec, "--out", out), spec)
     for n in needles:
@@ -368,8 +419,8 @@ class Scale(Stage):
 def test_out_of_tree_plugin(runner, tmp_path, monkeypatch):
     (tmp_path / "rp_cli_plugin.py").write_text(PLUGIN)
     monkeypatch.syspath_prepend(str(tmp_path))
-    spec = write(tmp_path / "p.yaml", """
-        vars: {input: samples/lblock.obj}
+    spec = write(tmp_path / "p.yaml", f"""
+        vars: {{input: {LBLOCK}}}
         stages:
           - type: load
           - type: rp_cli_plugin:Scale

@@ -186,7 +186,7 @@ def runner(monkeypatch):
 
 def test_field_initializer_without_a_field_is_a_one_line_cli_error(runner, tmp_path):
     spec = tmp_path / "p.yaml"
-    spec.write_text("stages:\n  - {type: load, path: samples/lblock.obj}\n  - {type: graphcut}\n"
+    spec.write_text(f"stages:\n  - {{type: load, path: {ROOT / 'samples' / 'lblock.obj'}}}\n  - {{type: graphcut}}\n"
                     "  - {type: label_pins}\n  - {type: optimize, iterations: 1, initializer: field}\n")
     r = runner.invoke(main, ["run", str(spec), "--out", str(tmp_path / "runs"), "-q"])
     assert r.exit_code != 0

@@ -6,13 +6,14 @@ from pathlib import Path
 
 from pydantic import Field
 
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import InputPath, Stage, StageConfig
 
 
 class LoadConfig(StageConfig):
-    path: str | None = Field(
+    path: InputPath() | None = Field(
         None, description="Mesh file to read (OBJ, OFF, PLY, STL, tet/hex .mesh/.vtk/.vtu); "
-                          "default: the pipeline variable ${input}.")
+                          "default: the pipeline variable ${input}. Relative to the pipeline file's folder "
+                          "when written in it, to the working directory when given on the command line.")
 
 
 class Load(Stage):
