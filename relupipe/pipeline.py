@@ -401,7 +401,7 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
         except PipelineError as exc:
             problems.append(exc.located(file=file))
     for e in entries:
-        problems.extend(_validate_entry(e, file))
+        problems.extend(_validate_entry(e, file, variables))
     return entries, problems
 
 
@@ -656,7 +656,8 @@ def _set_option(options: dict, option: str, value: Any, key: str, *, stage: str,
         raise PipelineError(f"--set {key}: cannot set '{last}'", stage=stage)
 
 
-def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
+def _validate_entry(entry: StageEntry, file: str | None, variables: dict[str, Any] | None = None,
+                    ) -> list[RelupipeError]:
     try:
         cls = registry.resolve(entry.type, "stage")
     except PipelineError as exc:
@@ -680,11 +681,20 @@ def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
                                  loc_line=lambda loc: nested_line(entry.options, loc,
                                                                   entry.option_lines.get(loc[0], entry.line)))
                 for err in exc.errors()]
+    problems: list[RelupipeError] = []
     for name in input_fields(cls.Config):  # input files written in the pipeline: from its folder
         value = getattr(entry.config, name)
         if isinstance(value, str) and value and name not in entry.as_given:
-            setattr(entry.config, name, relative_to(entry.base_dir, value))
-    return []
+            value = relative_to(entry.base_dir, value)
+            setattr(entry.config, name, value)
+        how = ""
+        if not value and variables is not None and variables.get("input"):  # empty: the run's ${input}
+            value, how = str(variables["input"]), " (${input})"
+        if isinstance(value, str) and value and not os.path.isfile(value):
+            what = "is not a file" if os.path.exists(value) else "not found"
+            problems.append(PipelineError(f"input file {what}: {value}{how}", file=file, stage=entry.name,
+                                          line=entry.option_lines.get(name, entry.line), field=name))
+    return problems
 
 
 def nested_line(options: Any, loc, default: int | None) -> int | None:

@@ -243,6 +243,32 @@ def test_validate_reports_every_problem_with_lines(runner, tmp_path):
     assert "Traceback" not in r.output
 
 
+def test_validate_refuses_missing_inputs_and_unwritable_formats(runner, tmp_path):
+    """One line per problem naming the file, stage and field; non-zero exit; no traceback."""
+    spec = write(tmp_path / "p.yaml", """
+        vars: {input: nowhere.obj}
+        stages:
+          - type: load
+          - type: export
+    """)
+    line = assert_one_line_error(invoke(runner, "validate", spec), f"{spec}:3", "stage 'load'", "field 'path'",
+                                 "not found", tmp_path / "nowhere.obj")
+    assert "${input}" in line
+    spec.write_text(f"stages:\n  - {{type: load, path: {tmp_path}}}\n  - {{type: export}}\n")
+    assert_one_line_error(invoke(runner, "validate", spec), f"{spec}:2", "stage 'load'", "is not a file")
+    # from the command line, from the working directory
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--var", "input=samples/nope.obj"),
+                          "polycube.yaml", "stage 'load'", "field 'path'", "not found: samples/nope.obj")
+    assert_one_line_error(invoke(runner, "run", PIPELINES / "polycube.yaml", "--set", "load.path=nope.ply",
+                                 "--out", tmp_path / "runs"), "stage 'load'", "not found: nope.ply")
+    assert_nothing_written(tmp_path / "runs")
+    # an output whose format the writer cannot write
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "hex.yaml", "--set", "volume_map.filename=v.obj"),
+                          "hex.yaml", "stage 'volume_map'", "field 'filename'", "must end with .vtk")
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set",
+                                 "polycube.filename=polycube.xyz"), "stage 'polycube'", "field 'filename'")
+
+
 def test_validate_ok(runner):
     r = invoke(runner, "validate", PIPELINES / "polycube.yaml")
     assert r.exit_code == 0 and "ok" in r.stdout

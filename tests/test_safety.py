@@ -8,6 +8,7 @@ import os
 import stat
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 
@@ -134,7 +135,8 @@ def test_out_symlink_and_file_targets_are_refused(plug, tmp_path):
     ("labels_file", "run.json", "reserved"), ("filename", "", "file name is empty"),
 ])
 def test_export_file_names_are_single_safe_names(option, value, why):
-    text = f"name: n\nstages:\n  - type: load\n    path: x.obj\n  - type: export\n    {option}: {json.dumps(value)}\n"
+    lblock = Path(__file__).resolve().parents[1] / "samples" / "lblock.obj"  # validate checks it exists
+    text = f"name: n\nstages:\n  - type: load\n    path: {lblock}\n  - type: export\n    {option}: {json.dumps(value)}\n"
     _, problems = parse(text, "e.yaml")
     assert len(problems) == 1 and problems[0].line == 6 and why in str(problems[0]), problems
     _, problems = parse("name: n\nstages:\n  - type: export\n", "e.yaml", overrides=[(f"export.{option}", value)])
@@ -148,6 +150,22 @@ def test_export_file_names_are_single_safe_names(option, value, why):
 def test_other_writers_file_names(stage, option, value):
     _, problems = parse(f"name: n\nstages:\n  - type: {stage}\n    {option}: {json.dumps(value)}\n", "w.yaml")
     assert len(problems) == 1 and problems[0].line == 4, problems
+
+
+def test_every_file_name_option_is_a_checked_name():
+    """Every stage option naming an output file (``filename``, ``*_file``, ``*_filename``) is refused at
+    validate time when it would leave the run folder (typed ``OutputName``)."""
+    from relupipe import registry
+
+    checked = []
+    for name in registry.names("stage"):
+        config = registry.resolve(name, "stage").Config
+        for option in config.model_fields:
+            if option == "filename" or option.endswith(("_file", "_filename")):
+                _, problems = parse(f"name: n\nstages:\n  - type: {name}\n    {option}: ../evil.vtk\n", "w.yaml")
+                assert any(p.field == option and "path separator" in str(p) for p in problems), (name, option)
+                checked.append(f"{name}.{option}")
+    assert {"volume_map.filename", "hexmesh.filename", "export.filename"} <= set(checked)
 
 
 def test_state_path_refuses_a_way_out(plug, tmp_path):

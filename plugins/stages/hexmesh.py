@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import OutputName, Stage, StageConfig
 
 
 class HexMesh(Stage):
@@ -27,7 +27,7 @@ class HexMesh(Stage):
         cells: int = Field(0, ge=0, description="Target number of hexes (0: use size).")
         smooth_iterations: int = Field(20, ge=0, description="Laplacian smoothing iterations with rollback.")
         keep_above: float = Field(0.5, le=1.0, description="A smoothing move may not lower a hex's scaled Jacobian below both its previous value and this.")
-        filename: str = Field("hex", description="Stem of hex.mesh and hex.vtk ('' to skip the files).")
+        filename: OutputName() = Field("hex", description="Stem of hex.mesh and hex.vtk ('' to skip the files).")
 
     reads = ("extras", "polycube", "mesh", "metrics")
     writes = ("extras", "metrics")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import OutputName, Stage, StageConfig
 
 
 class VolumeMap(Stage):
@@ -25,7 +25,7 @@ class VolumeMap(Stage):
         max_outer: int = Field(40, ge=1, description="Most epsilon steps of the untangling schedule.")
         inner_iterations: int = Field(60, ge=1, description="L-BFGS iterations per epsilon step.")
         final_iterations: int = Field(100, ge=0, description="L-BFGS iterations of the last (barrier) solve, once untangled.")
-        filename: str = Field("volume_map.vtk", description="Tets at their polycube positions ('' to skip).")
+        filename: OutputName(".vtk") = Field("volume_map.vtk", description="Tets at their polycube positions, VTK ('' to skip).")
 
     reads = ("extras", "polycube", "metrics")
     writes = ("extras", "metrics")
