@@ -228,12 +228,25 @@ def validate(pipeline_files, sets, var):
 
 @main.command()
 @click.argument("name", required=False)
+@click.option("--json", "as_json", is_flag=True,
+              help="Print JSON: a list of {name, kind, summary, description, reads, writes, options: [{name, "
+                   "type, default, required, choices, bounds, description}]} (all of them, or NAME's).")
 @guarded
-def stages(name):
-    """List stages, losses and initializers; with NAME, every option with type, default and help."""
-    from . import registry
-    from .stage import options_table
+def stages(name, as_json):
+    """List stages, losses and initializers; with NAME, every option with type, default, choices,
+    bounds and help."""
+    import json
 
+    from . import registry
+    from .stage import bounds_text
+
+    if as_json:
+        if name is None:
+            items = [(kind, n) for kind in ("stage", "loss", "initializer") for n in registry.names(kind)]
+        else:
+            items = [(kind, name) for kind in _kinds_of(name)]
+        click.echo(json.dumps([_describe(kind, n) for kind, n in items], indent=1))
+        return
     if name is None:
         for kind, title in (("stage", "Stages"), ("loss", "Losses"), ("initializer", "Initializers")):
             names = registry.names(kind)
@@ -248,28 +261,62 @@ def stages(name):
                     doc = click.style(f"(broken: {exc.message})", fg="red")
                 click.echo(f"  {n.ljust(width)}  {doc}")
         return
-    kinds = [k for k in ("stage", "loss", "initializer") if name in registry.names(k)] or (["stage"] if ":" in name else [])
-    if not kinds:
-        registry.resolve(name, "stage")  # raises with a suggestion
-    for kind in kinds:
-        cls = registry.resolve(name, kind)
-        doc = (cls.__doc__ or "").strip()
+    for kind in _kinds_of(name):
+        info = _describe(kind, name, strict=True)
         click.echo(f"{name} ({kind})")
-        if doc:
-            click.echo("\n".join("  " + line.strip() for line in doc.splitlines()))
-        reads, writes = getattr(cls, "reads", ()), getattr(cls, "writes", ())
-        optional = getattr(cls, "reads_optional", ())
+        if info["description"]:
+            click.echo("\n".join("  " + line.strip() for line in info["description"].splitlines()))
+        reads, writes, optional = info["reads"], info["writes"], info["reads_optional"]
         if reads or writes or optional:
             extra = f" (when present: {', '.join(optional)})" if optional else ""
             click.echo(f"  reads: {', '.join(reads) or '-'}{extra}    writes: {', '.join(writes) or '-'}")
         click.echo("options:")
-        rows = options_table(cls.Config)
-        if not rows:
+        if not info["options"]:
             click.echo("  (none)")
-        for row in rows:
-            click.echo(f"  {row['name']}: {row['type']} = {row['default']!r}")
-            if row["help"]:
-                click.echo(f"      {row['help']}")
+        for row in info["options"]:
+            default = "(required)" if row["required"] else json.dumps(row["default"])
+            limits = []
+            if row["choices"]:
+                limits.append("one of: " + ", ".join(json.dumps(c) for c in row["choices"]))
+            if row["bounds"]:
+                limits.append(bounds_text(row["bounds"]))
+            click.echo(f"  {row['name']}: {row['type']} = {default}" + (f"  [{'; '.join(limits)}]" if limits else ""))
+            if row["description"]:
+                click.echo(f"      {row['description']}")
+
+
+def _kinds_of(name: str) -> list[str]:
+    """The kinds (stage, loss, initializer) registered under ``name``; a ``module:Class`` is a stage;
+    an unknown name raises with a suggestion."""
+    from . import registry
+
+    kinds = [k for k in ("stage", "loss", "initializer") if name in registry.names(k)] or (["stage"] if ":" in name else [])
+    if not kinds:
+        registry.resolve(name, "stage")  # raises with a suggestion
+    return kinds
+
+
+def _describe(kind: str, name: str, strict: bool = False) -> dict:
+    """What ``relupipe stages`` shows of one registered class, JSON-able; a plugin that fails to
+    load gives ``{name, kind, error}`` (raised with ``strict``)."""
+    import inspect
+
+    from . import registry
+    from .stage import options_table
+
+    try:
+        cls = registry.resolve(name, kind)
+    except RelupipeError as exc:
+        if strict:
+            raise
+        return {"name": name, "kind": kind, "error": exc.message}
+    doc = inspect.cleandoc(cls.__doc__ or "")
+    options = [{"name": r["name"], "type": r["type"], "default": r["default"], "required": r["required"],
+                "choices": r["choices"], "bounds": r["bounds"], "description": r["help"]}
+               for r in options_table(cls.Config)]
+    return {"name": name, "kind": kind, "summary": doc.splitlines()[0] if doc else "", "description": doc,
+            "reads": list(getattr(cls, "reads", ())), "reads_optional": list(getattr(cls, "reads_optional", ())),
+            "writes": list(getattr(cls, "writes", ())), "options": options}
 
 
 @main.command()

@@ -199,14 +199,87 @@ def check_component(kind: str, type_name: str | None, options: dict | None, *,
 
 
 def options_table(config_cls: type[BaseModel]) -> list[dict[str, Any]]:
-    """Rows (name, type, default, help) of a config model, for help texts and docs."""
-    from pydantic_core import PydanticUndefined
+    """Rows of a config model, for help texts and docs: ``name``, ``type`` (readable: ``int``,
+    ``str | None``, ``list[float]``), ``default`` (JSON-able; ``None`` when ``required``),
+    ``required``, ``choices`` (a ``Literal``'s values, else ``None``), ``bounds`` (``{"ge": 0, ...}``
+    from ge / gt / le / lt and min_length / max_length) and ``help``."""
+    from pydantic_core import PydanticUndefined, to_jsonable_python
 
     rows = []
     for name, info in config_cls.model_fields.items():
         ann = info.annotation
-        tname = getattr(ann, "__name__", None) or str(ann).replace("typing.", "")
-        default = "(required)" if info.default is PydanticUndefined and info.default_factory is None else (
+        required = info.default is PydanticUndefined and info.default_factory is None
+        default = None if required else (
             info.default_factory() if info.default_factory is not None else info.default)
-        rows.append({"name": name, "type": tname, "default": default, "help": info.description or ""})
+        rows.append({"name": name, "type": type_text(ann), "default": to_jsonable_python(default, fallback=str),
+                     "required": required, "choices": literal_choices(ann),
+                     "bounds": _bounds(list(info.metadata) + _annotated_metadata(ann)),
+                     "help": info.description or ""})
     return rows
+
+
+def type_text(ann) -> str:
+    """A type as a user reads it: ``int``, ``str | None``, ``list[float]``, a ``Literal``'s value types."""
+    import types
+    from typing import Annotated, Literal, Union, get_args, get_origin
+
+    origin, args = get_origin(ann), get_args(ann)
+    if ann is type(None):
+        return "None"
+    if origin is Annotated:
+        return type_text(args[0])
+    if origin is Literal:
+        return " | ".join(dict.fromkeys("None" if a is None else type(a).__name__ for a in args))
+    if origin in (Union, types.UnionType):
+        parts = dict.fromkeys(type_text(a) for a in args if a is not type(None))
+        return " | ".join(list(parts) + (["None"] if type(None) in args else []))
+    if origin is not None:
+        name = getattr(origin, "__name__", None) or str(origin).replace("typing.", "")
+        inner = ", ".join("..." if a is Ellipsis else type_text(a) for a in args)
+        return f"{name}[{inner}]" if inner else name
+    return getattr(ann, "__name__", None) or str(ann).replace("typing.", "")
+
+
+def literal_choices(ann) -> list | None:
+    """The values a ``Literal`` allows (inside ``Annotated`` / ``| None`` too), or None."""
+    from typing import Literal, get_args, get_origin
+
+    if get_origin(ann) is Literal:
+        return list(get_args(ann))
+    found = [c for a in get_args(ann) if get_origin(ann) is not Literal for c in (literal_choices(a) or [])]
+    return found or None
+
+
+def _annotated_metadata(ann) -> list:
+    """Constraints inside ``Annotated[...]`` members of a union (``Annotated[float, Field(gt=0)] | None``)."""
+    from typing import Annotated, get_args, get_origin
+
+    if get_origin(ann) is Annotated:
+        out = []
+        for m in get_args(ann)[1:]:
+            out += list(getattr(m, "metadata", None) or [m])  # a FieldInfo holds its constraints
+        return out
+    return [m for a in get_args(ann) for m in _annotated_metadata(a)] if get_origin(ann) is not None else []
+
+
+_BOUND_KEYS = ("ge", "gt", "le", "lt", "min_length", "max_length")
+
+
+def _bounds(metadata: list) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for m in metadata:
+        for key in _BOUND_KEYS:
+            value = getattr(m, key, None)
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and key not in out:
+                out[key] = value
+    return out
+
+
+def bounds_text(bounds: dict[str, Any]) -> str:
+    """``>= 0, <= 10000`` from ``{"ge": 0, "le": 10000}``; lengths as ``at least 1 item``."""
+    signs = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}
+    parts = [f"{signs[k]} {bounds[k] if isinstance(bounds[k], int) else format(bounds[k], 'g')}"
+             for k in ("gt", "ge", "lt", "le") if k in bounds]
+    parts += [f"at {w} {bounds[k]} item{'s' * (bounds[k] != 1)}"
+              for k, w in (("min_length", "least"), ("max_length", "most")) if k in bounds]
+    return ", ".join(parts)

@@ -302,9 +302,43 @@ def test_stages_clean_shows_options(runner):
     assert r.exit_code == 0, r.output
     out = r.stdout
     assert "merge_tolerance: float = 1e-06" in out
-    assert "repair_non_manifold: bool = True" in out
+    assert "repair_non_manifold: bool = true" in out
     assert "fraction of the bounding-box" in out
     assert "reads: mesh" in out
+
+
+def test_stages_show_choices_and_bounds_without_python_reprs(runner):
+    out = invoke(runner, "stages", "polycube").stdout
+    assert 'method: str = "embed"  [one of: "embed", "deform"]' in out
+    assert "iterations: int = 5  [>= 0, <= 10000]" in out and "regularization: float = 1e-09  [> 0, <= 1]" in out
+    out = invoke(runner, "stages", "load").stdout
+    assert "path: str | None = null" in out
+    listing = invoke(runner, "stages").stdout
+    names = [line.split()[0] for line in listing.splitlines() if line.startswith("  ")]
+    every = "".join(invoke(runner, "stages", n).stdout for n in names)
+    for python in ("<class", "Literal", "typing", "Optional", "LossSpec(", "RankKey(", "PydanticUndefined"):
+        assert python not in every, python
+    assert 'losses: list[LossSpec] = [{"type": "contour", "weight": 1.0' in every
+
+
+def test_stages_json(runner):
+    r = invoke(runner, "stages", "--json")
+    assert r.exit_code == 0, r.output
+    items = json.loads(r.stdout)
+    by_name = {(i["kind"], i["name"]): i for i in items}
+    assert {"stage", "loss", "initializer"} == {k for k, _ in by_name}
+    poly = by_name["stage", "polycube"]
+    assert poly["summary"].startswith("Deform the cut mesh") and "polycube" in poly["writes"]
+    options = {o["name"]: o for o in poly["options"]}
+    assert options["method"]["choices"] == ["embed", "deform"] and options["method"]["default"] == "embed"
+    assert options["iterations"]["bounds"] == {"ge": 0, "le": 10000} and options["iterations"]["type"] == "int"
+    assert options["method"]["description"].startswith("'embed':")
+    assert by_name["stage", "best_of"]["options"][0]["required"] is True
+    assert all(set(o) == {"name", "type", "default", "required", "choices", "bounds", "description"}
+               for i in items for o in i["options"])
+    one = json.loads(invoke(runner, "stages", "contour", "--json").stdout)
+    assert [(i["kind"], i["name"]) for i in one] == [("loss", "contour")]
+    assert_one_line_error(invoke(runner, "stages", "polycub", "--json"), "did you mean 'polycube'")
 
 
 def test_stages_remesh_options(runner):
