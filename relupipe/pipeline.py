@@ -41,6 +41,8 @@ class LineDict(dict):
     """A dict that remembers the YAML line of itself and of each key."""
 
     line: int = 0
+    #: where the mapping starts in the text (line, column): copies of one YAML node (``*alias``) share it
+    pos: tuple[int, int] | None = None
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -107,6 +109,7 @@ def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> LineDict:
     loader.flatten_mapping(node)
     out = LineDict()
     out.line = node.start_mark.line + 1
+    out.pos = (node.start_mark.line, node.start_mark.column)
     for key_node, value_node in node.value:
         key = loader.construct_object(key_node, deep=True)
         try:
@@ -213,7 +216,7 @@ def substitute(value: Any, variables: dict[str, Any], file: str | None, line: in
     budget.spend(None, file, line)
     if isinstance(value, LineDict):
         out = LineDict({k: substitute(v, variables, file, value.lines.get(k, line), budget) for k, v in value.items()})
-        out.line, out.lines = value.line, dict(value.lines)
+        out.line, out.lines, out.pos = value.line, dict(value.lines), value.pos
         return out
     if isinstance(value, dict):
         return {k: substitute(v, variables, file, line, budget) for k, v in value.items()}
@@ -588,47 +591,127 @@ def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float]
     state.current_stage = None
 
 
-def _nested_specs(value: Any) -> list[dict]:
+def _nested_specs(value: Any) -> list[list[dict]]:
     """Stage mappings inside an option value: lists of mappings with a 'type' (stages that run
-    stages, such as best_of), found in lists of such lists and in mappings too. ``--set``
-    on a name that only nested stages have sets it in all of them."""
-    out: list[dict] = []
-    if isinstance(value, list):
-        for v in value:
-            if isinstance(v, dict) and "type" in v:
-                out.append(v)
-            out.extend(_nested_specs(v))
-    elif isinstance(value, dict):
-        for v in value.values():
-            out.extend(_nested_specs(v))
-    return out
+    stages, such as best_of), found in lists of such lists and in mappings too, in document
+    order; grouped by the YAML node they come from (a ``*alias`` makes copies of one stage)."""
+    def walk(v: Any) -> list[dict]:
+        out: list[dict] = []
+        if isinstance(v, list):
+            for x in v:
+                if isinstance(x, dict) and "type" in x:
+                    out.append(x)
+                out.extend(walk(x))
+        elif isinstance(v, dict):
+            for x in v.values():
+                out.extend(walk(x))
+        return out
+
+    groups: dict[Any, list[dict]] = {}
+    for d in walk(value):
+        groups.setdefault(getattr(d, "pos", None) or id(d), []).append(d)
+    return list(groups.values())
+
+
+def _spec_name(group: list[dict]) -> str:
+    return str(group[0].get("name") or group[0]["type"])
+
+
+def _named(items: list, name_of, type_of, base: str) -> list:
+    """``items`` whose name is ``base``, or, when none is, whose type is."""
+    return [x for x in items if name_of(x) == base] or [x for x in items if type_of(x) == base]
+
+
+def _kth(items: list, name_of, type_of, target: str, key: str, where: str = ""):
+    """``NAME#k``: the k-th (1-based) of ``items`` named or typed NAME, in document order."""
+    base, _, k = target.partition("#")
+    matches = [x for x in items if name_of(x) == base or type_of(x) == base]
+    if not k.isdigit() or not 1 <= int(k) <= len(matches):
+        raise PipelineError(f"--set {key}: no stage '{target}'{where}"
+                            + (f" (there are {len(matches)}: {base}#1 to {base}#{len(matches)})" if matches else ""))
+    return matches[int(k) - 1]
+
+
+def _address(items: list, item, name_of, type_of, prefix: str = "") -> str:
+    """How ``--set`` names ``item`` among ``items``: its name when that picks it alone, else NAME#k."""
+    name = name_of(item)
+    if _named(items, name_of, type_of, name) == [item]:
+        return prefix + name
+    same = [x for x in items if name_of(x) == name or type_of(x) == name]
+    return f"{prefix}{name}#{same.index(item) + 1}"
 
 
 def _apply_override(entries: list[StageEntry], key: str, value: Any) -> None:
+    """``--set TARGET.OPTION=VALUE``. TARGET is a stage's name (or type, when no stage has that
+    name), the pipeline's own stages and those inside stages that run stages (best_of) alike;
+    when it names more than one, the override is refused with each one's address: ``NAME#k``
+    (the k-th stage of the pipeline's list named or typed NAME) or ``OUTER/NAME[#k]`` (inside
+    the pipeline's stage OUTER)."""
     target, dot, option = key.partition(".")
     if not dot or not option:
         raise PipelineError(f"--set expects STAGE.OPTION=VALUE, got '{key}'")
-    if "#" in target:  # name#k picks the k-th stage of that name (1-based)
-        base, _, k = target.partition("#")
-        matches = [e for e in entries if e.name == base or e.type == base]
-        if not k.isdigit() or not 1 <= int(k) <= len(matches):
-            raise PipelineError(f"--set {key}: no stage '{target}'")
-        matches = [matches[int(k) - 1]]
+    e_name, e_type = (lambda e: e.name), (lambda e: e.type)
+    s_type = (lambda g: str(g[0]["type"]))
+    outer_target, slash, inner = target.rpartition("/")
+    if slash:  # OUTER/NAME[#k]: a stage inside the pipeline's stage OUTER
+        if "#" in outer_target:
+            outer = _kth(entries, e_name, e_type, outer_target, key)
+        else:
+            outers = _named(entries, e_name, e_type, outer_target)
+            if len(outers) != 1:
+                hint = did_you_mean(outer_target, [e.name for e in entries])
+                raise PipelineError(f"--set {key}: no stage named '{outer_target}'{hint}" if not outers else
+                                    f"--set {key}: '{outer_target}' names {len(outers)} stages; say which: "
+                                    + ", ".join(f"{_address(entries, e, e_name, e_type)}/{inner}" for e in outers))
+            outer = outers[0]
+        specs = _nested_specs(outer.options)
+        where = f" inside '{outer.name}'"
+        if "#" in inner:
+            found = [_kth(specs, _spec_name, s_type, inner, key, where)]
+        else:
+            found = _named(specs, _spec_name, s_type, inner)
+            if not found:
+                hint = did_you_mean(inner, [_spec_name(d) for d in specs])
+                raise PipelineError(f"--set {key}: no stage named '{inner}'{where}{hint}")
+            if len(found) > 1:
+                raise PipelineError(f"--set {key}: '{inner}' names {len(found)} stages{where}; say which: "
+                                    + ", ".join(_address(specs, d, _spec_name, s_type, f"{outer_target}/")
+                                                for d in found))
+        for spec in found[0]:
+            _set_option(spec, option, value, key, stage=_spec_name(found[0]), skip=("type", "name"))
+        return
+    if "#" in target:  # name#k picks the k-th stage of the pipeline's list of that name (1-based)
+        matches = [_kth(entries, e_name, e_type, target, key)]
     else:
-        matches = [e for e in entries if e.name == target] or [e for e in entries if e.type == target]
-    if not matches:
-        # a stage inside a stage that runs stages (best_of's chains): its options mapping
-        nested = [spec for e in entries for spec in _nested_specs(e.options)]
-        found = ([d for d in nested if str(d.get("name") or d["type"]) == target]
-                 or [d for d in nested if d["type"] == target])
-        if found:  # every nested stage of that name (each candidate's remesh, say)
-            for spec in {id(d): d for d in found}.values():
-                _set_option(spec, option, value, key, stage=target, skip=("type", "name"))
+        # every stage, the pipeline's own and those inside its stages, as (outer entry or None, entry or spec)
+        every = [(None, e) for e in entries] + [(e, d) for e in entries for d in _nested_specs(e.options)]
+        name_of = (lambda x: x[1].name if x[0] is None else _spec_name(x[1]))
+        type_of = (lambda x: x[1].type if x[0] is None else s_type(x[1]))
+        found = _named(every, name_of, type_of, target)
+        if not found:
+            hint = did_you_mean(target, [name_of(x) for x in every])
+            raise PipelineError(f"--set {key}: no stage named '{target}'{hint}")
+        if len(found) > 1:
+            def address(x):
+                outer, item = x
+                if outer is None:  # NAME alone is what is ambiguous: NAME#k
+                    same = [e for e in entries if e.name == target or e.type == target]
+                    return f"{target}#{same.index(item) + 1}"
+                prefix = _address(entries, outer, e_name, e_type) + "/"
+                return _address(_nested_specs(outer.options), item, _spec_name, s_type, prefix)
+
+            def line(x):
+                at = x[1].line if x[0] is None else getattr(x[1][0], "line", None)
+                return f" (line {at})" if at else ""
+
+            raise PipelineError(f"--set {key}: '{target}' names {len(found)} stages; say which: "
+                                + ", ".join(f"{address(x)}.{option}{line(x)}" for x in found))
+        outer, item = found[0]
+        if outer is not None:
+            for spec in item:
+                _set_option(spec, option, value, key, stage=_spec_name(item), skip=("type", "name"))
             return
-        hint = did_you_mean(target, [e.name for e in entries] + [str(d.get("name") or d["type"]) for d in nested])
-        raise PipelineError(f"--set {key}: no stage named '{target}'{hint}")
-    if len(matches) > 1:
-        raise PipelineError(f"--set {key}: {len(matches)} stages are named '{target}'; use {target}#1, {target}#2, ...")
+        matches = [item]
     entry = matches[0]
     _set_option(entry.options, option, value, key, stage=entry.name)
     entry.as_given.add(option.split(".")[0])  # a command-line path: from the working directory

@@ -442,6 +442,35 @@ def test_bad_set_option(runner, tmp_path):
     assert_nothing_written(tmp_path / "runs")
 
 
+def test_ambiguous_set_is_refused_with_each_stage_addressed(runner):
+    """polycube.yaml has a charts stage after straighten and one inside best_of's chains."""
+    from relupipe.pipeline import read_spec
+
+    line = assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "charts.enabled=false"),
+                                 "'charts' names 2 stages", "charts#1.enabled", "surface/charts.enabled")
+    assert line.count("line ") == 2
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "remesh.edge_percent=3"),
+                          "surface/remesh#1.edge_percent", "surface/remesh#2.edge_percent")
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "surface/remesh.iterations=3"),
+                          "'remesh' names 2 stages inside 'surface'", "surface/remesh#1, surface/remesh#2")
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "surface/remesh#3.iterations=3"),
+                          "no stage 'remesh#3' inside 'surface'")
+    # each address reaches its stage alone
+    p, problems = read_spec(PIPELINES / "polycube.yaml", {}, [("charts#1.enabled", False)])
+    chains = p.stages[2].config._chains
+    assert not problems and not p.stages[4].enabled and all(e.enabled for c in chains for e in c if e.name == "charts")
+    p, problems = read_spec(PIPELINES / "polycube.yaml", {}, [("surface/charts.enabled", False),
+                                                             ("surface/remesh#2.edge_percent", 1.5),
+                                                             ("subdivide.iterations", 3)])
+    chains = p.stages[2].config._chains
+    assert not problems and p.stages[4].enabled and not any(e.enabled for c in chains for e in c if e.name == "charts")
+    assert [c[0].config.edge_percent for c in chains] == [2.0, 2.0, 2.0, 1.5]
+    # *subdivide is one stage used by two candidates: set in both
+    assert [c[0].config.iterations for c in chains[:2]] == [3, 3]
+    r = invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "surface/charts.enabled=false")
+    assert r.exit_code == 0, r.output
+
+
 def test_debug_shows_traceback(runner, tmp_path):
     bad = tmp_path / "m.obj"
     bad.write_bytes(b"")
