@@ -330,7 +330,8 @@ def _describe(kind: str, name: str, strict: bool = False) -> dict:
 @click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="local: spawn worker processes; ray: Ray tasks (pip install 'relupipe[ray]').")
 @click.option("--address", default=None, help="Ray cluster to join (with --engine ray); default: start Ray here.")
-@click.option("--resume", is_flag=True, help="Skip meshes whose run folder is complete; redo the others.")
+@click.option("--resume", is_flag=True, help="Keep meshes whose run folder is complete (status ok, reused in "
+              "summary.csv); redo the others.")
 @click.option("--timeout", type=click.FloatRange(min=0), default=None, metavar="SECONDS",
               help="Per-mesh time limit; a mesh running longer is killed and reported failed.")
 @click.option("--pattern", default=None, metavar="GLOB",
@@ -366,7 +367,7 @@ def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeo
         click.secho(f"warning: {len(invalid)} {what} not valid (valid or export.input_valid false in "
                     f"metrics.json): {shown}",
                     fg="yellow", err=True)
-    click.echo(f"{c['ok']} ok, {c['failed']} failed, {c['skipped']} skipped"
+    click.echo(f"{c['ok']} ok" + (f" ({c['reused']} reused)" if c["reused"] else "") + f", {c['failed']} failed"
                + (f", {c['pending'] + c['interrupted']} not done (interrupted)" if result.interrupted else "")
                + f"; summary: {result.out / 'summary.csv'}, report: {result.out / 'report.html'}")
     sys.exit(result.exit_code)

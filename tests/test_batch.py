@@ -210,12 +210,21 @@ def test_resume_with_other_options_warns_and_keeps_complete_runs(tmp_path, stage
     shutil.copy(shared_mesh("cad_unit_cube.stl"), tmp_path / "in")
     pipeline, out = write_pipeline(tmp_path / "p.yaml"), tmp_path / "out"
     first = batch.run_batch(tmp_path / "in", pipeline, out, progress=False, preload=())
-    assert first.exit_code == 0 and first.rows[0]["status"] == "ok"
+    assert first.exit_code == 0 and first.rows[0]["status"] == "ok" and first.rows[0]["reused"] is False
     again = batch.run_batch(tmp_path / "in", pipeline, out, resume=True, progress=False, preload=())
-    assert again.rows[0]["status"] == "skipped" and "warning" not in capsys.readouterr().err
+    # the finished mesh keeps its status ok, marked reused, in summary.json / summary.csv / report.html
+    assert again.rows[0]["status"] == "ok" and again.rows[0]["reused"] is True and "warning" not in capsys.readouterr().err
+    assert again.counts["ok"] == 1 and again.counts["reused"] == 1
+    assert again.rows[0]["seconds"] == first.rows[0]["seconds"]  # the earlier run's time
+    with open(out / "summary.csv", newline="") as f:
+        csv_rows = list(csv.DictReader(f))
+    assert [(r["run"], r["status"], r["reused"]) for r in csv_rows] == [("cad_unit_cube", "ok", "True")]
+    assert json.loads((out / "summary.json").read_text())["counts"]["reused"] == 1
+    report = (out / "report.html").read_text()
+    assert "<th>reused</th>" in report and '<td class="ok">ok</td><td>yes</td>' in report and "skipped" not in report
     other = batch.run_batch(tmp_path / "in", pipeline, out, resume=True, progress=False, preload=(),
                             sets=[("clean.orient", False)])
-    assert other.rows[0]["status"] == "skipped" and other.exit_code == 0
+    assert other.rows[0]["status"] == "ok" and other.rows[0]["reused"] and other.exit_code == 0
     assert "resuming with another pipeline or other options" in capsys.readouterr().err
 
 
@@ -372,7 +381,8 @@ def test_cli_killed_midway_then_resume_completes_without_redoing(tmp_path, stage
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] is True and len(summary["rows"]) == len(names)
     statuses = {r["run"]: r["status"] for r in summary["rows"]}
-    assert all(statuses[k] == "skipped" for k in first)
+    assert all(statuses[k] == "ok" for k in first)
+    assert {r["run"] for r in summary["rows"] if r["reused"]} == set(first)
     assert any(s in ("pending", "interrupted") for s in statuses.values())
 
     # 3. resume to the end
@@ -384,9 +394,8 @@ def test_cli_killed_midway_then_resume_completes_without_redoing(tmp_path, stage
     assert all(final[k] == v for k, v in second.items()), "finished meshes were redone"
     assert "warning" not in stderr  # same pipeline and options as before
     summary = json.loads((out / "summary.json").read_text())
-    statuses = {r["run"]: r["status"] for r in summary["rows"]}
-    assert {k for k, s in statuses.items() if s == "skipped"} == set(second)
-    assert {k for k, s in statuses.items() if s == "ok"} == set(final) - set(second)
+    assert {r["run"] for r in summary["rows"] if r["status"] == "ok"} == set(final)
+    assert {r["run"] for r in summary["rows"] if r["reused"]} == set(second)
     assert not list(out.glob(".*partial*"))
 
 

@@ -121,7 +121,7 @@ def test_run_warns_when_the_result_is_not_valid(runner, tmp_path):
                "-j", "1", "-q")
     assert r.exit_code == 0, r.output
     assert r.stderr.strip() == "warning: 1 result is not valid (valid or export.input_valid false in metrics.json): hemi"
-    assert r.stdout.startswith("2 ok, 0 failed, 0 skipped")
+    assert r.stdout.startswith("2 ok, 0 failed;")
 
 
 def test_run_prep_pipeline(runner, tmp_path):

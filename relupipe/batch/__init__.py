@@ -24,12 +24,12 @@ Design
   (``num_cpus=1, num_gpus=gpus_per_task``, no retries), at most as many in flight as there
   are slots, time-outs by ``ray.wait`` + ``ray.cancel(force=True)``.
 * **Nothing lost**: the engine runner writes a hidden partial folder and swaps it into
-  place with ``run.json`` (status complete) last; ``--resume`` skips inputs whose run folder
-  is complete. Summaries are rewritten atomically after every result (throttled) and at
+  place with ``run.json`` (status complete) last; ``--resume`` does not redo inputs whose
+  run folder is complete: their rows keep status ``ok``, with ``reused`` true. Summaries are rewritten atomically after every result (throttled) and at
   the end, also after Ctrl-C (exit code 130) or SIGTERM. ``OUT/.batch.lock`` (flock) keeps
   a second batch out of the same output folder; the kernel drops it if the batch is killed.
 
-Exit code: 0 when every input succeeded (or was skipped as already complete), 1 otherwise,
+Exit code: 0 when every input succeeded (in this batch or, resumed, in an earlier one), 1 otherwise,
 130 when interrupted.
 
 Modules: ``inputs`` (the files and their run names), ``worker`` (the unit of work), ``local``

@@ -36,7 +36,7 @@ class BatchResult:
     def exit_code(self) -> int:
         if self.interrupted:
             return 130
-        return 0 if all(r["status"] in ("ok", "skipped") for r in self.rows) else 1
+        return 0 if all(r["status"] == "ok" for r in self.rows) else 1
 
 
 class _Interrupt(Exception):
@@ -153,10 +153,11 @@ def run_batch(
             run_dir = out / t.name
             if resume and _is_complete(run_dir):
                 prev = previous.get(t.name, {})
+                # the earlier run's result, still ok: kept as it was, marked reused ("skipped": before #20)
                 seconds = prev.get("seconds") if prev.get("status") in ("ok", "skipped") else None
                 if seconds is None:
                     seconds = (read_metrics(run_dir).get("timing_s") or {}).get("total", "")
-                rows[t.name] = _row(t, "skipped", seconds=seconds)
+                rows[t.name] = _row(t, "ok", seconds=seconds, reused=True)
                 _attach_results(rows[t.name], out)
             else:
                 rows[t.name] = _row(t, "pending")
@@ -189,14 +190,14 @@ def run_batch(
 
         from tqdm import tqdm
 
-        n_skipped = len(tasks) - len(todo)
-        bar = tqdm(total=len(tasks), initial=n_skipped, unit="mesh", file=sys.stderr, disable=not progress,
+        n_reused = len(tasks) - len(todo)
+        bar = tqdm(total=len(tasks), initial=n_reused, unit="mesh", file=sys.stderr, disable=not progress,
                    dynamic_ncols=True, desc="batch", smoothing=0.1)
         stats = {"ok": 0, "failed": 0}
 
         def postfix() -> None:
-            bar.set_postfix_str(f"ok={stats['ok']} failed={stats['failed']} skipped={n_skipped} "
-                                f"left={len(tasks) - n_skipped - stats['ok'] - stats['failed']}", refresh=False)
+            bar.set_postfix_str(f"ok={stats['ok']} failed={stats['failed']} reused={n_reused} "
+                                f"left={len(tasks) - n_reused - stats['ok'] - stats['failed']}", refresh=False)
 
         postfix()
 
@@ -258,7 +259,8 @@ def run_batch(
             write_summary(out, ordered(), meta)
         result = BatchResult(rows=ordered(), out=out, interrupted=interrupted)
         result.counts = {s: sum(1 for r in result.rows if r["status"] == s)
-                         for s in ("ok", "failed", "skipped", "pending", "interrupted")}
+                         for s in ("ok", "failed", "pending", "interrupted")}
+        result.counts["reused"] = sum(1 for r in result.rows if r.get("reused"))
         return result
 
 
@@ -298,8 +300,8 @@ def _is_complete(run_dir: Path) -> bool:
     return is_complete(run_dir)
 
 
-def _row(task: Task, status: str, *, error: str = "", seconds: Any = "") -> dict:
-    return {"input": task.rel, "run": task.name, "status": status, "error": error, "seconds": seconds,
+def _row(task: Task, status: str, *, error: str = "", seconds: Any = "", reused: bool = False) -> dict:
+    return {"input": task.rel, "run": task.name, "status": status, "reused": reused, "error": error, "seconds": seconds,
             "input_path": str(task.path), "complete": False, "metrics": {}, "thumbnail": None}
 
 

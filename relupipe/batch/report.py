@@ -12,7 +12,7 @@ from typing import Any
 from urllib.parse import quote
 
 
-SUMMARY_FIELDS = ("input", "run", "status", "error", "seconds")
+SUMMARY_FIELDS = ("input", "run", "status", "reused", "error", "seconds")
 #: Leaf names (or parts of them) of metrics worth a summary column.
 METRIC_TOKENS = ("valid", "fidelity", "n_charts", "planarity", "distortion", "isometric",
                  "flipped", "n_faces", "n_vertices", "genus")
@@ -87,7 +87,8 @@ def write_summary(out: Path, rows: list[dict], meta: dict) -> None:
         for k in r.get("metrics", {}):
             if k not in metric_cols:
                 metric_cols.append(k)
-    counts = {s: sum(1 for r in rows if r["status"] == s) for s in ("ok", "failed", "skipped", "pending", "interrupted")}
+    counts = {s: sum(1 for r in rows if r["status"] == s) for s in ("ok", "failed", "pending", "interrupted")}
+    counts["reused"] = sum(1 for r in rows if r.get("reused"))  # ok, from the earlier batch (--resume)
     write_json(out / "summary.json", {**meta, "counts": counts, "metric_columns": metric_cols, "rows": rows})
 
     buf = io.StringIO()
@@ -111,7 +112,7 @@ body{font-family:system-ui,sans-serif;margin:1.5em;color:#222}
 table{border-collapse:collapse}th,td{border:1px solid #ccc;padding:4px 8px;vertical-align:middle;text-align:left}
 th{background:#f3f3f3;position:sticky;top:0}tr:nth-child(even){background:#fafafa}
 td.num{text-align:right;font-variant-numeric:tabular-nums}
-.ok{color:#17703a;font-weight:600}.failed{color:#b3261e;font-weight:600}.skipped{color:#555}
+.ok{color:#17703a;font-weight:600}.failed{color:#b3261e;font-weight:600}
 .pending,.interrupted{color:#a66300}
 img{max-width:300px;max-height:100px;display:block}.err{max-width:40em;font-family:monospace;font-size:90%}
 """
@@ -129,7 +130,7 @@ def render_report(rows: list[dict], metric_cols: list[str], meta: dict, counts: 
             return f'<td class="num">{v}</td>'
         return f"<td>{esc(str(v))}</td>"
 
-    head = "".join(f"<th>{esc(c)}</th>" for c in ["render", "input", "status", "seconds", "error"] + metric_cols)
+    head = "".join(f"<th>{esc(c)}</th>" for c in ["render", "input", "status", "reused", "seconds", "error"] + metric_cols)
     body = []
     for r in rows:
         run = r.get("run", "")
@@ -146,7 +147,7 @@ def render_report(rows: list[dict], metric_cols: list[str], meta: dict, counts: 
         log = f' <a href="{esc(quote(r["log"]))}">log</a>' if r.get("log") else ""
         m = r.get("metrics", {})
         body.append("<tr>" + f"<td>{img}</td><td>{link}</td><td class=\"{status}\">{status}</td>"
-                    + cell(r.get("seconds", "")) + f'<td class="err">{esc(r.get("error", ""))}{log}</td>'
+                    + cell(bool(r.get("reused"))) + cell(r.get("seconds", "")) + f'<td class="err">{esc(r.get("error", ""))}{log}</td>'
                     + "".join(cell(m[c]) if c in m else "<td></td>" for c in metric_cols) + "</tr>")
     summary = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
     info = " &middot; ".join(esc(f"{k}: {meta[k]}") for k in ("pipeline", "input_dir", "engine", "workers",
