@@ -434,6 +434,17 @@ def stage_of(partial: str | os.PathLike) -> str | None:
         return None
 
 
+def outside_stages(partial: str | os.PathLike) -> str:
+    """Where a run in ``partial`` was when no stage was running (``stage_of`` is None), for an
+    error that says so: before its first stage (reading the pipeline, preparing the run), or
+    between stages / after the last one (checking and writing its files)."""
+    try:
+        (Path(partial) / STAGE_FILE).stat()
+    except OSError:
+        return "before its first stage started"
+    return "between stages or after the last one (checking and writing the run's files)"
+
+
 def available_memory() -> int | None:
     """Bytes this process may still use: MemAvailable, or the cgroup's limit when lower."""
     avail = None
@@ -949,10 +960,11 @@ def _run_with_timeout(pipeline: Pipeline, out_root, timeout: float, *, device, s
         proc.join(5 if message else 1)
         if message is None and proc.exitcode is None and not ready:  # out of time
             where = stage_of(partial)
+            when = "" if where else f" {outside_stages(partial)}"
             proc.kill()
             proc.join()
             shutil.rmtree(partial, ignore_errors=True)
-            raise StageError(f"timed out after {timeout:g} s (--timeout); the run was stopped and "
+            raise StageError(f"timed out after {timeout:g} s{when} (--timeout); the run was stopped and "
                              "nothing of it was kept", stage=where)
         if message is None:
             where = stage_of(partial)

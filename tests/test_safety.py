@@ -593,6 +593,32 @@ def test_run_timeout_stops_cleanly_and_names_the_stage(slowplug, tmp_path):
     assert run(good, out, timeout=60) == out / "s"
 
 
+def test_run_timeout_outside_any_stage_says_where_it_was(tmp_path, monkeypatch):
+    """No stage running when the time ran out: the error says before the first or after a stage."""
+    import relupipe.outputs
+    from relupipe import pipeline
+
+    p, problems = parse_spec("name: s\nstages:\n  - type: icosphere\n    vertices: 12\n", "g.yaml")
+    assert not problems
+    prepare, check = pipeline._prepare_out, relupipe.outputs.check_outputs
+
+    def slow(fn):
+        def wrapper(*args, **kwargs):
+            time.sleep(30)
+            return fn(*args, **kwargs)
+        return wrapper
+
+    monkeypatch.setattr(pipeline, "_prepare_out", slow(prepare))  # the forked child inherits it
+    with pytest.raises(StageError, match=r"timed out after 1 s before its first stage started") as err:
+        run(p, tmp_path / "out", timeout=1)
+    assert err.value.stage is None
+    monkeypatch.setattr(pipeline, "_prepare_out", prepare)
+    monkeypatch.setattr(relupipe.outputs, "check_outputs", slow(check))
+    with pytest.raises(StageError, match=r"timed out after 1 s between stages or after the last one"):
+        run(p, tmp_path / "out", timeout=1)
+    assert not (tmp_path / "out" / "s").exists() and not list((tmp_path / "out").iterdir())
+
+
 def test_cli_run_timeout(slowplug, tmp_path):
     from click.testing import CliRunner
 

@@ -198,11 +198,15 @@ def _assign(w: _Worker, queue: deque, pool: list, payload, on_start) -> None:
 
 
 def _stage_of(out: Path, name: str, pid: int | None) -> str:
-    """' in stage \'X\'' for the run of ``name`` by ``pid`` (what its partial folder says), or ''."""
-    from relupipe.pipeline import stage_of
+    """' in stage \'X\'' for the run of ``name`` by ``pid`` (what its partial folder says), else
+    where the run was outside its stages (' before its first stage started'), or '' (no pid)."""
+    from relupipe.pipeline import outside_stages, stage_of
 
-    where = stage_of(Path(out) / f".{name}.partial-{pid}") if pid else None
-    return f" in stage '{where}'" if where else ""
+    if not pid:
+        return ""
+    partial = Path(out) / f".{name}.partial-{pid}"
+    where = stage_of(partial)
+    return f" in stage '{where}'" if where else f" {outside_stages(partial)}"
 
 
 def _remove_partials(out: Path, name: str, pid: int | None = None) -> None:
