@@ -1,6 +1,6 @@
 """Pipeline specs (YAML) and the runner.
 
-A spec is a YAML mapping::
+A spec is a YAML mapping (or just the list of its stages)::
 
     name: polycube
     vars: {input: ../samples/lblock.obj}   # input paths in the file: from its folder
@@ -316,8 +316,13 @@ def parse_spec(
     overrides: list[tuple[str, Any]] | None = None,
 ) -> tuple[Pipeline, list[RelupipeError]]:
     doc = load_yaml(text, file)
+    if isinstance(doc, list):  # a bare list of stages: the 'stages' of a pipeline with no name or vars
+        bare = LineDict(stages=doc)
+        bare.line, bare.lines = 1, {"stages": 1}
+        doc = bare
     if not isinstance(doc, dict):
-        raise PipelineError("a pipeline is a YAML mapping with a 'stages' list", file=file, line=1)
+        raise PipelineError("a pipeline is a YAML list of stages, or a mapping with a 'stages' list",
+                            file=file, line=1)
     lines = getattr(doc, "lines", {})
     unknown = set(doc) - {"name", "description", "vars", "stages"}
     if unknown:

@@ -218,6 +218,28 @@ def test_pipeline_paths_are_read_from_the_pipeline_folder(runner, tmp_path, monk
     assert read_spec("pipelines/polycube.yaml")[0].vars["input"] == "samples/lblock.obj"
 
 
+def test_bare_list_of_stages_is_a_pipeline(runner, tmp_path):
+    """The README: 'A pipeline is a YAML list of stages'; the file may be just that list."""
+    spec = write(tmp_path / "bare.yaml", f"""
+        - type: load
+          path: {LBLOCK}
+        - type: clean
+        - type: export
+    """)
+    r = invoke(runner, "validate", spec)
+    assert r.exit_code == 0 and r.stdout.strip() == f"{spec}: ok (3 stages: load, clean, export)", r.output
+    out = tmp_path / "runs"
+    r = invoke(runner, "run", spec, "--out", out, "-q")
+    assert r.exit_code == 0, r.output
+    assert json.loads((out / "bare" / "metrics.json").read_text())["export"]["faces"] == 1792  # named as the file
+    # ${input} as in a full pipeline; problems keep their lines as in a full pipeline; problems keep their lines
+    spec.write_text("- type: load\n  path: ${input}\n- type: clean\n  merge_tolerence: 1\n")
+    assert_one_line_error(invoke(runner, "validate", spec, "--var", "input=samples/lblock.obj"),
+                                 f"{spec}:4", "merge_tolerence", "did you mean 'merge_tolerance'")
+    assert_one_line_error(invoke(runner, "validate", write(tmp_path / "scalar.yaml", "just text\n")),
+                          "a YAML list of stages, or a mapping with a 'stages' list")
+
+
 # --- validate and stages --------------------------------------------------------------------
 
 
