@@ -369,6 +369,19 @@ def test_stages_remesh_options(runner):
         assert f"{opt}:" in out
 
 
+def test_every_command_is_in_the_readme():
+    """The README documents each command, relupipe show included (what it opens, that it has no options)."""
+    readme = (ROOT / "README.md").read_text()
+    for name in main.commands:
+        assert f"relupipe {name} " in readme, name
+    show = readme[readme.index("`relupipe show RUN_DIR`"):]
+    show = show[:show.index("\n## ")]
+    for opened in ("cut.ply", "cut_labels.txt", "surface.ply", "boundaries.obj", "pins.positions", "polycube.ply",
+                   "polycube.obj", "relupipe show --help", "DISPLAY"):
+        assert opened in show, opened
+    assert not [p for p in main.commands["show"].params if p.name != "run_dir"]  # no options to document
+
+
 # --- bad input ------------------------------------------------------------------------------
 
 TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\n"
