@@ -1,9 +1,9 @@
 """Pipeline specs (YAML) and the runner.
 
-A spec is a YAML mapping::
+A spec is a YAML mapping (or just the list of its stages)::
 
     name: polycube
-    vars: {input: samples/lblock.obj}
+    vars: {input: ../samples/lblock.obj}   # input paths in the file: from its folder
     stages:
       - type: load            # registered name, or package.module:Class
         path: ${input}
@@ -30,7 +30,7 @@ from pydantic import ValidationError
 from . import registry
 from .atomic import write_json
 from .errors import PipelineError, RelupipeError, StageError, did_you_mean
-from .stage import Stage, name_problem
+from .stage import Stage, input_fields, name_problem
 from .state import State
 
 # ---------------------------------------------------------------------------------------
@@ -41,6 +41,8 @@ class LineDict(dict):
     """A dict that remembers the YAML line of itself and of each key."""
 
     line: int = 0
+    #: where the mapping starts in the text (line, column): copies of one YAML node (``*alias``) share it
+    pos: tuple[int, int] | None = None
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -107,6 +109,7 @@ def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode) -> LineDict:
     loader.flatten_mapping(node)
     out = LineDict()
     out.line = node.start_mark.line + 1
+    out.pos = (node.start_mark.line, node.start_mark.column)
     for key_node, value_node in node.value:
         key = loader.construct_object(key_node, deep=True)
         try:
@@ -213,7 +216,7 @@ def substitute(value: Any, variables: dict[str, Any], file: str | None, line: in
     budget.spend(None, file, line)
     if isinstance(value, LineDict):
         out = LineDict({k: substitute(v, variables, file, value.lines.get(k, line), budget) for k, v in value.items()})
-        out.line, out.lines = value.line, dict(value.lines)
+        out.line, out.lines, out.pos = value.line, dict(value.lines), value.pos
         return out
     if isinstance(value, dict):
         return {k: substitute(v, variables, file, line, budget) for k, v in value.items()}
@@ -245,6 +248,11 @@ class StageEntry:
     cls: type[Stage] | None = None
     config: Any = None
     enabled: bool = True  # the reserved option ``enabled: false`` keeps a stage in the spec but skips it
+    #: the pipeline file's folder: relative ``InputPath`` options written in the file are read from there
+    base_dir: str | None = None
+    #: options whose value is a path as given, not read from ``base_dir``: set by ``--set``, or the whole
+    #: value a ``${VAR}`` from the command line (``--var``, ``--input``) or the file's own ``${input}``
+    as_given: set[str] = dc_field(default_factory=set)
 
     def build(self) -> Stage:
         return self.cls(self.config, name=self.name)
@@ -308,8 +316,13 @@ def parse_spec(
     overrides: list[tuple[str, Any]] | None = None,
 ) -> tuple[Pipeline, list[RelupipeError]]:
     doc = load_yaml(text, file)
+    if isinstance(doc, list):  # a bare list of stages: the 'stages' of a pipeline with no name or vars
+        bare = LineDict(stages=doc)
+        bare.line, bare.lines = 1, {"stages": 1}
+        doc = bare
     if not isinstance(doc, dict):
-        raise PipelineError("a pipeline is a YAML mapping with a 'stages' list", file=file, line=1)
+        raise PipelineError("a pipeline is a YAML list of stages, or a mapping with a 'stages' list",
+                            file=file, line=1)
     lines = getattr(doc, "lines", {})
     unknown = set(doc) - {"name", "description", "vars", "stages"}
     if unknown:
@@ -319,6 +332,9 @@ def parse_spec(
     spec_vars = doc.get("vars") or {}
     if not isinstance(spec_vars, dict):
         raise PipelineError("'vars' must be a mapping", file=file, line=lines.get("vars"))
+    base_dir = os.path.dirname(file) if file else None
+    if isinstance(spec_vars.get("input"), str):  # the file's input mesh: relative to the file's folder
+        spec_vars = {**spec_vars, "input": relative_to(base_dir, spec_vars["input"])}
     all_vars = {**spec_vars, **(variables or {})}
     stages_doc = doc.get("stages")
     if not isinstance(stages_doc, list) or not stages_doc:
@@ -328,7 +344,8 @@ def parse_spec(
                             line=getattr(stages_doc[MAX_STAGES], "line", None) or lines.get("stages"))
 
     entries, problems = stage_entries(stages_doc, file, overrides, variables=all_vars,
-                                      line=lines.get("stages", 1))
+                                      line=lines.get("stages", 1), base_dir=base_dir,
+                                      as_given_vars=set(variables or {}) | {"input"})
     initial = set(INITIAL_STATE) | ({"input_path"} if all_vars.get("input") else set())
     problems += check_dataflow(entries, initial, file)[0]
     if doc.get("name") is not None:
@@ -344,12 +361,26 @@ def parse_spec(
     return pipeline, problems
 
 
+def relative_to(base_dir: str | None, value: str) -> str:
+    """``value`` (a path) read from ``base_dir`` when it is relative: ``base_dir/value``, made
+    shorter (``pipelines/../samples`` -> ``samples``) where that names the same file."""
+    if not value or not base_dir or os.path.isabs(value):
+        return value
+    joined = os.path.join(base_dir, value)
+    short = os.path.normpath(joined)
+    return short if os.path.realpath(short) == os.path.realpath(joined) else joined
+
+
 def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[str, Any]] | None = None, *,
                   variables: dict[str, Any] | None = None, line: int | None = None,
+                  base_dir: str | None = None, as_given_vars: set[str] | frozenset = frozenset(),
                   ) -> tuple[list[StageEntry], list[RelupipeError]]:
     """Resolve and validate a list of stage mappings (``{type, name?, options...}``): a spec's
     ``stages`` (``${VAR}`` replaced from ``variables``), or the chains of a stage that runs
-    stages; ``overrides`` as ``--set``. Returns the entries and every problem found."""
+    stages; ``overrides`` as ``--set``. Relative ``InputPath`` options are read from ``base_dir``
+    (the pipeline file's folder) unless set by ``--set`` or their whole value is a ``${VAR}`` of
+    ``as_given_vars`` (the command line's, and ``input``, which ``parse_spec`` already read from
+    the file's folder). Returns the entries and every problem found."""
     problems: list[RelupipeError] = []
     entries: list[StageEntry] = []
     budget = _Budget()
@@ -358,6 +389,8 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
         if not isinstance(raw, dict) or "type" not in raw:
             problems.append(PipelineError(f"stage #{i + 1} must be a mapping with a 'type'", file=file, line=at))
             continue
+        as_given = {k for k, v in raw.items() if isinstance(v, str) and _VAR.fullmatch(v)
+                    and _VAR.fullmatch(v).group(1) in as_given_vars}
         if variables is not None:
             try:
                 raw = substitute(raw, variables, file, at, budget)
@@ -367,7 +400,8 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
         opts = {k: v for k, v in raw.items() if k not in ("type", "name")}
         entries.append(StageEntry(
             index=i, type=str(raw["type"]), name=str(raw.get("name") or raw["type"]), options=opts,
-            line=at, option_lines=dict(getattr(raw, "lines", {})),
+            line=at, option_lines=dict(getattr(raw, "lines", {})), base_dir=base_dir,
+            as_given=as_given,
         ))
     for key, value in overrides or []:
         try:
@@ -375,7 +409,7 @@ def stage_entries(specs: list, file: str | None = None, overrides: list[tuple[st
         except PipelineError as exc:
             problems.append(exc.located(file=file))
     for e in entries:
-        problems.extend(_validate_entry(e, file))
+        problems.extend(_validate_entry(e, file, variables))
     return entries, problems
 
 
@@ -403,6 +437,17 @@ def stage_of(partial: str | os.PathLike) -> str | None:
         return (Path(partial) / STAGE_FILE).read_text().strip() or None
     except OSError:
         return None
+
+
+def outside_stages(partial: str | os.PathLike) -> str:
+    """Where a run in ``partial`` was when no stage was running (``stage_of`` is None), for an
+    error that says so: before its first stage (reading the pipeline, preparing the run), or
+    between stages / after the last one (checking and writing its files)."""
+    try:
+        (Path(partial) / STAGE_FILE).stat()
+    except OSError:
+        return "before its first stage started"
+    return "between stages or after the last one (checking and writing the run's files)"
 
 
 def available_memory() -> int | None:
@@ -562,49 +607,130 @@ def run_stages(entries: list[StageEntry], state: State, timing: dict[str, float]
     state.current_stage = None
 
 
-def _nested_specs(value: Any) -> list[dict]:
+def _nested_specs(value: Any) -> list[list[dict]]:
     """Stage mappings inside an option value: lists of mappings with a 'type' (stages that run
-    stages, such as best_of), found in lists of such lists and in mappings too. ``--set``
-    on a name that only nested stages have sets it in all of them."""
-    out: list[dict] = []
-    if isinstance(value, list):
-        for v in value:
-            if isinstance(v, dict) and "type" in v:
-                out.append(v)
-            out.extend(_nested_specs(v))
-    elif isinstance(value, dict):
-        for v in value.values():
-            out.extend(_nested_specs(v))
-    return out
+    stages, such as best_of), found in lists of such lists and in mappings too, in document
+    order; grouped by the YAML node they come from (a ``*alias`` makes copies of one stage)."""
+    def walk(v: Any) -> list[dict]:
+        out: list[dict] = []
+        if isinstance(v, list):
+            for x in v:
+                if isinstance(x, dict) and "type" in x:
+                    out.append(x)
+                out.extend(walk(x))
+        elif isinstance(v, dict):
+            for x in v.values():
+                out.extend(walk(x))
+        return out
+
+    groups: dict[Any, list[dict]] = {}
+    for d in walk(value):
+        groups.setdefault(getattr(d, "pos", None) or id(d), []).append(d)
+    return list(groups.values())
+
+
+def _spec_name(group: list[dict]) -> str:
+    return str(group[0].get("name") or group[0]["type"])
+
+
+def _named(items: list, name_of, type_of, base: str) -> list:
+    """``items`` whose name is ``base``, or, when none is, whose type is."""
+    return [x for x in items if name_of(x) == base] or [x for x in items if type_of(x) == base]
+
+
+def _kth(items: list, name_of, type_of, target: str, key: str, where: str = ""):
+    """``NAME#k``: the k-th (1-based) of ``items`` named or typed NAME, in document order."""
+    base, _, k = target.partition("#")
+    matches = [x for x in items if name_of(x) == base or type_of(x) == base]
+    if not k.isdigit() or not 1 <= int(k) <= len(matches):
+        raise PipelineError(f"--set {key}: no stage '{target}'{where}"
+                            + (f" (there are {len(matches)}: {base}#1 to {base}#{len(matches)})" if matches else ""))
+    return matches[int(k) - 1]
+
+
+def _address(items: list, item, name_of, type_of, prefix: str = "") -> str:
+    """How ``--set`` names ``item`` among ``items``: its name when that picks it alone, else NAME#k."""
+    name = name_of(item)
+    if _named(items, name_of, type_of, name) == [item]:
+        return prefix + name
+    same = [x for x in items if name_of(x) == name or type_of(x) == name]
+    return f"{prefix}{name}#{same.index(item) + 1}"
 
 
 def _apply_override(entries: list[StageEntry], key: str, value: Any) -> None:
+    """``--set TARGET.OPTION=VALUE``. TARGET is a stage's name (or type, when no stage has that
+    name), the pipeline's own stages and those inside stages that run stages (best_of) alike;
+    when it names more than one, the override is refused with each one's address: ``NAME#k``
+    (the k-th stage of the pipeline's list named or typed NAME) or ``OUTER/NAME[#k]`` (inside
+    the pipeline's stage OUTER)."""
     target, dot, option = key.partition(".")
     if not dot or not option:
         raise PipelineError(f"--set expects STAGE.OPTION=VALUE, got '{key}'")
-    if "#" in target:  # name#k picks the k-th stage of that name (1-based)
-        base, _, k = target.partition("#")
-        matches = [e for e in entries if e.name == base or e.type == base]
-        if not k.isdigit() or not 1 <= int(k) <= len(matches):
-            raise PipelineError(f"--set {key}: no stage '{target}'")
-        matches = [matches[int(k) - 1]]
+    e_name, e_type = (lambda e: e.name), (lambda e: e.type)
+    s_type = (lambda g: str(g[0]["type"]))
+    outer_target, slash, inner = target.rpartition("/")
+    if slash:  # OUTER/NAME[#k]: a stage inside the pipeline's stage OUTER
+        if "#" in outer_target:
+            outer = _kth(entries, e_name, e_type, outer_target, key)
+        else:
+            outers = _named(entries, e_name, e_type, outer_target)
+            if len(outers) != 1:
+                hint = did_you_mean(outer_target, [e.name for e in entries])
+                raise PipelineError(f"--set {key}: no stage named '{outer_target}'{hint}" if not outers else
+                                    f"--set {key}: '{outer_target}' names {len(outers)} stages; say which: "
+                                    + ", ".join(f"{_address(entries, e, e_name, e_type)}/{inner}" for e in outers))
+            outer = outers[0]
+        specs = _nested_specs(outer.options)
+        where = f" inside '{outer.name}'"
+        if "#" in inner:
+            found = [_kth(specs, _spec_name, s_type, inner, key, where)]
+        else:
+            found = _named(specs, _spec_name, s_type, inner)
+            if not found:
+                hint = did_you_mean(inner, [_spec_name(d) for d in specs])
+                raise PipelineError(f"--set {key}: no stage named '{inner}'{where}{hint}")
+            if len(found) > 1:
+                raise PipelineError(f"--set {key}: '{inner}' names {len(found)} stages{where}; say which: "
+                                    + ", ".join(_address(specs, d, _spec_name, s_type, f"{outer_target}/")
+                                                for d in found))
+        for spec in found[0]:
+            _set_option(spec, option, value, key, stage=_spec_name(found[0]), skip=("type", "name"))
+        return
+    if "#" in target:  # name#k picks the k-th stage of the pipeline's list of that name (1-based)
+        matches = [_kth(entries, e_name, e_type, target, key)]
     else:
-        matches = [e for e in entries if e.name == target] or [e for e in entries if e.type == target]
-    if not matches:
-        # a stage inside a stage that runs stages (best_of's chains): its options mapping
-        nested = [spec for e in entries for spec in _nested_specs(e.options)]
-        found = ([d for d in nested if str(d.get("name") or d["type"]) == target]
-                 or [d for d in nested if d["type"] == target])
-        if found:  # every nested stage of that name (each candidate's remesh, say)
-            for spec in {id(d): d for d in found}.values():
-                _set_option(spec, option, value, key, stage=target, skip=("type", "name"))
+        # every stage, the pipeline's own and those inside its stages, as (outer entry or None, entry or spec)
+        every = [(None, e) for e in entries] + [(e, d) for e in entries for d in _nested_specs(e.options)]
+        name_of = (lambda x: x[1].name if x[0] is None else _spec_name(x[1]))
+        type_of = (lambda x: x[1].type if x[0] is None else s_type(x[1]))
+        found = _named(every, name_of, type_of, target)
+        if not found:
+            hint = did_you_mean(target, [name_of(x) for x in every])
+            raise PipelineError(f"--set {key}: no stage named '{target}'{hint}")
+        if len(found) > 1:
+            def address(x):
+                outer, item = x
+                if outer is None:  # NAME alone is what is ambiguous: NAME#k
+                    same = [e for e in entries if e.name == target or e.type == target]
+                    return f"{target}#{same.index(item) + 1}"
+                prefix = _address(entries, outer, e_name, e_type) + "/"
+                return _address(_nested_specs(outer.options), item, _spec_name, s_type, prefix)
+
+            def line(x):
+                at = x[1].line if x[0] is None else getattr(x[1][0], "line", None)
+                return f" (line {at})" if at else ""
+
+            raise PipelineError(f"--set {key}: '{target}' names {len(found)} stages; say which: "
+                                + ", ".join(f"{address(x)}.{option}{line(x)}" for x in found))
+        outer, item = found[0]
+        if outer is not None:
+            for spec in item:
+                _set_option(spec, option, value, key, stage=_spec_name(item), skip=("type", "name"))
             return
-        hint = did_you_mean(target, [e.name for e in entries] + [str(d.get("name") or d["type"]) for d in nested])
-        raise PipelineError(f"--set {key}: no stage named '{target}'{hint}")
-    if len(matches) > 1:
-        raise PipelineError(f"--set {key}: {len(matches)} stages are named '{target}'; use {target}#1, {target}#2, ...")
+        matches = [item]
     entry = matches[0]
     _set_option(entry.options, option, value, key, stage=entry.name)
+    entry.as_given.add(option.split(".")[0])  # a command-line path: from the working directory
 
 
 def _set_option(options: dict, option: str, value: Any, key: str, *, stage: str,
@@ -629,7 +755,8 @@ def _set_option(options: dict, option: str, value: Any, key: str, *, stage: str,
         raise PipelineError(f"--set {key}: cannot set '{last}'", stage=stage)
 
 
-def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
+def _validate_entry(entry: StageEntry, file: str | None, variables: dict[str, Any] | None = None,
+                    ) -> list[RelupipeError]:
     try:
         cls = registry.resolve(entry.type, "stage")
     except PipelineError as exc:
@@ -653,7 +780,20 @@ def _validate_entry(entry: StageEntry, file: str | None) -> list[RelupipeError]:
                                  loc_line=lambda loc: nested_line(entry.options, loc,
                                                                   entry.option_lines.get(loc[0], entry.line)))
                 for err in exc.errors()]
-    return []
+    problems: list[RelupipeError] = []
+    for name in input_fields(cls.Config):  # input files written in the pipeline: from its folder
+        value = getattr(entry.config, name)
+        if isinstance(value, str) and value and name not in entry.as_given:
+            value = relative_to(entry.base_dir, value)
+            setattr(entry.config, name, value)
+        how = ""
+        if not value and variables is not None and variables.get("input"):  # empty: the run's ${input}
+            value, how = str(variables["input"]), " (${input})"
+        if isinstance(value, str) and value and not os.path.isfile(value):
+            what = "is not a file" if os.path.exists(value) else "not found"
+            problems.append(PipelineError(f"input file {what}: {value}{how}", file=file, stage=entry.name,
+                                          line=entry.option_lines.get(name, entry.line), field=name))
+    return problems
 
 
 def nested_line(options: Any, loc, default: int | None) -> int | None:
@@ -825,10 +965,11 @@ def _run_with_timeout(pipeline: Pipeline, out_root, timeout: float, *, device, s
         proc.join(5 if message else 1)
         if message is None and proc.exitcode is None and not ready:  # out of time
             where = stage_of(partial)
+            when = "" if where else f" {outside_stages(partial)}"
             proc.kill()
             proc.join()
             shutil.rmtree(partial, ignore_errors=True)
-            raise StageError(f"timed out after {timeout:g} s (--timeout); the run was stopped and "
+            raise StageError(f"timed out after {timeout:g} s{when} (--timeout); the run was stopped and "
                              "nothing of it was kept", stage=where)
         if message is None:
             where = stage_of(partial)

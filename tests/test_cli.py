@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import textwrap
 
@@ -10,13 +11,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from conftest import PIPELINES, ROOT, shared_mesh
+from conftest import PIPELINES, ROOT, SAMPLES, shared_mesh
 from relupipe.cli import main
 
 
 @pytest.fixture
 def runner(monkeypatch):
-    monkeypatch.chdir(ROOT)  # pipelines name samples/ relative to the repository root
+    monkeypatch.chdir(ROOT)  # command-line paths (samples/...) are relative to the repository root
     return CliRunner()
 
 
@@ -46,8 +47,10 @@ def assert_one_line_error(result, *needles):
     return lines[0]
 
 
-PREP = """
-vars: {input: samples/lblock.obj}
+LBLOCK = SAMPLES / "lblock.obj"  # pipelines written in tmp_path name it whole (theirs would be read from tmp_path)
+
+PREP = f"""
+vars: {{input: {LBLOCK}}}
 stages:
   - type: load
   - type: clean
@@ -118,7 +121,7 @@ def test_run_warns_when_the_result_is_not_valid(runner, tmp_path):
                "-j", "1", "-q")
     assert r.exit_code == 0, r.output
     assert r.stderr.strip() == "warning: 1 result is not valid (valid or export.input_valid false in metrics.json): hemi"
-    assert r.stdout.startswith("2 ok, 0 failed, 0 skipped")
+    assert r.stdout.startswith("2 ok, 0 failed;")
 
 
 def test_run_prep_pipeline(runner, tmp_path):
@@ -133,8 +136,8 @@ def test_run_prep_pipeline(runner, tmp_path):
 
 def test_run_volume_mesh_with_input_and_set(runner, tmp_path):
     out = tmp_path / "runs"
-    spec = write(tmp_path / "p.yaml", """
-        vars: {input: samples/lblock.obj}
+    spec = write(tmp_path / "p.yaml", f"""
+        vars: {{input: {LBLOCK}}}
         stages:
           - type: load
           - type: remesh
@@ -167,12 +170,82 @@ def test_icosphere_pipeline(runner, tmp_path):
     assert m["input"]["vertices"] == 2562 and m["subdivide"]["faces"] == [5120, 20480]
 
 
+def test_pipeline_paths_are_read_from_the_pipeline_folder(runner, tmp_path, monkeypatch):
+    """A path written in the pipeline (vars.input, load's path, a ${VAR} of the file) is read from the
+    file's folder; --input, --set and --var paths from the working directory."""
+    import shutil
+
+    from relupipe.pipeline import read_spec
+
+    (tmp_path / "pipes").mkdir()
+    (tmp_path / "meshes").mkdir()
+    work = tmp_path / "work" / "sub"  # ../meshes from here is not the pipeline's ../meshes
+    work.mkdir(parents=True)
+    shutil.copy(LBLOCK, tmp_path / "meshes" / "block.obj")
+    shutil.copy(LBLOCK, work / "here.obj")
+    spec = write(tmp_path / "pipes" / "p.yaml", """
+        vars: {input: ../meshes/block.obj}
+        stages:
+          - type: load
+          - type: export
+    """)
+    monkeypatch.chdir(work)
+    r = invoke(runner, "run", "../../pipes/p.yaml", "--out", tmp_path / "runs", "-q")
+    assert r.exit_code == 0, r.output
+    metrics = json.loads((tmp_path / "runs" / "block" / "metrics.json").read_text())
+    assert metrics["input"]["faces"] == 1792
+    # the command line's paths stay relative to the working directory
+    r = invoke(runner, "run", "../../pipes/p.yaml", "--input", "here.obj", "--out", tmp_path / "runs", "-q")
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "runs" / "here" / "run.json").exists()
+    # a load path written in the file, plain or through a variable of the file; overridden by --set / --var
+    spec.write_text("vars: {mesh: ../meshes/block.obj}\nstages:\n  - {type: load, path: ../meshes/block.obj}\n"
+                    "  - {type: load, name: again, path: '${mesh}'}\n")
+    p, problems = read_spec("../../pipes/p.yaml", {}, [("again.path", "here.obj")])
+    assert not problems and os.path.samefile(p.stages[0].config.path, tmp_path / "meshes" / "block.obj")
+    assert p.stages[1].config.path == "here.obj"
+    p, problems = read_spec("../../pipes/p.yaml", {"mesh": "here.obj"})
+    assert not problems and os.path.samefile(p.stages[0].config.path, tmp_path / "meshes" / "block.obj")
+    assert p.stages[1].config.path == "here.obj"
+    p, _ = read_spec("../../pipes/p.yaml")
+    assert os.path.samefile(p.stages[1].config.path, tmp_path / "meshes" / "block.obj")
+    # the shipped pipelines' sample from the repository root and from any other folder
+    for cwd in (ROOT, work):
+        monkeypatch.chdir(cwd)
+        p, problems = read_spec(os.path.relpath(PIPELINES / "polycube.yaml"))
+        assert not problems and os.path.samefile(p.vars["input"], LBLOCK)
+    monkeypatch.chdir(ROOT)
+    assert read_spec("pipelines/polycube.yaml")[0].vars["input"] == "samples/lblock.obj"
+
+
+def test_bare_list_of_stages_is_a_pipeline(runner, tmp_path):
+    """The README: 'A pipeline is a YAML list of stages'; the file may be just that list."""
+    spec = write(tmp_path / "bare.yaml", f"""
+        - type: load
+          path: {LBLOCK}
+        - type: clean
+        - type: export
+    """)
+    r = invoke(runner, "validate", spec)
+    assert r.exit_code == 0 and r.stdout.strip() == f"{spec}: ok (3 stages: load, clean, export)", r.output
+    out = tmp_path / "runs"
+    r = invoke(runner, "run", spec, "--out", out, "-q")
+    assert r.exit_code == 0, r.output
+    assert json.loads((out / "bare" / "metrics.json").read_text())["export"]["faces"] == 1792  # named as the file
+    # ${input} as in a full pipeline; problems keep their lines as in a full pipeline; problems keep their lines
+    spec.write_text("- type: load\n  path: ${input}\n- type: clean\n  merge_tolerence: 1\n")
+    assert_one_line_error(invoke(runner, "validate", spec, "--var", "input=samples/lblock.obj"),
+                                 f"{spec}:4", "merge_tolerence", "did you mean 'merge_tolerance'")
+    assert_one_line_error(invoke(runner, "validate", write(tmp_path / "scalar.yaml", "just text\n")),
+                          "a YAML list of stages, or a mapping with a 'stages' list")
+
+
 # --- validate and stages --------------------------------------------------------------------
 
 
 def test_validate_reports_every_problem_with_lines(runner, tmp_path):
-    spec = write(tmp_path / "bad.yaml", """
-        vars: {input: samples/lblock.obj}
+    spec = write(tmp_path / "bad.yaml", f"""
+        vars: {{input: {LBLOCK}}}
         stages:
           - type: load
           - type: claen
@@ -190,6 +263,32 @@ def test_validate_reports_every_problem_with_lines(runner, tmp_path):
     assert f"{spec}:6" in lines[1] and "edge_procent" in lines[1] and "did you mean 'edge_percent'" in lines[1]
     assert f"{spec}:8" in lines[2] and "iterations" in lines[2] and "many" in lines[2]
     assert "Traceback" not in r.output
+
+
+def test_validate_refuses_missing_inputs_and_unwritable_formats(runner, tmp_path):
+    """One line per problem naming the file, stage and field; non-zero exit; no traceback."""
+    spec = write(tmp_path / "p.yaml", """
+        vars: {input: nowhere.obj}
+        stages:
+          - type: load
+          - type: export
+    """)
+    line = assert_one_line_error(invoke(runner, "validate", spec), f"{spec}:3", "stage 'load'", "field 'path'",
+                                 "not found", tmp_path / "nowhere.obj")
+    assert "${input}" in line
+    spec.write_text(f"stages:\n  - {{type: load, path: {tmp_path}}}\n  - {{type: export}}\n")
+    assert_one_line_error(invoke(runner, "validate", spec), f"{spec}:2", "stage 'load'", "is not a file")
+    # from the command line, from the working directory
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--var", "input=samples/nope.obj"),
+                          "polycube.yaml", "stage 'load'", "field 'path'", "not found: samples/nope.obj")
+    assert_one_line_error(invoke(runner, "run", PIPELINES / "polycube.yaml", "--set", "load.path=nope.ply",
+                                 "--out", tmp_path / "runs"), "stage 'load'", "not found: nope.ply")
+    assert_nothing_written(tmp_path / "runs")
+    # an output whose format the writer cannot write
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "hex.yaml", "--set", "volume_map.filename=v.obj"),
+                          "hex.yaml", "stage 'volume_map'", "field 'filename'", "must end with .vtk")
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set",
+                                 "polycube.filename=polycube.xyz"), "stage 'polycube'", "field 'filename'")
 
 
 def test_validate_ok(runner):
@@ -225,15 +324,62 @@ def test_stages_clean_shows_options(runner):
     assert r.exit_code == 0, r.output
     out = r.stdout
     assert "merge_tolerance: float = 1e-06" in out
-    assert "repair_non_manifold: bool = True" in out
+    assert "repair_non_manifold: bool = true" in out
     assert "fraction of the bounding-box" in out
     assert "reads: mesh" in out
+
+
+def test_stages_show_choices_and_bounds_without_python_reprs(runner):
+    out = invoke(runner, "stages", "polycube").stdout
+    assert 'method: str = "embed"  [one of: "embed", "deform"]' in out
+    assert "iterations: int = 5  [>= 0, <= 10000]" in out and "regularization: float = 1e-09  [> 0, <= 1]" in out
+    out = invoke(runner, "stages", "load").stdout
+    assert "path: str | None = null" in out
+    listing = invoke(runner, "stages").stdout
+    names = [line.split()[0] for line in listing.splitlines() if line.startswith("  ")]
+    every = "".join(invoke(runner, "stages", n).stdout for n in names)
+    for python in ("<class", "Literal", "typing", "Optional", "LossSpec(", "RankKey(", "PydanticUndefined"):
+        assert python not in every, python
+    assert 'losses: list[LossSpec] = [{"type": "contour", "weight": 1.0' in every
+
+
+def test_stages_json(runner):
+    r = invoke(runner, "stages", "--json")
+    assert r.exit_code == 0, r.output
+    items = json.loads(r.stdout)
+    by_name = {(i["kind"], i["name"]): i for i in items}
+    assert {"stage", "loss", "initializer"} == {k for k, _ in by_name}
+    poly = by_name["stage", "polycube"]
+    assert poly["summary"].startswith("Deform the cut mesh") and "polycube" in poly["writes"]
+    options = {o["name"]: o for o in poly["options"]}
+    assert options["method"]["choices"] == ["embed", "deform"] and options["method"]["default"] == "embed"
+    assert options["iterations"]["bounds"] == {"ge": 0, "le": 10000} and options["iterations"]["type"] == "int"
+    assert options["method"]["description"].startswith("'embed':")
+    assert by_name["stage", "best_of"]["options"][0]["required"] is True
+    assert all(set(o) == {"name", "type", "default", "required", "choices", "bounds", "description"}
+               for i in items for o in i["options"])
+    one = json.loads(invoke(runner, "stages", "contour", "--json").stdout)
+    assert [(i["kind"], i["name"]) for i in one] == [("loss", "contour")]
+    assert_one_line_error(invoke(runner, "stages", "polycub", "--json"), "did you mean 'polycube'")
 
 
 def test_stages_remesh_options(runner):
     out = invoke(runner, "stages", "remesh").stdout
     for opt in ("edge_length", "edge_percent", "feature_angle", "iterations"):
         assert f"{opt}:" in out
+
+
+def test_every_command_is_in_the_readme():
+    """The README documents each command, relupipe show included (what it opens, that it has no options)."""
+    readme = (ROOT / "README.md").read_text()
+    for name in main.commands:
+        assert f"relupipe {name} " in readme, name
+    show = readme[readme.index("`relupipe show RUN_DIR`"):]
+    show = show[:show.index("\n## ")]
+    for opened in ("cut.ply", "cut_labels.txt", "surface.ply", "boundaries.obj", "pins.positions", "polycube.ply",
+                   "polycube.obj", "relupipe show --help", "DISPLAY"):
+        assert opened in show, opened
+    assert not [p for p in main.commands["show"].params if p.name != "run_dir"]  # no options to document
 
 
 # --- bad input ------------------------------------------------------------------------------
@@ -313,7 +459,7 @@ SPEC_ERRORS = {
 def test_bad_spec_one_line_error(runner, tmp_path, case):
     text, needles = SPEC_ERRORS[case]
     spec = tmp_path / "p.yaml"
-    spec.write_text("vars: {input: samples/lblock.obj}\n" + text)
+    spec.write_text(f"vars: {{input: {LBLOCK}}}\n" + text)
     out = tmp_path / "runs"
     line = assert_one_line_error(invoke(runner, "run", spec, "--out", out), spec)
     for n in needles:
@@ -329,6 +475,35 @@ def test_bad_set_option(runner, tmp_path):
                "--set", "clean.merge_tolerance=-1")
     assert_one_line_error(r, "stage 'clean'", "merge_tolerance")
     assert_nothing_written(tmp_path / "runs")
+
+
+def test_ambiguous_set_is_refused_with_each_stage_addressed(runner):
+    """polycube.yaml has a charts stage after straighten and one inside best_of's chains."""
+    from relupipe.pipeline import read_spec
+
+    line = assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "charts.enabled=false"),
+                                 "'charts' names 2 stages", "charts#1.enabled", "surface/charts.enabled")
+    assert line.count("line ") == 2
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "remesh.edge_percent=3"),
+                          "surface/remesh#1.edge_percent", "surface/remesh#2.edge_percent")
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "surface/remesh.iterations=3"),
+                          "'remesh' names 2 stages inside 'surface'", "surface/remesh#1, surface/remesh#2")
+    assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "surface/remesh#3.iterations=3"),
+                          "no stage 'remesh#3' inside 'surface'")
+    # each address reaches its stage alone
+    p, problems = read_spec(PIPELINES / "polycube.yaml", {}, [("charts#1.enabled", False)])
+    chains = p.stages[2].config._chains
+    assert not problems and not p.stages[4].enabled and all(e.enabled for c in chains for e in c if e.name == "charts")
+    p, problems = read_spec(PIPELINES / "polycube.yaml", {}, [("surface/charts.enabled", False),
+                                                             ("surface/remesh#2.edge_percent", 1.5),
+                                                             ("subdivide.iterations", 3)])
+    chains = p.stages[2].config._chains
+    assert not problems and p.stages[4].enabled and not any(e.enabled for c in chains for e in c if e.name == "charts")
+    assert [c[0].config.edge_percent for c in chains] == [2.0, 2.0, 2.0, 1.5]
+    # *subdivide is one stage used by two candidates: set in both
+    assert [c[0].config.iterations for c in chains[:2]] == [3, 3]
+    r = invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "surface/charts.enabled=false")
+    assert r.exit_code == 0, r.output
 
 
 def test_debug_shows_traceback(runner, tmp_path):
@@ -368,8 +543,8 @@ class Scale(Stage):
 def test_out_of_tree_plugin(runner, tmp_path, monkeypatch):
     (tmp_path / "rp_cli_plugin.py").write_text(PLUGIN)
     monkeypatch.syspath_prepend(str(tmp_path))
-    spec = write(tmp_path / "p.yaml", """
-        vars: {input: samples/lblock.obj}
+    spec = write(tmp_path / "p.yaml", f"""
+        vars: {{input: {LBLOCK}}}
         stages:
           - type: load
           - type: rp_cli_plugin:Scale
