@@ -336,6 +336,9 @@ def _describe(kind: str, name: str, strict: bool = False) -> dict:
               help="Per-mesh time limit; a mesh running longer is killed and reported failed.")
 @click.option("--pattern", default=None, metavar="GLOB",
               help="Only files whose name or relative path matches GLOB (e.g. '*.mesh', 'hex/*').")
+@click.option("--max-faces", type=click.IntRange(min=0), default=None, metavar="N",
+              help="Per mesh: refuse, as soon as a stage produces it, a mesh with more faces (that mesh "
+                   "fails, the others go on; default: what the available memory holds; 0: no limit).")
 @set_option
 @var_option
 @click.option("--device", default="cpu", show_default=True, help="Torch device: cpu, cuda, cuda:1 ...")
@@ -347,8 +350,8 @@ def _describe(kind: str, name: str, strict: bool = False) -> dict:
                    "--timeout clock ('' for none; default: numpy, scipy.sparse, trimesh, meshio, pymeshlab, torch).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 @guarded
-def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeout, pattern, sets, var,
-          device, seed, gpus_per_task, preload, quiet):
+def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeout, pattern, max_faces, sets,
+          var, device, seed, gpus_per_task, preload, quiet):
     """Run a pipeline on every mesh file below INPUT_DIR (recursively)."""
     from .batch import DEFAULT_PRELOAD, run_batch
 
@@ -357,7 +360,7 @@ def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeo
     result = run_batch(input_dir, pipeline_file, out, workers=workers, engine=engine, address=address,
                        resume=resume, timeout=timeout, pattern=pattern, sets=_assignments(sets, "--set"),
                        variables=dict(_assignments(var, "--var")), device=device, seed=seed,
-                       gpus_per_task=gpus_per_task, preload=preload, progress=not quiet)
+                       gpus_per_task=gpus_per_task, preload=preload, progress=not quiet, max_faces=max_faces)
     c = result.counts
     invalid = [r["run"] for r in result.rows if r["status"] == "ok" and False in (
         (r.get("metrics") or {}).get("valid"), (r.get("metrics") or {}).get("export.input_valid"))]

@@ -228,6 +228,20 @@ def test_resume_with_other_options_warns_and_keeps_complete_runs(tmp_path, stage
     assert "resuming with another pipeline or other options" in capsys.readouterr().err
 
 
+def test_max_faces_fails_the_mesh_over_the_limit_and_the_others_go_on(tmp_path, stages_dir):
+    import trimesh
+
+    (tmp_path / "in").mkdir()
+    shutil.copy(ROOT / "samples" / "lblock.obj", tmp_path / "in")  # 1,792 faces
+    trimesh.creation.icosphere(subdivisions=5).export(tmp_path / "in" / "big.obj")  # 20,480 faces
+    result = batch.run_batch(tmp_path / "in", write_pipeline(tmp_path / "p.yaml"), tmp_path / "out",
+                             workers=1, progress=False, preload=(), max_faces=5000)
+    rows = {r["run"]: r for r in result.rows}
+    assert rows["lblock"]["status"] == "ok"
+    assert rows["big"]["status"] == "failed" and "20,480 faces" in rows["big"]["error"]
+    assert "--max-faces" in rows["big"]["error"] and result.exit_code == 1
+
+
 def test_two_batches_never_share_an_output_folder(tmp_path, stages_dir):
     import fcntl
 

@@ -112,6 +112,7 @@ def run_batch(
     preload: tuple[str, ...] | list[str] = DEFAULT_PRELOAD,
     max_tasks_per_worker: int = 50,
     summary_every_s: float = 2.0,
+    max_faces: int | None = None,
 ) -> BatchResult:
     """Apply the pipeline to every mesh below ``input_dir``; see the module docstring.
 
@@ -171,7 +172,7 @@ def run_batch(
             gpus_per_task = 1.0 if device.startswith("cuda") else 0.0
         sys_path = [p for p in sys.path if p and os.path.isdir(p)]
         base_options = {"out": str(out), "vars": variables, "sets": sets, "device": device, "seed": seed,
-                        "threads": threads, "sys_path": sys_path, "preload": tuple(preload),
+                        "max_faces": max_faces, "threads": threads, "sys_path": sys_path, "preload": tuple(preload),
                         "log_dir": str(out / LOG_DIR)}
         meta = {"pipeline": str(pipeline_file), "input_dir": str(Path(input_dir).resolve()), "out": str(out),
                 "engine": engine, "workers": n_workers, "timeout_s": timeout, "device": device, "seed": seed,

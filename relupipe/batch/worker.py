@@ -79,7 +79,8 @@ def process_one(path: str, pipeline_file: str, options: dict) -> dict:
     """Run the pipeline on one mesh file; return its summary row (never raises).
 
     ``options``: ``out`` (output root), ``run_name``, ``vars``, ``sets`` (list of
-    ``(STAGE.OPTION, value)``), ``device``, ``seed``, ``threads``, ``sys_path``, ``preload``,
+    ``(STAGE.OPTION, value)``), ``device``, ``seed``, ``max_faces`` (as ``run``'s; None: the
+    memory-based default), ``threads``, ``sys_path``, ``preload``,
     ``log_dir`` (when set, the run's stdout/stderr, C libraries' included, go to
     ``log_dir/<run_name>.log``, kept when not empty or when the run failed).
     The row has ``input``, ``run``, ``status`` ("ok" or "failed"), ``error``, ``seconds``,
@@ -108,7 +109,8 @@ def process_one(path: str, pipeline_file: str, options: dict) -> dict:
             if problems:
                 raise problems[0]
             pipeline = _with_run_name(pipeline, run_name)
-            run(pipeline, out, device=options.get("device", "cpu"), seed=int(options.get("seed", 0)))
+            run(pipeline, out, device=options.get("device", "cpu"), seed=int(options.get("seed", 0)),
+                max_faces=options.get("max_faces"))
             row["status"] = "ok"
         except RelupipeError as exc:
             row["error"] = one_line(str(exc))
