@@ -18,7 +18,7 @@ from relupipe.errors import PipelineError, RelupipeError
 from relupipe.batch.inputs import Task, find_inputs, supported_extensions
 from relupipe.batch.local import _remove_partials, run_local
 from relupipe.batch.ray_engine import _import_ray, run_ray
-from relupipe.batch.report import find_thumbnail, flatten_metrics, read_metrics, write_summary
+from relupipe.batch.report import find_renders, find_thumbnail, flatten_metrics, read_metrics, write_summary
 from relupipe.batch.worker import DEFAULT_PRELOAD, LOG_DIR, available_cores
 
 # ---------------------------------------------------------------------------------------
@@ -308,6 +308,7 @@ def _attach_results(row: dict, out: Path) -> None:
     row["complete"] = _is_complete(run_dir)
     row["metrics"] = flatten_metrics(read_metrics(run_dir))
     row["thumbnail"] = find_thumbnail(run_dir)
+    row["renders"] = find_renders(run_dir)
 
 
 def _previous_summary(out: Path) -> tuple[dict, dict[str, dict]]:

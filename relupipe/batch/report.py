@@ -4,18 +4,17 @@ from __future__ import annotations
 
 
 import csv
-import html
 import io
 import json
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
+from relupipe.batch.report_html import render_report  # the page: columns, thumbnails, sorting, chart
 
 
 SUMMARY_FIELDS = ("input", "run", "status", "error", "seconds")
 #: Leaf names (or parts of them) of metrics worth a summary column.
 METRIC_TOKENS = ("valid", "fidelity", "n_charts", "planarity", "distortion", "isometric",
-                 "flipped", "n_faces", "n_vertices", "genus")
+                 "flipped", "n_faces", "n_vertices", "genus", "collapsed", "embedding", "self_intersections")
 #: Columns always kept when present (the load stage's input size).
 METRIC_ALWAYS = ("input.vertices", "input.faces")
 #: Top-level metrics sections that are bookkeeping, not results.
@@ -78,6 +77,19 @@ def find_thumbnail(run_dir: Path) -> str | None:
     return renders[0].relative_to(run_dir).as_posix()
 
 
+def find_renders(run_dir: Path) -> dict[str, str | None]:
+    """The run's labels and polycube renders (``render_labels*.png``, ``render_polycube*.png``, the
+    shallowest first), relative to the run folder; None for one it does not have."""
+    found: dict[str, str | None] = {"labels": None, "polycube": None}
+    if not run_dir.is_dir():
+        return found
+    for key in found:
+        hits = sorted((p for p in run_dir.rglob(f"render_{key}*.png") if p.is_file()),
+                      key=lambda p: (len(p.relative_to(run_dir).parts), str(p)))
+        found[key] = hits[0].relative_to(run_dir).as_posix() if hits else None
+    return found
+
+
 def write_summary(out: Path, rows: list[dict], meta: dict) -> None:
     """``summary.json``, ``summary.csv`` and ``report.html`` in ``out``, each atomically."""
     from relupipe.atomic import write_json, write_text
@@ -104,55 +116,3 @@ def _csv_value(v):
     if isinstance(v, float):
         return f"{v:.6g}"
     return v
-
-
-_CSS = """
-body{font-family:system-ui,sans-serif;margin:1.5em;color:#222}
-table{border-collapse:collapse}th,td{border:1px solid #ccc;padding:4px 8px;vertical-align:middle;text-align:left}
-th{background:#f3f3f3;position:sticky;top:0}tr:nth-child(even){background:#fafafa}
-td.num{text-align:right;font-variant-numeric:tabular-nums}
-.ok{color:#17703a;font-weight:600}.failed{color:#b3261e;font-weight:600}.skipped{color:#555}
-.pending,.interrupted{color:#a66300}
-img{max-width:300px;max-height:100px;display:block}.err{max-width:40em;font-family:monospace;font-size:90%}
-"""
-
-
-def render_report(rows: list[dict], metric_cols: list[str], meta: dict, counts: dict) -> str:
-    esc = html.escape
-
-    def cell(v) -> str:
-        if isinstance(v, bool):
-            return f"<td>{'yes' if v else 'no'}</td>"
-        if isinstance(v, float):
-            return f'<td class="num">{v:.4g}</td>'
-        if isinstance(v, int):
-            return f'<td class="num">{v}</td>'
-        return f"<td>{esc(str(v))}</td>"
-
-    head = "".join(f"<th>{esc(c)}</th>" for c in ["render", "input", "status", "seconds", "error"] + metric_cols)
-    body = []
-    for r in rows:
-        run = r.get("run", "")
-        href = quote(run) + "/"
-        thumb = r.get("thumbnail")
-        if thumb:
-            src = href + quote(thumb)
-            img = f'<a href="{esc(src)}"><img src="{esc(src)}" alt="{esc(run)}" loading="lazy"></a>'
-        else:
-            img = ""
-        link = (f'<a href="{esc(href)}">{esc(r.get("input", ""))}</a>' if r.get("complete")
-                else esc(r.get("input", "")))
-        status = esc(r.get("status", ""))
-        log = f' <a href="{esc(quote(r["log"]))}">log</a>' if r.get("log") else ""
-        m = r.get("metrics", {})
-        body.append("<tr>" + f"<td>{img}</td><td>{link}</td><td class=\"{status}\">{status}</td>"
-                    + cell(r.get("seconds", "")) + f'<td class="err">{esc(r.get("error", ""))}{log}</td>'
-                    + "".join(cell(m[c]) if c in m else "<td></td>" for c in metric_cols) + "</tr>")
-    summary = ", ".join(f"{v} {k}" for k, v in counts.items() if v)
-    info = " &middot; ".join(esc(f"{k}: {meta[k]}") for k in ("pipeline", "input_dir", "engine", "workers",
-                                                            "started", "finished") if meta.get(k) is not None)
-    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
-            f"<title>relupipe batch: {esc(str(meta.get('pipeline', '')))}</title><style>{_CSS}</style></head><body>\n"
-            f"<h1>relupipe batch</h1>\n<p>{esc(summary)}</p>\n<p>{info}</p>\n"
-            f"<table>\n<thead><tr>{head}</tr></thead>\n<tbody>\n" + "\n".join(body)
-            + "\n</tbody></table>\n</body></html>\n")
