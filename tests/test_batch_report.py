@@ -185,6 +185,9 @@ def test_chart_marks_beyond_the_axis_and_empty_batch():
     assert svg.count('class="sq over"') == 1 and svg.count('class="dot over"') == 1  # 3.3e7 and inf: at the end
     assert svg.count("<rect") == 3 + 1  # three fidelity bars (good, nasty, old) + one area square
     assert 'fill="#2e8b57"' in svg and 'fill="#e07b00"' in svg and 'fill="#9a9a9a"' in svg
+    assert '<details open class="chart">' in page
+    many = [dict(_rows()[0], input=f"m{i}.obj", run=f"m{i}") for i in range(report_html.CHART_OPEN_MAX + 1)]
+    assert '<details class="chart">' in _page(many)[0]  # folded: the table stays near the top
     empty = report.render_report([], [], {}, {})
     assert "<table" in empty and "<svg" not in empty
 

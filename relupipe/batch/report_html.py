@@ -9,7 +9,8 @@
 * Click a header to sort (numbers numerically; a second click reverses). Cells without a value
   (failed runs, metrics a run has not) sort last either way: rows are never dropped or hidden.
 * Failed rows show their one-line error under the input name, and a link to their log.
-* An inline SVG chart of fidelity and distortion per mesh (:mod:`relupipe.batch.chart`).
+* An inline SVG chart of fidelity and distortion per mesh (:mod:`relupipe.batch.chart`),
+  folded for batches of more than ``CHART_OPEN_MAX`` inputs.
 * Thumbnails are relative links into the run folders, not embedded: each render is
   1800 x 600 px, 20-120 kB, so embedding would make a 100-mesh report 10+ MB to rewrite after
   every result; the report lives in the batch folder, so links survive moving the folder as
@@ -41,6 +42,8 @@ PRIMARY: tuple[tuple[str, str, tuple[str, ...]], ...] = (
 #: The two renders shown as thumbnails: (column, key in ``row['renders']``).
 RENDERS = (("labels", "labels"), ("polycube", "polycube"))
 X_CLASS = ' class="x"'  # the columns behind the "all columns" toggle
+#: The chart (18 px a mesh) starts folded above this many inputs, so the table stays near the top.
+CHART_OPEN_MAX = 30
 
 
 def _esc(v: Any) -> str:
@@ -182,7 +185,8 @@ def render_report(rows: list[dict], metric_cols: list[str], meta: dict, counts: 
             f"<title>relupipe batch: {_esc(meta.get('pipeline', ''))}</title>"
             f"<style>{_CSS}{CHART_CSS}</style></head><body>\n"
             f"<h1>relupipe batch</h1>\n<p class=\"summary\">{_esc(summary)}</p>\n<p class=\"meta\">{info}</p>\n"
-            f"<details open class=\"chart\"><summary>chart: fidelity and distortion per mesh</summary>\n{chart}\n"
+            f"<details{' open' if len(rows) <= CHART_OPEN_MAX else ''} class=\"chart\"><summary>chart: fidelity and "
+            f"distortion per mesh</summary>\n{chart}\n"
             "</details>\n"
             f'<input type="checkbox" id="all-cols"><label for="all-cols"> show all columns ({n_extra} more: run '
             "folder, full error, every metric)</label>\n"
