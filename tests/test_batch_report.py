@@ -10,7 +10,6 @@ import subprocess
 import sys
 import textwrap
 from html.parser import HTMLParser
-from pathlib import Path
 
 import pytest
 
@@ -190,6 +189,8 @@ def test_chart_marks_beyond_the_axis_and_empty_batch():
     assert '<details class="chart">' in _page(many)[0]  # folded: the table stays near the top
     empty = report.render_report([], [], {}, {})
     assert "<table" in empty and "<svg" not in empty
+    prep = report.render_report([dict(_rows()[0], metrics={"input.faces": 12})], ["input.faces"], {}, {"ok": 1})
+    assert "<svg" not in prep and "<th" in prep  # nothing to plot: no chart
 
 
 def test_find_renders(tmp_path):

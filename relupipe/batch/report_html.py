@@ -180,15 +180,15 @@ def render_report(rows: list[dict], metric_cols: list[str], meta: dict, counts: 
     info = " &middot; ".join(_esc(f"{k}: {meta[k]}") for k in ("pipeline", "input_dir", "engine", "workers",
                                                              "started", "finished") if meta.get(k) is not None)
     n_extra = sum(1 for h in heads if h[3])
-    chart = batch_chart(rows, pick) if rows else ""
+    plotted = ("fidelity", "isometric distortion", "area distortion")
+    chart = batch_chart(rows, pick) if any(pick(r, c) is not None for r in rows for c in plotted) else ""
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>relupipe batch: {_esc(meta.get('pipeline', ''))}</title>"
             f"<style>{_CSS}{CHART_CSS}</style></head><body>\n"
             f"<h1>relupipe batch</h1>\n<p class=\"summary\">{_esc(summary)}</p>\n<p class=\"meta\">{info}</p>\n"
-            f"<details{' open' if len(rows) <= CHART_OPEN_MAX else ''} class=\"chart\"><summary>chart: fidelity and "
-            f"distortion per mesh</summary>\n{chart}\n"
-            "</details>\n"
-            f'<input type="checkbox" id="all-cols"><label for="all-cols"> show all columns ({n_extra} more: run '
+            + (f"<details{' open' if len(rows) <= CHART_OPEN_MAX else ''} class=\"chart\"><summary>chart: fidelity "
+               f"and distortion per mesh</summary>\n{chart}\n</details>\n" if chart else "")
+            + f'<input type="checkbox" id="all-cols"><label for="all-cols"> show all columns ({n_extra} more: run '
             "folder, full error, every metric)</label>\n"
             f'<p class="hint">Click a column header to sort; empty cells stay last.</p>\n'
             f'<div class="wrap"><table class="runs">\n<thead><tr>{head}</tr></thead>\n<tbody>\n'
