@@ -75,7 +75,8 @@ def _rows():
     ok_metrics = {"input.faces": 112, "charts.fidelity": 0.93, "charts.n_charts": 8, "charts.valid": True,
                   "valid": True, "polycube.isometric_distortion": 1.25, "polycube.area_distortion": 1.1,
                   "polycube.flipped": 0, "polycube.collapsed": 0, "polycube.embedding": True}
-    bad_metrics = {**ok_metrics, "charts.fidelity": 0.71, "valid": False, "charts.valid": False,
+    bad_metrics = {**ok_metrics, "charts.fidelity": 0.71, "valid": True, "charts.valid": True,
+                   "export.input_valid": False,
                    "polycube.flipped": 12, "polycube.collapsed": 3, "polycube.embedding": False,
                    "polycube.isometric_distortion": 3.3e7, "polycube.area_distortion": float("inf")}
     return [
@@ -117,13 +118,16 @@ def test_report_first_columns_then_the_rest_behind_a_toggle():
     # one row per input, failed and pending included, each as wide as the header
     assert len(t.rows) == 5 and all(len(r) == len(heads) for r in t.rows)
     good, crash, nasty, old, later = t.rows
-    col = {h: i for i, h in enumerate(heads)}
+    col = {h: i for i, h in reversed(list(enumerate(heads)))}  # the first column of a name (metrics repeat "valid")
     assert [good[col[h]][0] for h in ("valid", "fidelity", "charts", "flips", "collapsed", "embedding",
                                       "isometric distortion", "area distortion", "seconds")] == \
         ["yes", "0.93", "8", "0", "0", "yes", "1.25", "1.1", "4.5"]
     assert [nasty[col[h]][0] for h in ("valid", "fidelity", "flips", "embedding", "isometric distortion",
                                        "area distortion")] == ["no", "0.71", "12", "no", "3.3e+07", "inf"]
     assert nasty[col["fidelity"]][1]["title"] == "charts.fidelity"  # which metric the column shows
+    # valid on the remeshed surface, not on the input mesh: not valid, and the tooltip says why
+    assert nasty[col["valid"]][1]["title"] == "valid: True, export.input_valid: False"
+    assert good[col["valid"]][1]["title"] == "valid"
     # a pipeline without charts: the last stage's fidelity, and where it came from
     assert old[col["fidelity"]][0] == "0.8" and old[col["fidelity"]][1]["title"] == "repair.fidelity"
     # the failed row: its one-line error and its log under the input name, placeholders for renders

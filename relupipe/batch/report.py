@@ -99,7 +99,8 @@ def write_summary(out: Path, rows: list[dict], meta: dict) -> None:
         for k in r.get("metrics", {}):
             if k not in metric_cols:
                 metric_cols.append(k)
-    counts = {s: sum(1 for r in rows if r["status"] == s) for s in ("ok", "failed", "skipped", "pending", "interrupted")}
+    counts = {s: sum(1 for r in rows if r["status"] == s) for s in ("ok", "failed", "skipped", "running", "pending",
+                                                                      "interrupted")}
     write_json(out / "summary.json", {**meta, "counts": counts, "metric_columns": metric_cols, "rows": rows})
 
     buf = io.StringIO()

@@ -28,7 +28,8 @@ from relupipe.batch.chart import CHART_CSS, batch_chart
 
 #: (header, what it is, candidate metric keys, first present wins; ``*.x``: the last key ending in ``.x``).
 PRIMARY: tuple[tuple[str, str, tuple[str, ...]], ...] = (
-    ("valid", "labeling valid (charts, boundaries, corners)", ("valid", "charts.valid", "export.input_valid", "*.valid")),
+    ("valid", "labeling valid (charts, boundaries, corners), on the mesh worked on and on the input mesh",
+     ("valid", "charts.valid", "export.input_valid", "*.valid")),
     ("fidelity", "normal fidelity of the labeling (1: every face's normal on its label's axis)",
      ("charts.fidelity", "export.input_fidelity", "*.fidelity")),
     ("charts", "number of charts", ("charts.n_charts", "export.input_n_charts", "*.n_charts")),
@@ -39,6 +40,9 @@ PRIMARY: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("isometric distortion", "polycube: isometric distortion (1: none)", ("polycube.isometric_distortion",)),
     ("area distortion", "polycube: area distortion (1: none)", ("polycube.area_distortion",)),
 )
+#: A labeling counts as valid only when its labels carried back to the input mesh are valid too
+#: (``export.input_valid``), as ``relupipe batch``'s closing warning counts it.
+ALSO_REQUIRED: dict[str, tuple[str, ...]] = {"valid": ("export.input_valid",)}
 #: The two renders shown as thumbnails: (column, key in ``row['renders']``).
 RENDERS = (("labels", "labels"), ("polycube", "polycube"))
 X_CLASS = ' class="x"'  # the columns behind the "all columns" toggle
@@ -51,13 +55,21 @@ def _esc(v: Any) -> str:
 
 
 def pick(row: dict, column: str) -> Any:
-    """A row's value of a ``PRIMARY`` column (None when none of its keys is in the metrics)."""
-    key = source_key(row, column)
-    return None if key is None else row.get("metrics", {}).get(key)
+    """A row's value of a ``PRIMARY`` column (None when none of its keys is in the metrics); for
+    'valid', the conjunction with ``ALSO_REQUIRED``'s metrics the run has."""
+    keys = source_keys(row, column)
+    if not keys:
+        return None
+    m = row.get("metrics") or {}
+    value = m.get(keys[0])
+    for k in keys[1:]:
+        if isinstance(value, bool) and isinstance(m.get(k), bool):
+            value = value and m[k]
+    return value
 
 
 def source_key(row: dict, column: str) -> str | None:
-    """Which metric key a row's ``PRIMARY`` column shows."""
+    """Which metric key a row's ``PRIMARY`` column shows (first present candidate)."""
     m = row.get("metrics") or {}
     for header, _, keys in PRIMARY:
         if header != column:
@@ -70,6 +82,25 @@ def source_key(row: dict, column: str) -> str | None:
             elif k in m:
                 return k
     return None
+
+
+def source_keys(row: dict, column: str) -> list[str]:
+    """Every metric key a row's ``PRIMARY`` column is made of: :func:`source_key`, then the
+    ``ALSO_REQUIRED`` keys the row has."""
+    first = source_key(row, column)
+    if first is None:
+        return []
+    m = row.get("metrics") or {}
+    return [first] + [k for k in ALSO_REQUIRED.get(column, ()) if k in m and k != first]
+
+
+def _source_text(row: dict, column: str) -> str:
+    """The cell's tooltip: the metric key, or each key with its value when several make it."""
+    keys = source_keys(row, column)
+    m = row.get("metrics") or {}
+    if len(keys) <= 1:
+        return keys[0] if keys else ""
+    return ", ".join(f"{k}: {m.get(k)}" for k in keys)
 
 
 def _sort_value(v: Any) -> str | None:
@@ -165,7 +196,7 @@ def render_report(rows: list[dict], metric_cols: list[str], meta: dict, counts: 
         cells = [_thumb(r, k) for _, k in RENDERS]
         cells.append(f'<td class="input" data-v="{_esc(name)}">{link}{err}</td>')
         cells.append(f'<td class="{_esc(status)}" data-v="{_esc(status)}">{_esc(status)}</td>')
-        cells += [_cell(pick(r, h), title=source_key(r, h) or "") for h, _ in primary]
+        cells += [_cell(pick(r, h), title=_source_text(r, h)) for h, _ in primary]
         cells.append(_cell(r.get("seconds")))
         cells.append(_cell(run, cls="x"))
         cells.append(_cell(r.get("error", ""), cls="x err"))
