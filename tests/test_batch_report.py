@@ -225,8 +225,12 @@ TINY_PIPELINE = textwrap.dedent("""\
         height: 180
     """)
 
-#: Lays the page out, checks every image loaded, sorts by fidelity both ways (clicks) and returns it all.
+#: Lays the page out, waits for the (lazy) thumbnails, sorts by input and fidelity both ways (clicks).
 PROBE = """
+function loaded(){return [].every.call(document.images, function(i){return i.complete;});}
+return new Promise(function(done){var t0=Date.now();
+  (function wait(){ if(loaded()||Date.now()-t0>4000) done(); else setTimeout(wait, 50); })();
+}).then(function(){
 var de=document.documentElement, th=[].slice.call(document.querySelectorAll('table.runs thead th'));
 var shown=th.filter(function(h){return h.offsetWidth>0;});
 function order(){return [].map.call(document.querySelectorAll('table.runs tbody tr'),
@@ -240,6 +244,7 @@ var out={client:de.clientWidth, scroll:de.scrollWidth,
 name.click(); out.names_up=order(); name.click(); out.names_down=order();
 fid.click(); out.up=order(); fid.click(); out.down=order(); out.aria=fid.getAttribute('aria-sort');
 return out;
+});
 """
 
 

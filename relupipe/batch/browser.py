@@ -19,6 +19,10 @@ from pathlib import Path
 from relupipe.errors import RelupipeError
 
 CANDIDATES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+#: Wait for the page to settle: virtual time runs 5 s of timers but stands still while files are
+#: still loading (the lazy thumbnails), and every compositor stage runs before the picture is
+#: taken (without it a virtual-time screenshot of a wide page stops drawing part-way down).
+SETTLE = ("--virtual-time-budget=5000", "--run-all-compositor-stages-before-draw")
 
 
 def find_chromium() -> str | None:
@@ -59,7 +63,7 @@ def screenshot(page: str | os.PathLike, png: str | os.PathLike, width: int = 140
     png = Path(png).resolve()
     png.parent.mkdir(parents=True, exist_ok=True)
     png.unlink(missing_ok=True)
-    proc = _run(binary, [f"--window-size={width},{height}", f"--screenshot={png}"],
+    proc = _run(binary, [f"--window-size={width},{height}", f"--screenshot={png}", *SETTLE],
                 file_url(page, fragment), timeout)
     if not png.is_file() or png.stat().st_size == 0:
         tail = (proc.stderr or "").strip().splitlines()[-3:]
@@ -70,7 +74,7 @@ def screenshot(page: str | os.PathLike, png: str | os.PathLike, width: int = 140
 def dump_dom(page: str | os.PathLike, width: int = 1400, height: int = 900, *, fragment: str = "",
              binary: str | None = None, timeout: float = 60.0) -> str:
     """The page's DOM as HTML after its scripts ran, laid out in a ``width`` x ``height`` window."""
-    proc = _run(binary, [f"--window-size={width},{height}", "--dump-dom"],
+    proc = _run(binary, [f"--window-size={width},{height}", "--dump-dom", *SETTLE],
                 file_url(page, fragment), timeout)
     if proc.returncode != 0 or not proc.stdout.strip():
         tail = (proc.stderr or "").strip().splitlines()[-3:]
@@ -78,15 +82,18 @@ def dump_dom(page: str | os.PathLike, width: int = 1400, height: int = 900, *, f
     return proc.stdout
 
 
-_PROBE = ("<script>(function(){var out;try{out={value:(function(){%s})()};}catch(e){out={error:String(e)};}"
-          "var pre=document.createElement('pre');pre.id='relupipe-probe';pre.textContent=JSON.stringify(out);"
-          "document.body.appendChild(pre);})();</script>")
+_PROBE = ("<script>window.addEventListener('load',function(){"
+          "function put(out){var pre=document.createElement('pre');pre.id='relupipe-probe';"
+          "pre.textContent=JSON.stringify(out);document.body.appendChild(pre);}"
+          "try{Promise.resolve((function(){%s})()).then(function(v){put({value:v});},"
+          "function(e){put({error:String(e)});});}catch(e){put({error:String(e)});}});</script>")
 
 
 def evaluate(page: str | os.PathLike, body: str, width: int = 1400, height: int = 900, *, fragment: str = "",
              binary: str | None = None, timeout: float = 60.0):
-    """Run the JavaScript function body ``body`` at the end of a local page laid out in a
-    ``width`` x ``height`` window and return its JSON result. The page is copied beside itself
+    """Run the JavaScript function body ``body`` once a local page laid out in a ``width`` x
+    ``height`` window has loaded, and return its JSON result (it may return a Promise, resolved
+    within the 5 s of virtual time). The page is copied beside itself
     (a hidden ``.NAME.probe.html``, removed afterwards) with the script appended, so its relative
     links resolve as the page's own."""
     import html
