@@ -221,7 +221,7 @@ def test_resume_with_other_options_warns_and_keeps_complete_runs(tmp_path, stage
     assert [(r["run"], r["status"], r["reused"]) for r in csv_rows] == [("cad_unit_cube", "ok", "True")]
     assert json.loads((out / "summary.json").read_text())["counts"]["reused"] == 1
     report = (out / "report.html").read_text()
-    assert "<th>reused</th>" in report and '<td class="ok">ok</td><td>yes</td>' in report and "skipped" not in report
+    assert ">reused</th>" in report and '<td class="x yes"' in report and "skipped" not in report
     other = batch.run_batch(tmp_path / "in", pipeline, out, resume=True, progress=False, preload=(),
                             sets=[("clean.orient", False)])
     assert other.rows[0]["status"] == "ok" and other.rows[0]["reused"] and other.exit_code == 0
