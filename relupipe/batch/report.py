@@ -14,7 +14,8 @@ from relupipe.batch.report_html import render_report  # the page: columns, thumb
 SUMMARY_FIELDS = ("input", "run", "status", "reused", "error", "seconds")
 #: Leaf names (or parts of them) of metrics worth a summary column.
 METRIC_TOKENS = ("valid", "fidelity", "n_charts", "planarity", "distortion", "isometric",
-                 "flipped", "n_faces", "n_vertices", "genus", "collapsed", "embedding", "self_intersections")
+                 "flipped", "n_faces", "n_vertices", "genus", "collapsed", "embedding", "self_intersections",
+                 "hexes", "inverted", "scaled_jacobian_min", "scaled_jacobian_mean", "volume_ratio", "distance")
 #: Columns always kept when present (the load stage's input size).
 METRIC_ALWAYS = ("input.vertices", "input.faces")
 #: Top-level metrics sections that are bookkeeping, not results.

@@ -39,6 +39,10 @@ PRIMARY: tuple[tuple[str, str, tuple[str, ...]], ...] = (
      ("polycube.embedding",)),
     ("isometric distortion", "polycube: isometric distortion (1: none)", ("polycube.isometric_distortion",)),
     ("area distortion", "polycube: area distortion (1: none)", ("polycube.area_distortion",)),
+    # hex batches (pipelines/hex.yaml) only: a column shows where some row has its metric
+    ("hexes", "hex mesh: hexahedra", ("hexmesh.hexes",)),
+    ("inverted hexes", "hex mesh: hexahedra with a corner Jacobian <= 0", ("hexmesh.inverted",)),
+    ("SJ min", "hex mesh: smallest scaled Jacobian (1: a cube)", ("hexmesh.scaled_jacobian_min",)),
 )
 #: A labeling counts as valid only when its labels carried back to the input mesh are valid too
 #: (``export.input_valid``), as ``relupipe batch``'s closing warning counts it.
