@@ -3,10 +3,12 @@
 
 from __future__ import annotations
 
-import numpy as np
-from pydantic import Field
+from typing import Literal
 
-from relupipe.polycube.graphcut import graphcut_labels
+import numpy as np
+from pydantic import Field, field_validator
+
+from relupipe.polycube.graphcut import backend_available, graphcut_labels
 from relupipe.stage import Stage, StageConfig
 
 
@@ -21,6 +23,17 @@ class GraphcutConfig(StageConfig):
     edge_length_weighting: bool = Field(
         False, description="multiply pair weights by edge length / mean edge length (Evocube: no)")
     scale: float = Field(100.0, gt=0, description="cost scale before integer truncation (Evocube: 100)")
+    backend: Literal["maxflow", "gco"] = Field(
+        "maxflow", description="alpha-expansion's max-flow: maxflow (PyMaxflow, GPL) or gco (GCO v3, research-only "
+                               "licence: pip install 'relupipe[gco]'); same energy, same labels")
+
+    @field_validator("backend")
+    @classmethod
+    def _backend_installed(cls, value: str) -> str:
+        problem = backend_available(value)
+        if problem:
+            raise ValueError(problem)
+        return value
 
 
 class Graphcut(Stage):
@@ -39,9 +52,9 @@ class Graphcut(Stage):
         labels = graphcut_labels(
             mesh, fidelity=c.fidelity, compactness=c.compactness, data_sigma=c.data_sigma,
             pair_sigma=c.pair_sigma, n_iter=c.n_iter, count_pairs_twice=c.count_pairs_twice,
-            edge_length_weighting=c.edge_length_weighting, scale=c.scale)
+            edge_length_weighting=c.edge_length_weighting, scale=c.scale, backend=c.backend)
         state.labels = labels
         state.extras["labels"] = labels  # for the labels initializer of the field
         state.metrics.setdefault("graphcut", {}).update(
             {"seconds": time.perf_counter() - t0, "faces": int(mesh.n_faces),
-             "label_counts": np.bincount(labels, minlength=6).tolist()})
+             "label_counts": np.bincount(labels, minlength=6).tolist(), "backend": c.backend})

@@ -3,9 +3,12 @@ penalized re-cut (``relupipe.polycube.repair``)."""
 
 from __future__ import annotations
 
-import numpy as np
-from pydantic import Field
+from typing import Literal
 
+import numpy as np
+from pydantic import Field, field_validator
+
+from relupipe.polycube.graphcut import backend_available
 from relupipe.polycube.repair import FaceChartGraph, recut_labels, repair_with_schedule
 from relupipe.stage import Stage, StageConfig
 
@@ -31,9 +34,20 @@ class RepairConfig(StageConfig):
         False, description="also re-run the graph cut with growing costs on the invalid places' labels, put the "
                            "incoming charts back where validity allows, and keep whichever valid labeling fits the "
                            "normals better (for labels from the graph cut: penalized_graphcut, restore_charts)")
+    backend: Literal["maxflow", "gco"] = Field(
+        "maxflow", description="the graph cut's max-flow (graph-cut repair, recut): maxflow (PyMaxflow, GPL) or gco "
+                               "(GCO v3, research-only licence: pip install 'relupipe[gco]'); same energy, same labels")
     fallback: bool = Field(
         True, description="when the repaired labeling is still invalid, fall back to the last valid labeling of the "
                           "same mesh that an earlier repair stage produced (extras['valid_labels'])")
+
+    @field_validator("backend")
+    @classmethod
+    def _backend_installed(cls, value: str) -> str:
+        problem = backend_available(value)
+        if problem:
+            raise ValueError(problem)
+        return value
 
 
 class Repair(Stage):
@@ -51,9 +65,10 @@ class Repair(Stage):
             mesh, labels, merge_areas=c.max_merge_area, max_rounds=c.max_rounds, tiny_area=c.tiny_area,
             min_faces=c.min_faces, strip_rings=c.strip_rings, corner_keep_labels=c.corner_keep_labels,
             split_threshold=c.split_threshold, use_graphcut=c.use_graphcut, graphcut_rings=c.graphcut_rings,
-            merge_always=c.merge_always)
+            merge_always=c.merge_always, graphcut_backend=c.backend)
         if c.recut:
-            new, report = recut_labels(mesh, np.asarray(labels, dtype=np.int64), new, report)
+            new, report = recut_labels(mesh, np.asarray(labels, dtype=np.int64), new, report,
+                                       graphcut_backend=c.backend)
         from relupipe.polycube.charts import chart_graph
 
         # the charts stage judges validity with relupipe.polycube.charts (validity-first corner rule);

@@ -1,7 +1,11 @@
 """Polycube face labeling by alpha-expansion, with Evocube's costs.
 
 The classic baseline of PolyCut / Evocube / validity-first: one label per face, chosen by
-multi-label graph cut over the face adjacency graph (``gco-wrapper``'s alpha-expansion).
+multi-label graph cut over the face adjacency graph: alpha-expansion, by default the project's own
+(``relupipe.polycube.alpha_expansion``, over PyMaxflow's max-flow, GPL-3.0), or with
+``backend="gco"`` GCO v3 through ``gco-wrapper`` (the optional extra ``relupipe[gco]``; GCO is
+licensed for research only). Both minimize the same integer energy, move for move, and give the
+same labels (tests/test_graphcut.py, benchmarks/bench_graphcut.py).
 
 Costs, as in Evocube's ``graphcutFlagging`` (``src/graphcut_labeling.cpp``):
 
@@ -11,7 +15,7 @@ Costs, as in Evocube's ``graphcutFlagging`` (``src/graphcut_labeling.cpp``):
   to cut across sharp dihedral edges). Evocube sets every neighbour pair twice (once from
   each face's triangle-triangle adjacency row) and GCO adds both, so the pair weight is
   doubled; ``count_pairs_twice`` reproduces that.
-* ``expansion(2)``: two alpha-expansion sweeps.
+* ``expansion(2)``: two alpha-expansion sweeps, labels in the order 0..5.
 
 Evocube does not weight the pairwise term by edge length; ``edge_length_weighting`` offers
 it (weight times edge length / mean edge length, which keeps the cost scale-free).
@@ -22,6 +26,35 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+
+#: the max-flow backends of ``GraphCut``: the project's alpha-expansion on PyMaxflow, or GCO v3
+BACKENDS = ("maxflow", "gco")
+
+
+def backend_available(backend: str) -> str | None:
+    """None when ``backend`` can run here, else the one-line reason (for a config validator)."""
+    import importlib.util
+
+    if backend not in BACKENDS:
+        return f"unknown graph cut backend {backend!r}; choose one of {', '.join(BACKENDS)}"
+    module = {"maxflow": "maxflow", "gco": "gco"}[backend]
+    if importlib.util.find_spec(module) is None:
+        if backend == "gco":
+            return ("graph cut backend 'gco' needs gco-wrapper (GCO v3, research-only licence): "
+                    "pip install 'relupipe[gco]', or use backend: maxflow")
+        return "graph cut backend 'maxflow' needs PyMaxflow: pip install PyMaxflow"
+    return None
+
+
+def _import_gco():
+    try:
+        import gco
+    except ImportError:
+        from relupipe.errors import RelupipeError
+
+        raise RelupipeError("graph cut backend 'gco' needs gco-wrapper (GCO v3, research-only licence): "
+                            "pip install 'relupipe[gco]', or use backend: maxflow") from None
+    return gco
 
 
 def data_costs(normals: np.ndarray, sigma: float = 0.2) -> np.ndarray:
@@ -47,7 +80,7 @@ def pair_weights(normals: np.ndarray, pairs: np.ndarray, sigma: float = 0.25) ->
 class GraphCut:
     """One alpha-expansion problem over a mesh's faces with Evocube's costs, kept open.
 
-    The GCO graph (neighbours, weights, smooth cost) is built once; ``solve`` sets the data
+    The graph (neighbours, weights, smooth cost) is built once; ``solve`` sets the data
     costs (plus optional ``extra_costs``) and runs the expansion from the current labels, the
     ones the last ``solve`` left (or ``init_labels``). A re-cut with changing costs, as the
     repair's penalized graph cut runs about a hundred times, pays for the graph once.
@@ -57,7 +90,13 @@ class GraphCut:
     def __init__(self, mesh, *, fidelity: float = 3.0, compactness: float = 1.0, data_sigma: float = 0.2,
                  pair_sigma: float = 0.25, n_iter: int = 2, count_pairs_twice: bool = True,
                  edge_length_weighting: bool = False, scale: float = 100.0, locked: np.ndarray | None = None,
-                 forbidden: np.ndarray | None = None, init_labels: np.ndarray | None = None) -> None:
+                 forbidden: np.ndarray | None = None, init_labels: np.ndarray | None = None,
+                 backend: str = "maxflow") -> None:
+        if backend not in BACKENDS:
+            from relupipe.errors import RelupipeError
+
+            raise RelupipeError(f"unknown graph cut backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+        self.backend = backend
         normals = mesh.face_normals
         self.M = M = mesh.n_faces
         self.scale = scale
@@ -83,9 +122,17 @@ class GraphCut:
             w = 2 * w
         self.gc = None
         self.labels = None
+        self.pairs, self.weights = pairs, w
         if M == 0 or len(pairs) == 0:
             return
-        import gco
+        if backend == "maxflow":
+            from relupipe.polycube.alpha_expansion import AlphaExpansion
+
+            self.gc = AlphaExpansion(M, 6, pairs, w)
+            self.labels = (np.zeros(M, dtype=np.int64) if init_labels is None
+                           else np.clip(np.asarray(init_labels, dtype=np.int64).reshape(M), 0, 5))
+            return
+        gco = _import_gco()
 
         # The low-level GCO object with integer energies: exactly Evocube's integer costs.
         # (gco.cut_general_graph divides integer energies by their maximum and truncates them
@@ -123,13 +170,23 @@ class GraphCut:
         unary = self._data_cost(extra_costs)
         if self.gc is None:
             return np.argmin(unary, axis=1).astype(np.int64) if self.M else np.zeros(0, dtype=np.int64)
+        if self.backend == "maxflow":
+            self.labels = self.gc.expansion(unary, self.labels, self.n_iter)
+            return self.labels.copy()
         self.gc.set_data_cost(np.ascontiguousarray(unary, dtype=np.intc))
         self.gc.expansion(self.n_iter)
         self.labels = np.asarray(self.gc.get_labels(), dtype=np.int64)
         return self.labels
 
+    def energy(self, labels: np.ndarray, extra_costs: np.ndarray | None = None) -> int:
+        """The integer energy both backends minimize: data costs (with ``extra_costs``, locks
+        and bans) plus the pair weights across label changes."""
+        from relupipe.polycube.alpha_expansion import potts_energy
+
+        return int(potts_energy(self._data_cost(extra_costs), self.pairs, self.weights, labels))
+
     def close(self) -> None:
-        if self.gc is not None:
+        if self.gc is not None and self.backend == "gco":
             self.gc.destroy_graph()
             self.gc = None
 
@@ -143,7 +200,7 @@ class GraphCut:
 def graphcut_labels(mesh, *, extra_costs: np.ndarray | None = None, **options) -> np.ndarray:
     """Per-face polycube labels (M,) int64 of ``mesh`` by alpha-expansion (one ``GraphCut``
     solve; ``options`` are its: ``fidelity``, ``compactness``, ``data_sigma``, ``pair_sigma``,
-    ``n_iter``, ``count_pairs_twice``, ``edge_length_weighting``, ``scale``).
+    ``n_iter``, ``count_pairs_twice``, ``edge_length_weighting``, ``scale``, ``backend``).
 
     ``locked`` / ``forbidden``: optional (M,) label per face (-1 for none) that must / must
     not be used, enforced through the data costs as Evocube does (cost 1e5). ``extra_costs``:

@@ -311,8 +311,9 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
                   min_faces: int = 0, strip_rings: int = 1, corner_keep_labels: bool = True,
                   split_threshold: float | None = None, merge_always: bool = False,
                   graphcut_rings: int = 2, use_graphcut: bool = False,
-                  lexicographic: bool = False) -> tuple[np.ndarray, dict]:
+                  lexicographic: bool = False, graphcut_backend: str = "maxflow") -> tuple[np.ndarray, dict]:
     """Apply the repair operators in rounds until the labeling is valid or nothing changes.
+    ``graphcut_backend``: the graph cut's max-flow (``relupipe.polycube.graphcut.BACKENDS``).
 
     Returns the repaired labels and a report (validity before/after, operator counts, rounds).
     """
@@ -328,7 +329,7 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
             break
         steps = (
             ("graphcut", lambda g, l: graphcut_relabel(mesh, l, g, tiny_area=tiny_area, max_merge_area=max_merge_area,
-                                                       rings=graphcut_rings)),
+                                                       rings=graphcut_rings, backend=graphcut_backend)),
             ("small_charts", lambda g, l: relabel_small_charts(mesh, l, g, tiny_area=tiny_area,
                                                                max_merge_area=max_merge_area, min_faces=min_faces)),
             ("small_charts", lambda g, l: relabel_small_charts(mesh, l, g, tiny_area=tiny_area,
@@ -485,7 +486,8 @@ def repair_with_schedule(mesh, labels, merge_areas=(0.01, 0.02, 0.05), **options
             # charts too large to merge at this area: relabel them by graph cut with their own
             # label forbidden (validity-first's remove_invalid_charts), then repair again
             graph = FaceChartGraph(mesh, new)
-            relabeled, n = graphcut_relabel(mesh, new, graph, tiny_area=0.0, max_merge_area=1.0, rings=0)
+            relabeled, n = graphcut_relabel(mesh, new, graph, tiny_area=0.0, max_merge_area=1.0, rings=0,
+                                            backend=options.get("graphcut_backend", "maxflow"))
             if n:
                 again, rep2 = repair_labels(mesh, relabeled, max_merge_area=float(area), **options)
                 if rep2["after"]["valid"]:
@@ -505,14 +507,15 @@ def repair_with_schedule(mesh, labels, merge_areas=(0.01, 0.02, 0.05), **options
     return best[1], best[2]
 
 
-def recut_labels(mesh, labels, repaired, report):
+def recut_labels(mesh, labels, repaired, report, *, graphcut_backend: str = "maxflow"):
     """The penalized re-cut of ``labels`` instead of ``repaired`` (and ``report``, the repair's,
     updated) when it is valid and fits the normals better."""
     if report["before"]["valid"]:
         return repaired, report
     fit = label_fidelity(mesh, repaired) if report["after"]["valid"] else None
     # restore_charts adds at most about RESTORE_GAIN: a re-cut further below cannot win
-    cut, recut = penalized_graphcut(mesh, labels, stop_below=None if fit is None else fit - RESTORE_GAIN)
+    cut, recut = penalized_graphcut(mesh, labels, stop_below=None if fit is None else fit - RESTORE_GAIN,
+                                    backend=graphcut_backend)
     if recut["valid"]:
         cut, recut["restored_charts"] = restore_charts(mesh, cut, labels)
         recut["fidelity"] = label_fidelity(mesh, cut)
