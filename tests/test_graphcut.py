@@ -137,3 +137,171 @@ def test_extra_costs_and_start_labels():
     assert np.mean(labels[plain != 4] == plain[plain != 4]) > 0.95
     # starting from the plain cut's labels, the expansion has nothing to change
     assert np.array_equal(graphcut_labels(m, init_labels=plain), plain)
+
+
+# --- alpha-expansion over PyMaxflow (the default backend) -------------------------------------
+
+
+def _random_potts(rng, n_sites: int, n_labels: int, n_pairs: int):
+    unary = rng.integers(0, 100, size=(n_sites, n_labels))
+    pairs = np.unique(np.sort(rng.integers(0, n_sites, size=(n_pairs, 2)), axis=1), axis=0)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    weights = rng.integers(0, 60, size=len(pairs))
+    return unary, pairs, weights
+
+
+def _all_labelings(n_sites: int, n_labels: int) -> np.ndarray:
+    return np.stack(np.meshgrid(*[np.arange(n_labels)] * n_sites, indexing="ij"), -1).reshape(-1, n_sites)
+
+
+def _energies(unary, pairs, weights, labelings) -> np.ndarray:
+    """The Potts energy of each row of ``labelings``, written out independently of the library."""
+    data = unary[np.arange(unary.shape[0]), labelings].sum(axis=1)
+    return data + (labelings[:, pairs[:, 0]] != labelings[:, pairs[:, 1]]) @ weights
+
+
+def test_expansion_never_raises_the_energy_and_is_exact_for_two_labels():
+    from relupipe.polycube.alpha_expansion import alpha_expansion, potts_energy
+
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        unary, pairs, weights = _random_potts(rng, 8, 2, 14)
+        start = rng.integers(0, 2, size=8)
+        labels = alpha_expansion(unary, pairs, weights, labels=start)
+        assert potts_energy(unary, pairs, weights, labels) <= potts_energy(unary, pairs, weights, start)
+        # two labels: one expansion move is the whole binary problem, solved exactly
+        best = _energies(unary, pairs, weights, _all_labelings(8, 2)).min()
+        assert potts_energy(unary, pairs, weights, labels) == best
+
+
+def test_expansion_is_a_local_minimum_by_brute_force():
+    """8 sites, 3 labels: no expansion move (every subset of sites taking alpha) lowers the
+    energy of the result, and it is within the factor 2 of the optimum that a Potts model's
+    expansion local minimum guarantees (Boykov, Veksler & Zabih 2001)."""
+    from relupipe.polycube.alpha_expansion import alpha_expansion, potts_energy
+
+    rng = np.random.default_rng(1)
+    subsets = _all_labelings(8, 2).astype(bool)
+    optimal = 0
+    for _ in range(20):
+        unary, pairs, weights = _random_potts(rng, 8, 3, 16)
+        labels = alpha_expansion(unary, pairs, weights, n_iter=-1)
+        e = potts_energy(unary, pairs, weights, labels)
+        assert e == _energies(unary, pairs, weights, labels[None])[0]
+        for alpha in range(3):
+            assert _energies(unary, pairs, weights, np.where(subsets, alpha, labels)).min() >= e
+        best = _energies(unary, pairs, weights, _all_labelings(8, 3)).min()
+        assert best <= e <= 2 * best
+        optimal += e == best
+    assert optimal >= 10  # usually the optimum itself
+
+
+def _best_expansion_energy_scipy(unary, pairs, weights, labels, alpha) -> int:
+    """The lowest energy of an expansion move on ``alpha``, by Boykov-Veksler-Zabih's original
+    graph (an auxiliary node on each pair of different labels) and scipy's max-flow: a check
+    independent of relupipe's construction and of PyMaxflow."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import maximum_flow
+
+    n = len(labels)
+    rows, cols, caps = [], [], []
+    s, t = n, n + 1  # source: takes alpha; sink: keeps its label
+
+    def edge(a, b, c):
+        rows.append(a), cols.append(b), caps.append(int(c))
+
+    for i in range(n):
+        edge(s, i, unary[i, labels[i]] if labels[i] != alpha else 10 ** 7)  # cut: keeps its label
+        edge(i, t, unary[i, alpha])  # cut: takes alpha
+    aux = n + 2
+    for (p, q), w in zip(pairs, weights):
+        lp, lq = labels[p], labels[q]
+        if lp == lq:
+            if lp != alpha:
+                edge(p, q, w), edge(q, p, w)
+        else:  # auxiliary node a: p-a (w), a-q (w), a-sink (w)
+            edge(p, aux, w), edge(aux, p, w), edge(aux, q, w), edge(q, aux, w), edge(s, aux, w)
+            aux += 1
+    N = aux
+    graph = coo_matrix((caps, (rows, cols)), shape=(N, N)).tocsr()
+    return int(maximum_flow(graph, s, t).flow_value)
+
+
+def test_expansion_result_on_a_mesh_is_a_local_minimum_for_scipy_maxflow():
+    """A noisy icosphere (320 faces), Evocube's costs: after the expansion runs to convergence, the
+    best move on every label, found by an independent graph and max-flow, is no better."""
+    from relupipe.mesh.generators import icosphere
+    from relupipe.polycube.graphcut import GraphCut
+
+    s = icosphere(subdivisions=2)
+    r = 1.0 + 0.05 * np.random.default_rng(2).standard_normal((len(s.vertices), 1))
+    m = Mesh(s.vertices * r, s.faces)
+    with GraphCut(m, n_iter=-1) as problem:
+        labels = problem.solve()
+        unary, e = problem._data_cost(None), problem.energy(labels)
+        pairs, weights = problem.pairs, problem.weights
+    assert len(np.unique(labels)) >= 4
+    for alpha in range(6):
+        # the source side is alpha: the cut value is the move's energy minus the fixed part, 0
+        assert _best_expansion_energy_scipy(unary, pairs, weights, labels, alpha) >= e
+
+
+def _gco():
+    try:
+        import gco  # noqa: F401
+    except ImportError:
+        pytest.skip("gco-wrapper (the optional extra relupipe[gco]) is not installed")
+
+
+@pytest.mark.parametrize("n_iter", [2, -1])
+def test_maxflow_and_gco_give_the_same_labels(n_iter):
+    """Same energy, same moves: the labels are GCO's own (the brief allows 1% in energy)."""
+    _gco()
+    from relupipe.polycube.graphcut import GraphCut
+
+    m = _load(shared_mesh("org_decimated_knight.off"))
+    out = {}
+    for backend in ("gco", "maxflow"):
+        with GraphCut(m, backend=backend, n_iter=n_iter) as problem:
+            labels = problem.solve()
+            out[backend] = labels, problem.energy(labels)
+    assert out["maxflow"][1] == out["gco"][1]
+    assert np.array_equal(out["maxflow"][0], out["gco"][0])
+
+
+def test_maxflow_and_gco_penalized_recut_agree():
+    """The repair's re-cut: ~100 solves from the last labels with changing costs, both backends."""
+    _gco()
+    from relupipe.mesh.generators import icosphere
+    from relupipe.polycube.repair import penalized_graphcut
+
+    s = icosphere(subdivisions=3)  # 1,280 faces, noisy: 40 re-cuts do not make it valid
+    r = 1.0 + 0.05 * np.random.default_rng(1).standard_normal((len(s.vertices), 1))
+    m = Mesh(s.vertices * r, s.faces)
+    labels = graphcut_labels(m)
+    a, rep_a = penalized_graphcut(m, labels, backend="maxflow", iterations=40)
+    b, rep_b = penalized_graphcut(m, labels, backend="gco", iterations=40)
+    assert rep_a["iterations"] == rep_b["iterations"] == 40 and np.array_equal(a, b)
+    assert not np.array_equal(a, labels)
+
+
+def test_gco_backend_missing_is_one_clear_line(monkeypatch):
+    import importlib.util
+    import sys
+
+    from relupipe.errors import RelupipeError
+    from relupipe_builtins.stages.graphcut import GraphcutConfig
+    from relupipe_builtins.stages.repair import RepairConfig
+
+    monkeypatch.setitem(sys.modules, "gco", None)  # import gco raises ImportError
+    m = _load(shared_mesh("cad_7_8ths_cube.stl"))
+    with pytest.raises(RelupipeError, match=r"relupipe\[gco\]") as err:
+        graphcut_labels(m, backend="gco")
+    assert "\n" not in str(err.value)
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "gco" else find_spec(name, *a))
+    for config in (GraphcutConfig, RepairConfig):
+        with pytest.raises(ValueError, match=r"research-only licence\): pip install 'relupipe\[gco\]'"):
+            config(backend="gco")
+        assert config().backend == "maxflow"
+    assert np.array_equal(graphcut_labels(m), graphcut_labels(m, backend="maxflow"))
