@@ -19,6 +19,7 @@ numpy arrays and no loop over sites or pairs:
 * a pair of two free sites with the same label: ``w [x_p != x_q]`` (an edge both ways);
 * a pair of two free sites with different labels (0, w, w, w for 00, 01, 10, 11):
   ``w x_p + w (1 - x_p) x_q`` (a unary term on p and an edge p -> q).
+  (Together: every pair across a label change pays ``w`` on its non-``a`` end's x = 1.)
 
 Every site is a node and every pair an edge (capacity 0 where an end is already ``a``), so
 one move is a few numpy operations over the pairs and one max-flow.
@@ -73,27 +74,27 @@ class AlphaExpansion:
     def energy(self, unary: np.ndarray, labels: np.ndarray):
         return potts_energy(unary, self.pairs, self.weights, labels)
 
-    def expand(self, unary: np.ndarray, labels: np.ndarray, alpha: int) -> bool:
+    def expand(self, unary: np.ndarray, labels: np.ndarray, alpha: int, data: np.ndarray | None = None) -> bool:
         """One expansion move on ``alpha``, applied to ``labels`` in place where it lowers the
-        energy strictly. Returns whether it did. ``unary``: the (n, L) data costs, float64."""
+        energy strictly. Returns whether it did. ``unary``: the (n, L) data costs, float64;
+        ``data``: optional ``unary[s, labels[s]]``, kept up to date in place."""
         n = self.n_sites
-        lp, lq = labels[self._p], labels[self._q]
-        ap, aq = lp != alpha, lq != alpha
-        both = ap & aq
+        p, q, w = self._p, self._q, self._w
+        lp, lq = labels[p], labels[q]
         same = lp == lq
-        w = self._w
-        forward = w * both  # paid when p takes alpha and q keeps (x_p = 0, x_q = 1)
-        backward = forward * same  # paid when q takes alpha and p keeps
-        # p keeps its label: w unless q keeps the same label (then the edges say it)
-        pay_p = w * (ap & ~(both & same))
-        pay_q = w * (aq & ~ap)  # q keeps its label next to an alpha p
-        rows = np.arange(n)
-        cost_keep = unary[rows, labels] + np.bincount(self._p, weights=pay_p, minlength=n)
-        cost_keep += np.bincount(self._q, weights=pay_q, minlength=n)
+        ap = lp != alpha
+        both = ap & (lq != alpha)
+        # a pair across a label change pays w when its non-alpha end keeps its label (p when
+        # p is not alpha, else q): a unary term; a pair of two free ends pays w when they
+        # end apart (the edges: p -> q for x_p = 0, x_q = 1; q -> p only for the same label)
+        forward = w * both
+        if data is None:
+            data = unary[np.arange(n), labels]
+        cost_keep = data + np.bincount(np.where(ap, p, q), weights=w * ~same, minlength=n)
         cost_alpha = unary[:, alpha]
         g = self._maxflow.GraphFloat(n, len(w))
         nodes = g.add_nodes(n)
-        g.add_edges(self._p, self._q, forward, backward)
+        g.add_edges(p, q, forward, forward * same)
         # source capacity: paid when the site ends on the sink side (x = 1, keeps its label);
         # sites already labelled alpha pay the same either way and stay on the source side
         g.add_grid_tedges(nodes, cost_keep, cost_alpha)
@@ -103,6 +104,7 @@ class AlphaExpansion:
             return False
         take = ~g.get_grid_segments(nodes)
         labels[take] = alpha
+        data[take] = cost_alpha[take]
         return True
 
     def expansion(self, unary: np.ndarray, labels: np.ndarray | None = None, n_iter: int = 2) -> np.ndarray:
@@ -118,8 +120,22 @@ class AlphaExpansion:
             return np.argmin(unary, axis=1).astype(np.int64)
         integral = np.issubdtype(unary.dtype, np.integer) and np.issubdtype(self.weights.dtype, np.integer)
         self._tol = 0.0 if integral else 1e-12
-        costs = unary
         unary = np.ascontiguousarray(unary, dtype=np.float64)
+        data = unary[np.arange(self.n_sites), labels]
+        # A move is determined by the labels and the costs: one that failed fails again until a
+        # move succeeds (GCO would run it again and find the same cut; skipping it is exact).
+        version, failed_at = 0, {}
+
+        def expand(alpha: int) -> bool:
+            nonlocal version
+            if failed_at.get(alpha) == version:
+                return False
+            if self.expand(unary, labels, alpha, data):
+                version += 1
+                return True
+            failed_at[alpha] = version
+            return False
+
         L = self.n_labels
         if n_iter == -1:
             # GCO's adaptive cycles: labels whose expansion failed leave the queue; a pass with
@@ -130,7 +146,7 @@ class AlphaExpansion:
             while queue_sizes:
                 size, start = queue_sizes[-1], nxt
                 while True:
-                    if not self.expand(unary, labels, table[nxt]):
+                    if not expand(table[nxt]):
                         size -= 1
                         table[nxt], table[size] = table[size], table[nxt]
                     else:
@@ -145,13 +161,10 @@ class AlphaExpansion:
                 else:
                     nxt = 0
             return labels
-        energy = self.energy(costs, labels)
         for _ in range(int(n_iter)):
-            old = energy
-            for alpha in range(L):
-                self.expand(unary, labels, alpha)
-            energy = self.energy(costs, labels)
-            if energy == old:
+            # a sweep leaves the energy as it was exactly when none of its moves succeeds
+            # (each success lowers it strictly)
+            if not sum(expand(alpha) for alpha in range(L)):
                 break
         return labels
 
