@@ -4,6 +4,7 @@ other; the engine and library never import the built-ins; listing and validating
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -70,3 +71,14 @@ def test_listing_and_validating_do_not_import_torch_or_pymeshlab():
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_the_default_install_pulls_no_research_only_dependency():
+    """GCO v3 (gco-wrapper) is licensed for research only: an optional extra, never a dependency."""
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    names = [re.split(r"[<>=!~ \[;]", d, maxsplit=1)[0].lower() for d in project["dependencies"]]
+    assert not [n for n in names if n.startswith("gco")], names
+    assert "pymaxflow" in names  # the graph cut's default backend
+    assert any(d.lower().startswith("gco") for d in project["optional-dependencies"]["gco"])
