@@ -75,7 +75,9 @@ def test_listing_and_validating_do_not_import_torch_or_pymeshlab():
 
 def test_the_default_install_pulls_no_research_only_dependency():
     """GCO v3 (gco-wrapper) is licensed for research only: an optional extra, never a dependency."""
-    import tomllib
+    import pytest
+
+    tomllib = pytest.importorskip("tomllib", reason="tomllib is in the standard library from Python 3.11")
 
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     names = [re.split(r"[<>=!~ \[;]", d, maxsplit=1)[0].lower() for d in project["dependencies"]]
