@@ -220,7 +220,8 @@ def validate(pipeline_files, sets, var):
             click.secho(f"error: {p}", fg="red", err=True)
         failed = failed or bool(problems)
         if not problems:
-            click.echo(f"{pipeline_file}: ok ({len(pipeline.stages)} stages: "
+            n = len(pipeline.stages)
+            click.echo(f"{pipeline_file}: ok ({n} stage{'' if n == 1 else 's'}: "
                        f"{', '.join(e.name for e in pipeline.stages)})")
     if failed:
         sys.exit(1)
