@@ -184,3 +184,23 @@ def test_a_folded_surface_polycube_is_reported_not_hidden():
     X, info = volume_map(P, T, np.arange(len(V)), Xb, max_outer=4, inner_iterations=20, final_iterations=0)
     assert info["inverted"] > 0
     assert info["untangle_outer"] >= 1
+
+
+def test_tetgen_failure_is_one_error_and_writes_nothing_in_the_working_directory(tmp_path, monkeypatch):
+    """TetGen leaves tetgen-tmpfile_skipped.* in the working directory when it fails: it runs
+    in a private folder, and the failure is one MeshError."""
+    import trimesh
+
+    from relupipe.errors import MeshError
+    from relupipe.volume.tetrahedralize import tetrahedralize
+
+    a = trimesh.creation.box()
+    b = trimesh.creation.box()
+    b.apply_translation([0.5, 0.3, 0.2])
+    both = trimesh.util.concatenate([a, b])  # two closed boxes through each other
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    with pytest.raises(MeshError, match="TetGen failed"):
+        tetrahedralize(np.asarray(both.vertices), np.asarray(both.faces))
+    assert list(cwd.iterdir()) == []

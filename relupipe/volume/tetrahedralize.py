@@ -38,6 +38,9 @@ def tetrahedralize(V: np.ndarray, F: np.ndarray, *, quality: float = 1.5, max_vo
     ``points[:len(V)]`` equals ``V``; the tets are positively oriented. ``quality`` is TetGen's
     radius-edge bound (``-q``), ``max_volume`` its volume bound (``-a``; None: none).
     """
+    import os
+    import tempfile
+
     import tetgen
 
     V = np.ascontiguousarray(V, dtype=np.float64)
@@ -46,10 +49,17 @@ def tetrahedralize(V: np.ndarray, F: np.ndarray, *, quality: float = 1.5, max_vo
         raise MeshError("tetrahedralize needs a closed surface of at least 4 triangles")
     switches = f"pq{quality:g}Y" + (f"a{max_volume:.17g}" if max_volume else "") + "Q"
     tg = tetgen.TetGen(V, F)
-    try:
-        nodes, elems, *_ = tg.tetrahedralize(switches=switches)
-    except RuntimeError as exc:  # TetGen's self-intersection and other input errors
-        raise MeshError(f"TetGen failed on the surface ({switches}): {' '.join(str(exc).split())}") from exc
+    # TetGen writes tetgen-tmpfile_skipped.node/.face (the faces it could not insert) into the
+    # working directory when it fails: run it in a private folder, never the user's
+    cwd = os.getcwd()
+    with tempfile.TemporaryDirectory(prefix="relupipe-tetgen-") as tmp:
+        os.chdir(tmp)
+        try:
+            nodes, elems, *_ = tg.tetrahedralize(switches=switches)
+        except RuntimeError as exc:  # TetGen's self-intersection and other input errors
+            raise MeshError(f"TetGen failed on the surface ({switches}): {' '.join(str(exc).split())}") from exc
+        finally:
+            os.chdir(cwd)
     nodes = np.asarray(nodes, dtype=np.float64)
     T = np.asarray(elems, dtype=np.int64)[:, :4]
     if len(T) == 0:
