@@ -10,7 +10,7 @@ from relupipe.state import LABEL_AXES, State
 from relupipe_builtins.stages.graphcut import Graphcut
 from relupipe.polycube.graphcut import data_costs, graphcut_labels, pair_weights
 from relupipe.polycube.repair import FaceChartGraph
-from tests.conftest import shared_mesh
+from conftest import shared_mesh
 
 
 def _load(path) -> Mesh:
