@@ -3,12 +3,11 @@
 
 from __future__ import annotations
 
-from typing import Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from relupipe.polycube.graphcut import backend_available, graphcut_labels
+from relupipe.polycube.graphcut import Backend, graphcut_labels
 from relupipe.stage import Stage, StageConfig
 
 
@@ -23,17 +22,9 @@ class GraphcutConfig(StageConfig):
     edge_length_weighting: bool = Field(
         False, description="multiply pair weights by edge length / mean edge length (Evocube: no)")
     scale: float = Field(100.0, gt=0, description="cost scale before integer truncation (Evocube: 100)")
-    backend: Literal["maxflow", "gco"] = Field(
+    backend: Backend = Field(
         "maxflow", description="alpha-expansion's max-flow: maxflow (PyMaxflow, GPL) or gco (GCO v3, research-only "
                                "licence: pip install 'relupipe[gco]'); same energy, same labels")
-
-    @field_validator("backend")
-    @classmethod
-    def _backend_installed(cls, value: str) -> str:
-        problem = backend_available(value)
-        if problem:
-            raise ValueError(problem)
-        return value
 
 
 class Graphcut(Stage):

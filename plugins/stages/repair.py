@@ -3,12 +3,11 @@ penalized re-cut (``relupipe.polycube.repair``)."""
 
 from __future__ import annotations
 
-from typing import Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from relupipe.polycube.graphcut import backend_available
+from relupipe.polycube.graphcut import Backend
 from relupipe.polycube.repair import FaceChartGraph, recut_labels, repair_with_schedule
 from relupipe.stage import Stage, StageConfig
 
@@ -34,20 +33,12 @@ class RepairConfig(StageConfig):
         False, description="also re-run the graph cut with growing costs on the invalid places' labels, put the "
                            "incoming charts back where validity allows, and keep whichever valid labeling fits the "
                            "normals better (for labels from the graph cut: penalized_graphcut, restore_charts)")
-    backend: Literal["maxflow", "gco"] = Field(
+    backend: Backend = Field(
         "maxflow", description="the graph cut's max-flow (graph-cut repair, recut): maxflow (PyMaxflow, GPL) or gco "
                                "(GCO v3, research-only licence: pip install 'relupipe[gco]'); same energy, same labels")
     fallback: bool = Field(
         True, description="when the repaired labeling is still invalid, fall back to the last valid labeling of the "
                           "same mesh that an earlier repair stage produced (extras['valid_labels'])")
-
-    @field_validator("backend")
-    @classmethod
-    def _backend_installed(cls, value: str) -> str:
-        problem = backend_available(value)
-        if problem:
-            raise ValueError(problem)
-        return value
 
 
 class Repair(Stage):

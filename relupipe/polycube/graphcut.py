@@ -24,8 +24,10 @@ it (weight times edge length / mean edge length, which keeps the cost scale-free
 from __future__ import annotations
 
 import functools
+from typing import Annotated, Literal
 
 import numpy as np
+from pydantic import AfterValidator
 
 #: the max-flow backends of ``GraphCut``: the project's alpha-expansion on PyMaxflow, or GCO v3
 BACKENDS = ("maxflow", "gco")
@@ -44,6 +46,17 @@ def backend_available(backend: str) -> str | None:
                     "pip install 'relupipe[gco]', or use backend: maxflow")
         return "graph cut backend 'maxflow' needs PyMaxflow: pip install PyMaxflow"
     return None
+
+
+def _installed(backend: str) -> str:
+    problem = backend_available(backend)
+    if problem:
+        raise ValueError(problem)
+    return backend
+
+
+#: a stage option naming the backend, refused at validate time when it cannot run here
+Backend = Annotated[Literal["maxflow", "gco"], AfterValidator(_installed)]
 
 
 def _import_gco():
