@@ -466,24 +466,31 @@ def _color_u8(arr: np.ndarray, n: int) -> np.ndarray:
     return arr.astype(np.uint8).reshape(n, arr.shape[1] if arr.ndim == 2 else -1)
 
 
-def _ply_columns(attrs: dict[str, np.ndarray], n: int) -> list[tuple[str, np.ndarray]]:
-    cols: list[tuple[str, np.ndarray]] = []
+def _typed_attributes(attrs: dict[str, np.ndarray], n: int):
+    """``(name, array)`` of each attribute in a type the PLY and meshio writers take: ``n`` rows
+    checked, colours as uint8, booleans as uint8, 64-bit integers as 32-bit; strings and objects
+    (no file type) left out."""
     for name, arr in attrs.items():
         arr = np.asarray(arr)
         if len(arr) != n:
             raise MeshError(f"attribute has {len(arr)} rows for {n} elements", field=name)
         if name == "color":
             arr = _color_u8(arr, n)
-            for k in range(arr.shape[1]):
-                cols.append((_COLOR_PROPS[k], arr[:, k]))
-            continue
-        if arr.dtype.kind == "b":
+        elif arr.dtype.kind == "b":
             arr = arr.astype(np.uint8)
         elif arr.dtype.kind in "iu" and arr.dtype.itemsize == 8:
             arr = arr.astype(np.int32 if arr.dtype.kind == "i" else np.uint32)
         elif arr.dtype.kind not in "iuf":
-            continue  # strings and objects have no PLY type
-        if arr.ndim == 1:
+            continue
+        yield name, arr
+
+
+def _ply_columns(attrs: dict[str, np.ndarray], n: int) -> list[tuple[str, np.ndarray]]:
+    cols: list[tuple[str, np.ndarray]] = []
+    for name, arr in _typed_attributes(attrs, n):
+        if name == "color":
+            cols.extend((_COLOR_PROPS[k], arr[:, k]) for k in range(arr.shape[1]))
+        elif arr.ndim == 1:
             cols.append((name, arr))
         else:
             arr = arr.reshape(n, int(np.prod(arr.shape[1:])))
@@ -545,21 +552,7 @@ def _ascii_rows(columns: list[np.ndarray]) -> list[str]:
 
 
 def _meshio_data(attrs: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
-    out = {}
-    for name, arr in attrs.items():
-        arr = np.asarray(arr)
-        if len(arr) != n:
-            raise MeshError(f"attribute has {len(arr)} rows for {n} elements", field=name)
-        if name == "color":
-            arr = _color_u8(arr, n)
-        elif arr.dtype.kind == "b":
-            arr = arr.astype(np.uint8)
-        elif arr.dtype.kind in "iu" and arr.dtype.itemsize == 8:
-            arr = arr.astype(np.int32 if arr.dtype.kind == "i" else np.uint32)
-        elif arr.dtype.kind not in "iuf":
-            continue
-        out[name] = arr
-    return out
+    return dict(_typed_attributes(attrs, n))
 
 
 def _write_meshio(p: Path, points, cells: list[tuple[str, np.ndarray]], point_data, cell_data,
