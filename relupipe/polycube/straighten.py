@@ -267,7 +267,8 @@ def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | Non
         report.update(tried=0, straightened=0, reason="the input cut is not a valid labeling")
         return report, None
 
-    bands = boundary_bands(mesh, labels, chart_graph(mesh, labels), rings)
+    graph_in = chart_graph(mesh, labels)  # the per-face labels' charts: bands and chart planes
+    bands = boundary_bands(mesh, labels, graph_in, rings)
     score = score_bands(mesh, field, labels, bands, options, has_field)
     dfid, drms = score[:, 0], score[:, 1]
     good = (drms < 0) & (-dfid <= max_cost * -drms)
@@ -315,15 +316,14 @@ def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | Non
 
     chosen = grow([], chosen)
     report.update(cuts=n_cuts, straightened=len(chosen), method="boundary planes")
-    best = (m0["planarity_rms_mean"], m0["fidelity"])
+    best = m0["planarity_rms_mean"]  # the planarity to beat
     if last is not None:
         f, res, graph = last
         m1 = labeling_metrics(res.mesh, res.mesh.face_attributes["label"], graph)
         report.update(fidelity_after=m1["fidelity"], planarity_after=m1["planarity_rms_mean"])
-        best = (m1["planarity_rms_mean"], m1["fidelity"])
+        best = m1["planarity_rms_mean"]
     # one linear function per chart: planar up to the corners (kept when it is valid, keeps the
     # charts, beats the per-boundary planes and pays the same fidelity per planarity)
-    graph_in = chart_graph(mesh, labels)
     for r in sorted({rings, rings + 1, 2 * rings}):
         planes = chart_plane_field(mesh, labels, graph_in, field, r)
         if planes is None:
@@ -340,9 +340,9 @@ def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | Non
         m2 = labeling_metrics(res.mesh, res.mesh.face_attributes["label"], graph)
         gain = m0["planarity_rms_mean"] - m2["planarity_rms_mean"]
         cost = m0["fidelity"] - m2["fidelity"]
-        if m2["planarity_rms_mean"] < best[0] and gain > 0 and cost <= max_cost * gain:
+        if m2["planarity_rms_mean"] < best and gain > 0 and cost <= max_cost * gain:
             last = (f2, res, graph)
-            best = (m2["planarity_rms_mean"], m2["fidelity"])
+            best = m2["planarity_rms_mean"]
             report.update(method="chart planes", chart_plane_rings=r, fidelity_after=m2["fidelity"],
                           planarity_after=m2["planarity_rms_mean"])
     report["cuts"] = n_cuts
@@ -352,7 +352,7 @@ def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | Non
 # ----------------------------------------------------------------------------------------------
 # one linear function per chart: every boundary planar up to its corners
 # ----------------------------------------------------------------------------------------------
-def chart_linear_functions(mesh, graph, near, rings: int) -> np.ndarray:
+def chart_linear_functions(mesh, graph, near) -> np.ndarray:
     """(K, 4) one linear function ``f_c(x) = a_c . x + b_c`` per chart, fitted by least squares
     so that across every boundary between charts A and B the difference ``f_A - f_B`` is the
     signed distance to the boundary's least-squares plane at the vertices near both (``near``:
@@ -437,7 +437,7 @@ def chart_plane_field(mesh, labels: np.ndarray, graph, field: np.ndarray, rings:
     t = np.asarray(touch.todense())
     ok = (t.astype(np.int64) @ (~nb).astype(np.int64)) == 0  # (N, K): no touched chart is not a neighbour
     near &= ok | t
-    lin = chart_linear_functions(mesh, graph, near, rings)
+    lin = chart_linear_functions(mesh, graph, near)
     V = mesh.vertices
     vals = np.where(near, V @ lin[:, :3].T + lin[:, 3][None], -np.inf)  # (N, K)
     chan = np.full((N, 6), -np.inf)
