@@ -80,41 +80,36 @@ class NaiveThesisObjective:
         al = da.abs() / (da.abs() + db.abs() + 1e-8)
         p = V[E[:, 0]][:, None] + al[..., None] * (V[E[:, 1]] - V[E[:, 0]])[:, None]  # (E, P, 3)
         fv = f[F]
-        if not self.triples:
-            W = w.sum(0)
-            mu = torch.einsum("ep,epk->pk", w, p) / (W[:, None] + 1e-8)
-            cov = torch.einsum("ep,epk,epl->pkl", w, p - mu[None], p - mu[None]) / (W[:, None, None] + 1e-8)
-            n = torch.linalg.eigh(cov.detach())[1][..., 0]
-            r = ((p - mu[None]) * n[None]).sum(-1)
-            total = ((w * r * r).sum(0) / (W + 1e-8)).sum()
-            fs = torch.einsum("sk,mkc->msc", self.B, fv)
-            pr = (torch.softmax(beta * fs, -1).mean(1) * mt.face_areas[:, None]).sum(0) / mt.face_areas.sum()
-            dd = f[E[:, 0]] - f[E[:, 1]]
-            return total + (pr - 1 / 6).abs().sum() + 0.01 * (dd * dd).sum()
-        c0, c1, c2 = self.trip.T
-        h1, h2 = fv[:, :, c0] - fv[:, :, c1], fv[:, :, c0] - fv[:, :, c2]
-        A1, B1, X1 = h1[:, 0] - h1[:, 2], h1[:, 1] - h1[:, 2], -h1[:, 2]
-        A2, B2, X2 = h2[:, 0] - h2[:, 2], h2[:, 1] - h2[:, 2], -h2[:, 2]
-        det = A1 * B2 - B1 * A2 + 1e-8
-        a, b = (X1 * B2 - B1 * X2) / det, (A1 * X2 - X1 * A2) / det
-        g = 1 - a - b
-        pi = torch.softmax(fv, dim=-1)
-        wt = pi[:, 0, c0] * pi[:, 1, c1] * pi[:, 2, c2] * torch.sigmoid(20 * a) * torch.sigmoid(20 * b) * torch.sigmoid(20 * g)
-        vf = V[F]
-        q = a.clamp(-1, 2)[..., None] * vf[:, None, 0] + b.clamp(-1, 2)[..., None] * vf[:, None, 1] + (1 - a.clamp(-1, 2) - b.clamp(-1, 2))[..., None] * vf[:, None, 2]
-        total = 0.0
-        W = w.sum(0) + torch.zeros(len(self.pairs)).index_add(0, self.tp.reshape(-1), wt.sum(0).repeat_interleave(3))
-        S1 = torch.einsum("ep,epk->pk", w, p).index_add(0, self.tp.reshape(-1), torch.einsum("mt,mtk->tk", wt, q).repeat_interleave(3, 0))
+        W = w.sum(0)
+        S1 = torch.einsum("ep,epk->pk", w, p)
+        if self.triples:
+            c0, c1, c2 = self.trip.T
+            h1, h2 = fv[:, :, c0] - fv[:, :, c1], fv[:, :, c0] - fv[:, :, c2]
+            A1, B1, X1 = h1[:, 0] - h1[:, 2], h1[:, 1] - h1[:, 2], -h1[:, 2]
+            A2, B2, X2 = h2[:, 0] - h2[:, 2], h2[:, 1] - h2[:, 2], -h2[:, 2]
+            det = A1 * B2 - B1 * A2 + 1e-8
+            a, b = (X1 * B2 - B1 * X2) / det, (A1 * X2 - X1 * A2) / det
+            g = 1 - a - b
+            pi = torch.softmax(fv, dim=-1)
+            wt = pi[:, 0, c0] * pi[:, 1, c1] * pi[:, 2, c2] * torch.sigmoid(20 * a) * torch.sigmoid(20 * b) * torch.sigmoid(20 * g)
+            vf = V[F]
+            q = a.clamp(-1, 2)[..., None] * vf[:, None, 0] + b.clamp(-1, 2)[..., None] * vf[:, None, 1] + (1 - a.clamp(-1, 2) - b.clamp(-1, 2))[..., None] * vf[:, None, 2]
+            tp = self.tp.reshape(-1)
+            W = W.index_add(0, tp, wt.sum(0).repeat_interleave(3))
+            S1 = S1.index_add(0, tp, torch.einsum("mt,mtk->tk", wt, q).repeat_interleave(3, 0))
         mu = S1 / (W[:, None] + 1e-8)
         S2 = torch.einsum("ep,epk,epl->pkl", w, p - mu[None], p - mu[None])
-        qq = q[:, :, None, :] - mu[self.tp][None]  # (M, T, 3, 3)
-        S2 = S2.index_add(0, self.tp.reshape(-1), torch.einsum("mt,mtsk,mtsl->tskl", wt, qq, qq).reshape(-1, 3, 3))
+        if self.triples:
+            qq = q[:, :, None, :] - mu[self.tp][None]  # (M, T, 3, 3)
+            S2 = S2.index_add(0, tp, torch.einsum("mt,mtsk,mtsl->tskl", wt, qq, qq).reshape(-1, 3, 3))
         cov = S2 / (W[:, None, None] + 1e-8)
         n = torch.linalg.eigh(cov.detach())[1][..., 0]
         r = ((p - mu[None]) * n[None]).sum(-1)
-        rt = (qq * n[self.tp][None]).sum(-1)
-        num = (w * r * r).sum(0).index_add(0, self.tp.reshape(-1), (wt[..., None] * rt * rt).sum(0).reshape(-1))
-        total = total + (num / (W + 1e-8)).sum()
+        num = (w * r * r).sum(0)
+        if self.triples:
+            rt = (qq * n[self.tp][None]).sum(-1)
+            num = num.index_add(0, tp, (wt[..., None] * rt * rt).sum(0).reshape(-1))
+        total = (num / (W + 1e-8)).sum()
         fs = torch.einsum("sk,mkc->msc", self.B, fv)
         pr = (torch.softmax(beta * fs, -1).mean(1) * mt.face_areas[:, None]).sum(0) / mt.face_areas.sum()
         total = total + (pr - 1 / 6).abs().sum()
