@@ -207,7 +207,6 @@ def start_positions(mesh, target: Target, graph) -> np.ndarray:
     from scipy.sparse.linalg import spsolve
 
     V0 = np.asarray(mesh.vertices, float)
-    F = np.asarray(mesh.faces, np.int64)
     mask, val = target.fixed()
     P = np.where(mask, val, V0)
     known = mask.copy()
@@ -303,19 +302,20 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         # the given start can hold the barrier in a stiff corner (an interior vertex on its
         # chart's outline, faces collapsed there): the Tutte-like start is tried too
         P2, info2 = global_untangle(P_tutte)
-        info2["evaluations"] += info["evaluations"]
+        evaluations = info["evaluations"] + info2["evaluations"]
         if info2["inverted"] < info["inverted"]:
             P, info = P2, dict(info2, start="tutte")
-        else:
-            info["evaluations"] = info2["evaluations"]
+        info["evaluations"] = evaluations
     # phase 3: faces still inverted are untangled locally, on a few rings around them only (the
     # same energy on a small problem: many more iterations for the same time)
+    def inverted(P):
+        return _Energy(P, ~mask, F, labels, G, weight, theta).det(P[~mask]) <= 0
+
     rings = 3
     local_rounds = stalled = 0
+    bad = inverted(P) if info["inverted"] else None
     while info["inverted"] and time.perf_counter() < deadline and local_rounds < 12:
         local_rounds += 1
-        en = _Energy(P, ~mask, F, labels, G, weight, theta)
-        bad = en.det(P[~mask]) <= 0
         region = np.zeros(len(P), bool)
         region[F[bad].ravel()] = True
         for _ in range(rings):
@@ -324,9 +324,9 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         fixed = mask | ~region[:, None]
         P, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 3 * max_outer,
                           2 * max_iter, deadline)
-        en = _Energy(P, ~mask, F, labels, G, weight, theta)
         before = info["inverted"]
-        info["inverted"] = int((en.det(P[~mask]) <= 0).sum())
+        bad = inverted(P)
+        info["inverted"] = int(bad.sum())
         info["evaluations"] += li["evaluations"]
         stalled = stalled + 1 if info["inverted"] >= before else 0
         if stalled >= 2 or (len(faces) == len(F) and stalled):
