@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from relupipe.polycube.charts import face_charts
+from relupipe.mesh import Mesh
 from relupipe.mesh.io import read_mesh
 from relupipe.state import LABEL_AXES
 from relupipe.volume.hexmesh import hex_mesh, hex_metrics, scaled_jacobian
@@ -204,3 +205,51 @@ def test_tetgen_failure_is_one_error_and_writes_nothing_in_the_working_directory
     with pytest.raises(MeshError, match="TetGen failed"):
         tetrahedralize(np.asarray(both.vertices), np.asarray(both.faces))
     assert list(cwd.iterdir()) == []
+
+
+def test_a_collinear_cap_of_the_cut_is_opened_so_tetgen_takes_the_surface():
+    """An exact cut can leave a triangle whose corners are collinear (a chord split at the
+    midpoint of a needle's long edge): TetGen refuses it as a self-intersection; the corners are
+    moved at most 1e-4 of the diagonal and the surface is tetrahedralized, connectivity kept."""
+    from relupipe.errors import MeshError
+    from relupipe.volume.slivers import relax_slivers, triangle_quality
+
+    mesh = _box((1.0, 1.0, 1.0))
+    V, F = mesh.vertices.copy(), mesh.faces.copy()
+    a, b, c = F[0]  # face (a, b, c) becomes (a, m, c) + (m, b, c) and the cap (m, a, b) closes it
+    m = len(V)
+    V = np.vstack([V, 0.5 * (V[a] + V[b])])
+    F = np.vstack([F[1:], [[a, m, c], [m, b, c], [m, a, b]]])
+    assert Mesh(V, F).is_closed
+    with pytest.raises(MeshError, match="TetGen failed"):
+        tetrahedralize(V, F)
+    W, info = relax_slivers(V, F)
+    assert info["slivers"] == 1 and info["slivers_left"] == 0
+    assert info["move_max"] <= 1e-4 + 1e-12
+    assert triangle_quality(W, F).min() >= 1e-3
+    P, T, tinfo = tetrahedralize(W, F)
+    assert tinfo["boundary_kept"] and (tet_volumes(P, T) > 0).all()
+    assert tet_volumes(P, T).sum() == pytest.approx(1.0, rel=1e-3)
+
+
+def test_hex_distance_mean_sees_surface_the_hex_boundary_misses():
+    """The hex boundary's vertices can all lie on the surface while the surface bulges away from
+    it: the mean distance is over both directions, not only hex -> surface (which is ~0 after the
+    boundary projection, whatever the fit)."""
+    import trimesh
+
+    cube = trimesh.creation.box(extents=(1, 1, 1))
+    cube.apply_translation([0.5, 0.5, 0.5])
+    V = np.array(cube.vertices)
+    H = np.array([[np.flatnonzero((V == c).all(1))[0] for c in
+                   [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]]])
+    bump = cube.subdivide()
+    SV = np.array(bump.vertices)
+    top = np.flatnonzero(np.isclose(SV[:, 2], 1) & np.isclose(SV[:, 0], 0.5) & np.isclose(SV[:, 1], 0.5))
+    SV[top, 2] = 1.5  # the top face's centre raised: the surface leaves the hex by 0.5
+    m = hex_metrics(V, H, SV, np.array(bump.faces), 1.0)
+    assert m["scaled_jacobian_min"] == pytest.approx(1.0)
+    assert m["distance_hex_to_input_mean"] < 1e-12  # every hex vertex is on the surface
+    assert m["distance_input_to_hex_mean"] > 1e-3
+    assert m["distance_mean"] == m["distance_input_to_hex_mean"]
+    assert m["distance_max"] == pytest.approx(0.5 / np.linalg.norm(SV.max(0) - SV.min(0)))

@@ -483,7 +483,8 @@ def _quad_axes(gp: np.ndarray, Q: np.ndarray) -> np.ndarray:
 
 def hex_metrics(V, H, surface_V, surface_F, input_volume: float) -> dict:
     """Hexes, scaled Jacobian min / mean / histogram, inverted hexes, two-sided distance of
-    the hex boundary to the surface (over its bbox diagonal), volume ratio."""
+    the hex boundary to the surface (over its bbox diagonal: max and mean of both directions,
+    and each direction), volume ratio."""
     sj = scaled_jacobian(V, H)
     Qb = hex_boundary_quads(H)
     bverts = np.unique(Qb)
@@ -503,7 +504,11 @@ def hex_metrics(V, H, surface_V, surface_F, input_volume: float) -> dict:
         "scaled_jacobian_histogram": {"edges": [round(float(e), 2) for e in edges], "counts": [int(c) for c in hist]},
         "inverted": int(np.sum(sj <= 0)),
         "distance_max": float(max(d_hex.max(), d_in.max()) / diag),
-        "distance_mean": float(d_hex.mean() / diag),
+        # the hex boundary's vertices are projected onto the surface, so the mean from them is
+        # ~0 whatever the fit: the mean that says something is the larger of the two directions
+        "distance_mean": float(max(d_hex.mean(), d_in.mean()) / diag),
+        "distance_hex_to_input_mean": float(d_hex.mean() / diag),
         "distance_input_to_hex_max": float(d_in.max() / diag),
+        "distance_input_to_hex_mean": float(d_in.mean() / diag),
         "volume_ratio": float(vol / input_volume) if input_volume else float("nan"),
     }
