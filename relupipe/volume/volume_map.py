@@ -73,46 +73,49 @@ def _chi_d(D, eps):
     return _chi(D, eps) / np.sqrt(eps * eps + D * D)
 
 
-def scatter_matrix(T: np.ndarray, n: int):
-    """Sparse (n, 4K) matrix summing per-corner rows into their vertices."""
-    from scipy.sparse import csr_matrix
+class TetMapEnergy:
+    """The foldover-free energy of the tets (T, G, w) as a function of the free vertices.
 
-    idx = T.ravel()
-    return csr_matrix((np.ones(len(idx)), (idx, np.arange(len(idx)))), shape=(n, len(idx)))
+    The transposed Jacobians are linear in the positions: ``J^T = B x`` with one sparse
+    (3K, n) matrix ``B`` (row ``3k + j``, column ``T[k, a]``: ``G[k, a, j]``), so an evaluation
+    is one sparse product for the Jacobians (the fixed vertices' part precomputed) and one
+    with ``B^T`` for the gradient. ``f`` and the determinant are the same for ``J`` and ``J^T``.
+    """
 
+    def __init__(self, X, T, G, w, free, theta):
+        from scipy.sparse import csr_matrix
 
-def untangle_energy(X, T, G, w, eps, theta, want_grad=True, S=None):
-    """Energy, gradient (N, 3) and determinants of the foldover-free energy at ``X``.
+        K, n = len(T), len(X)
+        rows = np.broadcast_to(3 * np.arange(K)[:, None, None] + np.arange(3)[None, None, :], (K, 4, 3))
+        cols = np.broadcast_to(T[:, :, None], (K, 4, 3))
+        B = csr_matrix((G.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * K, n))
+        fixed = np.ones(n, bool)
+        fixed[free] = False
+        self.Bf = B[:, free].tocsr()
+        self.BfT = self.Bf.T.tocsr()
+        self.J0 = B[:, np.flatnonzero(fixed)] @ X[fixed]
+        self.w, self.theta, self.K = w, theta, K
 
-    ``S``: the tets' :func:`scatter_matrix` (built when not given)."""
-    J = jacobians(X, T, G)
-    D = det3(J)
-    c = _chi(D, eps)
-    cd = _chi_d(D, eps)
-    tr = np.einsum("kij,kij->k", J, J)
-    c23 = c ** (-2.0 / 3.0)
-    f = tr * c23
-    g = (D * D + 1.0) / c
-    E = float(np.dot(w, (1 - theta) * f + theta * g))
-    if not want_grad:
-        return E, None, D
-    # cofactor matrix = d det / dJ
-    cof = np.empty_like(J)
-    cof[:, 0] = np.cross(J[:, 1], J[:, 2])
-    cof[:, 1] = np.cross(J[:, 2], J[:, 0])
-    cof[:, 2] = np.cross(J[:, 0], J[:, 1])
-    a = w * (1 - theta) * 2.0 * c23
-    b = w * ((1 - theta) * (-(2.0 / 3.0) * tr * c23 / c * cd) + theta * (2.0 * D / c - (D * D + 1.0) / (c * c) * cd))
-    dE = a[:, None, None] * J + b[:, None, None] * cof  # (K, 3, 3)
-    # J_ij = sum_a X[T[k, a], i] G[k, a, j]  ->  dE/dX[T[k, a], i] = sum_j dE_ij G[k, a, j]
-    gE = np.matmul(dE, G[:, 1:].transpose(0, 2, 1))  # d/d(edge vectors), columns
-    gX = np.empty((len(T), 4, 3))
-    gX[:, 1:] = gE.transpose(0, 2, 1)
-    gX[:, 0] = -gX[:, 1:].sum(axis=1)
-    if S is None:
-        S = scatter_matrix(T, len(X))
-    grad = S @ gX.reshape(-1, 3)
-    return E, grad, D
+    def __call__(self, z, eps, grad=True):
+        """(energy, gradient (len(free), 3) or None, determinants) at free positions ``z``."""
+        M = (self.Bf @ z.reshape(-1, 3) + self.J0).reshape(self.K, 3, 3)
+        D = det3(M)
+        c = _chi(D, eps)
+        tr = np.einsum("kij,kij->k", M, M)
+        c23 = c ** (-2.0 / 3.0)
+        theta, w = self.theta, self.w
+        E = float(np.dot(w, (1 - theta) * tr * c23 + theta * (D * D + 1.0) / c))
+        if not grad:
+            return E, None, D
+        cd = _chi_d(D, eps)
+        cof = np.empty_like(M)  # d det / dM
+        cof[:, 0] = np.cross(M[:, 1], M[:, 2])
+        cof[:, 1] = np.cross(M[:, 2], M[:, 0])
+        cof[:, 2] = np.cross(M[:, 0], M[:, 1])
+        a = w * (1 - theta) * 2.0 * c23
+        b = w * ((1 - theta) * (-(2.0 / 3.0) * tr * c23 / c * cd) + theta * (2.0 * D / c - (D * D + 1.0) / (c * c) * cd))
+        dM = a[:, None, None] * M + b[:, None, None] * cof
+        return E, self.BfT @ dM.reshape(-1, 3), D
 
 
 def harmonic_interior(P_ref: np.ndarray, T: np.ndarray, fixed: np.ndarray, X_fixed: np.ndarray,
@@ -164,8 +167,8 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
 
     X = X0.copy()
     w = w / w.sum()
-    S = scatter_matrix(T, len(X))[free]  # gradient rows of the free vertices only
-    _, _, D = untangle_energy(X, T, G, w, 1.0, theta, want_grad=False)
+    energy = TetMapEnergy(X, T, G, w, free, theta)
+    _, _, D = energy(X[free], 1.0, grad=False)
     mindet = float(D.min())
     eps = np.sqrt(1e-12 + 0.04 * min(mindet, 0.0) ** 2)
     E_prev = None
@@ -173,15 +176,14 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
     inner = inner_iterations
     for outer in range(max_outer):
         def fun(z, eps=eps):
-            X[free] = z.reshape(-1, 3)
-            E, g, _ = untangle_energy(X, T, G, w, eps, theta, S=S)
+            E, g, _ = energy(z, eps)
             return E, g.ravel()
 
         z0 = X[free].ravel().copy()
         res = minimize(fun, z0, jac=True, method="L-BFGS-B",
                        options={"maxiter": inner, "maxcor": 10, "gtol": 1e-12, "ftol": 1e-14})
         X[free] = res.x.reshape(-1, 3)
-        E, _, D = untangle_energy(X, T, G, w, eps, theta, want_grad=False)
+        E, _, D = energy(X[free], eps, grad=False)
         mindet = float(D.min())
         n_inv = int(np.sum(D <= 0))
         history.append({"eps": float(eps), "energy": E, "min_det": mindet, "inverted": n_inv, "iters": int(res.nit)})
@@ -234,13 +236,10 @@ def untangle_local(X, T, G, w, free_mask, *, rings=1, max_outer=40, final_iterat
         r *= 2
     if final_iterations and not (D <= 0).any() and n_free:
         free = np.flatnonzero(free_mask)
-        S = scatter_matrix(T, len(X))[free]
-        wn = w / w.sum()
-        theta = kw.get("theta", 1.0 / 128)
+        energy = TetMapEnergy(X, T, G, w / w.sum(), free, kw.get("theta", 1.0 / 128))
 
         def fun(z):
-            X[free] = z.reshape(-1, 3)
-            E, g, _ = untangle_energy(X, T, G, wn, 1e-10, theta, S=S)
+            E, g, _ = energy(z, 1e-10)
             return E, g.ravel()
 
         res = minimize(fun, X[free].ravel().copy(), jac=True, method="L-BFGS-B",
@@ -324,23 +323,4 @@ def volume_map(P: np.ndarray, T: np.ndarray, boundary: np.ndarray, X_boundary: n
         "untangle_history": uinfo["history"],
         "harmonic_s": round(t_h, 3), "untangle_s": round(time.perf_counter() - t0 - t_h, 3),
     }
-    return X, info
-
-
-def untangle_fixed_boundary(P: np.ndarray, T: np.ndarray, n_boundary: int, X0: np.ndarray, **kw):
-    """Untangle ``X0`` with its first ``n_boundary`` rows fixed (e.g. after moving the boundary);
-    returns (X, info)."""
-    from .tetrahedralize import tet_volumes
-
-    vol_in = float(tet_volumes(P, T).sum())
-    vol = float(tet_volumes(X0, T).sum())
-    scale = np.cbrt(vol / vol_in) if vol_in > 0 and vol > 0 else 1.0
-    G, w = reference_gradients(P, T, scale)
-    on_b = np.zeros(len(P), bool)
-    on_b[:n_boundary] = True
-    moving = ~boundary_forced(X0, T, on_b)
-    X, info = untangle_local(X0, T[moving], G[moving], w[moving], ~on_b, **kw)
-    D = det3(jacobians(X, T, G))
-    info.pop("history", None)
-    info["inverted"] = int(np.sum(D <= 0))
     return X, info
