@@ -9,10 +9,10 @@ from relupipe.polycube.charts import face_charts
 from relupipe.mesh import Mesh
 from relupipe.mesh.io import read_mesh
 from relupipe.state import LABEL_AXES
-from relupipe.volume.hexmesh import hex_mesh, hex_metrics, scaled_jacobian
+from relupipe.volume.hexmesh import apply_axis_maps, axis_maps, hex_mesh, hex_metrics, invert_axis_maps, scaled_jacobian
 from relupipe.volume.io import write_cells
 from relupipe.volume.tetrahedralize import split_boundary_edges, tet_boundary, tet_volumes, tetrahedralize
-from relupipe.volume.volume_map import untangle_fixed_boundary, volume_map
+from relupipe.volume.volume_map import volume_map
 
 from conftest import SAMPLES
 
@@ -30,8 +30,7 @@ def _pipeline(V, F, labels, charts, Xb, size):
     assert len(tet_boundary(T)) == len(F)
     X, vinfo = volume_map(P, T, np.arange(len(V)), Xb)
     assert vinfo["inverted"] == 0
-    Vh, H, hinfo = hex_mesh(P, T, X, len(V), F, labels, charts, V, F, size=size,
-                            untangle_fn=lambda Xq: untangle_fixed_boundary(P, T, len(V), Xq))
+    Vh, H, hinfo = hex_mesh(P, T, X, len(V), F, labels, charts, V, F, size=size)
     return Vh, H, vinfo, hinfo
 
 
@@ -253,3 +252,42 @@ def test_hex_distance_mean_sees_surface_the_hex_boundary_misses():
     assert m["distance_input_to_hex_mean"] > 1e-3
     assert m["distance_mean"] == m["distance_input_to_hex_mean"]
     assert m["distance_max"] == pytest.approx(0.5 / np.linalg.norm(SV.max(0) - SV.min(0)))
+
+
+def test_the_grid_goes_back_through_the_inverse_of_the_quantization():
+    """The hex grid is mapped back point by point through the inverse of the per-axis
+    quantization map (no tet of the volume map is re-deformed): a round trip is the identity,
+    planes go onto their integer planes, and a slab whose two planes merge goes to its middle."""
+    axis = np.array([0, 0, 0, 1, 1, 2, 2])
+    z = np.array([0.0, 0.37, 1.0, -0.2, 0.9, 0.1, 0.14])
+    q = np.array([0, 2, 5, -1, 4, 1, 1])  # the two z planes (0.1, 0.14) merge at height 1
+    h = 0.2
+    maps = axis_maps(axis, z, q, h)
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-0.5, 1.5, (200, 3))
+    X[:, 2] = np.where(np.abs(X[:, 2] - 0.12) < 0.02, 0.3, X[:, 2])  # off the merged slab
+    Y = apply_axis_maps(X, maps)
+    assert np.allclose(invert_axis_maps(Y, maps), X)
+    planes = np.array([[0.37, 0.9, 0.5]])
+    assert np.allclose(apply_axis_maps(planes, maps)[0, :2], [2 * h, 4 * h])
+    assert np.allclose(invert_axis_maps(np.array([[2 * h, 4 * h, 1 * h]]), maps), [[0.37, 0.9, 0.12]])
+
+
+def test_untangle_hexes_removes_an_inverted_corner():
+    from relupipe.volume.hexmesh import untangle_hexes
+
+    n = 4  # 3 x 3 x 3 cells
+    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(float)
+    idx = lambda i, j, k: (i * n + j) * n + k  # noqa: E731
+    H = np.array([[idx(i, j, k), idx(i + 1, j, k), idx(i + 1, j + 1, k), idx(i, j + 1, k),
+                   idx(i, j, k + 1), idx(i + 1, j, k + 1), idx(i + 1, j + 1, k + 1), idx(i, j + 1, k + 1)]
+                  for i in range(3) for j in range(3) for k in range(3)])
+    assert scaled_jacobian(g, H).min() == pytest.approx(1.0)
+    V = g.copy()
+    V[idx(1, 1, 1)] = [2.4, 1.2, 0.9]  # past its +x neighbour: corners fold
+    assert (scaled_jacobian(V, H) <= 0).any()
+    free = np.zeros(len(V), bool)
+    free[[idx(1, 1, 1), idx(2, 1, 1), idx(1, 2, 1), idx(2, 2, 2), idx(1, 1, 2)]] = True
+    U, info = untangle_hexes(V, H, g, free)
+    assert scaled_jacobian(U, H).min() > 0
+    assert np.array_equal(U[~free], V[~free])

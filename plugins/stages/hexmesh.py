@@ -36,7 +36,6 @@ class HexMesh(Stage):
         from relupipe.errors import StageError
         from relupipe.volume.hexmesh import hex_mesh, hex_metrics
         from relupipe.volume.io import write_cells
-        from relupipe.volume.volume_map import untangle_fixed_boundary
 
         cfg = self.config
         tm, X = state.extras.get("tet_mesh"), state.extras.get("volume_map")
@@ -48,12 +47,9 @@ class HexMesh(Stage):
         labels = np.asarray(poly.face_attributes["label"], np.int64)
         charts = np.asarray(poly.face_attributes["chart"], np.int64)
 
-        def untangle_fn(Xq):
-            return untangle_fixed_boundary(P, T, nb, Xq, rings=1, final_iterations=0)
-
         V, H, info = hex_mesh(P, T, X, nb, poly.faces, labels, charts, surface.vertices, surface.faces,
                               size=cfg.size, cells=cfg.cells, smooth_iterations=cfg.smooth_iterations,
-                              keep_above=cfg.keep_above, untangle_fn=untangle_fn)
+                              keep_above=cfg.keep_above)
         metrics = hex_metrics(V, H, surface.vertices, surface.faces, abs(surface.signed_volume))
         vm = state.metrics.get("volume_map", {})
         folded = int(vm.get("polycube_folded_faces", 0))

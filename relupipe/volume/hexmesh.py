@@ -10,13 +10,18 @@ Steps (``hex_mesh``):
    order of the chart planes is kept (``z_a < z_b -> q_a <= q_b``, equal planes stay equal),
    and for every chart and every other axis, the charts of that axis around it stay at least
    one cell apart (each chart keeps at least one cell of extent);
-3. the volume map is moved onto the quantized polycube by the monotone piecewise-linear
-   map of each axis through (z_c, q_c h) and untangled again with its boundary fixed;
-4. the integer grid cells whose centres lie in the quantized tets are the hexes; every grid
-   vertex is located in a tet (cKDTree on tet centroids + barycentric test) and mapped back
-   to the input by the same barycentric coordinates of the tet's input corners; boundary
-   vertices lie on boundary tet faces, which are input surface triangles;
-5. boundary hex vertices are projected onto the input surface, then vertices are smoothed
+3. the monotone piecewise-linear map of each axis through (z_c, q_c h) takes the polycube
+   onto the quantized one (every chart plane onto its integer plane); its inverse takes the
+   integer grid back into the polycube, point by point, so no tet of the volume map is
+   deformed and none can invert (a slab whose two planes quantize to one goes to its middle);
+4. the integer grid cells whose centres, mapped back, lie in the polycube's tets are the
+   hexes; every grid vertex, mapped back, is located in a tet (cKDTree on tet centroids +
+   barycentric test) and goes to the input by the same barycentric coordinates of the tet's
+   input corners; boundary vertices lie on boundary tet faces, which are input surface triangles;
+5. boundary hex vertices are projected onto the input surface; where a hex corner is then
+   inverted (the map's distortion at the cell's scale, or the projection), the foldover-free
+   energy of the hexes' corner tets untangles them (feature vertices kept, boundary ones
+   projected back after); then vertices are smoothed
    (Laplacian; boundary ones tangentially and reprojected, feature ones, on two or three
    planes, kept), a move being undone on every hex whose scaled Jacobian it lowers below its
    previous value and below ``keep_above``, so no hex gets inverted.
@@ -60,6 +65,29 @@ def scaled_jacobian(V: np.ndarray, H: np.ndarray) -> np.ndarray:
     if len(H) == 0:
         return np.zeros(0)
     return corner_jacobians(V, H).min(axis=1)
+
+
+def hex_corner_tets(H: np.ndarray) -> np.ndarray:
+    """(8 K, 4) tets (corner, its three edge neighbours) of the hexes: positive exactly where
+    the corner Jacobian is."""
+    return np.concatenate([np.column_stack([H[:, c], H[:, HEX_CORNER_NEIGHBOURS[c]]]) for c in range(8)])
+
+
+def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np.ndarray, *, log=None):
+    """Hex vertices with every corner Jacobian positive where the foldover-free energy of the
+    corner tets (:mod:`relupipe.volume.volume_map`, reference: the same hexes at ``reference``,
+    e.g. the integer grid) can get there moving only the ``free`` (mask) vertices. Returns
+    (V, info)."""
+    from .tetrahedralize import tet_volumes
+    from .volume_map import reference_gradients, untangle_local
+
+    T = hex_corner_tets(H)
+    vol = float(tet_volumes(V, T).sum())
+    vol_ref = float(tet_volumes(reference, T).sum())
+    scale = np.cbrt(vol / vol_ref) if vol > 0 and vol_ref > 0 else 1.0
+    G, w = reference_gradients(reference, T, scale)
+    V, info = untangle_local(V, T, G, w, free, final_iterations=0, log=log)
+    return V, {"outer": info["outer"]}
 
 
 def hex_boundary_quads(H: np.ndarray, owners: bool = False):
@@ -268,6 +296,27 @@ def axis_maps(axis: np.ndarray, z: np.ndarray, q: np.ndarray, h: float):
     return maps
 
 
+def invert_axis_maps(Y: np.ndarray, maps) -> np.ndarray:
+    """Inverse of :func:`apply_axis_maps`: a point at a knot's height goes to the middle of the
+    heights mapped there (one, unless planes were merged), between knots linearly."""
+    X = np.empty_like(Y)
+    for d, (xs, ys) in enumerate(maps):
+        y = Y[:, d]
+        u, first = np.unique(ys, return_index=True)
+        last = np.append(first[1:], len(ys)) - 1
+        lo_x, hi_x = xs[first], xs[last]
+        j = np.clip(np.searchsorted(u, y, side="right") - 1, 0, len(u) - 1)
+        nxt = np.minimum(j + 1, len(u) - 1)
+        gap = u[nxt] - u[j]
+        t = np.divide(y - u[j], gap, out=np.zeros_like(y), where=gap > 0)
+        x = hi_x[j] + t * (lo_x[nxt] - hi_x[j])
+        x = np.where(y == u[j], 0.5 * (lo_x[j] + hi_x[j]), x)
+        x = np.where(y < u[0], lo_x[0] + (y - u[0]), x)
+        x = np.where(y > u[-1], hi_x[-1] + (y - u[-1]), x)
+        X[:, d] = x
+    return X
+
+
 def apply_axis_maps(X: np.ndarray, maps) -> np.ndarray:
     Y = np.empty_like(X)
     for d, (xs, ys) in enumerate(maps):
@@ -385,14 +434,12 @@ def smooth_hexes(V, H, movable, boundary, projector, *, iterations=20, step=0.5,
 # ----------------------------------------------------------------------------------------------
 def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np.ndarray, labels: np.ndarray,
              charts: np.ndarray, surface_V: np.ndarray, surface_F: np.ndarray, *, size: float = 0.04,
-             cells: int = 0, smooth_iterations: int = 20, keep_above: float = 0.5, untangle_fn=None,
-             log=None) -> tuple[np.ndarray, np.ndarray, dict]:
+             cells: int = 0, smooth_iterations: int = 20, keep_above: float = 0.5, log=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Hex mesh (vertices, hexes) of the tet mesh (P, T) with polycube positions X.
 
     ``F``, ``labels``, ``charts``: the cut surface (its vertices are X[:n_boundary]);
     ``surface_V``, ``surface_F``: the surface to project onto and measure against.
     ``cells`` > 0: aim at that many hexes; else the cell is ``size`` x the polycube diagonal.
-    ``untangle_fn(Xq, fixed_count) -> (X, info)``: re-untangles the quantized map (None: skip).
     """
     times = {}
     t0 = time.perf_counter()
@@ -405,23 +452,8 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     axis, z, area, nbrs = chart_planes(Xb, F, labels, charts)
     q, qinfo = quantize_planes(axis, z, area, nbrs, h)
     maps = axis_maps(axis, z, q, h)
-    Xq = apply_axis_maps(X, maps)
-    # chart vertices exactly on their planes
-    for c_axis in range(3):
-        on = (labels // 2) == c_axis
-        fv = F[on]
-        Xq[fv.ravel(), c_axis] = (q[charts[on]] * h).repeat(3)
+    Xq = apply_axis_maps(Xb, maps)  # the quantized polycube's surface: only its extent is used
     times["quantize_s"] = time.perf_counter() - t0
-    from .volume_map import det3, jacobians, reference_gradients
-
-    G, _ = reference_gradients(P, T)
-    D = det3(jacobians(Xq, T, G))
-    n_inv_q = int(np.sum(D <= 0))
-    info_u = {}
-    if (D <= 0).any() and untangle_fn is not None:
-        Xq, info_u = untangle_fn(Xq)
-        D = det3(jacobians(Xq, T, G))
-    times["requantized_map_s"] = time.perf_counter() - t0 - times["quantize_s"]
     # the grid
     t1 = time.perf_counter()
     lo = np.floor(Xq.min(0) / h + 1e-9).astype(np.int64)
@@ -432,7 +464,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     ii, jj, kk = np.meshgrid(*[np.arange(d) for d in dims], indexing="ij")
     cidx = np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1)
     centres = (cidx + lo + 0.5) * h
-    _, _, inside = locate(centres, Xq, T)
+    _, _, inside = locate(invert_axis_maps(centres, maps), X, T)
     cidx = cidx[inside]
     if len(cidx) == 0:
         raise MeshError("no grid cell lies inside the polycube: use a smaller cell size")
@@ -444,7 +476,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     H = inv.reshape(-1, 8).astype(np.int64)
     gp = np.stack([ulin // (nd[1] * nd[2]), (ulin // nd[2]) % nd[1], ulin % nd[2]], axis=1)
     grid_pts = (gp + lo) * h
-    tet, bary, ok = locate(grid_pts, Xq, T)
+    tet, bary, ok = locate(invert_axis_maps(grid_pts, maps), X, T)
     V = np.einsum("nk,nkd->nd", bary, P[T[tet]])
     times["grid_s"] = time.perf_counter() - t1
     # projection onto the input surface and smoothing
@@ -462,14 +494,23 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
         nax[Qb[:, k], qn_axis] = True
     feature = nax.sum(axis=1) >= 2
     sj0 = scaled_jacobian(V, H)
+    untangled = {}
+    if (sj0 <= 0).any():
+        # corners the map's distortion at the cell's scale, or the projection, folded: untangle
+        # (feature vertices kept), boundary vertices projected back; kept when fewer are inverted
+        U, untangled = untangle_hexes(V, H, gp.astype(float), ~feature, log=log)
+        U[boundary] = proj.project(U[boundary])[0]
+        sj_u = scaled_jacobian(U, H)
+        untangled.update(inverted_before=int(np.sum(sj0 <= 0)), inverted_after=int(np.sum(sj_u <= 0)))
+        if untangled["inverted_after"] < untangled["inverted_before"]:
+            V, sj0 = U, sj_u
     V, sinfo = smooth_hexes(V, H, ~feature, boundary, proj, iterations=smooth_iterations, keep_above=keep_above)
     times["smooth_s"] = time.perf_counter() - t2
     sj = scaled_jacobian(V, H)
     info = {"cell_size": float(h), "cell_size_rel": float(h / diag_pc) if diag_pc else float("nan"),
             "grid": [int(x) for x in dims], "quantization": qinfo,
-            "requantized_inverted_tets": n_inv_q, "requantized_inverted_tets_after": int(np.sum(D <= 0)),
-            "requantize_untangle": info_u,
             "unlocated_vertices": int(np.sum(~ok)), "scaled_jacobian_min_before_smoothing": float(sj0.min()),
+            "untangle": untangled,
             **sinfo, **{k: round(v, 3) for k, v in times.items()}}
     return V, H, info
 
