@@ -104,7 +104,8 @@ class TetMapEnergy:
         tr = np.einsum("kij,kij->k", M, M)
         c23 = c ** (-2.0 / 3.0)
         theta, w = self.theta, self.w
-        E = float(np.dot(w, (1 - theta) * tr * c23 + theta * (D * D + 1.0) / c))
+        # not np.dot: its BLAS threads spin on a busy machine (a 30k-element dot took 28 ms)
+        E = float(np.einsum("k,k->", w, (1 - theta) * tr * c23 + theta * (D * D + 1.0) / c))
         if not grad:
             return E, None, D
         cd = _chi_d(D, eps)
