@@ -73,7 +73,8 @@ def hex_corner_tets(H: np.ndarray) -> np.ndarray:
     return np.concatenate([np.column_stack([H[:, c], H[:, HEX_CORNER_NEIGHBOURS[c]]]) for c in range(8)])
 
 
-def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np.ndarray, *, log=None):
+def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np.ndarray, *,
+                   max_outer: int = 20, log=None):
     """Hex vertices with every corner Jacobian positive where the foldover-free energy of the
     corner tets (:mod:`relupipe.volume.volume_map`, reference: the same hexes at ``reference``,
     e.g. the integer grid) can get there moving only the ``free`` (mask) vertices. Returns
@@ -86,7 +87,7 @@ def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np
     vol_ref = float(tet_volumes(reference, T).sum())
     scale = np.cbrt(vol / vol_ref) if vol > 0 and vol_ref > 0 else 1.0
     G, w = reference_gradients(reference, T, scale)
-    V, info = untangle_local(V, T, G, w, free, final_iterations=0, log=log)
+    V, info = untangle_local(V, T, G, w, free, max_outer=max_outer, final_iterations=0, log=log)
     return V, {"outer": info["outer"]}
 
 
@@ -397,8 +398,6 @@ def smooth_hexes(V, H, movable, boundary, projector, *, iterations=20, step=0.5,
         return A, deg
     Ai, di = adjacency(Eh)
     Ab, db = adjacency(Eb)
-    vh_rows = np.repeat(np.arange(len(H)), 8)
-    V2H = coo_matrix((np.ones(len(vh_rows)), (H.ravel(), vh_rows)), shape=(n, len(H))).tocsr()
     q = scaled_jacobian(V, H)
     accepted = 0
     for _ in range(iterations):
@@ -415,7 +414,8 @@ def smooth_hexes(V, H, movable, boundary, projector, *, iterations=20, step=0.5,
             worse = (qn < q) & (qn < keep_above)
             if not worse.any():
                 break
-            back = np.asarray(V2H[:, np.flatnonzero(worse)].sum(axis=1)).ravel() > 0
+            back = np.zeros(n, bool)
+            back[H[worse].ravel()] = True  # every corner of a hex made worse goes back
             back &= moved
             if not back.any():
                 break
@@ -498,12 +498,19 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     if (sj0 <= 0).any():
         # corners the map's distortion at the cell's scale, or the projection, folded: untangle
         # (feature vertices kept), boundary vertices projected back; kept when fewer are inverted
-        U, untangled = untangle_hexes(V, H, gp.astype(float), ~feature, log=log)
-        U[boundary] = proj.project(U[boundary])[0]
-        sj_u = scaled_jacobian(U, H)
-        untangled.update(inverted_before=int(np.sum(sj0 <= 0)), inverted_after=int(np.sum(sj_u <= 0)))
-        if untangled["inverted_after"] < untangled["inverted_before"]:
-            V, sj0 = U, sj_u
+        # first the interior only (the boundary stays on the surface), then the boundary too
+        untangled = {"inverted_before": int(np.sum(sj0 <= 0))}
+        for name, free, outer in (("interior", ~boundary, 40), ("boundary", ~feature, 15)):
+            U, info_u = untangle_hexes(V, H, gp.astype(float), free, max_outer=outer, log=log)
+            U[boundary] = proj.project(U[boundary])[0]
+            sj_u = scaled_jacobian(U, H)
+            untangled[f"inverted_after_{name}"] = int(np.sum(sj_u <= 0))
+            if np.sum(sj_u <= 0) < np.sum(sj0 <= 0):
+                V, sj0 = U, sj_u
+            if not (sj0 <= 0).any():
+                break
+    times["untangle_s"] = time.perf_counter() - t2
+    t2 = time.perf_counter()
     V, sinfo = smooth_hexes(V, H, ~feature, boundary, proj, iterations=smooth_iterations, keep_above=keep_above)
     times["smooth_s"] = time.perf_counter() - t2
     sj = scaled_jacobian(V, H)
