@@ -16,7 +16,7 @@ is the conformal distortion, the second the volume distortion) and cannot invert
 Departures from the paper, for speed on 2 cores: the start is the input tet mesh plus the
 harmonic extension of the boundary displacement (fewer inversions than harmonic positions);
 only the interior vertices near inverted tets move while some are inverted (one tet ring,
-doubled while inversions remain); eps decreases by at least 30% per step (the paper: 10%);
+doubled while inversions remain); eps decreases by at least 50% per step (the paper: 10%);
 the schedule stops when 8 steps bring no fewer inverted tets (a folded surface polycube can
 force some); once untangled, one barrier solve over every interior vertex lowers distortion.
 
@@ -162,7 +162,7 @@ def boundary_forced(X: np.ndarray, T: np.ndarray, fixed: np.ndarray) -> np.ndarr
 
 
 def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iterations=60,
-             final_iterations=100, tol=1e-7, min_decrease=0.3, stall=8, log=None):
+             final_iterations=100, tol=1e-7, min_decrease=0.5, stall=8, log=None):
     """Garanzha et al.'s untangling of ``X0`` (only rows ``free`` move): returns X and info."""
     from scipy.optimize import minimize
 
