@@ -2,7 +2,8 @@
 
 For every mesh of a folder (default ``../shared/meshes``), takes the cut mesh of a run of
 ``pipelines/polycube.yaml`` (``--runs DIR``: ``DIR/<mesh>/cut.ply``; a mesh without one is run
-first with ``relupipe run ... --out DIR``), then builds its polycube twice:
+first with ``relupipe run ... --out DIR --set polycube.method=deform``, so that its cut.ply is
+the polycube stage's input, not a cut the embedding refined), then builds its polycube twice:
 
 * **before**: ``polycube_deform`` alone (the stage's ``method: deform``);
 * **after**: the ``polycube`` stage as configured by default (``method: embed``: the deformation
@@ -34,7 +35,11 @@ def cut_of(mesh_path: Path, runs: Path, timeout: float) -> Path | None:
     cut = runs / mesh_path.stem / "cut.ply"
     if not cut.exists():
         cmd = [sys.executable, "-m", "relupipe.cli", "run", str(ROOT / "pipelines" / "polycube.yaml"),
-               "--input", str(mesh_path), "--out", str(runs), "-q"]
+               "--input", str(mesh_path), "--out", str(runs), "-q",
+               # the deformation alone: the polycube stage then leaves cut.ply as it found it
+               # (the embedding may split chords and rewrite it), so the cached cut is exactly
+               # what the polycube stage of the default pipeline reads
+               "--set", "polycube.method=deform"]
         try:
             subprocess.run(cmd, cwd=ROOT, timeout=timeout, capture_output=True)
         except subprocess.TimeoutExpired:

@@ -74,25 +74,44 @@ def _reference_gradients(V0, F, scale):
 
 
 class _Energy:
-    """Garanzha's f_eps summed over the faces, as a function of the free coordinates."""
+    """Garanzha's f_eps summed over the faces, as a function of the free coordinates.
+
+    The four Jacobian entries of every face are linear in the coordinates: ``J = A x + J0``
+    with one sparse (4 M, n) operator ``A`` (the fixed coordinates folded into ``J0``), so an
+    evaluation is two sparse products and a few elementwise passes.
+    """
 
     def __init__(self, P_fixed, free, F, labels, G, weight, theta):
+        from scipy.sparse import csr_matrix
+
         self.P = P_fixed.copy()
         self.free = free
         u, w = _face_frames(None, F, labels)
-        self.iu = F * 3 + u[:, None]  # (M, 3) flat indices into P.ravel()
-        self.iw = F * 3 + w[:, None]
+        M = len(F)
         self.n = int(free.sum())
-        self.slots = np.flatnonzero(free.ravel())
-        flat = np.full(P_fixed.size, self.n, np.int64)  # fixed coordinates -> a dummy slot
-        flat[self.slots] = np.arange(self.n)
-        self.xu = flat[self.iu].T.ravel()  # corner-major: (3 M,)
-        self.xw = flat[self.iw].T.ravel()
-        self.g = [(np.ascontiguousarray(G[:, k, 0]), np.ascontiguousarray(G[:, k, 1])) for k in range(3)]
+        slots = np.flatnonzero(free.ravel())
+        flat = np.full(P_fixed.size, -1, np.int64)
+        flat[slots] = np.arange(self.n)
+        iu = F * 3 + u[:, None]  # (M, 3) flat indices into P.ravel()
+        iw = F * 3 + w[:, None]
+        Pf = self.P.ravel()
+        # rows: a = sum_k qu_k G[k, 0], b = sum_k qu_k G[k, 1], c, d the same with qw
+        rows, cols, vals, J0 = [], [], [], np.zeros(4 * M)
+        for r, (idx, gcol) in enumerate(((iu, 0), (iu, 1), (iw, 0), (iw, 1))):
+            col = flat[idx]  # (M, 3)
+            g = G[:, :, gcol]
+            fixed = col < 0
+            J0[r * M:(r + 1) * M] = np.sum(np.where(fixed, Pf[idx] * g, 0.0), 1)
+            rr = np.broadcast_to(r * M + np.arange(M)[:, None], col.shape)
+            rows.append(rr[~fixed]), cols.append(col[~fixed]), vals.append(g[~fixed])
+        self.A = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                            shape=(4 * M, self.n))
+        self.AT = self.A.T.tocsr()
+        self.J0 = J0
+        self.M = M
         self.wt = weight
         self.theta = theta
         self.eps = 1.0
-        self.Pf = self.P.ravel().copy()
 
     def positions(self, x):
         P = self.P.copy()
@@ -100,17 +119,9 @@ class _Energy:
         return P
 
     def jac(self, x):
-        Pf = self.Pf
-        Pf[self.slots] = x
-        a = b = c = d = 0.0
-        for k in range(3):
-            qu, qw = Pf[self.iu[:, k]], Pf[self.iw[:, k]]
-            g0, g1 = self.g[k]
-            a = a + qu * g0
-            b = b + qu * g1
-            c = c + qw * g0
-            d = d + qw * g1
-        return a, b, c, d
+        J = self.A @ x + self.J0
+        M = self.M
+        return J[:M], J[M:2 * M], J[2 * M:3 * M], J[3 * M:]
 
     def det(self, x):
         a, b, c, d = self.jac(x)
@@ -135,15 +146,8 @@ class _Energy:
         dchi = 0.5 * (1.0 + D / r)
         k1 = inv * (2.0 * (1 - th))
         k2 = inv * (th * 2.0 * D - N * dchi / chi)
-        ga = k1 * a + k2 * d
-        gb = k1 * b - k2 * c
-        gc = k1 * c - k2 * b
-        gd = k1 * d + k2 * a
-        wu = np.concatenate([ga * g0 + gb * g1 for g0, g1 in self.g])
-        ww = np.concatenate([gc * g0 + gd * g1 for g0, g1 in self.g])
-        gr = np.bincount(self.xu, weights=wu, minlength=self.n + 1)
-        gr += np.bincount(self.xw, weights=ww, minlength=self.n + 1)
-        return E, gr[:self.n]
+        dJ = np.concatenate([k1 * a + k2 * d, k1 * b - k2 * c, k1 * c - k2 * b, k1 * d + k2 * a])
+        return E, self.AT @ dJ
 
 
 def _dot(a, b) -> float:
