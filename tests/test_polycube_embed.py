@@ -168,3 +168,18 @@ def test_bundled_samples_noisy_give_embeddings(name):
     q = polycube_quality(mesh.vertices, V, mesh.faces, lab)
     assert_embedding(q)
     assert q["area_distortion"] < 1.1 and q["angle_distortion"] < 1.1
+
+
+def test_a_start_folded_at_many_places_is_not_the_one_untangled_first():
+    """The deformation handed to the embedding can be folded all over (the bunny's: 85 faces
+    inverted against the Tutte-like start's handful); untangling it first spent the budget in
+    a trap (9 faces left collapsed). The start with fewer inverted faces goes first."""
+    m = read_mesh(SAMPLES / "stepblock.obj")
+    labels = argmax_labels(m)
+    rng = np.random.default_rng(3)
+    noisy = Mesh(m.vertices + rng.normal(scale=0.02, size=m.vertices.shape), m.faces)
+    folded = noisy.vertices + rng.normal(scale=0.5, size=m.vertices.shape)  # a start folded everywhere
+    mesh, lab, ch, V, info = build_polycube(noisy, labels, face_charts(noisy, labels)[0], start=folded,
+                                            time_limit=20)
+    assert info["feasible"] and info["start"] == "tutte" and info["inverted"] == 0
+    assert_embedding(polycube_quality(mesh.vertices, V, mesh.faces, lab))

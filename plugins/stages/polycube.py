@@ -92,7 +92,7 @@ class Polycube(Stage):
                 extra["reason"] = binfo["reason"]
             else:
                 extra.update(edge_length_min=binfo["edge_length_min"], outer=binfo["outer"],
-                             time_limit_reached=binfo["time_limit_reached"])
+                             start=binfo["start"], time_limit_reached=binfo["time_limit_reached"])
                 q2 = polycube_quality(m2.vertices, V2, m2.faces, l2, intersections=cfg.self_intersections)
 
                 def rank(q):

@@ -253,7 +253,7 @@ def start_positions(mesh, target: Target, graph) -> np.ndarray:
 
 
 def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None,
-          max_outer: int = 4, max_iter: int = 100, time_limit: float = 600.0) -> tuple[np.ndarray, dict]:
+          max_outer: int = 30, max_iter: int = 100, time_limit: float = 600.0) -> tuple[np.ndarray, dict]:
     """(N, 3) polycube positions of ``mesh`` on ``target`` and an info dict (module docstring).
 
     ``start``: optional (N, 3) start positions for the free coordinates (default the Tutte-like
@@ -295,20 +295,27 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     # the machine's load); ``time_limit`` only stops a run that takes far too long
 
     def global_untangle(P0):
-        P, info1 = _untangle(P0, mask | onb[:, None], F, labels, G, weight, theta, 3, max_iter, deadline)
+        P, info1 = _untangle(P0, mask | onb[:, None], F, labels, G, weight, theta, max_outer // 2, max_iter,
+                             deadline, untangle_only=True)
         P, info = _untangle(P, mask, F, labels, G, weight, theta, max_outer, max_iter, deadline)
         info.update(phase1_inverted=info1["inverted"], evaluations=info["evaluations"] + info1["evaluations"])
         return P, info
 
-    P, info = global_untangle(P0)
-    info["start"] = "given" if start is not None else "tutte"
-    if info["inverted"] and start is not None and time.perf_counter() < deadline:
-        # the given start can hold the barrier in a stiff corner (an interior vertex on its
-        # chart's outline, faces collapsed there): the Tutte-like start is tried too
-        P2, info2 = global_untangle(P_tutte)
+    def n_inverted(P):
+        return int((_Energy(P, ~mask, F, labels, G, weight, theta).det(P[~mask]) <= 0).sum())
+
+    # the start with fewer inverted faces first (a deformation folded at many places is a worse
+    # start than the Tutte-like one), the other one when it leaves faces inverted
+    starts = [("tutte", P_tutte)]
+    if start is not None:
+        starts.insert(0 if n_inverted(P0) < n_inverted(P_tutte) else 1, ("given", P0))
+    P, info = global_untangle(starts[0][1])
+    info["start"] = starts[0][0]
+    if info["inverted"] and len(starts) > 1 and time.perf_counter() < deadline:
+        P2, info2 = global_untangle(starts[1][1])
         evaluations = info["evaluations"] + info2["evaluations"]
         if info2["inverted"] < info["inverted"]:
-            P, info = P2, dict(info2, start="tutte")
+            P, info = P2, dict(info2, start=starts[1][0])
         info["evaluations"] = evaluations
     # phase 3: faces still inverted are untangled locally, on a few rings around them only (the
     # same energy on a small problem: many more iterations for the same time)
@@ -326,7 +333,7 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
             region[F[region[F].any(1)].ravel()] = True
         faces = np.flatnonzero(region[F].any(1))
         fixed = mask | ~region[:, None]
-        P, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 3 * max_outer,
+        P, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 12,
                           2 * max_iter, deadline)
         before = info["inverted"]
         bad = inverted(P)
@@ -342,8 +349,10 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     return P, info
 
 
-def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadline):
-    """Garanzha's loop: L-BFGS on f_eps, then eps by their rule, until untangled and converged."""
+def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadline, *,
+              rtol: float = 1e-3, untangle_only: bool = False, patience: int = 6):
+    """Garanzha's loop: L-BFGS on f_eps, then eps by their rule, until untangled and converged
+    (an outer round gains less than ``rtol`` of the energy), or only untangled."""
     free = ~fixed
     en = _Energy(P0, free, F, labels, G, weight, theta)
     x = P0[free].copy()
@@ -356,6 +365,7 @@ def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadl
     outer = 0
     evals = 0
     history = []
+    best, since = np.inf, 0
     for outer in range(1, max_outer + 1):
         x, E, _, ne = lbfgs(en, x, max_iter=max_iter, deadline=deadline)
         evals += ne
@@ -365,14 +375,16 @@ def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadl
         sigma = max(1.0 - E / E_prev, 1e-1) if E_prev > 0 else 1e-1
         chi = 0.5 * (detmin + np.sqrt(en.eps ** 2 + detmin ** 2))
         mu = (1.0 - sigma) * chi
-        converged = detmin > 0 and abs(E_prev - E) / max(E, 1e-300) < 1e-6
+        converged = detmin > 0 and (untangle_only or abs(E_prev - E) / max(E, 1e-300) < rtol)
         if detmin < mu:
             en.eps = float(2.0 * np.sqrt(mu * (mu - detmin)))
         else:
             en.eps = 1e-10
         E_prev = en(x)[0]
-        if converged or time.perf_counter() > deadline:
-            break
+        n_inv = history[-1][3]
+        best, since = (n_inv, 0) if n_inv < best else (best, since + 1)
+        if converged or (n_inv and since >= patience) or time.perf_counter() > deadline:
+            break  # (or no fewer inverted faces in ``patience`` rounds: more of them do not help)
     P = en.positions(x)
     return P, {"outer": outer, "evaluations": evals, "inverted": int((en.det(x) <= 0).sum()),
                "det_min": detmin, "history": history[-5:]}
@@ -472,5 +484,5 @@ def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
     if not target.feasible:
         return mesh, labels, graph.face_chart, None, info
     V, oinfo = embed(mesh, labels, target, graph, theta=theta, start=start, time_limit=time_limit)
-    info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min", "time_limit_reached")})
+    info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min", "time_limit_reached", "start")})
     return mesh, labels, graph.face_chart, V, info
