@@ -253,7 +253,7 @@ def start_positions(mesh, target: Target, graph) -> np.ndarray:
 
 
 def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None,
-          max_outer: int = 30, max_iter: int = 100, time_limit: float = 600.0) -> tuple[np.ndarray, dict]:
+          max_outer: int = 20, max_iter: int = 100, time_limit: float = 600.0) -> tuple[np.ndarray, dict]:
     """(N, 3) polycube positions of ``mesh`` on ``target`` and an info dict (module docstring).
 
     ``start``: optional (N, 3) start positions for the free coordinates (default the Tutte-like
@@ -350,7 +350,7 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
 
 
 def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadline, *,
-              rtol: float = 1e-3, untangle_only: bool = False, patience: int = 6):
+              rtol: float = 1e-3, untangle_only: bool = False, patience: int = 4):
     """Garanzha's loop: L-BFGS on f_eps, then eps by their rule, until untangled and converged
     (an outer round gains less than ``rtol`` of the energy), or only untangled."""
     free = ~fixed
