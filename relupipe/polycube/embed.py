@@ -74,25 +74,44 @@ def _reference_gradients(V0, F, scale):
 
 
 class _Energy:
-    """Garanzha's f_eps summed over the faces, as a function of the free coordinates."""
+    """Garanzha's f_eps summed over the faces, as a function of the free coordinates.
+
+    The four Jacobian entries of every face are linear in the coordinates: ``J = A x + J0``
+    with one sparse (4 M, n) operator ``A`` (the fixed coordinates folded into ``J0``), so an
+    evaluation is two sparse products and a few elementwise passes.
+    """
 
     def __init__(self, P_fixed, free, F, labels, G, weight, theta):
+        from scipy.sparse import csr_matrix
+
         self.P = P_fixed.copy()
         self.free = free
         u, w = _face_frames(None, F, labels)
-        self.iu = F * 3 + u[:, None]  # (M, 3) flat indices into P.ravel()
-        self.iw = F * 3 + w[:, None]
+        M = len(F)
         self.n = int(free.sum())
-        self.slots = np.flatnonzero(free.ravel())
-        flat = np.full(P_fixed.size, self.n, np.int64)  # fixed coordinates -> a dummy slot
-        flat[self.slots] = np.arange(self.n)
-        self.xu = flat[self.iu].T.ravel()  # corner-major: (3 M,)
-        self.xw = flat[self.iw].T.ravel()
-        self.g = [(np.ascontiguousarray(G[:, k, 0]), np.ascontiguousarray(G[:, k, 1])) for k in range(3)]
+        slots = np.flatnonzero(free.ravel())
+        flat = np.full(P_fixed.size, -1, np.int64)
+        flat[slots] = np.arange(self.n)
+        iu = F * 3 + u[:, None]  # (M, 3) flat indices into P.ravel()
+        iw = F * 3 + w[:, None]
+        Pf = self.P.ravel()
+        # rows: a = sum_k qu_k G[k, 0], b = sum_k qu_k G[k, 1], c, d the same with qw
+        rows, cols, vals, J0 = [], [], [], np.zeros(4 * M)
+        for r, (idx, gcol) in enumerate(((iu, 0), (iu, 1), (iw, 0), (iw, 1))):
+            col = flat[idx]  # (M, 3)
+            g = G[:, :, gcol]
+            fixed = col < 0
+            J0[r * M:(r + 1) * M] = np.sum(np.where(fixed, Pf[idx] * g, 0.0), 1)
+            rr = np.broadcast_to(r * M + np.arange(M)[:, None], col.shape)
+            rows.append(rr[~fixed]), cols.append(col[~fixed]), vals.append(g[~fixed])
+        self.A = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                            shape=(4 * M, self.n))
+        self.AT = self.A.T.tocsr()
+        self.J0 = J0
+        self.M = M
         self.wt = weight
         self.theta = theta
         self.eps = 1.0
-        self.Pf = self.P.ravel().copy()
 
     def positions(self, x):
         P = self.P.copy()
@@ -100,17 +119,9 @@ class _Energy:
         return P
 
     def jac(self, x):
-        Pf = self.Pf
-        Pf[self.slots] = x
-        a = b = c = d = 0.0
-        for k in range(3):
-            qu, qw = Pf[self.iu[:, k]], Pf[self.iw[:, k]]
-            g0, g1 = self.g[k]
-            a = a + qu * g0
-            b = b + qu * g1
-            c = c + qw * g0
-            d = d + qw * g1
-        return a, b, c, d
+        J = self.A @ x + self.J0
+        M = self.M
+        return J[:M], J[M:2 * M], J[2 * M:3 * M], J[3 * M:]
 
     def det(self, x):
         a, b, c, d = self.jac(x)
@@ -135,15 +146,8 @@ class _Energy:
         dchi = 0.5 * (1.0 + D / r)
         k1 = inv * (2.0 * (1 - th))
         k2 = inv * (th * 2.0 * D - N * dchi / chi)
-        ga = k1 * a + k2 * d
-        gb = k1 * b - k2 * c
-        gc = k1 * c - k2 * b
-        gd = k1 * d + k2 * a
-        wu = np.concatenate([ga * g0 + gb * g1 for g0, g1 in self.g])
-        ww = np.concatenate([gc * g0 + gd * g1 for g0, g1 in self.g])
-        gr = np.bincount(self.xu, weights=wu, minlength=self.n + 1)
-        gr += np.bincount(self.xw, weights=ww, minlength=self.n + 1)
-        return E, gr[:self.n]
+        dJ = np.concatenate([k1 * a + k2 * d, k1 * b - k2 * c, k1 * c - k2 * b, k1 * d + k2 * a])
+        return E, self.AT @ dJ
 
 
 def _dot(a, b) -> float:
@@ -249,7 +253,7 @@ def start_positions(mesh, target: Target, graph) -> np.ndarray:
 
 
 def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None,
-          max_outer: int = 4, max_iter: int = 100, time_limit: float = 600.0) -> tuple[np.ndarray, dict]:
+          max_outer: int = 20, max_iter: int = 100, time_limit: float = 600.0) -> tuple[np.ndarray, dict]:
     """(N, 3) polycube positions of ``mesh`` on ``target`` and an info dict (module docstring).
 
     ``start``: optional (N, 3) start positions for the free coordinates (default the Tutte-like
@@ -291,20 +295,27 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     # the machine's load); ``time_limit`` only stops a run that takes far too long
 
     def global_untangle(P0):
-        P, info1 = _untangle(P0, mask | onb[:, None], F, labels, G, weight, theta, 3, max_iter, deadline)
+        P, info1 = _untangle(P0, mask | onb[:, None], F, labels, G, weight, theta, max_outer // 2, max_iter,
+                             deadline, untangle_only=True)
         P, info = _untangle(P, mask, F, labels, G, weight, theta, max_outer, max_iter, deadline)
         info.update(phase1_inverted=info1["inverted"], evaluations=info["evaluations"] + info1["evaluations"])
         return P, info
 
-    P, info = global_untangle(P0)
-    info["start"] = "given" if start is not None else "tutte"
-    if info["inverted"] and start is not None and time.perf_counter() < deadline:
-        # the given start can hold the barrier in a stiff corner (an interior vertex on its
-        # chart's outline, faces collapsed there): the Tutte-like start is tried too
-        P2, info2 = global_untangle(P_tutte)
+    def n_inverted(P):
+        return int((_Energy(P, ~mask, F, labels, G, weight, theta).det(P[~mask]) <= 0).sum())
+
+    # the start with fewer inverted faces first (a deformation folded at many places is a worse
+    # start than the Tutte-like one), the other one when it leaves faces inverted
+    starts = [("tutte", P_tutte)]
+    if start is not None:
+        starts.insert(0 if n_inverted(P0) < n_inverted(P_tutte) else 1, ("given", P0))
+    P, info = global_untangle(starts[0][1])
+    info["start"] = starts[0][0]
+    if info["inverted"] and len(starts) > 1 and time.perf_counter() < deadline:
+        P2, info2 = global_untangle(starts[1][1])
         evaluations = info["evaluations"] + info2["evaluations"]
         if info2["inverted"] < info["inverted"]:
-            P, info = P2, dict(info2, start="tutte")
+            P, info = P2, dict(info2, start=starts[1][0])
         info["evaluations"] = evaluations
     # phase 3: faces still inverted are untangled locally, on a few rings around them only (the
     # same energy on a small problem: many more iterations for the same time)
@@ -322,7 +333,7 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
             region[F[region[F].any(1)].ravel()] = True
         faces = np.flatnonzero(region[F].any(1))
         fixed = mask | ~region[:, None]
-        P, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 3 * max_outer,
+        P, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 12,
                           2 * max_iter, deadline)
         before = info["inverted"]
         bad = inverted(P)
@@ -338,8 +349,10 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     return P, info
 
 
-def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadline):
-    """Garanzha's loop: L-BFGS on f_eps, then eps by their rule, until untangled and converged."""
+def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadline, *,
+              rtol: float = 1e-3, untangle_only: bool = False, patience: int = 4):
+    """Garanzha's loop: L-BFGS on f_eps, then eps by their rule, until untangled and converged
+    (an outer round gains less than ``rtol`` of the energy), or only untangled."""
     free = ~fixed
     en = _Energy(P0, free, F, labels, G, weight, theta)
     x = P0[free].copy()
@@ -352,6 +365,7 @@ def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadl
     outer = 0
     evals = 0
     history = []
+    best, since = np.inf, 0
     for outer in range(1, max_outer + 1):
         x, E, _, ne = lbfgs(en, x, max_iter=max_iter, deadline=deadline)
         evals += ne
@@ -361,14 +375,16 @@ def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadl
         sigma = max(1.0 - E / E_prev, 1e-1) if E_prev > 0 else 1e-1
         chi = 0.5 * (detmin + np.sqrt(en.eps ** 2 + detmin ** 2))
         mu = (1.0 - sigma) * chi
-        converged = detmin > 0 and abs(E_prev - E) / max(E, 1e-300) < 1e-6
+        converged = detmin > 0 and (untangle_only or abs(E_prev - E) / max(E, 1e-300) < rtol)
         if detmin < mu:
             en.eps = float(2.0 * np.sqrt(mu * (mu - detmin)))
         else:
             en.eps = 1e-10
         E_prev = en(x)[0]
-        if converged or time.perf_counter() > deadline:
-            break
+        n_inv = history[-1][3]
+        best, since = (n_inv, 0) if n_inv < best else (best, since + 1)
+        if converged or (n_inv and since >= patience) or time.perf_counter() > deadline:
+            break  # (or no fewer inverted faces in ``patience`` rounds: more of them do not help)
     P = en.positions(x)
     return P, {"outer": outer, "evaluations": evals, "inverted": int((en.det(x) <= 0).sum()),
                "det_min": detmin, "history": history[-5:]}
@@ -468,5 +484,5 @@ def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
     if not target.feasible:
         return mesh, labels, graph.face_chart, None, info
     V, oinfo = embed(mesh, labels, target, graph, theta=theta, start=start, time_limit=time_limit)
-    info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min", "time_limit_reached")})
+    info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min", "time_limit_reached", "start")})
     return mesh, labels, graph.face_chart, V, info
