@@ -238,3 +238,101 @@ def test_plane_offsets_channel_mismatch_is_a_clear_error(sphere_field):
     loss = _loss("plane_offsets", ctx)
     with pytest.raises(StageError, match="set up for 6 channels but the field has 3"):
         loss(torch.tensor(f[:, :3], dtype=torch.float32), ctx)
+
+
+def _plane_inputs(sparse: bool):
+    """A 4-channel field on a small sphere, its crossings' planes (weighted means, normals) and
+    a function of the field through ``Crossings.plane_residuals`` about those planes."""
+    from relupipe.optim import contour as K
+    from relupipe.optim.contour_base import ContourOptions
+
+    mesh = icosphere(subdivisions=2)
+    rng = np.random.default_rng(3)
+    f = mesh.vertex_normals @ LABEL_AXES[:4].T + rng.normal(0, 0.1, (mesh.n_vertices, 4))
+    ctx = _ctx(mesh, beta=30.0 if sparse else 3.0, c=4)
+    opts = ContourOptions(active_set=sparse)
+    pairs = K.pair_index(4, "cpu")
+
+    def crossings(x):
+        active = K.ActiveSet(opts) if sparse else None
+        return K.Crossings.of(x, ctx, pairs, active, opts)
+
+    f32 = torch.tensor(f, dtype=torch.float32)
+    cr = crossings(f32)
+    assert cr.sparse == sparse
+    W, S1, S2 = cr.plane_moments()
+    mu, scatter = K.covariance(W, S1, S2, scatter=True)
+    return f, crossings, mu, K.plane_normals(scatter)
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_plane_residuals_are_the_scatter_about_the_mean_with_its_gradient(sparse):
+    """sum w (n . (q - mu))^2 about the weighted mean = n^T (S2 - S1 S1^T / W) n from the
+    autograd moments, value and gradient (the mean's derivative vanishes there)."""
+    f, crossings, mu, n = _plane_inputs(sparse)
+    out = []
+    for fused in (True, False):
+        x = torch.tensor(f, dtype=torch.float32, requires_grad=True)
+        cr = crossings(x)
+        if fused:
+            W, num = cr.plane_residuals(n, mu)
+        else:
+            W, S1, S2 = cr.moments()
+            num = torch.einsum("pk,pkl,pl->p", n.double(), S2 - S1[:, :, None] * S1[:, None, :] / W[:, None, None], n.double())
+        value = (num / (W + 1.0)).sum()
+        value.backward()
+        out.append((float(value.detach()), x.grad))
+    (v_fused, g_fused), (v_ref, g_ref) = out
+    assert v_fused == pytest.approx(v_ref, rel=1e-4)
+    assert torch.allclose(g_fused, g_ref, rtol=1e-3, atol=1e-4 * float(g_ref.abs().max()))
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_plane_residuals_backward_matches_finite_differences(sparse):
+    """The written-out backward of the fused residuals (float64 gradcheck, planes held fixed)."""
+    f, crossings, mu, n = _plane_inputs(sparse)
+
+    def fn(x):
+        W, num = crossings(x).plane_residuals(n.double(), mu.double())
+        return num / (W + 1.0)
+
+    x = torch.tensor(f, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(fn, (x,), eps=1e-6, atol=1e-5)
+
+
+def test_scatter_matrix_adds_rows_like_index_add():
+    from relupipe.optim import contour as K
+
+    idx = torch.tensor([3, 0, 3, 1, 3])
+    x = torch.randn(5, 4)
+    S = K.scatter_matrix(idx, 6, x.dtype)
+    assert torch.allclose(S @ x, torch.zeros(6, 4).index_add_(0, idx, x))
+
+
+def test_dense_grid_of_a_changing_edge_subset_stays_equal_to_all_edges(sphere_field, monkeypatch):
+    """The dense grid's per-refresh gathers (edge rows, scatter matrices) follow the active
+    edges as they change: every step equals the loss over all edges."""
+    from relupipe.optim import contour as K
+
+    monkeypatch.setattr(K, "DENSE_ABOVE", 10_000)  # the grid of the active edges, never entries
+    mesh, f = sphere_field
+    ctx = _ctx(mesh, beta=40.0, c=6, axes=LABEL_AXES)
+    loss = _loss("contour", ctx, active_every=2, active_slack=0.01)
+    dense = _loss("contour", ctx, active_set=False)
+    rng = np.random.default_rng(2)
+    g = f.copy()
+    subsets = set()
+    for step in range(6):
+        ctx.step = step
+        out = []
+        for l in (loss, dense):
+            x = torch.tensor(g, dtype=torch.float32, requires_grad=True)
+            v = l(x, ctx)
+            v.backward()
+            out.append((float(v.detach()), x.grad))
+        assert loss.active.entries is None and loss.active.edges is not None
+        subsets.add(tuple(loss.active.edges.tolist()))
+        assert out[0][0] == pytest.approx(out[1][0], rel=1e-4)
+        assert torch.allclose(out[0][1], out[1][1], rtol=1e-3, atol=1e-3 * float(out[1][1].abs().max()))
+        g = g + rng.uniform(-0.05, 0.05, g.shape)
+    assert len(subsets) > 1

@@ -57,20 +57,30 @@ class Contour(ContourLoss):
             self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
             faces, vf = self.active.face_rows(mt, V)  # cached until the set's next refresh
         cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
-        W, S1, S2 = cr.moments()  # float64
+        # the planes: per pair the weighted mean and the normal of the smallest eigenvalue of the
+        # scatter S2 - S1 S1^T / W (float64 moments, no gradient)
+        W, S1, S2 = cr.plane_moments()
+        extra = None
         if use_triples and cfg.triples == "top":
             tid = K.top_triples(f, faces, c)
-            inc = K.pair_incidence(tp[tid], len(pairs), torch.float64)  # (M, P): the pairs of each face's triple
+            tpf = tp[tid]  # (M, 3): the pairs of each face's triple
             wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
                                             cfg.symmetric_triples, vf=vf)
-            W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, inc)
+            with torch.no_grad():
+                inc = K.pair_incidence(tpf, len(pairs), torch.float64)  # (M, P)
+                W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, inc)
+            extra = (wt[:, 0], qt[:, 0], tpf)
         elif use_triples:
             wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
-            W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
-        # sum_k w_k (n . (p_k - mu))^2 = n^T (S2 - S1 S1^T / W) n: the scatter about the plane
-        # through the weighted mean, with the normal of its smallest eigenvalue (no gradient)
-        scatter = S2 - S1[:, :, None] * S1[:, None, :] / (W[:, None, None] + K.EPS)
+            with torch.no_grad():
+                W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
+            extra = (wt.reshape(-1), qt.reshape(-1, 3), tp.repeat(len(wt), 1))
+        mu, scatter = K.covariance(W, S1, S2, scatter=True)
         n = K.plane_normals(scatter)
-        num = torch.einsum("pk,pkl,pl->p", n, scatter, n)
-        per_pair = num / K.denominator(W, cfg)
+        # sum_k w_k (n . (p_k - mu))^2 = n^T (S2 - S1 S1^T / W) n, with its gradient (the mean's
+        # derivative vanishes; the normal's does by the envelope theorem)
+        Wg, num = cr.plane_residuals(n, mu)
+        if extra is not None:
+            Wg, num = K.add_point_residuals(Wg, num, *extra, n, mu)
+        per_pair = num / K.denominator(Wg, cfg)
         return K.reduce_pairs(per_pair, cfg.reduction).float()

@@ -137,6 +137,7 @@ class ActiveSet:
         self.entries = None
         self.ref = self.betas = None
         self.face_cache: dict = {}
+        self.edge_cache: dict = {}  # per-refresh gathers of the active edges' rows
 
     def _current(self, f, step: int, beta: float, triple_beta) -> bool:
         """Whether the set computed at ``self.step`` still bounds every dropped weight: same step,
@@ -185,14 +186,19 @@ class ActiveSet:
                     prod = prod - 2 * slack * (da.abs() + db.abs())
                 mask = (prod <= lim + 4 * slack * slack) & (gate.index_select(0, e[:, 0]) | gate.index_select(0, e[:, 1]))
                 act = mask.any(dim=1)
-                ent = torch.nonzero(mask.T)  # (K, 2): pair id, edge id; sorted by pair
-                self.entries = Entries(ent[:, 1].contiguous(), ent[:, 0].contiguous(), e, len(f), pairs)
+                self.entries = None
+                if int(mask.sum()) * DENSE_ABOVE <= int(act.sum()) * len(pairs):
+                    ent = torch.nonzero(mask.T)  # (K, 2): pair id, edge id; sorted by pair
+                    self.entries = Entries(ent[:, 1].contiguous(), ent[:, 0].contiguous(), e, len(f), pairs)
+                # else most pairs are active (low beta): the dense grid of the active edges is faster
         else:
             self.entries = None
             lab, gap = self._top2(f)
             m = edge_margin(beta, o.active_tau) + 2 * slack  # a gap moves by up to 2 slack
             act = (lab[e[:, 0]] != lab[e[:, 1]]) | (gap[e[:, 0]] < m) | (gap[e[:, 1]] < m)
         self.edges = torch.nonzero(act).reshape(-1)
+        if len(self.edges) == len(e):
+            self.edges = None  # every edge: no gather
         if want_faces:
             # a triple weight needs, at each corner, its channel within m of that corner's top
             # (else a factor <= exp(-beta_t m)); so at least 3 channels near-top around the face
@@ -200,7 +206,7 @@ class ActiveSet:
             cand = f >= (f.max(dim=1, keepdim=True).values - mt_)  # (N, C)
             self.faces = torch.nonzero(union_count(cand, mt.F) >= 3).reshape(-1)
         self.step, self.ref, self.betas = step, f.clone() if slack > 0 else None, (beta, triple_beta)
-        self.face_cache = {}
+        self.face_cache, self.edge_cache = {}, {}
         return self.edges, self.faces
 
     def face_rows(self, mt, V):
@@ -274,6 +280,47 @@ def edge_geometry(mt, V):
         D = d[:, r] * d[:, c]
         mt.cache[key] = (va, dv, torch.cat([A, B, D], dim=1))  # products in float64 (for the moments)
     return mt.cache[key]
+
+
+def scatter_matrix(idx, n: int, dtype):
+    """Sparse CSR (n, K) matrix ``S`` with ``S @ x == zeros(n, ...).index_add_(0, idx, x)`` for
+    ``x`` (K, ...): a 1 at (idx[k], k)."""
+    import warnings
+
+    order = torch.argsort(idx, stable=True)
+    crow = torch.zeros(n + 1, dtype=torch.long, device=idx.device)
+    crow[1:] = torch.cumsum(torch.bincount(idx, minlength=n), 0)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": products with a dense matrix are not
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, order, torch.ones(len(idx), dtype=dtype, device=idx.device),
+                                       (n, len(idx)))
+
+
+def edge_moment_rows(mt, geo):
+    """``edge_geometry`` as float32 rows for the dense plane moments ``Y0 @ w + Y1 @ (w alpha) +
+    Y2 @ (w alpha^2)``: ``Y0`` (10, E) = [1, va, va va^T (6)], ``Y1`` (9, E) = [dv, va dv^T + dv va^T],
+    ``Y2`` (6, E) = dv dv^T. Float32 is enough there: the moments only place the planes (their
+    normals move by ~1e-6 against float64 sums); the loss is the residuals about them."""
+    key = ("contour_moment_rows", id(geo[0]))
+    if key not in mt.cache:
+        va, dv, abd = geo
+        ones = torch.ones(len(va), 1, dtype=va.dtype, device=va.device)
+        mt.cache[key] = (torch.cat([ones, va, abd[:, 0:6].to(va.dtype)], dim=1).T.contiguous(),
+                         torch.cat([dv, abd[:, 6:12].to(va.dtype)], dim=1).T.contiguous(),
+                         abd[:, 12:18].to(va.dtype).T.contiguous())
+    return mt.cache[key]
+
+
+def crossing_values(da, db, ga, gb, beta: float):
+    """``crossing_weights`` without gradient, with fewer temporaries (the same arithmetic)."""
+    w1 = torch.mul(da, db).mul_(-beta).sigmoid_()
+    ada = da.abs()
+    s = db.abs().add_(ada).add_(EPS)
+    alpha = ada.div_(s)
+    if ga is None:
+        return w1, s, alpha, None, w1
+    gt = torch.lerp(ga, gb, alpha).mul_(beta).sigmoid_()
+    return w1, s, alpha, gt, w1 * gt
 
 
 def crossing_weights(da, db, ga, gb, beta: float):
@@ -481,10 +528,25 @@ def add_triple_moments(W, S1, S2, wt, qt, tp):
     return W, S1, S2
 
 
-def covariance(W, S1, S2):
+def covariance(W, S1, S2, scatter: bool = False):
+    """Per pair the weighted mean and covariance of the moments (``scatter``: ``S2 - S1 S1^T / W``,
+    the covariance times W, instead)."""
     mu = S1 / (W[:, None] + EPS)
+    if scatter:
+        return mu, S2 - S1[:, :, None] * mu[:, None, :]
     cov = S2 / (W[:, None, None] + EPS) - mu[:, :, None] * mu[:, None, :]
     return mu, cov
+
+
+def add_point_residuals(W, num, w, q, pid, normals, centres):
+    """``Crossings.plane_residuals``' ``W``, ``num`` plus weighted points (``w`` (K,), ``q`` (K, 3))
+    each counted for the three pairs ``pid`` (K, 3) (a triple point: the pairs of its triple)."""
+    n = normals.detach().to(q.dtype)
+    off = (n * centres.detach().to(q.dtype)).sum(1)
+    r = (q[:, None, :] * n[pid]).sum(-1) - off[pid]  # (K, 3)
+    ids = pid.reshape(-1)
+    W = W.index_add(0, ids, w[:, None].expand(-1, 3).reshape(-1))
+    return W, num.index_add(0, ids, (w[:, None] * r * r).reshape(-1))
 
 
 def plane_normals(cov) -> torch.Tensor:
@@ -508,38 +570,39 @@ def prepare(field):
 class Crossings:
     """Soft edge crossings of all channel pairs, on a dense (E, P) grid or as sparse entries.
 
-    Dense (no active set, or C <= 2): ``w``, ``alpha`` are (E, P) over ``eidx`` (None: all edges)
-    and moments are GEMMs. Sparse: only the (edge, pair) entries of the active set, ``w``,
-    ``alpha`` (K,) with edge ids ``e`` and pair ids ``p``; every dropped entry has weight below
-    ``sigmoid(-tau)`` (see ``ActiveSet``), so the sums are the dense sums up to that.
+    Dense (no active set, most entries active, or C <= 2): ``w``, ``alpha`` are (E, P) over
+    ``eidx`` (None: all edges) and moments are GEMMs. Sparse: only the (edge, pair) entries of
+    the active set, ``w``, ``alpha`` (K,) with edge ids ``e`` and pair ids ``p``; every dropped
+    entry has weight below ``sigmoid(-tau)`` (see ``ActiveSet``), so the sums are the dense sums
+    up to that. ``w``, ``alpha`` and ``moments`` go through autograd; ``plane_moments`` and
+    ``plane_residuals`` (a plane fit: its moments without gradient, then the residuals about
+    it with a written-out backward) share one evaluation of the crossings.
     """
 
     def __init__(self, f, mt, geo, pairs, ctx, active, visible: bool, om, sparse: bool = True):
-        self.geo, self.P = geo, len(pairs)
-        self._w = self._alpha = self._points = None
-        entries = None
+        self.geo, self.pairs, self.P, self.mt, self.active = geo, pairs, len(pairs), mt, active
+        self.f, self.om, self.beta = f, om, ctx.beta
+        self.visible = visible and f.shape[1] > 2
+        self._w = self._alpha = self._points = self._vals = None
+        self.entries = None
+        self.eidx = None
         if active is not None:
             active.update(f, mt, ctx.beta, ctx.step, None, False, pairs, om)
-            entries = active.entries if sparse else None
+            self.entries = active.entries if sparse else None
             self.eidx = active.edges
-            if entries is not None and len(entries.e) * DENSE_ABOVE > len(self.eidx) * self.P:
-                entries = None  # most pairs active (low beta): the dense grid's GEMMs are faster
-        else:
-            self.eidx = None
-        if entries is None:
-            edges = mt.edges if self.eidx is None else mt.edges[self.eidx]
-            self._w, self._alpha = edge_crossings(f, edges, pairs, ctx.beta, visible, om)
+        if self.entries is None:
             self.e = self.p = None
+            self.edges = mt.edges if self.eidx is None else mt.edges.index_select(0, self.eidx)
             return
-        self.entries = entries
-        self.e, self.p = entries.e, entries.p
-        self.beta, self.visible = ctx.beta, visible and f.shape[1] > 2
+        self.e, self.p = self.entries.e, self.entries.p
         self.flat = channels_first(f).reshape(-1)
-        self.oidx = entries.other_ids(om) if self.visible else None
-        self._w = self._alpha = self._points = None
+        self.oidx = self.entries.other_ids(om) if self.visible else None
 
     def _entry_values(self):
-        """Per-entry weights, alphas and points by autograd (for losses that need them per entry)."""
+        """Per-entry weights and alphas (and, sparse, points) by autograd."""
+        if not self.sparse:
+            self._w, self._alpha = edge_crossings(self.f, self.edges, self.pairs, self.beta, self.visible, self.om)
+            return
         _, _, alpha, _, w = crossing_weights(*entry_terms(self.flat, self.entries.pair_ids, self.oidx), self.beta)
         va, dv = self.geo[0].index_select(0, self.e), self.geo[1].index_select(0, self.e)
         self._w, self._alpha, self._points = w, alpha, va + alpha[:, None] * dv
@@ -549,7 +612,7 @@ class Crossings:
             if getattr(self, name) is None:
                 self._entry_values()
             return getattr(self, name)
-        return property(get, doc=f"per-entry {name[1:]} (sparse: computed on first use, by autograd)")
+        return property(get, doc=f"per-entry {name[1:]} (computed on first use, by autograd)")
 
     w, alpha, points = _lazy("_w"), _lazy("_alpha"), _lazy("_points")
     del _lazy
@@ -599,6 +662,179 @@ class Crossings:
         """Broadcast a per-pair (P,) tensor to the crossings' shape."""
         return x[None, :] if not self.sparse else x.index_select(0, self.p)
 
+    # -- plane fit: values without gradient, residuals with a written-out backward -------------
+
+    def _values(self):
+        """The differentiable tensors the entries are read from (dense: the (N, P) tables of pair
+        differences and margins; sparse: the flat channel-major field), and per entry, without
+        gradient, ``(da, db, ga, gb)`` and ``crossing_weights``' ``(w1, s, alpha, gate, w)``."""
+        if self._vals is None:
+            if self.sparse:
+                inputs = (self.flat,)
+                with torch.no_grad():
+                    terms = entry_terms(self.flat, self.entries.pair_ids, self.oidx)
+            else:
+                Dm, Sm = pair_operators(self.f.shape[1], self.pairs, self.f.dtype)
+                d = self.f @ Dm  # (N, P)
+                g = self.f @ Sm - channels_first(self.f).gather(0, self.om.long()).T if self.visible else None
+                inputs = (d,) if g is None else (d, g)
+                a, b = self.edges[:, 0], self.edges[:, 1]
+                with torch.no_grad():
+                    terms = (d.index_select(0, a), d.index_select(0, b),
+                             *((g.index_select(0, a), g.index_select(0, b)) if g is not None else (None, None)))
+            with torch.no_grad():
+                self._vals = (inputs, terms, crossing_values(*terms, float(self.beta)))
+        return self._vals
+
+    def plane_moments(self):
+        """``moments()`` without gradient (float64), from the values ``plane_residuals`` uses."""
+        _, _, (_, _, alpha, _, w) = self._values()
+        with torch.no_grad():
+            if not self.sparse:
+                Y0, Y1, Y2 = self._edge_rows()
+                wa = w * alpha
+                m = Y0 @ w  # (10, P): rows W, S1 (3), S2's 6 entries
+                m[1:] += Y1 @ wa
+                m[4:] += Y2 @ wa.mul_(alpha)
+                m = m.T.double()
+                return m[:, 0], m[:, 1:4], sym3(m[:, 4:10])
+            va, dv = self.entries.geometry(self.geo)
+            m = moment_sums(w.double(), va + alpha.double()[None, :] * dv, self.entries.lengths)
+            return m[:, 0], m[:, 1:4], sym3(m[:, 4:10])
+
+    def _edge_rows(self):
+        """The dense grid's edge geometry as float32 rows (``edge_moment_rows``), of the active
+        edges (kept until the active set's next refresh)."""
+        rows = edge_moment_rows(self.mt, self.geo)
+        if self.eidx is None:
+            return rows
+        key = ("moment_rows", id(self.geo[0]))
+        cache = self.active.edge_cache
+        if key not in cache:
+            cache[key] = tuple(r.index_select(1, self.eidx) for r in rows)
+        return cache[key]
+
+    def _edge_scatter(self):
+        """Sparse (N, E) matrices adding rows of the grid into the vertices at the edges' ends
+        (``scatter_matrix``; an ``index_add`` into rows of 15 is 10x slower on CPU), kept with the
+        mesh (all edges) or until the active set's next refresh."""
+        cache, key = (self.mt.cache, "contour_edge_scatter") if self.eidx is None else (self.active.edge_cache, "scatter")
+        if key not in cache:
+            n = self.f.shape[0]
+            cache[key] = (scatter_matrix(self.edges[:, 0], n, self.f.dtype), scatter_matrix(self.edges[:, 1], n, self.f.dtype))
+        return cache[key]
+
+    def plane_residuals(self, normals, centres):
+        """Per pair: total weight ``W`` (P,) and ``sum w (n_p . (q - c_p))^2`` (P,) of the crossing
+        points q about planes through ``centres`` (P, 3) with unit ``normals`` (P, 3), both held
+        fixed (no gradient through them). With the weighted mean as centre and any normal this
+        is ``n^T (S2 - S1 S1^T / W) n`` and has its gradient (the centre's derivative vanishes at
+        the mean); one pass over the entries forward, one backward (``PlaneResiduals``)."""
+        inputs, _, _ = self._values()
+        n = normals.detach().to(self.f.dtype)
+        off = (n * centres.detach().to(self.f.dtype)).sum(1)  # n_p . c_p
+        va, dv = self.geo[0].to(n.dtype), self.geo[1].to(n.dtype)
+        if not self.sparse:
+            if self.eidx is not None:
+                va, dv = va.index_select(0, self.eidx), dv.index_select(0, self.eidx)
+            u, t = va @ n.T - off[None, :], dv @ n.T  # (E, P)
+        else:
+            flat_ids = self.e * self.P + self.p
+            u = (va @ n.T).reshape(-1).index_select(0, flat_ids) - off.index_select(0, self.p)
+            t = (dv @ n.T).reshape(-1).index_select(0, flat_ids)
+        out = PlaneResiduals.apply(self, u, t, *inputs)
+        return out[:, 0], out[:, 1]
+
+    def _reduce(self, x):
+        return self.per_pair(x)
+
+    def _scatter(self, lda, ldb, lga, lgb):
+        """Gradients of the inputs of ``_values`` from those of the entries' da, db, ga, gb."""
+        inputs, _, _ = self._vals
+        if not self.sparse:
+            Sa, Sb = self._edge_scatter()
+            out = [torch.addmm(Sa @ lda, Sb, ldb)]
+            if lga is not None:
+                out.append(torch.addmm(Sa @ lga, Sb, lgb))
+            return out
+        return [scatter_entries(torch.zeros_like(self.flat), self.entries.pair_ids, self.oidx, lda, ldb, lga, lgb)]
+
+
+def scatter_entries(grad, pair_ids, other_ids, lda, ldb, lga, lgb):
+    """Add the gradients of sparse entries' ``da, db, ga, gb`` into ``grad``, the flat field's
+    (``entry_terms``' flat ids; ``lga`` None without the gate)."""
+    if lga is None:
+        for ids, part in zip(pair_ids, (lda, -lda, ldb, -ldb)):
+            grad.index_add_(0, ids, part)
+        return grad
+    for ids, part in zip(pair_ids, (lda + 0.5 * lga, -lda + 0.5 * lga, ldb + 0.5 * lgb, -ldb + 0.5 * lgb)):
+        grad.index_add_(0, ids, part)
+    grad.index_add_(0, other_ids[0], -lga)
+    grad.index_add_(0, other_ids[1], -lgb)
+    return grad
+
+
+def crossing_backward(lw, la, terms, vals, beta: float):
+    """Gradients of ``da, db, ga, gb`` (None without the gate) from those of the weight ``lw`` and
+    of ``alpha`` ``la`` (``terms``, ``vals`` as ``Crossings._values``; ``lw`` and ``la`` are
+    overwritten)."""
+    da, db, ga, gb = terms
+    w1, s, alpha, gt, _ = vals
+    lga = lgb = None
+    if gt is not None:
+        lh = (lw * w1).mul_(gt).mul_(1 - gt).mul_(beta)  # d w / d(ga + alpha (gb - ga))
+        lgb = lh * alpha
+        lga = lh.sub_(lgb)  # lh (1 - alpha)
+        la.addcmul_(lga + lgb, gb - ga)
+        lw.mul_(gt)
+    lx = lw.mul_(w1).mul_(1 - w1).mul_(-beta)  # d w1 / d(da db)
+    # alpha = |da| / s, s = |da| + |db| + eps: d alpha / d|da| = (1 - alpha) / s, d alpha / d|db| = -alpha / s
+    ks = la.div_(s)
+    ka = ks * alpha
+    lda = torch.addcmul(lx * db, ks.sub_(ka), torch.sign(da))
+    ldb = torch.addcmul(lx.mul_(da), ka, torch.sign(db), value=-1.0)
+    return lda, ldb, lga, lgb
+
+
+class PlaneResiduals(torch.autograd.Function):
+    """``Crossings.plane_residuals``: per pair ``[sum w, sum w r^2]`` (P, 2) with ``r = u + alpha t``
+    (``u = n . (v_a - c)``, ``t = n . (v_b - v_a)`` per entry, fixed), from the crossings' values
+    computed without gradient; the backward is written out (about 30 passes over the entries,
+    against twice as many when autograd records the forward), then the entries' gradients are
+    added into the tables or the field they were read from."""
+
+    @staticmethod
+    def forward(ctx, cr, u, t, *inputs):
+        _, _, (_, _, alpha, _, w) = cr._vals
+        r = u.addcmul(alpha, t)
+        out = torch.stack([cr._reduce(w), cr._reduce((w * r).mul_(r))], dim=1)
+        ctx.cr = cr
+        ctx.save_for_backward(r, t)
+        return out
+
+    @staticmethod
+    def backward(ctx, gout):
+        cr = ctx.cr
+        r, t = ctx.saved_tensors
+        _, terms, vals = cr._vals
+        w = vals[4]
+        gw, gn = cr.pair_values(gout[:, 0]), cr.pair_values(gout[:, 1])
+        lw = (r * r).mul_(gn).add_(gw)
+        la = (w * r).mul_(t).mul_(2 * gn)
+        grads = cr._scatter(*crossing_backward(lw, la, terms, vals, float(cr.beta)))
+        return (None, None, None, *grads)
+
+
+def moment_sums(wd, q, lengths):
+    """(P, 10) per-pair sums ``[w, w q, w qq (6)]`` of entries sorted by pair (float64 ``wd`` (K,),
+    points ``q`` (3, K)), one (K,) row at a time: a stacked (10, K) float64 temporary is large
+    enough (88 MB at 500k faces) for malloc to map fresh pages for it at every step."""
+    wq = wd * q
+    rows = (lambda: wd, lambda: wq[0], lambda: wq[1], lambda: wq[2], lambda: wq[0] * q[0],
+            lambda: wq[1] * q[1], lambda: wq[2] * q[2], lambda: wq[0] * q[1], lambda: wq[0] * q[2],
+            lambda: wq[1] * q[2])
+    return torch.stack([torch.segment_reduce(r(), "sum", lengths=lengths) for r in rows], dim=1)
+
 
 def _qq6(q):
     """The 6 unique products of q (K, 3) in ``_SYM`` order, by slices."""
@@ -630,13 +866,7 @@ class SparseMoments(torch.autograd.Function):
         w1, s, alpha, gt, w = crossing_weights(da, db, ga, gb, beta)
         q = va + alpha.double()[None, :] * dv  # (3, K)
         wd = w.double()
-        wq = wd * q
-        # one (K,) row at a time: a stacked (10, K) float64 temporary is large enough (88 MB at
-        # 500k faces) for malloc to map fresh pages for it at every step
-        rows = (lambda: wd, lambda: wq[0], lambda: wq[1], lambda: wq[2], lambda: wq[0] * q[0],
-                lambda: wq[1] * q[1], lambda: wq[2] * q[2], lambda: wq[0] * q[1], lambda: wq[0] * q[2],
-                lambda: wq[1] * q[2])
-        m = torch.stack([torch.segment_reduce(r(), "sum", lengths=lengths) for r in rows], dim=1)  # (P, 10)
+        m = moment_sums(wd, q, lengths)  # (P, 10)
         mu = m[:, 1:4] / (m[:, 0:1] + EPS)
         qc = (q - mu.T.index_select(1, pid)).to(da.dtype)  # (3, K) centred points
         ctx.save_for_backward(pair_ids, pid, dv.to(da.dtype), mu, da, db, w1, s, alpha, qc, w,
@@ -663,29 +893,9 @@ class SparseMoments(torch.autograd.Function):
         lqy = c[2] + 2 * c[5] * y + c[7] * x + c[9] * z
         lqz = c[3] + 2 * c[6] * z + c[8] * x + c[9] * y
         la = w * (lqx * dv[0] + lqy * dv[1] + lqz * dv[2])  # d/d alpha through q
-        if ctx.visible:
-            other_ids, ga, gb, gt = vis
-            lw1 = lw * gt
-            lh = lw * w1 * beta * gt * (1 - gt)
-            lga, lgb = lh * (1 - alpha), lh * alpha
-            la = la + lh * (gb - ga)
-        else:
-            lw1 = lw
-        lx = lw1 * (-beta) * w1 * (1 - w1)  # d w1 / d(da db)
-        # alpha = |da| / (|da| + |db| + eps)
-        s2 = s * s
-        lda = lx * db + la * torch.sign(da) * (s - da.abs()) / s2
-        ldb = lx * da - la * torch.sign(db) * da.abs() / s2
-        grad = torch.zeros(ctx.numel, dtype=dt, device=da.device)
-        if ctx.visible:
-            parts = (lda + 0.5 * lga, -lda + 0.5 * lga, ldb + 0.5 * lgb, -ldb + 0.5 * lgb)
-            for ids, part in zip(pair_ids, parts):
-                grad.index_add_(0, ids, part)
-            grad.index_add_(0, other_ids[0], -lga)
-            grad.index_add_(0, other_ids[1], -lgb)
-        else:
-            for ids, part in zip(pair_ids, (lda, -lda, ldb, -ldb)):
-                grad.index_add_(0, ids, part)
+        other_ids, ga, gb, gt = vis if ctx.visible else (None, None, None, None)
+        parts = crossing_backward(lw, la, (da, db, ga, gb), (w1, s, alpha, gt, w), beta)
+        grad = scatter_entries(torch.zeros(ctx.numel, dtype=dt, device=da.device), pair_ids, other_ids, *parts)
         return grad, None, None, None, None, None, None, None
 
 
