@@ -57,30 +57,28 @@ class Contour(ContourLoss):
             self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
             faces, vf = self.active.face_rows(mt, V)  # cached until the set's next refresh
         cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
-        # the planes: per pair the weighted mean and the normal of the smallest eigenvalue of the
-        # scatter S2 - S1 S1^T / W (float64 moments, no gradient)
-        W, S1, S2 = cr.plane_moments()
-        extra = None
+        # triple points: their moments (float64, with gradient) join the crossings' for the planes
+        tri = None
         if use_triples and cfg.triples == "top":
             tid = K.top_triples(f, faces, c)
-            tpf = tp[tid]  # (M, 3): the pairs of each face's triple
+            inc = K.pair_incidence(tp[tid], len(pairs), torch.float64)  # (M, P): the pairs of each face's triple
             wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
                                             cfg.symmetric_triples, vf=vf)
-            with torch.no_grad():
-                inc = K.pair_incidence(tpf, len(pairs), torch.float64)  # (M, P)
-                W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, inc)
-            extra = (wt[:, 0], qt[:, 0], tpf)
+            tri = K.point_moments(wt[:, 0], qt[:, 0], lambda x: inc.T @ x)
         elif use_triples:
             wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
-            with torch.no_grad():
-                W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
-            extra = (wt.reshape(-1), qt.reshape(-1, 3), tp.repeat(len(wt), 1))
+            tri = K.add_triple_moments(*K.zero_moments(len(pairs), f.device), wt, qt, tp)
+        # the planes: per pair the weighted mean and the normal of the smallest eigenvalue of the
+        # scatter S2 - S1 S1^T / W (no gradient)
+        W, S1, S2 = cr.plane_moments()  # float64
+        if tri is not None:
+            W, S1, S2 = (a + b.detach() for a, b in zip((W, S1, S2), tri))
         mu, scatter = K.covariance(W, S1, S2, scatter=True)
         n = K.plane_normals(scatter)
         # sum_k w_k (n . (p_k - mu))^2 = n^T (S2 - S1 S1^T / W) n, with its gradient (the mean's
         # derivative vanishes; the normal's does by the envelope theorem)
         Wg, num = cr.plane_residuals(n, mu)
-        if extra is not None:
-            Wg, num = K.add_point_residuals(Wg, num, *extra, n, mu)
+        if tri is not None:
+            Wg, num = K.add_moment_residuals(Wg, num, *tri, n, mu)
         per_pair = num / K.denominator(Wg, cfg)
         return K.reduce_pairs(per_pair, cfg.reduction).float()

@@ -538,15 +538,20 @@ def covariance(W, S1, S2, scatter: bool = False):
     return mu, cov
 
 
-def add_point_residuals(W, num, w, q, pid, normals, centres):
-    """``Crossings.plane_residuals``' ``W``, ``num`` plus weighted points (``w`` (K,), ``q`` (K, 3))
-    each counted for the three pairs ``pid`` (K, 3) (a triple point: the pairs of its triple)."""
-    n = normals.detach().to(q.dtype)
-    off = (n * centres.detach().to(q.dtype)).sum(1)
-    r = (q[:, None, :] * n[pid]).sum(-1) - off[pid]  # (K, 3)
-    ids = pid.reshape(-1)
-    W = W.index_add(0, ids, w[:, None].expand(-1, 3).reshape(-1))
-    return W, num.index_add(0, ids, (w[:, None] * r * r).reshape(-1))
+def zero_moments(n_pairs: int, device):
+    """Empty per-pair moments (W, S1, S2), float64."""
+    z = torch.zeros(n_pairs, dtype=torch.float64, device=device)
+    return z, z.new_zeros(n_pairs, 3), z.new_zeros(n_pairs, 3, 3)
+
+
+def add_moment_residuals(W, num, Wm, S1m, S2m, normals, centres):
+    """``Crossings.plane_residuals``' ``W``, ``num`` plus those of points given by their moments
+    (``Wm``, ``S1m``, ``S2m``, float64, with gradient): ``sum w (n . (q - c))^2 = n^T S2 n -
+    2 (n . c) (n . S1) + (n . c)^2 W`` (float64: no cancellation worth the name)."""
+    n, c = normals.detach().double(), centres.detach().double()
+    off = (n * c).sum(1)
+    r2 = torch.einsum("pk,pkl,pl->p", n, S2m, n) - 2 * off * (n * S1m).sum(1) + off * off * Wm
+    return W + Wm.to(W.dtype), num + r2.to(num.dtype)
 
 
 def plane_normals(cov) -> torch.Tensor:
@@ -737,7 +742,7 @@ class Crossings:
         if not self.sparse:
             if self.eidx is not None:
                 va, dv = va.index_select(0, self.eidx), dv.index_select(0, self.eidx)
-            u, t = va @ n.T - off[None, :], dv @ n.T  # (E, P)
+            u, t = (va @ n.T).sub_(off), dv @ n.T  # (E, P)
         else:
             flat_ids = self.e * self.P + self.p
             u = (va @ n.T).reshape(-1).index_select(0, flat_ids) - off.index_select(0, self.p)
@@ -782,17 +787,18 @@ def crossing_backward(lw, la, terms, vals, beta: float):
     w1, s, alpha, gt, _ = vals
     lga = lgb = None
     if gt is not None:
-        lh = (lw * w1).mul_(gt).mul_(1 - gt).mul_(beta)  # d w / d(ga + alpha (gb - ga))
+        lh = lw * w1  # then times d gate / d(ga + alpha (gb - ga)) = beta gt (1 - gt)
+        lh.mul_(gt).addcmul_(lh, gt, value=-1.0).mul_(beta)
+        la.addcmul_(lh, gb).addcmul_(lh, ga, value=-1.0)
         lgb = lh * alpha
         lga = lh.sub_(lgb)  # lh (1 - alpha)
-        la.addcmul_(lga + lgb, gb - ga)
         lw.mul_(gt)
-    lx = lw.mul_(w1).mul_(1 - w1).mul_(-beta)  # d w1 / d(da db)
+    lx = lw.mul_(w1).addcmul_(lw, w1, value=-1.0).mul_(-beta)  # times d w1 / d(da db) = -beta w1 (1 - w1)
     # alpha = |da| / s, s = |da| + |db| + eps: d alpha / d|da| = (1 - alpha) / s, d alpha / d|db| = -alpha / s
     ks = la.div_(s)
     ka = ks * alpha
-    lda = torch.addcmul(lx * db, ks.sub_(ka), torch.sign(da))
-    ldb = torch.addcmul(lx.mul_(da), ka, torch.sign(db), value=-1.0)
+    lda = torch.mul(lx, db).addcmul_(ks.sub_(ka), torch.sign(da))
+    ldb = lx.mul_(da).addcmul_(ka, torch.sign(db), value=-1.0)
     return lda, ldb, lga, lgb
 
 
@@ -806,7 +812,7 @@ class PlaneResiduals(torch.autograd.Function):
     @staticmethod
     def forward(ctx, cr, u, t, *inputs):
         _, _, (_, _, alpha, _, w) = cr._vals
-        r = u.addcmul(alpha, t)
+        r = u.addcmul_(alpha, t)  # u is the caller's temporary
         out = torch.stack([cr._reduce(w), cr._reduce((w * r).mul_(r))], dim=1)
         ctx.cr = cr
         ctx.save_for_backward(r, t)
