@@ -57,20 +57,28 @@ class Contour(ContourLoss):
             self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
             faces, vf = self.active.face_rows(mt, V)  # cached until the set's next refresh
         cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
-        W, S1, S2 = cr.moments()  # float64
+        # triple points: their moments (float64, with gradient) join the crossings' for the planes
+        tri = None
         if use_triples and cfg.triples == "top":
             tid = K.top_triples(f, faces, c)
             inc = K.pair_incidence(tp[tid], len(pairs), torch.float64)  # (M, P): the pairs of each face's triple
             wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
                                             cfg.symmetric_triples, vf=vf)
-            W, S1, S2 = K.add_triple_moments_top(W, S1, S2, wt, qt, inc)
+            tri = K.point_moments(wt[:, 0], qt[:, 0], lambda x: inc.T @ x)
         elif use_triples:
             wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
-            W, S1, S2 = K.add_triple_moments(W, S1, S2, wt, qt, tp)
-        # sum_k w_k (n . (p_k - mu))^2 = n^T (S2 - S1 S1^T / W) n: the scatter about the plane
-        # through the weighted mean, with the normal of its smallest eigenvalue (no gradient)
-        scatter = S2 - S1[:, :, None] * S1[:, None, :] / (W[:, None, None] + K.EPS)
+            tri = K.add_triple_moments(*K.zero_moments(len(pairs), f.device), wt, qt, tp)
+        # the planes: per pair the weighted mean and the normal of the smallest eigenvalue of the
+        # scatter S2 - S1 S1^T / W (no gradient)
+        W, S1, S2 = cr.plane_moments()  # float64
+        if tri is not None:
+            W, S1, S2 = (a + b.detach() for a, b in zip((W, S1, S2), tri))
+        mu, scatter = K.covariance(W, S1, S2, scatter=True)
         n = K.plane_normals(scatter)
-        num = torch.einsum("pk,pkl,pl->p", n, scatter, n)
-        per_pair = num / K.denominator(W, cfg)
+        # sum_k w_k (n . (p_k - mu))^2 = n^T (S2 - S1 S1^T / W) n, with its gradient (the mean's
+        # derivative vanishes; the normal's does by the envelope theorem)
+        Wg, num = cr.plane_residuals(n, mu)
+        if tri is not None:
+            Wg, num = K.add_moment_residuals(Wg, num, *tri, n, mu)
+        per_pair = num / K.denominator(Wg, cfg)
         return K.reduce_pairs(per_pair, cfg.reduction).float()
