@@ -291,3 +291,28 @@ def test_untangle_hexes_removes_an_inverted_corner():
     U, info = untangle_hexes(V, H, g, free)
     assert scaled_jacobian(U, H).min() > 0
     assert np.array_equal(U[~free], V[~free])
+
+
+def test_untangle_hexes_slides_boundary_vertices_in_their_tangent_plane():
+    """A hex layer has no interior vertex: the untangling moves boundary vertices, only within
+    the plane their normal gives, so the surface stays where it was."""
+    from relupipe.volume.hexmesh import untangle_hexes
+
+    nx, ny = 4, 4  # 3 x 3 x 1 cells
+    g = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(2), indexing="ij"), -1).reshape(-1, 3).astype(float)
+    idx = lambda i, j, k: (i * ny + j) * 2 + k  # noqa: E731
+    H = np.array([[idx(i, j, 0), idx(i + 1, j, 0), idx(i + 1, j + 1, 0), idx(i, j + 1, 0),
+                   idx(i, j, 1), idx(i + 1, j, 1), idx(i + 1, j + 1, 1), idx(i, j + 1, 1)]
+                  for i in range(3) for j in range(3)])
+    V = g.copy()
+    top = idx(1, 1, 1)
+    V[top] = [2.3, 1.1, 1.0]  # slid past its +x neighbour in the top plane
+    assert (scaled_jacobian(V, H) <= 0).any()
+    free = np.zeros(len(V), bool)
+    free[[top, idx(2, 1, 1)]] = True
+    normals = np.zeros_like(V)
+    normals[free] = [0.0, 0.0, 1.0]
+    U, _ = untangle_hexes(V, H, g, free, normals=normals)
+    assert scaled_jacobian(U, H).min() > 0
+    assert np.allclose(U[free, 2], 1.0)  # still in the top plane
+    assert np.array_equal(U[~free], V[~free])

@@ -74,7 +74,7 @@ def hex_corner_tets(H: np.ndarray) -> np.ndarray:
 
 
 def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np.ndarray, *,
-                   max_outer: int = 20, log=None):
+                   max_outer: int = 20, normals: np.ndarray | None = None, log=None):
     """Hex vertices with every corner Jacobian positive where the foldover-free energy of the
     corner tets (:mod:`relupipe.volume.volume_map`, reference: the same hexes at ``reference``,
     e.g. the integer grid) can get there moving only the ``free`` (mask) vertices. Returns
@@ -87,7 +87,27 @@ def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np
     vol_ref = float(tet_volumes(reference, T).sum())
     scale = np.cbrt(vol / vol_ref) if vol > 0 and vol_ref > 0 else 1.0
     G, w = reference_gradients(reference, T, scale)
-    V, info = untangle_local(V, T, G, w, free, max_outer=max_outer, final_iterations=0, log=log)
+    if normals is None:
+        V, info = untangle_local(V, T, G, w, free, max_outer=max_outer, final_iterations=0, log=log)
+        return V, {"outer": info["outer"]}
+    # vertices with a normal slide in their tangent plane, the others move freely
+    from scipy.sparse import coo_matrix
+
+    from .volume_map import untangle
+
+    idx = np.flatnonzero(free)
+    nrm = normals[idx]
+    has = np.linalg.norm(nrm, axis=1) > 0
+    a = np.where(np.abs(nrm[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(nrm, a)
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+    v = np.cross(nrm, u)
+    ncol = np.where(has, 2, 3)
+    off = np.concatenate([[0], np.cumsum(ncol)[:-1]])
+    D = np.where(has[:, None, None], np.stack([u, v, np.zeros_like(u)], 1), np.eye(3)[None])  # (k, col, xyz)
+    k, j, i = np.nonzero(np.broadcast_to((np.arange(3)[None, :] < ncol[:, None])[:, :, None], D.shape))
+    basis = coo_matrix((D[k, j, i], (3 * k + i, off[k] + j)), shape=(3 * len(idx), int(ncol.sum()))).tocsr()
+    V, info = untangle(V, T, G, w, idx, max_outer=max_outer, final_iterations=0, basis=basis, log=log)
     return V, {"outer": info["outer"]}
 
 
@@ -500,8 +520,14 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
         # (feature vertices kept), boundary vertices projected back; kept when fewer are inverted
         # first the interior only (the boundary stays on the surface), then the boundary too
         untangled = {"inverted_before": int(np.sum(sj0 <= 0))}
-        for name, free, outer in (("interior", ~boundary, 40), ("boundary", ~feature, 15)):
-            U, info_u = untangle_hexes(V, H, gp.astype(float), free, max_outer=outer, log=log)
+        # boundary vertices slide in the tangent plane of the hex boundary (quad normals summed)
+        Qn = np.cross(V[Qb[:, 2]] - V[Qb[:, 0]], V[Qb[:, 3]] - V[Qb[:, 1]])
+        vn = np.zeros_like(V)
+        for c in range(4):
+            np.add.at(vn, Qb[:, c], Qn)
+        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+        for name, free, outer, nrm in (("interior", ~boundary, 40, None), ("boundary", ~feature, 15, vn)):
+            U, info_u = untangle_hexes(V, H, gp.astype(float), free, max_outer=outer, normals=nrm, log=log)
             U[boundary] = proj.project(U[boundary])[0]
             sj_u = scaled_jacobian(U, H)
             untangled[f"inverted_after_{name}"] = int(np.sum(sj_u <= 0))

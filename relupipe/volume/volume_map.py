@@ -162,8 +162,11 @@ def boundary_forced(X: np.ndarray, T: np.ndarray, fixed: np.ndarray) -> np.ndarr
 
 
 def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iterations=60,
-             final_iterations=100, tol=1e-7, min_decrease=0.5, stall=8, log=None):
-    """Garanzha et al.'s untangling of ``X0`` (only rows ``free`` move): returns X and info."""
+             final_iterations=100, tol=1e-7, min_decrease=0.5, stall=8, basis=None, log=None):
+    """Garanzha et al.'s untangling of ``X0`` (only rows ``free`` move): returns X and info.
+
+    ``basis``: optional sparse (3 len(free), m) matrix: the free rows move only within its
+    columns' span, ``X[free].ravel() = X0[free].ravel() + basis @ t`` (e.g. tangent planes)."""
     from scipy.optimize import minimize
 
     X = X0.copy()
@@ -176,14 +179,20 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
     history = []
     inner = inner_iterations
     for outer in range(max_outer):
-        def fun(z, eps=eps):
-            E, g, _ = energy(z, eps)
-            return E, g.ravel()
-
         z0 = X[free].ravel().copy()
-        res = minimize(fun, z0, jac=True, method="L-BFGS-B",
+        if basis is None:
+            def fun(z, eps=eps):
+                E, g, _ = energy(z, eps)
+                return E, g.ravel()
+            x0 = z0
+        else:
+            def fun(t, eps=eps, z0=z0):
+                E, g, _ = energy(z0 + basis @ t, eps)
+                return E, basis.T @ g.ravel()
+            x0 = np.zeros(basis.shape[1])
+        res = minimize(fun, x0, jac=True, method="L-BFGS-B",
                        options={"maxiter": inner, "maxcor": 10, "gtol": 1e-12, "ftol": 1e-14})
-        X[free] = res.x.reshape(-1, 3)
+        X[free] = (res.x if basis is None else z0 + basis @ res.x).reshape(-1, 3)
         E, _, D = energy(X[free], eps, grad=False)
         mindet = float(D.min())
         n_inv = int(np.sum(D <= 0))
