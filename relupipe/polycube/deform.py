@@ -128,21 +128,22 @@ def _axis_system(n_vertices: int, F: np.ndarray, labels: np.ndarray, charts: np.
 class _AxisSolver:
     """Factorized least squares of one axis: minimize sum w (x_i - x_j - t_ij)^2, x = z[var]."""
 
-    def __init__(self, var, n_vars, I, J, w, x0, reg):
+    def __init__(self, var, n_vars, I, J, w, x0, reg, previous: "_AxisSolver | None" = None):
         from scipy.sparse import coo_matrix, identity
-        from scipy.sparse.linalg import splu
 
         self.var = var
-        vi, vj = var[I], var[J]
-        keep = vi != vj  # edges inside one chart of this axis carry no unknown
-        self.keep = keep
-        vi, vj, wk = vi[keep], vj[keep], w[keep]
-        self.vi, self.vj, self.w = vi, vj, wk
-        n = n_vars
-        G = coo_matrix((np.concatenate([np.ones(len(vi)), -np.ones(len(vi))]),
-                        (np.tile(np.arange(len(vi)), 2), np.concatenate([vi, vj]))),
-                       shape=(len(vi), n)).tocsr()
-        self.G = G
+        if previous is not None:  # same unknowns and edges, new weights
+            self.keep, self.vi, self.vj, self.G = previous.keep, previous.vi, previous.vj, previous.G
+        else:
+            vi, vj = var[I], var[J]
+            self.keep = vi != vj  # edges inside one chart of this axis carry no unknown
+            self.vi, self.vj = vi[self.keep], vj[self.keep]
+            m = len(self.vi)
+            self.G = coo_matrix((np.concatenate([np.ones(m), -np.ones(m)]),
+                                 (np.tile(np.arange(m), 2), np.concatenate([self.vi, self.vj]))),
+                                shape=(m, n_vars)).tocsr()
+        G, n = self.G, n_vars
+        self.w = wk = w[self.keep]
         A = (G.T.multiply(wk[None, :]) @ G).tocsc()
         diag = A.diagonal()
         # the energy sees only differences, so each connected component of unknowns is anchored
@@ -154,15 +155,23 @@ class _AxisSolver:
         # initial value of each unknown: mean coordinate of its vertices
         cnt = np.bincount(var, minlength=n).astype(float)
         self.z0 = np.bincount(var, weights=x0, minlength=n) / np.maximum(cnt, 1)
-        # symmetric positive definite: SuperLU's symmetric mode (minimum degree on A + A^T, no
-        # pivoting) factorizes in half the time of the default COLAMD (60 against 126 ms at 21k
-        # unknowns), and the flip reweighting refactorizes up to 30 times per axis
-        self.solve_ = splu((A + self.lam * identity(n, format="csc")).tocsc(), permc_spec="MMD_AT_PLUS_A",
-                           diag_pivot_thresh=0.0, options={"SymmetricMode": True}).solve
+        # symmetric positive definite: an LDL^T factorization with an approximate minimum
+        # degree ordering (qdldl). SuperLU's symmetric mode took 13 s on a 28k-unknown
+        # icosphere axis (qdldl: 1 s) and grows faster than the unknowns; the flip
+        # reweighting refactorizes the same pattern numerically only (update)
+        K = (A + self.lam * identity(n, format="csc")).tocsc()
+        if previous is not None and previous.nnz == K.nnz:  # positive weights: same pattern
+            previous.factor.update(K)
+            self.factor = previous.factor
+        else:
+            import qdldl
+
+            self.factor = qdldl.Solver(K)
+        self.nnz = K.nnz
 
     def solve(self, t: np.ndarray) -> np.ndarray:
         rhs = self.G.T @ (self.w * t[self.keep]) + self.lam * self.z0
-        z = self.solve_(rhs)
+        z = self.factor.solve(rhs)
         return z[self.var]
 
 
@@ -211,9 +220,9 @@ def polycube_deform(
 
     variables = [_axis_system(len(V0), F, labels, charts, d)[0] for d in range(3)]
 
-    def make_solvers(w):
-        return [_AxisSolver(var, int(var.max()) + 1, I, J, w, V0[:, d], regularization)
-                for d, var in enumerate(variables)]
+    def make_solvers(w, previous=(None, None, None)):
+        return [_AxisSolver(var, int(var.max()) + 1, I, J, w, V0[:, d], regularization, prev)
+                for d, (var, prev) in enumerate(zip(variables, previous))]
 
     solvers = make_solvers(w)
     boost = np.ones(M)
@@ -249,7 +258,7 @@ def polycube_deform(
         flipped = chk["flipped"]
         if flip_reweight > 1 and flipped.any():
             boost[flipped] = np.minimum(boost[flipped] * flip_reweight, 1e2)
-            solvers = make_solvers((W * boost[:, None]).ravel())
+            solvers = make_solvers((W * boost[:, None]).ravel(), solvers)
         E = V[F[:, [1, 2, 0]]] - V[F[:, [0, 1, 2]]]
         R = _fit_rotations(E0, E, W, n0, axes)
         V = global_step(R)
