@@ -37,6 +37,21 @@ def test_edges_and_incidence():
     assert len(m.face_adjacency) == 6
 
 
+def test_edges_are_sorted_unique_vertex_pairs_of_a_random_soup():
+    """edges and face_edges as the row-wise unique of the sorted half-edges: sorted (i, j),
+    lexicographic order, with far and unreferenced vertex ids."""
+    rng = np.random.default_rng(3)
+    F = rng.integers(0, 40, size=(300, 3))
+    F[:5] += 10**5  # vertex ids far beyond the others (unreferenced ones between)
+    V = rng.random((int(F.max()) + 1, 3))
+    m = Mesh(V, F)
+    key = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    edges, inverse = np.unique(key, axis=0, return_inverse=True)
+    assert np.array_equal(m.edges, edges)
+    assert np.array_equal(m.face_edges, inverse.reshape(-1, 3))
+    assert Mesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=int)).edges.shape == (0, 2)
+
+
 def test_open_mesh_boundary_and_cache_invalidation():
     m = Mesh(TET_V, TET_F[:3])
     assert not m.is_closed

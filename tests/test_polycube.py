@@ -162,6 +162,41 @@ def test_icosphere_face_argmax_labeling_no_flips_degenerate_only_where_forced():
     assert 1.0 <= met["nondegenerate_distortion"]["area"] < 1.05
 
 
+def test_axis_solve_is_the_least_squares_minimizer_and_a_refactorization_matches_a_fresh_one():
+    """One axis's factorized solve against a dense solve of the same normal equations, and the
+    numeric refactorization after reweighting (same pattern) against a fresh factorization."""
+    from relupipe.polycube.deform import _AxisSolver, _edge_weights
+
+    m = Mesh.from_trimesh(trimesh.creation.icosphere(2))
+    labels = argmax_labels(m)
+    charts = face_charts(m, labels)
+    F, V0 = m.faces, m.vertices
+    I, J = F[:, [0, 1, 2]].ravel(), F[:, [1, 2, 0]].ravel()
+    w = _edge_weights(V0, F, "cotan").ravel()
+    var, _ = _axis_system(m.n_vertices, F, labels, charts, 0)
+    n = int(var.max()) + 1
+    t = np.random.default_rng(0).normal(size=len(I))
+
+    def dense(w):  # minimize sum w (z_vi - z_vj - t)^2 + lam |z - z0|^2
+        keep = var[I] != var[J]
+        G = np.zeros((keep.sum(), n))
+        G[np.arange(keep.sum()), var[I][keep]] = 1
+        G[np.arange(keep.sum()), var[J][keep]] -= 1
+        A = G.T @ (w[keep, None] * G)
+        lam = 1e-3 * np.diag(A).mean()
+        z0 = np.bincount(var, weights=V0[:, 0], minlength=n) / np.bincount(var, minlength=n)
+        return np.linalg.solve(A + lam * np.eye(n), G.T @ (w[keep] * t[keep]) + lam * z0)[var]
+
+    first = _AxisSolver(var, n, I, J, w, V0[:, 0], 1e-3)
+    np.testing.assert_allclose(first.solve(t), dense(w), rtol=1e-9, atol=1e-9)
+    w2 = w * np.random.default_rng(1).uniform(1, 100, size=len(w))
+    again = _AxisSolver(var, n, I, J, w2, V0[:, 0], 1e-3, first)
+    assert again.factor is first.factor  # refactorized in place
+    np.testing.assert_allclose(again.solve(t), dense(w2), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(again.solve(t), _AxisSolver(var, n, I, J, w2, V0[:, 0], 1e-3).solve(t),
+                               rtol=1e-12, atol=1e-12)
+
+
 def test_unit_cube_is_its_own_polycube():
     from relupipe.mesh.io import read_mesh
 
