@@ -16,8 +16,9 @@ class Tetrahedralize(Stage):
     polycube position. When TetGen refuses the surface, the needles and caps of the exact cut
     (collinear corners, which it takes for self-intersections) are opened by moving their
     corners at most ``sliver_move`` of the diagonal in the tangent plane
-    (``relupipe.volume.slivers``) and it is tried once more. Interior edges joining two boundary vertices are then split (such an
-    edge, or a tet with four boundary corners, cannot move when the boundary is fixed).
+    (``relupipe.volume.slivers``) and it is tried once more. Interior edges joining two
+    boundary vertices are then split (such an edge, or a tet with four boundary corners,
+    cannot move when the boundary is fixed).
     Writes ``extras['tet_mesh']`` = {points, tets, n_boundary} and ``metrics['tetrahedralize']``.
     """
 

@@ -20,8 +20,8 @@ Steps (``hex_mesh``):
    input corners; boundary vertices lie on boundary tet faces, which are input surface triangles;
 5. boundary hex vertices are projected onto the input surface; where a hex corner is then
    inverted (the map's distortion at the cell's scale, or the projection), the foldover-free
-   energy of the hexes' corner tets untangles them (feature vertices kept, boundary ones
-   projected back after); then vertices are smoothed
+   energy of the hexes' corner tets untangles them (the interior first, then boundary
+   vertices sliding in their tangent plane, feature ones kept); then vertices are smoothed
    (Laplacian; boundary ones tangentially and reprojected, feature ones, on two or three
    planes, kept), a move being undone on every hex whose scaled Jacobian it lowers below its
    previous value and below ``keep_above``, so no hex gets inverted.
@@ -517,17 +517,17 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     untangled = {}
     if (sj0 <= 0).any():
         # corners the map's distortion at the cell's scale, or the projection, folded: untangle
-        # (feature vertices kept), boundary vertices projected back; kept when fewer are inverted
-        # first the interior only (the boundary stays on the surface), then the boundary too
+        # the interior first, then the boundary too (feature vertices kept), boundary vertices
+        # sliding in the tangent plane of the hex boundary (quad normals summed) and projected
+        # back; each pass kept only when fewer hexes are inverted
         untangled = {"inverted_before": int(np.sum(sj0 <= 0))}
-        # boundary vertices slide in the tangent plane of the hex boundary (quad normals summed)
         Qn = np.cross(V[Qb[:, 2]] - V[Qb[:, 0]], V[Qb[:, 3]] - V[Qb[:, 1]])
         vn = np.zeros_like(V)
         for c in range(4):
             np.add.at(vn, Qb[:, c], Qn)
         vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
         for name, free, outer, nrm in (("interior", ~boundary, 40, None), ("boundary", ~feature, 15, vn)):
-            U, info_u = untangle_hexes(V, H, gp.astype(float), free, max_outer=outer, normals=nrm, log=log)
+            U, _ = untangle_hexes(V, H, gp.astype(float), free, max_outer=outer, normals=nrm, log=log)
             U[boundary] = proj.project(U[boundary])[0]
             sj_u = scaled_jacobian(U, H)
             untangled[f"inverted_after_{name}"] = int(np.sum(sj_u <= 0))
