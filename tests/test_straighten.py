@@ -33,9 +33,8 @@ def labels_state(mesh, labels, tmp_path, **cut) -> State:
     return state
 
 
-def test_chart_planes_make_every_sphere_boundary_planar_up_to_its_corners(sphere, tmp_path):
-    """One linear function per chart: the sphere's six charts meet on exact planes (only the
-    cut's snapping left), which per-boundary planes cannot give at the corners."""
+def test_every_sphere_boundary_becomes_planar_up_to_its_corners(tmp_path):
+    """The fine sphere's six charts meet on exact planes (only the cut's snapping left)."""
     import trimesh
 
     fine = Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=4))
@@ -43,12 +42,33 @@ def test_chart_planes_make_every_sphere_boundary_planar_up_to_its_corners(sphere
     state.current_stage = "straighten"
     Straighten(name="straighten").run(state)
     report = state.metrics["straighten"]
-    assert report["method"] == "chart planes"
     cut = state.cut_mesh
     after = labeling_metrics(cut, cut.face_attributes["label"])
     assert after["valid"] and (after["n_charts"], after["n_boundaries"]) == (6, 12)
-    assert after["planarity_rms_mean"] < 1e-4  # of the diagonal; per-boundary planes: ~1e-3
+    assert after["planarity_rms_mean"] < 1e-4  # of the diagonal; the staircase: 5.9e-3
     assert report["planarity_after"] == pytest.approx(after["planarity_rms_mean"])
+
+
+def test_chart_planes_meet_at_the_corners(tmp_path):
+    """One linear function per chart: three charts' boundaries meet where the three functions are
+    equal, so each boundary is planar up to its corners."""
+    import trimesh
+
+    from relupipe.field.init import field_from_labels
+    from relupipe.polycube.straighten import chart_plane_field
+
+    fine = Mesh.from_trimesh(trimesh.creation.icosphere(subdivisions=4))
+    labels = normal_labels(fine)
+    state = labels_state(fine, labels, tmp_path, snap=0.001, snap_value=0.01)
+    before = labeling_metrics(state.cut_mesh, state.cut_mesh.face_attributes["label"])
+    field, band_faces = chart_plane_field(fine, labels, chart_graph(fine, labels),
+                                          field_from_labels(fine, labels, C=6, smooth=0, ties=True), 3)
+    where = np.zeros(fine.n_faces, dtype=bool)
+    where[band_faces] = True
+    res = cut_where(fine, field, labels, where, {"snap": 0.05, "snap_value": 0.01})[0]
+    after = labeling_metrics(res.mesh, res.mesh.face_attributes["label"])
+    assert after["valid"] and (after["n_charts"], after["n_boundaries"]) == (6, 12)
+    assert after["planarity_rms_mean"] < 1e-4  # the staircase: 5.9e-3
 
 
 def test_zig_zag_boundaries_become_planar_and_the_labeling_stays_valid(sphere, tmp_path):
@@ -119,3 +139,47 @@ def test_cut_where_keeps_faces_away_from_the_region_whole(sphere):
     assert cut.area == pytest.approx(sphere.area, rel=1e-9)
     assert np.count_nonzero(cut.vertex_attributes["kind"] == 1) > 0
     assert chart_graph(cut, cut.face_attributes["label"]).n_charts >= 6
+
+
+def wavy_sheet(amplitude: float) -> tuple[Mesh, np.ndarray]:
+    """A gently bent sheet (z = 0.03 (y - 1)^2) with a +X chart and a +Y chart that meet along a
+    staircase wiggling by ``amplitude`` about x = 0.5."""
+    nx, ny = 25, 50
+    x, y = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 2, ny), indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), 0.03 * (y.ravel() - 1) ** 2], axis=1)
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    cen = V[F].mean(axis=1)
+    labels = np.where(cen[:, 0] < 0.5 + amplitude * np.sign(np.sin(3 * np.pi * cen[:, 1])), 0, 2)
+    return Mesh(V, F), labels
+
+
+def test_a_wiggly_boundary_on_a_flat_surface_gets_a_plane_across_the_surface():
+    """The boundary's points all lie near the sheet, so their least-squares plane is the sheet
+    itself (it would cross the surface nowhere near the boundary): the plane tried is the one
+    across the sheet, x = const, and the band's values change sign with x."""
+    from relupipe.polycube.straighten import boundary_bands
+
+    mesh, labels = wavy_sheet(0.03)
+    graph = chart_graph(mesh, labels)
+    assert len(graph.boundaries) == 1
+    bands = boundary_bands(mesh, labels, graph, rings=2)
+    assert len(bands) == 1
+    x = mesh.vertices[bands[0].vertices, 0]
+    assert np.corrcoef(bands[0].h, x)[0, 1] < -0.95  # +X (x < 0.5) on the positive side
+
+
+def test_past_ends_and_reached():
+    from relupipe.polycube.straighten import _past_ends, _reached
+
+    line = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0.5, 0]])
+    x = np.array([[-0.5, 0.2, 0], [0.5, 1, 0], [2.5, 1, 0], [1.5, -1, 0]])
+    assert _past_ends(x, line).tolist() == [True, False, True, False]
+    # a strip of 5 vertices in a row: 0 is on the line; 1, 2 and 4 moved; 3 not
+    mesh = Mesh(np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [4, 0, 0], [0, 1, 0], [2, 1, 0], [4, 1, 0]]),
+                np.array([[0, 1, 5], [1, 2, 6], [2, 3, 6], [3, 4, 7]]))
+    verts = np.arange(5)
+    moved = np.array([False, True, True, False, True])
+    line_ = np.array([True, False, False, False, False])
+    assert _reached(mesh, verts, moved, line_).tolist() == [False, True, True, False, False]

@@ -6,13 +6,16 @@ component between charts A and B (of the per-face labels' chart graph), the fiel
 of ``rings`` vertex rings on both sides is set to the signed distance to a plane (channel A
 minus channel B = 2 h, h the distance over the band's width, clipped to [-1, 1]; the other
 channels -1), so the field's cut there is the plane's section, straight inside the
-triangles. Two planes are tried: the least-squares plane of the boundary's points and, for a
-boundary between two corners, the plane through both corners that fits the rest best (the
-band stops short of the corners, so only that one keeps the whole boundary planar); the
-cheaper one is used. The band holds only vertices of A and B (not those
-at a corner); a boundary already planar (RMS under 0.1% of the mean edge) is left alone;
-where the plane leaves the band, the band is widened by ``rings`` rings up to three
-times, and a boundary whose plane leaves even that is not tried.
+triangles. Two planes are tried: the least-squares plane of the boundary's points (kept off
+the surface's tangent planes: a wiggly boundary on a flat stretch would otherwise get the
+surface itself as its plane) and, for a boundary between two corners, the plane through both
+corners that fits the rest best (the band stops short of the corners, so only that one keeps
+the whole boundary planar); of those the cost rule allows, the more planar one is used. The
+band holds only vertices of A and B (not those at a corner), and a vertex changes side only
+where the plane's other side reaches it from the boundary (not past the boundary's ends, nor
+where the surface folds back across the plane); a boundary already planar (RMS under 0.1% of
+the mean edge) is left alone; where the plane leaves the band, the band is widened by
+``rings`` rings up to three times, and a boundary whose plane leaves even that is not tried.
 
 Each boundary is tried alone on the faces its band touches: the fidelity it costs (area
 weighted n . axis of the cut, over the mesh area) against the planarity it gains (RMS
@@ -36,6 +39,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+
+TANGENCY_WEIGHT = 1.0  # squared mean edges of plane RMS that a plane tangent to the surface costs
 
 
 def _plane_rms(points: np.ndarray) -> float:
@@ -121,6 +127,38 @@ def cut_where(mesh, field: np.ndarray, labels: np.ndarray, where: np.ndarray, op
     return CutResult(mesh=cut, vertex_kind=key[:, 0], vertex_key=key, face_labels=face_labels,
                      region_area=region_area, nonconforming_edges=count_nonconforming(mesh, cut)), where
 
+
+def _past_ends(x: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Whether each point of ``x`` lies past an end of the open polyline ``line``: its nearest
+    point on the polyline is an end, beyond the end segment."""
+    a, s = line[:-1], np.diff(line, axis=0)  # (S, 3) segments
+    t = np.einsum("psk,sk->ps", x[:, None] - a[None], s) / np.maximum(np.einsum("sk,sk->s", s, s), 1e-300)
+    near = a[None] + np.clip(t, 0.0, 1.0)[..., None] * s[None]
+    k = np.argmin(np.einsum("psk,psk->ps", x[:, None] - near, x[:, None] - near), axis=1)
+    tk = t[np.arange(len(x)), k]
+    return ((k == 0) & (tk < 0)) | ((k == len(s) - 1) & (tk > 1))
+
+
+def _reached(mesh, vertices: np.ndarray, moved: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Which of ``vertices`` with ``moved`` connect, over mesh edges through moved vertices, to
+    one of ``line`` (all three masks over ``vertices``)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    local = np.full(mesh.n_vertices, -1)
+    local[vertices] = np.arange(len(vertices))
+    e = local[mesh.edges]
+    on = moved | line
+    e = e[(e >= 0).all(axis=1)]
+    e = e[on[e[:, 0]] & on[e[:, 1]]]
+    n = len(vertices)
+    graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    comp = connected_components(graph, directed=False)[1]
+    hit = np.zeros(n, dtype=bool)
+    hit[np.unique(comp[line])] = True
+    return moved & hit[comp]
+
+
 @dataclass
 class Band:
     """The band of one boundary: its vertices, their plane values h in [-1, 1], the two labels."""
@@ -158,6 +196,14 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
         if np.sum(d * side) < 0:
             d = -d
         h = np.clip(d / (r * mesh.mean_edge_length), -1.0, 1.0)
+        # the plane moves the boundary over the vertices it puts on the other side, as far as they
+        # reach from the boundary; elsewhere (past its ends, where the surface folds back across
+        # the plane) each side keeps its own
+        flip = (np.sign(h) != side) & (side != 0)
+        if not B.closed[b]:
+            flip &= ~_past_ends(mesh.vertices[band], mesh.vertices[vb])
+        keep = (np.sign(h) != side) & (side != 0) & ~_reached(mesh, band, flip, side == 0)
+        h[keep] = side[keep] * np.maximum(np.abs(h[keep]), 1e-3)
         # the band's rim (vertices also on faces outside it) must stay on its own side
         rim = np.zeros(V, dtype=bool)
         rim[mesh.faces[mark[mesh.faces].any(axis=1) & ~near].ravel()] = True
@@ -180,8 +226,11 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
         if lam[1] < (0.1 * mesh.mean_edge_length) ** 2:  # a straight line: the plane holds the normals too
             normal = np.cross(vec[:, 2], mesh.vertex_normals[vb].sum(axis=0))
             normal /= max(np.linalg.norm(normal), 1e-300)
-        else:
-            normal = vec[:, 0]
+        else:  # least squares, kept away from the surface's tangent planes (a wiggly line's plane
+            # would lie along the surface, which it crosses far from the boundary)
+            nv = mesh.vertex_normals[vb]
+            normal = np.linalg.eigh((p - centre).T @ (p - centre) / len(p)
+                                    + TANGENCY_WEIGHT * mesh.mean_edge_length ** 2 * nv.T @ nv / len(p))[1][:, 0]
         planes = [(normal, centre)]
         if not B.closed[b]:  # also the plane through both ends (corners) that fits the rest best
             t = p[-1] - p[0]
@@ -272,13 +321,14 @@ def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | Non
     score = score_bands(mesh, field, labels, bands, options, has_field)
     dfid, drms = score[:, 0], score[:, 1]
     good = (drms < 0) & (-dfid <= max_cost * -drms)
-    order = np.argsort(dfid / np.minimum(drms, -1e-300))  # least fidelity per planarity first
-    seen: set[int] = set()  # one plane per boundary: the first (cheapest) one
-    chosen = []
-    for k in order:
-        if good[k] and bands[k].index not in seen:
-            seen.add(bands[k].index)
-            chosen.append(bands[k])
+    best: dict[int, int] = {}  # one plane per boundary: of those it may pay for, the most planar
+    for k in np.flatnonzero(good):
+        b = bands[k].index
+        if b not in best or drms[k] < drms[best[b]]:
+            best[b] = k
+    ks = np.array(sorted(best.values()), dtype=np.int64)
+    ks = ks[np.argsort(dfid[ks] / np.minimum(drms[ks], -1e-300), kind="stable")]  # least fidelity per planarity first
+    chosen = [bands[k] for k in ks]
     report.update(tried=len(bands), accepted=len(chosen))
 
     n_cuts = 0
