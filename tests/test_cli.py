@@ -499,9 +499,8 @@ def test_ambiguous_set_is_refused_with_each_stage_addressed(runner):
                                                              ("subdivide.iterations", 3)])
     chains = p.stages[2].config._chains
     assert not problems and p.stages[4].enabled and not any(e.enabled for c in chains for e in c if e.name == "charts")
-    assert [c[0].config.edge_percent for c in chains] == [2.0, 2.0, 2.0, 1.5]
-    # *subdivide is one stage used by two candidates: set in both
-    assert [c[0].config.iterations for c in chains[:2]] == [3, 3]
+    assert [c[0].config.edge_percent for c in chains] == [2.0, 2.0, 1.5]
+    assert chains[0][0].config.iterations == 3
     r = invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "surface/charts.enabled=false")
     assert r.exit_code == 0, r.output
 
@@ -582,3 +581,40 @@ def test_run_summary_line(tmp_path):
     (tmp_path / "metrics.json").write_text(json.dumps({"valid": True}))
     assert run_summary(tmp_path).endswith("valid=yes fidelity=- charts=- polycube_flips=- seconds=-")
     assert run_summary(tmp_path / "nowhere") is None
+
+
+def test_hex_pipeline_runs_the_default_polycube_chain():
+    """hex.yaml is polycube.yaml's stages up to the polycube, then the volume stages (the two
+    drifted apart once: hex.yaml had lost the rank that falls back on a polycube that cannot exist)."""
+    import yaml
+
+    def stages(name):
+        return yaml.safe_load((PIPELINES / name).read_text())["stages"]
+
+    surface = stages("polycube.yaml")
+    hex_ = stages("hex.yaml")
+    k = [s["type"] for s in surface].index("polycube") + 1
+    assert hex_[:k] == surface[:k]
+    assert [s["type"] for s in hex_[k:]][:3] == ["tetrahedralize", "volume_map", "hexmesh"]
+
+
+def test_a_stage_shared_by_two_candidates_through_a_yaml_alias_takes_a_set_in_both():
+    from relupipe.pipeline import parse_spec
+
+    text = """
+stages:
+  - {type: icosphere, vertices: 100}
+  - type: best_of
+    candidates:
+      - [&sub {type: subdivide, method: midpoint, edge_percent: 2.0}]
+      - {stages: [*sub], set: {charts.enabled: false}}
+    then:
+      - {type: graphcut}
+      - {type: boundaries}
+      - {type: charts}
+"""
+    p, problems = parse_spec(text, overrides=[("subdivide.iterations", 3)])
+    assert not problems
+    chains = p.stages[1].config._chains
+    assert [c[0].config.iterations for c in chains] == [3, 3]
+    assert [c[-1].enabled for c in chains] == [True, False]
