@@ -130,7 +130,7 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
     from dataclasses import fields
 
     from relupipe.errors import RelupipeError
-    from relupipe.pipeline import run_stages
+    from relupipe.pipeline import _RUN_CONTEXT, _record_stage, run_stages
 
     shared = [f.name for f in fields(state) if f.name not in _RUN_FIELDS]
     chains = list(chains)
@@ -174,6 +174,10 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
             if start:
                 what = "stage" if start == 1 else f"{start} stages"
                 state.log(f"  {stage_name} {k + 1}/{len(chains)}: its first {what} ran in candidate {j + 1}")
+        stack = _RUN_CONTEXT["stack"]
+        top = len(stack) - 1  # this stage's own entry: it names the candidate while it runs
+        if top >= 0:
+            stack[top] = f"{stage_name} {k + 1}/{len(chains)}"
         try:
             at = start
             for stop in stops:
@@ -190,6 +194,10 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
             results.append({"state": None, "dir": sub, "info": info})
             scores.append(None)
             continue
+        finally:
+            if top >= 0:
+                stack[top] = stage_name
+                _record_stage()
         score = {key.metric: metric_value(cand.metrics, key.metric) for key in rank}
         info.update(score=score, seconds=time.perf_counter() - t0, timing_s=timing)
         results.append({"state": cand, "dir": sub, "info": info})

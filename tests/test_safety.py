@@ -586,7 +586,7 @@ def test_run_timeout_stops_cleanly_and_names_the_stage(slowplug, tmp_path):
     with pytest.raises(StageError, match=r"timed out after 1 s") as err:
         run(bad, out, timeout=1)
     assert time.monotonic() - t0 < 30
-    assert err.value.stage == "best_of > nap"
+    assert err.value.stage == "best_of 1/1 > nap"  # which candidate it was in
     assert sorted(x.name for x in out.iterdir()) == ["s"]  # no partial folder left
     assert sorted(x.name for x in (out / "s").iterdir()) == ["metrics.json", "run.json"]  # the earlier result
     # a run that ends in time goes through the child and lands as usual
