@@ -7,7 +7,9 @@ mesh and pipeline: valid, fidelity (area-weighted n . axis), charts, planarity (
 boundary over the bbox diagonal; ``plan>=4``: the same mean over the boundaries of at least
 4 points, since one of 2 or 3 points is planar whatever the labeling), area distortion of
 the polycube map over its non-degenerate triangles with the number of collapsed ones
-(``dist/deg``), and seconds (total of the run's stages, renders excluded).
+(``dist/deg``), seconds (total of the run's stages, renders excluded) and the run's CPU
+seconds (renders included). Then, per pipeline with a ``straighten`` stage, what it changed
+(the labels-only cut against the field's), and each pipeline against ``graphcut_repair``.
 
 Metrics come from each run's ``metrics.json`` (the ``charts`` stage's numbers when the
 pipeline has one); when a pipeline has no charts stage, they are computed here from the
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import subprocess
 import sys
 import time
@@ -75,6 +78,7 @@ def summarize(run_dir: Path) -> dict:
         "seconds": seconds,
         "computed_here": False,
         "chosen": _chosen(m),
+        "straighten": m.get("straighten"),
     }
     if row["valid"] is None and (run_dir / "labels.txt").exists() and (run_dir / "surface.ply").exists():
         import numpy as np
@@ -101,17 +105,21 @@ def run_one(pipeline: Path, mesh: Path, out: Path, timeout: float) -> tuple[dict
     for item in OVERRIDES.get(pipeline.stem, []):
         cmd += ["--set", item]
     t0 = time.perf_counter()
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     try:
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
         return None, f"timeout after {timeout:.0f} s"
     wall = time.perf_counter() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     run_dir = out / mesh.stem
     if proc.returncode != 0 or not (run_dir / "metrics.json").exists():
         msg = (proc.stderr or proc.stdout).strip().splitlines()
         return None, msg[-1] if msg else f"exit {proc.returncode}"
     row = summarize(run_dir)
     row["wall"] = wall
+    # the whole run's CPU seconds (renders included): on a loaded machine the fair figure
+    row["cpu"] = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     return row, ""
 
 
@@ -125,7 +133,39 @@ def fmt(row: dict | None, err: str) -> str:
     dist = f(row['distortion'], '.3f') + (f"/{row['degenerate']}" if row.get("degenerate") else "")
     return (f"{valid:>3} {f(row['fidelity'], '.3f'):>6} {f(row['charts'], 'd'):>4} "
             f"{f(row['planarity'], '.2e'):>9}{star} {f(row.get('planarity_nontrivial'), '.2e'):>9} {dist:>10} "
-            f"{f(row['seconds'], '.1f'):>5}")
+            f"{f(row['seconds'], '.1f'):>5} {f(row.get('cpu'), '.1f'):>5}")
+
+
+def field_report(results: dict, names: list[str], baseline: str = "graphcut_repair") -> None:
+    """What straighten (the field's cut) changed per mesh, and each pipeline against the baseline:
+    boundary planarity over the boundaries of >= 4 points, fidelity."""
+    for pipe in names:
+        rows = [(mesh, r[pipe]) for mesh, r in results.items() if r[pipe].get("straighten")]
+        if not rows:
+            continue
+        print(f"{pipe}: straighten, the labels-only cut -> the field's (planarity over the diagonal, fidelity)")
+        for mesh, r in rows:
+            s = r["straighten"]
+            if "planarity_after" in s:
+                print(f"  {mesh[:30]:30s} planarity {s['planarity_before']:.2e} -> {s['planarity_after']:.2e} "
+                      f"({s['planarity_after'] / max(s['planarity_before'], 1e-300):.2f}x), fidelity "
+                      f"{s['fidelity_before']:.4f} -> {s['fidelity_after']:.4f}, {s.get('straightened', 0)} boundaries")
+            else:
+                print(f"  {mesh[:30]:30s} unchanged ({s.get('reason') or 'no boundary gained enough'})")
+    if baseline not in names:
+        return
+    for pipe in names:
+        if pipe == baseline:
+            continue
+        print(f"{pipe} against {baseline}: plan>=4 ratio, fidelity difference")
+        for mesh, r in results.items():
+            a, b = r[pipe], r[baseline]
+            if "error" in a or "error" in b or a.get("planarity_nontrivial") is None or b.get("planarity_nontrivial") is None:
+                continue
+            pa, pb = a["planarity_nontrivial"], b["planarity_nontrivial"]
+            ratio = f"{pa / pb:.2f}x" if pb > 1e-12 else ("both planar" if pa <= 1e-12 else f"{pa:.1e} vs planar")
+            print(f"  {mesh[:30]:30s} {ratio}, {a['fidelity'] - b['fidelity']:+.4f}, "
+                  f"valid {bool(a['valid'])}/{bool(b['valid'])}")
 
 
 def main(argv=None) -> int:
@@ -144,16 +184,16 @@ def main(argv=None) -> int:
     if args.only:
         meshes = [p for p in meshes if args.only in p.name]
     names = [p.stem for p in pipelines]
-    head = "valid   fid  cha  planarity   plan>=4   dist/deg     s"
-    print(f"{'mesh':30s} " + " | ".join(f"{n:^54s}" for n in names))
-    print(f"{'':30s} " + " | ".join(f"{head:54s}" for _ in names))
+    head = "valid   fid  cha  planarity   plan>=4   dist/deg     s   cpu"
+    print(f"{'mesh':30s} " + " | ".join(f"{n:^60s}" for n in names))
+    print(f"{'':30s} " + " | ".join(f"{head:60s}" for _ in names))
     results: dict = {}
     for mesh in meshes:
         cells = []
         for pipe in pipelines:
             row, err = run_one(pipe, mesh, args.out / pipe.stem, args.timeout)
             results.setdefault(mesh.name, {})[pipe.stem] = row if row is not None else {"error": err}
-            cells.append(f"{fmt(row, err):54s}")
+            cells.append(f"{fmt(row, err):60s}")
         print(f"{mesh.name[:30]:30s} " + " | ".join(cells), flush=True)
     for pipe in names:
         rows = [r[pipe] for r in results.values() if "error" not in r[pipe]]
@@ -165,6 +205,7 @@ def main(argv=None) -> int:
                 chosen.setdefault(r[pipe]["chosen"], []).append(Path(mesh).stem)
         for what, which in sorted(chosen.items()):
             print(f"  best_of kept {what} on {len(which)}: {', '.join(which)}")
+    field_report(results, names)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0
