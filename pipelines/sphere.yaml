@@ -8,8 +8,12 @@ description: >
   0.005 of 1/6 (metrics: optimize.iterations, optimize.evaluation). For the thesis's start use
   --set optimize.initializer=thesis. Swap the contour term by changing its 'type' (see
   sphere_plane_offsets.yaml, sphere_adjacency_direction.yaml, sphere_contour_compact.yaml).
-  Then the field's argmax boundaries cut the mesh (straight inside triangles), the charts are
-  measured, rendered (render_labels.png) and the cut mesh written with its labels (surface.ply).
+  Then the field's argmax boundaries cut the mesh (straight inside triangles), straighten
+  moves each boundary onto its plane (one linear function per chart near the boundaries, where
+  that keeps the charts: planar to ~5e-5 of the diagonal, the optimized field's own boundaries
+  ~1.4e-3, in metrics.straighten), the charts are measured, rendered (render_labels.png) and
+  the cut mesh written with its labels (surface.ply). The sphere_*.yaml variants leave the
+  field's boundaries as the contour loss made them.
 stages:
   - type: icosphere
     vertices: 5000
@@ -31,6 +35,7 @@ stages:
       - {type: smoothness, weight: 0.01}
   # the field's exact argmax boundaries, the charts, pictures and the labelled mesh
   - type: boundaries
+  - type: straighten
   - type: charts
   - type: render
   - type: export

@@ -95,8 +95,9 @@ def test_swap_contour_loss_by_yaml(contour, tmp_path):
 def test_shipped_sphere_pipelines_validate(name):
     pipeline, problems = read_spec(PIPELINES / f"{name}.yaml")
     assert not problems
-    assert [e.type for e in pipeline.stages] == ["icosphere", "pins", "optimize", "boundaries", "charts", "render",
-                                                 "export"]
+    straighten = ["straighten"] if name == "sphere" else []  # the variants show their contour loss's own boundaries
+    assert [e.type for e in pipeline.stages] == ["icosphere", "pins", "optimize", "boundaries", *straighten, "charts",
+                                                 "render", "export"]
 
 
 def test_sphere_six_connected_charts_equal_areas(tmp_path):
@@ -112,6 +113,10 @@ def test_sphere_six_connected_charts_equal_areas(tmp_path):
     # the mesh and a picture of the field's charts, as a user opens them
     assert metrics["charts"]["valid"] and metrics["charts"]["n_charts"] == 6
     assert {"surface.ply", "render_labels.png", "labels.txt", "cut.ply"} <= {p.name for p in out.iterdir()}
+    # straighten: the field's boundaries onto their planes where that pays (at this coarse size
+    # none does; the shipped 10,242-vertex sphere goes from 1.4e-3 to 5e-5), never worse
+    st = metrics["straighten"]
+    assert metrics["charts"]["planarity_rms_mean"] <= st["planarity_before"] + 1e-12
 
 
 def test_thesis_init_reaches_six_charts_on_small_sphere(tmp_path):
