@@ -12,7 +12,8 @@ the polycube stage's input, not a cut the embedding refined), then builds its po
 and prints per mesh: faces, flipped, collapsed, self-intersecting pairs, area / angle /
 isometric distortion over all faces (``relupipe.polycube.quality``: collapsed and flipped faces
 counted at the cap, never dropped), seconds of the polycube construction (quality measures
-excluded), whether a target exists (``LP``) and which map was kept.
+excluded; on a loaded machine the process's CPU seconds beside them, which for
+"after" include the stage's own measures), whether a target exists (``LP``) and which map was kept.
 
     python benchmarks/bench_polycube.py [--meshes DIR] [--runs DIR] [--only SUBSTRING] [--json out.json]
 """
@@ -60,18 +61,20 @@ def measure(cut_path: Path) -> dict:
     cut = read_mesh(cut_path)
     labels = np.asarray(cut.face_attributes["label"], np.int64)
     charts = face_charts(cut, labels)[0]
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     V, _ = polycube_deform(cut, labels, charts)
     before = polycube_quality(cut.vertices, V, cut.faces, labels)
     before["seconds"] = time.perf_counter() - t
+    before["cpu_seconds"] = time.process_time() - c
     import tempfile
 
     state = State(out_dir=Path(tempfile.mkdtemp(prefix="bench_polycube_")))
     state.cut_mesh = cut
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     Polycube(Polycube.Config(filename="")).run(state)
     after = dict(state.metrics["polycube"])
     after["seconds"] = after.get("solve_s", time.perf_counter() - t)
+    after["cpu_seconds"] = time.process_time() - c  # the whole stage, its measures included
     return {"faces": cut.n_faces, "before": before, "after": after}
 
 
@@ -79,7 +82,8 @@ def fmt(q: dict) -> str:
     def d(x):
         return f"{x:9.4f}" if x < 1e3 else f"{x:9.2e}"
     return (f"{q['flipped']:5d} {q['collapsed']:4d} {q.get('self_intersections', -1):6d} "
-            f"{d(q['area_distortion'])} {d(q['angle_distortion'])} {d(q['isometric_distortion'])} {q['seconds']:6.1f}")
+            f"{d(q['area_distortion'])} {d(q['angle_distortion'])} {d(q['isometric_distortion'])} {q['seconds']:6.1f} "
+            f"{q['cpu_seconds']:6.1f}")
 
 
 def main() -> None:
@@ -91,7 +95,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     meshes = sorted(p for p in args.meshes.iterdir() if p.suffix.lower() in MESH_EXT and args.only in p.name)
-    head = "flip coll  cross      area     angle       iso      s"
+    head = "flip coll  cross      area     angle       iso      s    cpu"
     print(f"{'mesh':32s} {'faces':>6s} | before: {head} | after: {head} | LP   kept")
     results = {}
     for p in meshes:
