@@ -183,3 +183,59 @@ def test_a_start_folded_at_many_places_is_not_the_one_untangled_first():
                                             time_limit=20)
     assert info["feasible"] and info["start"] == "tutte" and info["inverted"] == 0
     assert_embedding(polycube_quality(mesh.vertices, V, mesh.faces, lab))
+
+
+# --- the untangling ------------------------------------------------------------------------
+def square_onto_an_l(n=16):
+    """A square grid chart whose boundary is pinned, by arc length, onto an L-shaped polygon
+    (its reflex corner lands on the middle of a side: input angle 180, target 270); interior
+    vertices all start at one point inside the L. Returns the arguments of ``_untangle``."""
+    from relupipe.polycube.embed import _reference_gradients
+
+    xs = np.linspace(0, 1, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    V0 = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    idx = np.arange(X.size).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    labels = np.full(len(F), 4)  # +Z: the chart's frame is (x, y)
+    loop = np.r_[idx[:, 0], idx[-1, 1:], idx[-2::-1, -1], idx[0, -2:0:-1]]  # counterclockwise
+    L = np.array([[0, 0], [1, 0], [1, 0.5], [0.5, 0.5], [0.5, 1], [0, 1], [0, 0]], float)
+    seg = np.linalg.norm(np.diff(L, axis=0), axis=1)
+    cum = np.r_[0, np.cumsum(seg)]
+    t = np.arange(len(loop)) / len(loop) * cum[-1]
+    k = np.searchsorted(cum, t, side="right") - 1
+    P0 = V0.copy()
+    P0[loop, :2] = L[k] + (t - cum[k])[:, None] * (L[k + 1] - L[k]) / seg[k][:, None]
+    inner = np.ones(len(V0), bool)
+    inner[loop] = False
+    P0[inner, :2] = 0.25
+    fixed = np.ones_like(P0, bool)
+    fixed[inner, :2] = False
+    G, area = _reference_gradients(V0, F, 1.0)
+    return P0, fixed, F, labels, G, area / area.sum(), inner
+
+
+def test_a_start_with_every_interior_vertex_at_one_point_untangles():
+    """Every face starts with det 0 (a Tutte-like start can collapse faces exactly): eps must
+    start large enough for the first steps to move (it started at 1e-6 and stayed stuck)."""
+    from relupipe.polycube.embed import _untangle
+
+    P0, fixed, F, labels, G, w, _ = square_onto_an_l()
+    P, info = _untangle(P0, fixed, F, labels, G, w, 0.5, 10, 100, float("inf"), untangle_only=True)
+    assert info["inverted"] == 0 and info["det_min"] > 0
+
+
+def test_a_few_far_flung_vertices_do_not_hold_the_untangling_back():
+    """Ten interior vertices thrown far out of the chart make det_min very negative, and
+    Garanzha's eps rule then lowers eps by a few percent per round while the rest of the
+    chart waits for a small eps: eps falls at least by half per round, and 10 rounds untangle
+    it (they left 2 faces inverted)."""
+    from relupipe.polycube.embed import _untangle
+
+    P0, fixed, F, labels, G, w, inner = square_onto_an_l()
+    P0[np.flatnonzero(inner)[:10], :2] = 10.0
+    P, info = _untangle(P0, fixed, F, labels, G, w, 0.5, 10, 100, float("inf"), untangle_only=True)
+    assert info["inverted"] == 0
+    eps = [h[0] for h in info["history"]]
+    assert all(b <= 0.5 * a + 1e-12 for a, b in zip(eps, eps[1:]))

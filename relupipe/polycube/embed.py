@@ -349,6 +349,12 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     return P, info
 
 
+#: eps falls at least by this factor per outer round while faces stay inverted: Garanzha's rule
+#: alone lowers it by ~5% a round when a few faces are far inverted (det_min << 0), and the rest
+#: of the map waits for a small eps (knight: 20 rounds took eps from 1.5 to 0.12, 19 faces left)
+EPS_FALL = 0.5
+
+
 def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadline, *,
               rtol: float = 1e-3, untangle_only: bool = False, patience: int = 4):
     """Garanzha's loop: L-BFGS on f_eps, then eps by their rule, until untangled and converged
@@ -357,10 +363,10 @@ def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadl
     en = _Energy(P0, free, F, labels, G, weight, theta)
     x = P0[free].copy()
     detmin = float(en.det(x).min()) if len(F) else 1.0
-    # a start with nearly collapsed faces is treated as tangled (a barrier at det ~ 1e-11 makes
-    # the first steps hopelessly small); eps then decreases by the rule below
-    en.eps = float(np.sqrt(1e-12 + 0.04 * min(detmin, 0.0) ** 2)) if detmin <= 0 else \
-        (0.1 if detmin < 1e-3 else 1e-10)
+    # a start with nearly collapsed faces is treated as tangled, with eps at least 0.1 (a barrier
+    # at det ~ 1e-11 makes the first steps hopelessly small; a start with every face at det 0,
+    # eps 1e-6, did not move); eps then decreases by the rule below
+    en.eps = max(0.2 * -detmin, 0.1) if detmin < 1e-3 else 1e-10
     E_prev = en(x)[0]
     outer = 0
     evals = 0
@@ -377,7 +383,7 @@ def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadl
         mu = (1.0 - sigma) * chi
         converged = detmin > 0 and (untangle_only or abs(E_prev - E) / max(E, 1e-300) < rtol)
         if detmin < mu:
-            en.eps = float(2.0 * np.sqrt(mu * (mu - detmin)))
+            en.eps = min(float(2.0 * np.sqrt(mu * (mu - detmin))), EPS_FALL * en.eps)
         else:
             en.eps = 1e-10
         E_prev = en(x)[0]
