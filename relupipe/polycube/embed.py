@@ -333,12 +333,14 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
             region[F[region[F].any(1)].ravel()] = True
         faces = np.flatnonzero(region[F].any(1))
         fixed = mask | ~region[:, None]
-        P, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 12,
-                          2 * max_iter, deadline)
-        before = info["inverted"]
-        bad = inverted(P)
-        info["inverted"] = int(bad.sum())
+        Pn, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 12,
+                           2 * max_iter, deadline)
         info["evaluations"] += li["evaluations"]
+        before = info["inverted"]
+        bad_n = inverted(Pn)
+        if bad_n.sum() <= before:  # a round that leaves more faces inverted is undone
+            P, bad = Pn, bad_n
+            info["inverted"] = int(bad.sum())
         stalled = stalled + 1 if info["inverted"] >= before else 0
         if stalled >= 2 or (len(faces) == len(F) and stalled):
             break  # two rounds (or the whole mesh) without fewer inverted faces: more rings do not help
