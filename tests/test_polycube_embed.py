@@ -239,3 +239,55 @@ def test_a_few_far_flung_vertices_do_not_hold_the_untangling_back():
     assert info["inverted"] == 0
     eps = [h[0] for h in info["history"]]
     assert all(b <= 0.5 * a + 1e-12 for a, b in zip(eps, eps[1:]))
+
+
+def test_boundary_vertices_sliding_along_an_l_keep_their_order():
+    """The L's outline slides (each side's vertices along its axis, the six corners fixed) while
+    ten thrown-out vertices are pulled back: the faces' barrier alone untangled every face but
+    left a boundary vertex past its neighbour (the outline folded back on itself, not an
+    embedding); with the boundary segments as elements the order holds."""
+    from relupipe.polycube.embed import BoundarySegments, _untangle
+
+    n = 16
+    P0, fixed, F, labels, G, w, inner = square_onto_an_l(n)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    loop = np.r_[idx[:, 0], idx[-1, 1:], idx[-2::-1, -1], idx[0, -2:0:-1]]
+    corners = [[0, 0], [1, 0], [1, 0.5], [0.5, 0.5], [0.5, 1], [0, 1]]
+    at = np.flatnonzero([np.any(np.all(np.isclose(P0[v, :2], corners), 1)) for v in loop])
+    parts = []
+    for s0, s1 in zip(at, np.r_[at[1:], at[0] + len(loop)]):
+        side = loop[np.arange(s0, s1 + 1) % len(loop)]
+        d = P0[side[-1], :2] - P0[side[0], :2]
+        ax = int(np.argmax(np.abs(d)))
+        fixed[side[1:-1], ax] = False
+        k = len(side) - 1
+        parts.append((side[:-1], side[1:], np.full(k, ax), np.full(k, np.sign(d[ax])), np.full(k, abs(d[ax]) / k)))
+    a, b, ax, sg, ln = (np.concatenate(c) for c in zip(*parts))
+    seg = BoundarySegments(a, b, ax, sg, ln, 0.05 * ln / ln.sum())
+    P0[np.flatnonzero(inner)[:10], :2] = 3.0
+
+    def order_violations(P):
+        return int(np.sum(seg.sign * (P[seg.b, seg.axis] - P[seg.a, seg.axis]) <= 0))
+
+    P, info = _untangle(P0, fixed, F, labels, G, w, 0.5, 20, 100, float("inf"))
+    assert info["inverted"] == 0 and order_violations(P) > 0  # what the faces alone give
+    P, info = _untangle(P0, fixed, F, labels, G, w, 0.5, 20, 100, float("inf"), segments=seg)
+    assert info["inverted"] == 0 and order_violations(P) == 0
+
+
+def test_boundary_segments_cover_every_polycube_edge_and_start_at_their_length():
+    from relupipe.polycube.embed import _Energy, _reference_gradients, boundary_segments, start_positions
+
+    m = subdivided_box(2)
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    t = solve_target(m, labels, g.face_chart, g)
+    P, mask = start_positions(m, t, g)
+    seg = boundary_segments(m, g, mask, P)
+    assert len(seg.a) == len(g.boundaries.edges) == 12 * 4  # a cube's 12 edges, 4 segments each
+    J = seg.sign * (P[seg.b, seg.axis] - P[seg.a, seg.axis]) / seg.length
+    np.testing.assert_allclose(J, 1.0)
+    assert seg.weight.sum() == pytest.approx(0.05)
+    G, area = _reference_gradients(m.vertices, m.faces, 1.0)
+    en = _Energy(P, ~mask, m.faces, labels, G, area / area.sum(), 0.5, seg)
+    assert np.all(en.det(P[~mask]) > 0) and len(en.det(P[~mask])) == m.n_faces + len(seg.a)

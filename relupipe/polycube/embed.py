@@ -19,6 +19,12 @@ that a correctly oriented face (normal along its label's axis) has a positive de
    with L-BFGS, decreasing ``eps`` by their rule until no face is inverted; at ``eps -> 0`` the
    two terms are twice the angle and twice the area distortion that the metrics report, and the
    energy is a barrier: a step that would invert a face costs more than it could save;
+   **order**: the faces' barrier does not keep a sliding boundary vertex between its corners
+   (an interior vertex may follow it across the chart's outline, every face staying positive
+   while the outline folds back: spot's boundary vertices passed their corners and left 5
+   collapsed faces), so every segment ``a -> b`` of a polycube edge is an element too, of
+   ``J = sign (x_b - x_a) / length`` (``length``: its arc-length start's) with the 1D energy
+   ``(J^2 + 1) / chi(J, eps)`` under the same ``eps``, weighted 5% in all;
 3. the result is checked by :mod:`relupipe.polycube.quality` (flips, collapsed faces,
    self-intersections), never assumed.
 """
@@ -26,6 +32,7 @@ that a correctly oriented face (normal along its label's axis) has a positive de
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -81,7 +88,7 @@ class _Energy:
     evaluation is two sparse products and a few elementwise passes.
     """
 
-    def __init__(self, P_fixed, free, F, labels, G, weight, theta):
+    def __init__(self, P_fixed, free, F, labels, G, weight, theta, segments=None):
         from scipy.sparse import csr_matrix
 
         self.P = P_fixed.copy()
@@ -112,6 +119,20 @@ class _Energy:
         self.wt = weight
         self.theta = theta
         self.eps = 1.0
+        # boundary segments (module docstring, "order"): J1 = B x + B0, one row per segment
+        self.B = None
+        if segments is not None and len(segments.a):
+            sg = segments
+            ia, ib = sg.a * 3 + sg.axis, sg.b * 3 + sg.axis
+            k = sg.sign / sg.length  # J1 = k (x_b - x_a)
+            ca, cb = flat[ia], flat[ib]
+            self.B0 = k * (np.where(cb < 0, Pf[ib], 0.0) - np.where(ca < 0, Pf[ia], 0.0))
+            r = np.arange(len(ia))
+            rr = np.r_[r[cb >= 0], r[ca >= 0]]
+            self.B = csr_matrix((np.r_[k[cb >= 0], -k[ca >= 0]], (rr, np.r_[cb[cb >= 0], ca[ca >= 0]])),
+                                shape=(len(ia), self.n))
+            self.BT = self.B.T.tocsr()
+            self.wb = sg.weight
 
     def positions(self, x):
         P = self.P.copy()
@@ -124,8 +145,10 @@ class _Energy:
         return J[:M], J[M:2 * M], J[2 * M:3 * M], J[3 * M:]
 
     def det(self, x):
+        """Every element's determinant: the faces', then the boundary segments' (their J)."""
         a, b, c, d = self.jac(x)
-        return a * d - b * c
+        D = a * d - b * c
+        return D if self.B is None else np.concatenate([D, self.B @ x + self.B0])
 
     def __call__(self, x, grad=True):
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -141,13 +164,23 @@ class _Energy:
         N = (1 - th) * tr + th * (D * D + 1.0)
         inv = self.wt / chi
         E = _dot(N, inv)
+        if self.B is not None:  # the 1D analogue on the boundary segments: (J^2 + 1) / chi(J, eps)
+            J1 = self.B @ x + self.B0
+            r1 = np.sqrt(eps * eps + J1 * J1)
+            chi1 = 0.5 * (J1 + r1)
+            N1 = J1 * J1 + 1.0
+            inv1 = self.wb / chi1
+            E += _dot(N1, inv1)
         if not grad:
             return E
         dchi = 0.5 * (1.0 + D / r)
         k1 = inv * (2.0 * (1 - th))
         k2 = inv * (th * 2.0 * D - N * dchi / chi)
         dJ = np.concatenate([k1 * a + k2 * d, k1 * b - k2 * c, k1 * c - k2 * b, k1 * d + k2 * a])
-        return E, self.AT @ dJ
+        g = self.AT @ dJ
+        if self.B is not None:
+            g = g + self.BT @ (inv1 * (2.0 * J1 - N1 * 0.5 * (1.0 + J1 / r1) / chi1))
+        return E, g
 
 
 def _dot(a, b) -> float:
@@ -204,6 +237,51 @@ def lbfgs(fun, x, *, max_iter: int = 200, m: int = 10, gtol: float = 1e-8, ftol:
     return x, E, it, evals
 
 
+def _arc_segments(V0, pv):
+    """Input lengths of the segments of boundary polyline ``pv``: coincident vertices along a
+    boundary (an exact cut through a corner leaves some) get distinct positions, every segment
+    counts at least 1% of the mean."""
+    seg = np.linalg.norm(np.diff(V0[pv], axis=0), axis=1)
+    return np.maximum(seg, 1e-2 * (seg.mean() if len(seg) else 0.0))
+
+
+@dataclass
+class BoundarySegments:
+    """Consecutive vertices ``a -> b`` of the polycube edges, along ``axis`` in direction ``sign``,
+    with their reference ``length`` (the arc-length start's) and energy ``weight``."""
+
+    a: np.ndarray
+    b: np.ndarray
+    axis: np.ndarray
+    sign: np.ndarray
+    length: np.ndarray
+    weight: np.ndarray
+
+
+def boundary_segments(mesh, graph, mask, P, *, weight: float = 0.05) -> BoundarySegments:
+    """The segments of every open boundary whose two ends are fixed along its axis (corners)."""
+    V0 = np.asarray(mesh.vertices, float)
+    b = graph.boundaries
+    parts = []
+    for i in range(len(b)):
+        e = int(b.axis[i])
+        if e < 0 or b.closed[i]:
+            continue
+        pv = b.polyline_vertices(i)
+        if not (mask[pv[0], e] and mask[pv[-1], e]) or P[pv[-1], e] == P[pv[0], e]:
+            continue
+        seg = _arc_segments(V0, pv)
+        span = P[pv[-1], e] - P[pv[0], e]
+        parts.append((pv[:-1], pv[1:], np.full(len(seg), e), np.full(len(seg), np.sign(span)),
+                      seg * abs(span) / seg.sum()))
+    if not parts:
+        z = np.zeros(0)
+        return BoundarySegments(z.astype(np.int64), z.astype(np.int64), z.astype(np.int64), z, z, z)
+    a, bb, ax, sg, ln = (np.concatenate(c) for c in zip(*parts))
+    return BoundarySegments(a.astype(np.int64), bb.astype(np.int64), ax.astype(np.int64), sg, ln,
+                            weight * ln / ln.sum())
+
+
 def start_positions(mesh, target: Target, graph) -> np.ndarray:
     """(N, 3) start: fixed coordinates from the target, boundary vertices at their arc-length
     position between their corners, chart interiors by a uniform Laplacian (Tutte-like)."""
@@ -222,10 +300,7 @@ def start_positions(mesh, target: Target, graph) -> np.ndarray:
         pv = b.polyline_vertices(i)
         if not (mask[pv[0], e] and mask[pv[-1], e]):
             continue
-        seg = np.linalg.norm(np.diff(V0[pv], axis=0), axis=1)
-        # coincident vertices along a boundary (an exact cut through a corner leaves some) get
-        # distinct positions: every segment counts at least 1% of the mean
-        seg = np.maximum(seg, 1e-2 * (seg.mean() if len(seg) else 0.0))
+        seg = _arc_segments(V0, pv)
         t = np.r_[0.0, np.cumsum(seg)]
         t = t / t[-1] if t[-1] > 0 else np.linspace(0, 1, len(pv))
         inner = pv[1:-1]
@@ -253,12 +328,14 @@ def start_positions(mesh, target: Target, graph) -> np.ndarray:
 
 
 def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None,
-          max_outer: int = 20, max_iter: int = 100, time_limit: float = 600.0) -> tuple[np.ndarray, dict]:
+          max_outer: int = 20, max_iter: int = 100, time_limit: float = 600.0,
+          boundary_order: float = 0.05) -> tuple[np.ndarray, dict]:
     """(N, 3) polycube positions of ``mesh`` on ``target`` and an info dict (module docstring).
 
     ``start``: optional (N, 3) start positions for the free coordinates (default the Tutte-like
     start); ``theta`` weighs the area term against the angle term; ``time_limit`` (seconds)
-    bounds the optimization (it stops between L-BFGS runs).
+    bounds the optimization (it stops between L-BFGS runs); ``boundary_order`` is the total
+    weight of the boundary segments' order term (module docstring; 0: none).
     """
     t0 = time.perf_counter()
     V0 = np.asarray(mesh.vertices, float)
@@ -291,18 +368,23 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     # per chart: the classic untangling problem); phase 2: they slide along their edges too,
     # from the untangled map, where the barrier keeps every face positive
     onb = (~mask).sum(1) == 1
+    segments = boundary_segments(mesh, graph, mask, P_tutte, weight=boundary_order) if boundary_order > 0 else None
     # budgets are counts of outer rounds and L-BFGS iterations (the result does not depend on
     # the machine's load); ``time_limit`` only stops a run that takes far too long
 
     def global_untangle(P0):
         P, info1 = _untangle(P0, mask | onb[:, None], F, labels, G, weight, theta, max_outer // 2, max_iter,
                              deadline, untangle_only=True)
-        P, info = _untangle(P, mask, F, labels, G, weight, theta, max_outer, max_iter, deadline)
+        P, info = _untangle(P, mask, F, labels, G, weight, theta, max_outer, max_iter, deadline,
+                            segments=segments)
         info.update(phase1_inverted=info1["inverted"], evaluations=info["evaluations"] + info1["evaluations"])
         return P, info
 
+    def inverted(P):  # per element: the faces, then the boundary segments
+        return _Energy(P, ~mask, F, labels, G, weight, theta, segments).det(P[~mask]) <= 0
+
     def n_inverted(P):
-        return int((_Energy(P, ~mask, F, labels, G, weight, theta).det(P[~mask]) <= 0).sum())
+        return int(inverted(P).sum())
 
     # the start with fewer inverted faces first (a deformation folded at many places is a worse
     # start than the Tutte-like one), the other one when it leaves faces inverted
@@ -319,22 +401,21 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         info["evaluations"] = evaluations
     # phase 3: faces still inverted are untangled locally, on a few rings around them only (the
     # same energy on a small problem: many more iterations for the same time)
-    def inverted(P):
-        return _Energy(P, ~mask, F, labels, G, weight, theta).det(P[~mask]) <= 0
-
     rings = 3
     local_rounds = stalled = 0
     bad = inverted(P) if info["inverted"] else None
     while info["inverted"] and time.perf_counter() < deadline and local_rounds < 12:
         local_rounds += 1
         region = np.zeros(len(P), bool)
-        region[F[bad].ravel()] = True
+        region[F[bad[:len(F)]].ravel()] = True
+        if segments is not None:
+            region[segments.a[bad[len(F):]]] = region[segments.b[bad[len(F):]]] = True
         for _ in range(rings):
             region[F[region[F].any(1)].ravel()] = True
         faces = np.flatnonzero(region[F].any(1))
         fixed = mask | ~region[:, None]
         Pn, li = _untangle(P, fixed, F[faces], labels[faces], G[faces], weight[faces], theta, 12,
-                           2 * max_iter, deadline)
+                           2 * max_iter, deadline, segments=segments)
         info["evaluations"] += li["evaluations"]
         before = info["inverted"]
         bad_n = inverted(Pn)
@@ -358,11 +439,11 @@ EPS_FALL = 0.5
 
 
 def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadline, *,
-              rtol: float = 1e-3, untangle_only: bool = False, patience: int = 4):
+              rtol: float = 1e-3, untangle_only: bool = False, patience: int = 4, segments=None):
     """Garanzha's loop: L-BFGS on f_eps, then eps by their rule, until untangled and converged
     (an outer round gains less than ``rtol`` of the energy), or only untangled."""
     free = ~fixed
-    en = _Energy(P0, free, F, labels, G, weight, theta)
+    en = _Energy(P0, free, F, labels, G, weight, theta, segments)
     x = P0[free].copy()
     detmin = float(en.det(x).min()) if len(F) else 1.0
     # a start with nearly collapsed faces is treated as tangled, with eps at least 0.1 (a barrier
