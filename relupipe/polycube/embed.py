@@ -372,14 +372,6 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     # budgets are counts of outer rounds and L-BFGS iterations (the result does not depend on
     # the machine's load); ``time_limit`` only stops a run that takes far too long
 
-    def global_untangle(P0):
-        P, info1 = _untangle(P0, mask | onb[:, None], F, labels, G, weight, theta, max_outer // 2, max_iter,
-                             deadline, untangle_only=True)
-        P, info = _untangle(P, mask, F, labels, G, weight, theta, max_outer, max_iter, deadline,
-                            segments=segments)
-        info.update(phase1_inverted=info1["inverted"], evaluations=info["evaluations"] + info1["evaluations"])
-        return P, info
-
     def inverted(P):  # per element: the faces, then the boundary segments
         return _Energy(P, ~mask, F, labels, G, weight, theta, segments).det(P[~mask]) <= 0
 
@@ -387,18 +379,31 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         return int(inverted(P).sum())
 
     # the start with fewer inverted faces first (a deformation folded at many places is a worse
-    # start than the Tutte-like one), the other one when it leaves faces inverted
+    # start than the Tutte-like one); phase 1 on the next start only when it leaves faces
+    # inverted, and phase 2 from the phase-1 result with fewer inverted faces first, from the
+    # other when it leaves faces inverted (phase 1 is the cheaper one: a start it does not
+    # untangle is not slid and smoothed before the other start is tried)
     starts = [("tutte", P_tutte)]
     if start is not None:
         starts.insert(0 if n_inverted(P0) < n_inverted(P_tutte) else 1, ("given", P0))
-    P, info = global_untangle(starts[0][1])
-    info["start"] = starts[0][0]
-    if info["inverted"] and len(starts) > 1 and time.perf_counter() < deadline:
-        P2, info2 = global_untangle(starts[1][1])
-        evaluations = info["evaluations"] + info2["evaluations"]
-        if info2["inverted"] < info["inverted"]:
-            P, info = P2, dict(info2, start=starts[1][0])
-        info["evaluations"] = evaluations
+    firsts, evaluations = [], 0
+    for name, S0 in starts:
+        P1, info1 = _untangle(S0, mask | onb[:, None], F, labels, G, weight, theta, max_outer // 2, max_iter,
+                              deadline, untangle_only=True)
+        evaluations += info1["evaluations"]
+        firsts.append((info1["inverted"], len(firsts), name, P1))
+        if not info1["inverted"] or time.perf_counter() > deadline:
+            break
+    P = info = None
+    for inv1, _, name, P1 in sorted(firsts):
+        P2, info2 = _untangle(P1, mask, F, labels, G, weight, theta, max_outer, max_iter, deadline,
+                              segments=segments)
+        evaluations += info2["evaluations"]
+        if info is None or info2["inverted"] < info["inverted"]:
+            P, info = P2, dict(info2, start=name, phase1_inverted=inv1)
+        if not info["inverted"] or time.perf_counter() > deadline:
+            break
+    info["evaluations"] = evaluations
     # phase 3: faces still inverted are untangled locally, on a few rings around them only (the
     # same energy on a small problem: many more iterations for the same time)
     rings = 3
