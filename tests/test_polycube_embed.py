@@ -291,3 +291,20 @@ def test_boundary_segments_cover_every_polycube_edge_and_start_at_their_length()
     G, area = _reference_gradients(m.vertices, m.faces, 1.0)
     en = _Energy(P, ~mask, m.faces, labels, G, area / area.sum(), 0.5, seg)
     assert np.all(en.det(P[~mask]) > 0) and len(en.det(P[~mask])) == m.n_faces + len(seg.a)
+
+
+def test_thin_faces_of_ordinary_size_keep_their_own_shape():
+    """A 40 x 1 x 1 box, its long sides' centres moved 7 along it: every face is thin (quality
+    < 0.05) but none is degenerate, and the box is its own polycube. With equilateral stand-ins
+    for all thin faces the map moved the centres back (angle distortion 60); their own shapes
+    keep the identity."""
+    tm = trimesh.creation.box(extents=(40, 1, 1)).subdivide()
+    V = tm.vertices.copy()
+    on_edge = (np.abs(np.abs(V[:, 1]) - 0.5) < 1e-9) & (np.abs(np.abs(V[:, 2]) - 0.5) < 1e-9)
+    V[(np.abs(V[:, 0]) < 19.9) & ~on_edge, 0] += 7.0
+    m = Mesh(V, tm.faces)
+    labels = argmax_labels(m)
+    mesh, lab, ch, P, info = build_polycube(m, labels, face_charts(m, labels)[0])
+    q = polycube_quality(mesh.vertices, P, mesh.faces, lab)
+    assert_embedding(q)
+    assert q["angle_distortion"] == pytest.approx(1.0, abs=1e-6) and q["area_distortion"] == pytest.approx(1.0, abs=1e-6)

@@ -61,13 +61,15 @@ def _reference_gradients(V0, F, scale):
     r00 = l1 * scale
     r01 = np.einsum("ij,ij->i", e2, a1) * scale
     r11 = np.einsum("ij,ij->i", e2, a2) * scale
-    # slivers (the exact cuts leave some) get an equilateral reference of their area, floored at
-    # 1e-4 of the mean: they carry almost no weight in the distortion, but must keep a finite
-    # inverse and a barrier against inversion
+    # slivers (the exact cuts leave some: thin and below 0.1% of the mean area) get an
+    # equilateral reference of their area, floored at 1e-4 of the mean: they carry almost no
+    # weight in the distortion, but must keep a finite inverse and a barrier against inversion.
+    # A thin face of ordinary size keeps its own shape, which the metrics measure against (the
+    # plate's needle fans made equilateral: angle distortion 3.5 where 1.02 is reachable)
     sq = (l1 ** 2 + np.einsum("ij,ij->i", e2, e2) + np.einsum("ij,ij->i", e2 - e1, e2 - e1)) * scale ** 2
     area = 0.5 * r00 * r11
     quality = 4.0 * np.sqrt(3.0) * area / np.maximum(sq, 1e-300)
-    sliver = quality < 0.05
+    sliver = (quality < 0.05) & (area < 1e-3 * float(area.mean()))
     if sliver.any():
         a = np.maximum(area[sliver], 1e-4 * float(area.mean()))
         side = np.sqrt(4.0 * a / np.sqrt(3.0))
