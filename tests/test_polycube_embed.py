@@ -183,3 +183,128 @@ def test_a_start_folded_at_many_places_is_not_the_one_untangled_first():
                                             time_limit=20)
     assert info["feasible"] and info["start"] == "tutte" and info["inverted"] == 0
     assert_embedding(polycube_quality(mesh.vertices, V, mesh.faces, lab))
+
+
+# --- the untangling ------------------------------------------------------------------------
+def square_onto_an_l(n=16):
+    """A square grid chart whose boundary is pinned, by arc length, onto an L-shaped polygon
+    (its reflex corner lands on the middle of a side: input angle 180, target 270); interior
+    vertices all start at one point inside the L. Returns the arguments of ``_untangle``."""
+    from relupipe.polycube.embed import _reference_gradients
+
+    xs = np.linspace(0, 1, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    V0 = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    idx = np.arange(X.size).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    labels = np.full(len(F), 4)  # +Z: the chart's frame is (x, y)
+    loop = np.r_[idx[:, 0], idx[-1, 1:], idx[-2::-1, -1], idx[0, -2:0:-1]]  # counterclockwise
+    L = np.array([[0, 0], [1, 0], [1, 0.5], [0.5, 0.5], [0.5, 1], [0, 1], [0, 0]], float)
+    seg = np.linalg.norm(np.diff(L, axis=0), axis=1)
+    cum = np.r_[0, np.cumsum(seg)]
+    t = np.arange(len(loop)) / len(loop) * cum[-1]
+    k = np.searchsorted(cum, t, side="right") - 1
+    P0 = V0.copy()
+    P0[loop, :2] = L[k] + (t - cum[k])[:, None] * (L[k + 1] - L[k]) / seg[k][:, None]
+    inner = np.ones(len(V0), bool)
+    inner[loop] = False
+    P0[inner, :2] = 0.25
+    fixed = np.ones_like(P0, bool)
+    fixed[inner, :2] = False
+    G, area = _reference_gradients(V0, F, 1.0)
+    return P0, fixed, F, labels, G, area / area.sum(), inner
+
+
+def test_a_start_with_every_interior_vertex_at_one_point_untangles():
+    """Every face starts with det 0 (a Tutte-like start can collapse faces exactly): eps must
+    start large enough for the first steps to move (it started at 1e-6 and stayed stuck)."""
+    from relupipe.polycube.embed import _untangle
+
+    P0, fixed, F, labels, G, w, _ = square_onto_an_l()
+    P, info = _untangle(P0, fixed, F, labels, G, w, 0.5, 10, 100, float("inf"), untangle_only=True)
+    assert info["inverted"] == 0 and info["det_min"] > 0
+
+
+def test_a_few_far_flung_vertices_do_not_hold_the_untangling_back():
+    """Ten interior vertices thrown far out of the chart make det_min very negative, and
+    Garanzha's eps rule then lowers eps by a few percent per round while the rest of the
+    chart waits for a small eps: eps falls at least by half per round, and 10 rounds untangle
+    it (they left 2 faces inverted)."""
+    from relupipe.polycube.embed import _untangle
+
+    P0, fixed, F, labels, G, w, inner = square_onto_an_l()
+    P0[np.flatnonzero(inner)[:10], :2] = 10.0
+    P, info = _untangle(P0, fixed, F, labels, G, w, 0.5, 10, 100, float("inf"), untangle_only=True)
+    assert info["inverted"] == 0
+    eps = [h[0] for h in info["history"]]
+    assert all(b <= 0.5 * a + 1e-12 for a, b in zip(eps, eps[1:]))
+
+
+def test_boundary_vertices_sliding_along_an_l_keep_their_order():
+    """The L's outline slides (each side's vertices along its axis, the six corners fixed) while
+    ten thrown-out vertices are pulled back: the faces' barrier alone untangled every face but
+    left a boundary vertex past its neighbour (the outline folded back on itself, not an
+    embedding); with the boundary segments as elements the order holds."""
+    from relupipe.polycube.embed import BoundarySegments, _untangle
+
+    n = 16
+    P0, fixed, F, labels, G, w, inner = square_onto_an_l(n)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    loop = np.r_[idx[:, 0], idx[-1, 1:], idx[-2::-1, -1], idx[0, -2:0:-1]]
+    corners = [[0, 0], [1, 0], [1, 0.5], [0.5, 0.5], [0.5, 1], [0, 1]]
+    at = np.flatnonzero([np.any(np.all(np.isclose(P0[v, :2], corners), 1)) for v in loop])
+    parts = []
+    for s0, s1 in zip(at, np.r_[at[1:], at[0] + len(loop)]):
+        side = loop[np.arange(s0, s1 + 1) % len(loop)]
+        d = P0[side[-1], :2] - P0[side[0], :2]
+        ax = int(np.argmax(np.abs(d)))
+        fixed[side[1:-1], ax] = False
+        k = len(side) - 1
+        parts.append((side[:-1], side[1:], np.full(k, ax), np.full(k, np.sign(d[ax])), np.full(k, abs(d[ax]) / k)))
+    a, b, ax, sg, ln = (np.concatenate(c) for c in zip(*parts))
+    seg = BoundarySegments(a, b, ax, sg, ln, 0.05 * ln / ln.sum())
+    P0[np.flatnonzero(inner)[:10], :2] = 3.0
+
+    def order_violations(P):
+        return int(np.sum(seg.sign * (P[seg.b, seg.axis] - P[seg.a, seg.axis]) <= 0))
+
+    P, info = _untangle(P0, fixed, F, labels, G, w, 0.5, 20, 100, float("inf"))
+    assert info["inverted"] == 0 and order_violations(P) > 0  # what the faces alone give
+    P, info = _untangle(P0, fixed, F, labels, G, w, 0.5, 20, 100, float("inf"), segments=seg)
+    assert info["inverted"] == 0 and order_violations(P) == 0
+
+
+def test_boundary_segments_cover_every_polycube_edge_and_start_at_their_length():
+    from relupipe.polycube.embed import _Energy, _reference_gradients, boundary_segments, start_positions
+
+    m = subdivided_box(2)
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    t = solve_target(m, labels, g.face_chart, g)
+    P, mask = start_positions(m, t, g)
+    seg = boundary_segments(m, g, mask, P)
+    assert len(seg.a) == len(g.boundaries.edges) == 12 * 4  # a cube's 12 edges, 4 segments each
+    J = seg.sign * (P[seg.b, seg.axis] - P[seg.a, seg.axis]) / seg.length
+    np.testing.assert_allclose(J, 1.0)
+    assert seg.weight.sum() == pytest.approx(0.05)
+    G, area = _reference_gradients(m.vertices, m.faces, 1.0)
+    en = _Energy(P, ~mask, m.faces, labels, G, area / area.sum(), 0.5, seg)
+    assert np.all(en.det(P[~mask]) > 0) and len(en.det(P[~mask])) == m.n_faces + len(seg.a)
+
+
+def test_thin_faces_of_ordinary_size_keep_their_own_shape():
+    """A 40 x 1 x 1 box, its long sides' centres moved 7 along it: every face is thin (quality
+    < 0.05) but none is degenerate, and the box is its own polycube. With equilateral stand-ins
+    for all thin faces the map moved the centres back (angle distortion 60); their own shapes
+    keep the identity."""
+    tm = trimesh.creation.box(extents=(40, 1, 1)).subdivide()
+    V = tm.vertices.copy()
+    on_edge = (np.abs(np.abs(V[:, 1]) - 0.5) < 1e-9) & (np.abs(np.abs(V[:, 2]) - 0.5) < 1e-9)
+    V[(np.abs(V[:, 0]) < 19.9) & ~on_edge, 0] += 7.0
+    m = Mesh(V, tm.faces)
+    labels = argmax_labels(m)
+    mesh, lab, ch, P, info = build_polycube(m, labels, face_charts(m, labels)[0])
+    q = polycube_quality(mesh.vertices, P, mesh.faces, lab)
+    assert_embedding(q)
+    assert q["angle_distortion"] == pytest.approx(1.0, abs=1e-6) and q["area_distortion"] == pytest.approx(1.0, abs=1e-6)
