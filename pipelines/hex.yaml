@@ -1,6 +1,6 @@
 name: hex
 description: >
-  The default polycube chain (polycube.yaml's stages, unchanged) followed by the volume stages:
+  The default polycube chain (polycube.yaml's stages up to its polycube, unchanged) followed by the volume stages:
   tetrahedralize the cut surface with TetGen keeping its vertices (the polycube positions of
   the tets' boundary), the foldover-free volumetric polycube map (harmonic start, Garanzha et
   al. 2021 untangling), then hexmesh: chart planes quantized to a cell of 4% of the polycube's
@@ -35,9 +35,18 @@ stages:
       - {metric: charts.polycube_target}
       - {metric: charts.fidelity, tolerance: 0.001}
       - {metric: charts.planarity_rms_mean, order: min}
-  - type: straighten  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS
-  - type: charts
-  - type: polycube
+  - type: best_of
+    name: map
+    candidates:
+      - [{type: straighten}]  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS
+      - []  # the labeling as it is, when the straightened one's polycube is no embedding
+    then:
+      - type: charts
+      - type: polycube
+    stop_when: [polycube.embedding]
+    rank:
+      - {metric: polycube.embedding}
+      - {metric: charts.planarity_rms_mean, order: min}
   - type: tetrahedralize
   - type: volume_map
   - type: hexmesh

@@ -10,7 +10,9 @@ description: >
   a re-cut with growing costs on the invalid places (repair recut), cut along its edges. Then
   straighten moves each boundary of the kept labeling onto a plane: the field near it is set to
   the plane's distance and cut inside triangles, where that costs at most 0.15 fidelity per
-  unit of boundary RMS gained and the labeling stays valid. (An optimized field candidate, 100
+  unit of boundary RMS gained and the labeling stays valid. Then the polycube: of the
+  straightened labeling, or, only when that one is no embedding, of the labeling as it was
+  (best_of map, stop_when). (An optimized field candidate, 100
   steps of the surface losses from the labeling's tie field, never gave a better final result
   on the shared meshes once straightened, and cost 10-26 s of each run: see sphere.yaml for
   the optimizer.) Every option is scale-free (bbox diagonal, edge-weight sums), none is tuned
@@ -43,8 +45,17 @@ stages:
       - {metric: charts.polycube_target}
       - {metric: charts.fidelity, tolerance: 0.001}
       - {metric: charts.planarity_rms_mean, order: min}
-  - type: straighten  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS
-  - type: charts
-  - type: polycube
+  - type: best_of
+    name: map
+    candidates:
+      - [{type: straighten}]  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS
+      - []  # the labeling as it is, when the straightened one's polycube is no embedding
+    then:
+      - type: charts
+      - type: polycube
+    stop_when: [polycube.embedding]
+    rank:
+      - {metric: polycube.embedding}
+      - {metric: charts.planarity_rms_mean, order: min}
   - type: render
   - type: export

@@ -123,10 +123,12 @@ _RUN_FIELDS = ("out_dir", "run_name", "device", "seed", "vars", "input_path", "f
 
 
 def run_alternatives(state, stage_name: str, candidates: list, chains: list[list], rank: list,
-                     keep_files: bool = False) -> None:
+                     keep_files: bool = False, stop_when: list[str] | tuple = ()) -> None:
     """Run each chain (validated entries; ``candidates[k]`` has its ``stages`` and ``set``) on its
     own copy of ``state`` in ``<out_dir>/<stage_name>-<k>``; the winner by ``rank`` (``RankKey``s: metric,
-    order, tolerance) becomes ``state``, its files the run's; ``state.metrics[stage_name]`` says which."""
+    order, tolerance) becomes ``state``, its files the run's; ``state.metrics[stage_name]`` says which.
+    ``stop_when``: metrics that, all true for a candidate, leave the later ones unrun (listed as
+    skipped): a cheap or preferred candidate first, the others only where it falls short."""
     from dataclasses import fields
 
     from relupipe.errors import RelupipeError
@@ -144,7 +146,13 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
     results: list[dict] = []
     scores: list[dict | None] = []
     first_error: RelupipeError | None = None
+    skipped: list[dict] = []
     for k, (cand_cfg, entries) in enumerate(zip(candidates, chains)):
+        if stop_when and any(s is not None and all(bool(s.get(m)) for m in stop_when) for s in scores):
+            met = next(i for i, s in enumerate(scores) if s is not None and all(bool(s.get(m)) for m in stop_when))
+            skipped.append({"stages": [e.name for e in entries[:len(cand_cfg.stages)]], "set": cand_cfg.set,
+                            "skipped": f"candidate {met + 1} met stop_when ({', '.join(stop_when)})"})
+            continue
         sub = state.out_dir / f"{stage_name}-{k + 1}"
         shutil.rmtree(sub, ignore_errors=True)
         sub.mkdir(parents=True)
@@ -198,7 +206,8 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
             if top >= 0:
                 stack[top] = stage_name
                 _record_stage()
-        score = {key.metric: metric_value(cand.metrics, key.metric) for key in rank}
+        score = {key: metric_value(cand.metrics, key)
+                 for key in dict.fromkeys([key.metric for key in rank] + list(stop_when))}
         info.update(score=score, seconds=time.perf_counter() - t0, timing_s=timing)
         results.append({"state": cand, "dir": sub, "info": info})
         scores.append(score)
@@ -225,4 +234,4 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
         elif r["state"] is not None:
             for name in r["state"].files:
                 state.path(f"{r['dir'].name}/{name}")
-    state.metrics[stage_name] = {"chosen": win + 1, "candidates": [r["info"] for r in results]}
+    state.metrics[stage_name] = {"chosen": win + 1, "candidates": [r["info"] for r in results] + skipped}

@@ -477,12 +477,12 @@ def test_bad_set_option(runner, tmp_path):
     assert_nothing_written(tmp_path / "runs")
 
 
-def test_ambiguous_set_is_refused_with_each_stage_addressed(runner):
-    """polycube.yaml has a charts stage after straighten and one inside best_of's chains."""
+def test_ambiguous_set_is_refused_with_each_stage_addressed(runner, tmp_path):
+    """polycube.yaml has a charts stage inside each of its two best_of stages."""
     from relupipe.pipeline import read_spec
 
     line = assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "charts.enabled=false"),
-                                 "'charts' names 2 stages", "charts#1.enabled", "surface/charts.enabled")
+                                 "'charts' names 2 stages", "surface/charts.enabled", "map/charts.enabled")
     assert line.count("line ") == 2
     assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "remesh.edge_percent=3"),
                           "surface/remesh#1.edge_percent", "surface/remesh#2.edge_percent")
@@ -491,18 +491,28 @@ def test_ambiguous_set_is_refused_with_each_stage_addressed(runner):
     assert_one_line_error(invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "surface/remesh#3.iterations=3"),
                           "no stage 'remesh#3' inside 'surface'")
     # each address reaches its stage alone
-    p, problems = read_spec(PIPELINES / "polycube.yaml", {}, [("charts#1.enabled", False)])
-    chains = p.stages[2].config._chains
-    assert not problems and not p.stages[4].enabled and all(e.enabled for c in chains for e in c if e.name == "charts")
+    p, problems = read_spec(PIPELINES / "polycube.yaml", {}, [("map/charts.enabled", False)])
+    surface, final = p.stages[2].config._chains, p.stages[3].config._chains
+    assert not problems and all(e.enabled for c in surface for e in c if e.name == "charts")
+    assert not any(e.enabled for c in final for e in c if e.name == "charts")
     p, problems = read_spec(PIPELINES / "polycube.yaml", {}, [("surface/charts.enabled", False),
                                                              ("surface/remesh#2.edge_percent", 1.5),
                                                              ("subdivide.iterations", 3)])
-    chains = p.stages[2].config._chains
-    assert not problems and p.stages[4].enabled and not any(e.enabled for c in chains for e in c if e.name == "charts")
-    assert [c[0].config.edge_percent for c in chains] == [2.0, 2.0, 1.5]
-    assert chains[0][0].config.iterations == 3
+    surface, final = p.stages[2].config._chains, p.stages[3].config._chains
+    assert not problems and not any(e.enabled for c in surface for e in c if e.name == "charts")
+    assert all(e.enabled for c in final for e in c if e.name == "charts")
+    assert [c[0].config.edge_percent for c in surface] == [2.0, 2.0, 1.5]
+    assert surface[0][0].config.iterations == 3
     r = invoke(runner, "validate", PIPELINES / "polycube.yaml", "--set", "surface/charts.enabled=false")
     assert r.exit_code == 0, r.output
+    # two stages of one name in the pipeline's own list: NAME#k, counted in file order
+    spec = tmp_path / "two.yaml"
+    spec.write_text("stages:\n  - {type: icosphere, vertices: 100}\n  - {type: graphcut}\n  - {type: boundaries}\n"
+                    "  - {type: charts}\n  - {type: straighten}\n  - {type: charts}\n")
+    assert_one_line_error(invoke(runner, "validate", spec, "--set", "charts.enabled=false"),
+                          "'charts' names 2 stages", "charts#1.enabled", "charts#2.enabled")
+    p, problems = read_spec(spec, {}, [("charts#2.enabled", False)])
+    assert not problems and p.stages[3].enabled and not p.stages[5].enabled
 
 
 def test_debug_shows_traceback(runner, tmp_path):
@@ -584,7 +594,7 @@ def test_run_summary_line(tmp_path):
 
 
 def test_hex_pipeline_runs_the_default_polycube_chain():
-    """hex.yaml is polycube.yaml's stages up to the polycube, then the volume stages (the two
+    """hex.yaml is polycube.yaml's stages up to the polycube (best_of 'map'), then the volume stages (the two
     drifted apart once: hex.yaml had lost the rank that falls back on a polycube that cannot exist)."""
     import yaml
 
@@ -593,7 +603,7 @@ def test_hex_pipeline_runs_the_default_polycube_chain():
 
     surface = stages("polycube.yaml")
     hex_ = stages("hex.yaml")
-    k = [s["type"] for s in surface].index("polycube") + 1
+    k = [s.get("name") for s in surface].index("map") + 1  # the best_of whose chains end with the polycube
     assert hex_[:k] == surface[:k]
     assert [s["type"] for s in hex_[k:]][:3] == ["tetrahedralize", "volume_map", "hexmesh"]
 

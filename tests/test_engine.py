@@ -201,6 +201,26 @@ def test_best_of_keeps_the_best_candidate_and_its_files(plug, tmp_path):
     assert "score.txt" in json.loads((run_dir / "run.json").read_text())["files"]
 
 
+def test_best_of_stop_when_leaves_the_later_candidates_unrun(plug, tmp_path):
+    """The first candidate whose stop_when metrics are all true ends the search: the preferred
+    candidate first, the others only where it falls short."""
+    import yaml
+
+    def spec(values):
+        doc = yaml.safe_load(best_of_spec(plug, [[{"type": f"{plug}:Score", "value": v}] for v in values],
+                                          rank=[{"metric": "score.value"}]))
+        doc["stages"][0]["stop_when"] = ["score.value"]
+        return yaml.safe_dump(doc, sort_keys=False)
+
+    run_dir, m = run_best_of(tmp_path, spec([0.0, 0.3, 0.9]))  # 0.0 falls short, 0.3 is enough
+    assert m["pick"]["chosen"] == 2 and m["score"]["value"] == 0.3
+    assert [c.get("score", {}).get("score.value") for c in m["pick"]["candidates"]] == [0.0, 0.3, None]
+    assert m["pick"]["candidates"][2]["skipped"] == "candidate 2 met stop_when (score.value)"
+    assert not any(x.name.startswith("pick-") for x in run_dir.iterdir())
+    _, m = run_best_of(tmp_path, spec([0.0, 0.0]))  # none is enough: all run, ranked as usual
+    assert [c.get("skipped") for c in m["pick"]["candidates"]] == [None, None]
+
+
 def test_best_of_tolerance_passes_ties_to_the_next_key(plug, tmp_path):
     cands = [[{"type": f"{plug}:Score", "value": v, "other": o}] for v, o in ((0.90, 5.0), (0.8995, 1.0), (0.7, 0.0))]
     rank = [{"metric": "score.value", "tolerance": 0.001}, {"metric": "score.other", "order": "min"}]

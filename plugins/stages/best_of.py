@@ -50,6 +50,9 @@ class BestOfConfig(StageConfig):
                                  {"metric": "charts.planarity_rms_mean", "order": "min"}],
         min_length=1, description="metrics that rank the results, most important first")
     keep_files: bool = Field(False, description="keep the other candidates' files in <name>-<k>/")
+    stop_when: list[str] = Field(default_factory=list, description="metrics (e.g. polycube.embedding) that, all "
+                                                                    "true for a candidate, leave the later candidates "
+                                                                    "unrun: the others run only where it falls short")
 
     @field_validator("candidates")
     @classmethod
@@ -83,4 +86,4 @@ class BestOf(Stage):
         from relupipe.chains import run_alternatives
 
         cfg = self.config
-        run_alternatives(state, self.name, cfg.candidates, cfg._chains, cfg.rank, cfg.keep_files)
+        run_alternatives(state, self.name, cfg.candidates, cfg._chains, cfg.rank, cfg.keep_files, cfg.stop_when)
