@@ -345,9 +345,16 @@ def test_batch_shared_meshes_with_bad_files_crash_and_timeout(tmp_path, shared_m
 # Kill midway (SIGKILL, then SIGINT) and resume, through the real CLI
 
 
+def _default_sigint() -> None:
+    # as a terminal's foreground job: a suite started in the background (nohup, `&`) hands its
+    # children SIGINT ignored, and the batch rightly keeps an ignored SIGINT ignored
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_cli(args, env):
     return subprocess.Popen([sys.executable, "-m", "relupipe.cli", "batch", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_default_sigint)
 
 
 def _wait_for_new_result(out: Path, known: set[str], proc, limit=60.0) -> None:
