@@ -336,3 +336,72 @@ def test_dense_grid_of_a_changing_edge_subset_stays_equal_to_all_edges(sphere_fi
         assert torch.allclose(out[0][1], out[1][1], rtol=1e-3, atol=1e-3 * float(out[1][1].abs().max()))
         g = g + rng.uniform(-0.05, 0.05, g.shape)
     assert len(subsets) > 1
+
+
+def _top_triple_inputs(dtype, symmetric=True, seed=4):
+    """A 5-channel field on a small sphere, every face's leading triple, fixed planes."""
+    from relupipe.optim import contour as K
+
+    mesh = icosphere(subdivisions=1)
+    rng = np.random.default_rng(seed)
+    f = mesh.vertex_normals @ LABEL_AXES[:5].T + rng.normal(0, 0.3, (mesh.n_vertices, 5))
+    V = torch.tensor(mesh.vertices, dtype=dtype)
+    faces = torch.as_tensor(mesh.faces, dtype=torch.long)
+    tid = K.top_triples(torch.tensor(f), faces, 5)
+    n = torch.nn.functional.normalize(torch.tensor(rng.normal(size=(10, 3))), dim=1)
+    mu = torch.tensor(rng.normal(0, 0.3, (10, 3)))
+    return f, V, faces, tid, n, mu
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_top_triple_residuals_equal_the_autograd_triple_points(symmetric):
+    """``TopTriples`` (values without gradient, written-out backward) against the leading triple
+    of the autograd ``triple_crossings``: moments, residuals about fixed planes, gradient."""
+    from relupipe.optim import contour as K
+    from relupipe.optim.triple_points import TopTriples
+
+    f, V, faces, tid, n, mu = _top_triple_inputs(torch.float32)
+    trip, tp = K.triple_index(5, "cpu")
+    out = []
+    for fused in (True, False):
+        x = torch.tensor(f, dtype=torch.float32, requires_grad=True)
+        if fused:
+            top = TopTriples(x, faces, K.corner_rows(V, faces), tid, 3.0, 20.0, symmetric)
+            W, S1, S2 = top.moments(10)
+            Wt, R = top.residuals(n, mu)
+        else:
+            w, q = K.triple_crossings(x, V, faces, trip, 3.0, 20.0, symmetric)
+            m = torch.arange(len(faces))
+            w, q = w[m, tid].double(), q[m, tid].double()  # (M,), (M, 3): the leading triple's
+            inc = torch.zeros(len(faces), 10, dtype=torch.float64).scatter_(1, tp[tid], 1.0)
+            W, S1 = inc.T @ w, inc.T @ (w[:, None] * q)
+            S2 = torch.einsum("mp,m,mk,ml->pkl", inc, w, q, q)
+            r = (q @ n.T - (n * mu).sum(1)) ** 2  # (M, P)
+            Wt, R = W, (inc * w[:, None] * r).sum(0)
+        value = (R / (Wt + 1.0)).sum()
+        value.backward()
+        out.append(([t.detach() for t in (W, S1, S2)], float(value), x.grad))
+    (mom, v, g), (mom_ref, v_ref, g_ref) = out
+    for a, b in zip(mom, mom_ref):  # the same float32 points and weights, up to rounding
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6 * float(b.abs().max()))
+    assert v == pytest.approx(v_ref, rel=1e-5)
+    assert float(g_ref.abs().max()) > 0
+    assert torch.allclose(g, g_ref, rtol=1e-4, atol=1e-5 * float(g_ref.abs().max()))
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_top_triple_residuals_backward_matches_finite_differences(symmetric):
+    """The written-out backward of the triple points' residuals (float64 gradcheck, planes and
+    each face's triple held fixed)."""
+    from relupipe.optim import contour as K
+    from relupipe.optim.triple_points import TopTriples
+
+    f, V, faces, tid, n, mu = _top_triple_inputs(torch.float64, symmetric, seed=5)
+    corners = K.corner_rows(V, faces)
+
+    def fn(x):
+        Wt, R = TopTriples(x, faces, corners, tid, 3.0, 20.0, symmetric).residuals(n, mu)
+        return R / (Wt + 1.0)
+
+    x = torch.tensor(f, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(fn, (x,), eps=1e-6, atol=1e-6)

@@ -40,9 +40,8 @@ class Contour(ContourLoss):
     Config = ContourConfig
 
     def contour_loss(self, f, pairs, ctx):
-        import torch
-
         from relupipe.optim import contour as K
+        from relupipe.optim.triple_points import TopTriples
 
         cfg = self.config
         c = f.shape[1]
@@ -52,33 +51,34 @@ class Contour(ContourLoss):
         beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
         use_triples = cfg.triples != "none" and c >= 3
         om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
-        faces, vf = mt.F, None
+        faces = mt.F
         if self.active is not None and use_triples:
             self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
-            faces, vf = self.active.face_rows(mt, V)  # cached until the set's next refresh
+            faces, corners = self.active.face_rows(mt, V)  # cached until the set's next refresh
+        elif use_triples and cfg.triples == "top":
+            corners = K.corner_rows(V, faces)
         cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
-        # triple points: their moments (float64, with gradient) join the crossings' for the planes
-        tri = None
+        # the planes: per pair the weighted mean and the normal of the smallest eigenvalue of the
+        # scatter S2 - S1 S1^T / W (no gradient), of the crossings and the triple points
+        W, S1, S2 = cr.plane_moments()  # float64
+        tri = top = None
         if use_triples and cfg.triples == "top":
-            tid = K.top_triples(f, faces, c)
-            inc = K.pair_incidence(tp[tid], len(pairs), torch.float64)  # (M, P): the pairs of each face's triple
-            wt, qt = K.triple_crossings_top(f, V, faces, trip, tid, beta_t, cfg.inside_sharpness,
-                                            cfg.symmetric_triples, vf=vf)
-            tri = K.point_moments(wt[:, 0], qt[:, 0], lambda x: inc.T @ x)
+            top = TopTriples(f, faces, corners, K.top_triples(f, faces, c), beta_t, cfg.inside_sharpness,
+                             cfg.symmetric_triples)
+            W, S1, S2 = (a + b for a, b in zip((W, S1, S2), top.moments(len(pairs))))
         elif use_triples:
             wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)
             tri = K.add_triple_moments(*K.zero_moments(len(pairs), f.device), wt, qt, tp)
-        # the planes: per pair the weighted mean and the normal of the smallest eigenvalue of the
-        # scatter S2 - S1 S1^T / W (no gradient)
-        W, S1, S2 = cr.plane_moments()  # float64
-        if tri is not None:
             W, S1, S2 = (a + b.detach() for a, b in zip((W, S1, S2), tri))
         mu, scatter = K.covariance(W, S1, S2, scatter=True)
         n = K.plane_normals(scatter)
         # sum_k w_k (n . (p_k - mu))^2 = n^T (S2 - S1 S1^T / W) n, with its gradient (the mean's
         # derivative vanishes; the normal's does by the envelope theorem)
         Wg, num = cr.plane_residuals(n, mu)
-        if tri is not None:
+        if top is not None:
+            Wt, Rt = top.residuals(n, mu)
+            Wg, num = Wg + Wt.to(Wg.dtype), num + Rt.to(num.dtype)
+        elif tri is not None:
             Wg, num = K.add_moment_residuals(Wg, num, *tri, n, mu)
         per_pair = num / K.denominator(Wg, cfg)
         return K.reduce_pairs(per_pair, cfg.reduction).float()

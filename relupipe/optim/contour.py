@@ -210,13 +210,19 @@ class ActiveSet:
         return self.edges, self.faces
 
     def face_rows(self, mt, V):
-        """The active faces' corner ids (M, 3) and corner positions ``V[faces]`` (M, 3, 3), kept
-        until the next refresh (all faces when the set has none)."""
+        """The active faces' corner ids (M, 3) and corner positions as rows (3 corners, 3
+        coordinates, M) (``corner_rows``), kept until the next refresh (all faces when the set
+        has none)."""
         key = id(V)
         if key not in self.face_cache:
             faces = mt.F if self.faces is None else mt.F.index_select(0, self.faces)
-            self.face_cache = {key: (faces, rows(V, faces))}
+            self.face_cache = {key: (faces, corner_rows(V, faces))}
         return self.face_cache[key]
+
+
+def corner_rows(V, faces):
+    """Corner positions of ``faces`` (M, 3) as (3 corners, 3 coordinates, M) rows."""
+    return rows(V, faces).permute(1, 2, 0).contiguous()
 
 
 def pair_operators(c: int, pairs, dtype):
@@ -386,21 +392,6 @@ def edge_moments(w, alpha, geo, eidx):
     return W, S1, sym3(S6)
 
 
-def point_moments(w, q, reduce):
-    """Total weight, weighted sum and weighted second moment of points ``q`` (K, 3) with weights
-    ``w`` (K,), summed into groups by ``reduce`` ((K, 10) -> (G, 10)): (G,), (G, 3), (G, 3, 3), float64."""
-    w, q = w.double(), q.double()
-    m = reduce(torch.cat([w[:, None], w[:, None] * q, w[:, None] * _qq6(q)], dim=1))
-    return m[:, 0], m[:, 1:4], sym3(m[:, 4:10])
-
-
-def pair_incidence(tp_face, n_pairs: int, dtype):
-    """(M, 3) pair ids of each face's triple -> (M, P) 0/1 incidence, for per-pair sums by GEMM
-    (``index_add`` into a few bins serializes on CPU)."""
-    inc = torch.zeros(len(tp_face), n_pairs, dtype=dtype, device=tp_face.device)
-    return inc.scatter_(1, tp_face, 1.0)  # the three pairs of a triple are distinct
-
-
 def sym3(s6):
     """(P, 6) unique entries -> (P, 3, 3) symmetric."""
     r0 = torch.stack([s6[:, 0], s6[:, 3], s6[:, 4]], dim=-1)
@@ -459,60 +450,23 @@ def triple_crossings(field, V, faces, triples, beta_t: float, sharpness: float, 
     return w, pts
 
 
-def permanent3(p):
-    """Permanent of each (3, 3) matrix in ``p`` (..., 3, 3): the sum over the 6 assignments."""
-    r0, r1, r2 = p[..., 0, :], p[..., 1, :], p[..., 2, :]
-    return (r0[..., 0] * (r1[..., 1] * r2[..., 2] + r1[..., 2] * r2[..., 1])
-            + r0[..., 1] * (r1[..., 0] * r2[..., 2] + r1[..., 2] * r2[..., 0])
-            + r0[..., 2] * (r1[..., 0] * r2[..., 1] + r1[..., 1] * r2[..., 0]))
-
-
 def top_triples(field, faces, c: int):
     """(M,) id (into ``triple_index``) of each face's most likely triple: its 3 channels with the
     largest corner maximum."""
-    key = ("lut", c, str(field.device))
-    lut = _LUT.get(key)
-    if lut is None:
+    key = ("triple_lut", c, str(field.device))
+    if key not in _INDEX:  # every order of a triple's channels -> its id
         lut = torch.full((c, c, c), -1, dtype=torch.long, device=field.device)
-        for t, (a, b, d) in enumerate(combinations(range(c), 3)):
-            lut[a, b, d] = t
-        _LUT[key] = lut
-    score = rows(field.detach(), faces).amax(dim=1)  # (M, C)
-    top = score.topk(3, dim=1).indices.sort(dim=1).values
-    return lut[top[:, 0], top[:, 1], top[:, 2]]
-
-
-_LUT: dict = {}
-
-
-def triple_crossings_top(field, V, faces, triples, tid, beta_t: float, sharpness: float, symmetric: bool, vf=None):
-    """Like ``triple_crossings`` with one triple per face (``tid`` (M,)): weights and points (M, 1[, 3]).
-    ``vf``: ``V[faces]`` (M, 3, 3) when the caller keeps it."""
-    m = len(faces)
-    fc = channels_first(field).index_select(1, faces.reshape(-1))  # (C, 3M): corner values, channel-major
-    ch = triples[tid]  # (M, 3)
-    # flat ids of (face, corner, triple channel) into fc
-    idx = (ch[:, None, :] * (3 * m) + torch.arange(3 * m, device=field.device).reshape(m, 3, 1)).reshape(-1)
-    sel = fc.reshape(-1).index_select(0, idx).reshape(m, 3, 3)  # (M, 3 corners, 3 channels)
-    a, b, inside = _cramer(sel[:, :, 0] - sel[:, :, 1], sel[:, :, 0] - sel[:, :, 2], sharpness)  # (M,)
-    pi = torch.softmax(beta_t * fc, dim=0).reshape(-1).index_select(0, idx).reshape(m, 3, 3)
-    if symmetric:
-        prob = permanent3(pi)
-    else:
-        prob = pi[:, 0, 0] * pi[:, 1, 1] * pi[:, 2, 2]
-    w = prob * inside
-    ac, bc = a.clamp(-1.0, 2.0), b.clamp(-1.0, 2.0)
-    gc = 1 - ac - bc
-    if vf is None:
-        vf = rows(V, faces)
-    pts = ac[:, None] * vf[:, 0] + bc[:, None] * vf[:, 1] + gc[:, None] * vf[:, 2]
-    return w[:, None], pts[:, None, :]
-
-
-def add_triple_moments_top(W, S1, S2, wt, qt, incidence):
-    """Add one-triple-per-face moments to the triple's three pairs (``incidence`` (M, P))."""
-    Wt, S1t, S2t = point_moments(wt[:, 0], qt[:, 0], lambda x: incidence.T @ x)
-    return W + Wt, S1 + S1t, S2 + S2t
+        for t, trip in enumerate(combinations(range(c), 3)):
+            for a, b, d in permutations(trip):
+                lut[a, b, d] = t
+        _INDEX[key] = lut.reshape(-1)
+    f = field.detach()
+    # per face and channel the largest corner value, as whole (M, C) rows (a reduction over the
+    # 3 corners of a (M, 3, C) gather is 4x slower)
+    score = torch.maximum(torch.maximum(f.index_select(0, faces[:, 0]), f.index_select(0, faces[:, 1])),
+                          f.index_select(0, faces[:, 2]))
+    top = score.topk(3, dim=1).indices
+    return _INDEX[key].index_select(0, (top[:, 0] * c + top[:, 1]) * c + top[:, 2])
 
 
 def add_triple_moments(W, S1, S2, wt, qt, tp):
@@ -840,11 +794,6 @@ def moment_sums(wd, q, lengths):
             lambda: wq[1] * q[1], lambda: wq[2] * q[2], lambda: wq[0] * q[1], lambda: wq[0] * q[2],
             lambda: wq[1] * q[2])
     return torch.stack([torch.segment_reduce(r(), "sum", lengths=lengths) for r in rows], dim=1)
-
-
-def _qq6(q):
-    """The 6 unique products of q (K, 3) in ``_SYM`` order, by slices."""
-    return torch.cat([q * q, q[:, 0:1] * q[:, 1:3], q[:, 1:2] * q[:, 2:3]], dim=1)
 
 
 class SparseMoments(torch.autograd.Function):

@@ -1,0 +1,175 @@
+"""Triple points of each face's leading channel triple (thesis eq. 4.13-4.25), for the contour
+loss's ``triples: top``: the points and weights without gradient, their moments for the planes,
+then their residuals about the planes with a written-out backward (``TripleResiduals``, the
+counterpart of ``contour.PlaneResiduals``).
+
+Per face with leading channels (c0, c1, c2) (``contour.top_triples``): the point where
+f_c0 = f_c1 = f_c2, barycentric (a, b, g = 1 - a - b) by Cramer's rule; the weight
+``w = prob * inside`` with ``prob`` the permanent of pi[corner k, slot s] (the softmax
+probability, sharpness beta_t, of channel c_s at corner k; without ``symmetric`` the
+corner-ordered product pi[0,0] pi[1,1] pi[2,2]) and ``inside = sig(k a) sig(k b) sig(k g)``; the
+point ``q = a' v0 + b' v1 + (1 - a' - b') v2`` with a', b' clamped to [-1, 2]. It counts for the
+triple's three pairs.
+
+Everything is laid out in rows, (3, M) or (3 slots, 3 corners, M), so every operation is one
+vectorized pass over the faces. Autograd over the same ~80 small operations cost 3x the forward
+(each column ``select`` of a (M, 3, 3) tensor fills a zero tensor of its parent's shape in the
+backward); the written-out backward is about as cheap as the forward.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from relupipe.optim.contour import EPS, triple_index
+
+_NEXT, _PREV = (1, 2, 0), (2, 0, 1)  # (s + 1) % 3, (s + 2) % 3
+
+
+def _roll(x, first, second):
+    """``x[first[s], second[r]]`` for (3, 3, ...) ``x``: the slots and corners of a 2x2 minor."""
+    idx = lambda p: torch.tensor(p, device=x.device)  # noqa: E731
+    return x.index_select(0, idx(first)).index_select(1, idx(second))
+
+
+class TopTriples:
+    """The leading triple's point and weight on every face of ``faces`` (M, 3), without gradient.
+
+    ``f`` (N, C) field, ``corners`` (3 corners, 3 coordinates, M) positions of the faces'
+    corners, ``tid`` (M,) each face's triple (``contour.top_triples``). ``moments()`` gives the
+    per-pair sums for the planes, ``residuals(normals, centres)`` the differentiable part."""
+
+    def __init__(self, f, faces, corners, tid, beta_t: float, sharpness: float, symmetric: bool) -> None:
+        c = f.shape[1]
+        trip, tp = triple_index(c, f.device)
+        self.f, self.faces, self.corners, self.tid = f, faces, corners, tid
+        self.beta_t, self.k, self.symmetric, self.c = float(beta_t), float(sharpness), symmetric, c
+        with torch.no_grad():
+            fcm = f.detach().T.contiguous()  # (C, N)
+            n = fcm.shape[1]
+            self.pp = tp.index_select(0, tid).T.contiguous()  # (3, M): the triple's pairs
+            ch = trip.index_select(0, tid).T  # (3 slots, M)
+            # flat ids into the channel-major field of (slot s, corner k)
+            self.idx = (ch[:, None, :] * n + faces.T[None, :, :]).reshape(-1)
+            m = len(faces)
+            sel = fcm.reshape(-1).index_select(0, self.idx).reshape(3, 3, m)
+            h1, h2 = sel[0] - sel[1], sel[0] - sel[2]  # (3 corners, M): both vanish at the point
+            axy, bxy, xxy = h1[0] - h1[2], h1[1] - h1[2], -h1[2]
+            axz, bxz, xxz = h2[0] - h2[2], h2[1] - h2[2], -h2[2]
+            det = axy * bxz - bxy * axz
+            det = det + torch.where(det >= 0, EPS, -EPS)
+            a = (xxy * bxz - bxy * xxz) / det
+            b = (axy * xxz - xxy * axz) / det
+            sa, sb, sg = torch.sigmoid(self.k * a), torch.sigmoid(self.k * b), torch.sigmoid(self.k * (1 - a - b))
+            inside = sa * sb * sg
+            self.pi = torch.softmax(self.beta_t * fcm, dim=0)  # (C, N), the same at every corner of a vertex
+            P = self.pi.reshape(-1).index_select(0, self.idx).reshape(3, 3, m)  # (slot, corner, M)
+            if symmetric:
+                # minor[s, k]: the permanent of P without slot s and corner k
+                minor = _roll(P, _NEXT, _NEXT) * _roll(P, _PREV, _PREV) + _roll(P, _PREV, _NEXT) * _roll(P, _NEXT, _PREV)
+                prob = P[0, 0] * minor[0, 0] + P[1, 0] * minor[1, 0] + P[2, 0] * minor[2, 0]
+            else:
+                minor = None
+                prob = P[0, 0] * P[1, 1] * P[2, 2]
+            self.w = prob * inside
+            ac, bc = a.clamp(-1.0, 2.0), b.clamp(-1.0, 2.0)
+            v0, v1, v2 = corners
+            self.q = ac * v0 + bc * v1 + (1 - ac - bc) * v2  # (3, M)
+            self._saved = (det, a, b, axy, bxy, xxy, axz, bxz, xxz, sa, sb, sg, inside, prob, P, minor)
+            self.wd, self.qd = self.w.double(), self.q.double()
+
+    def moments(self, n_pairs: int):
+        """Per pair, float64: total weight (P,), weighted sum (P, 3), weighted second moment
+        (P, 3, 3) of the triple points (each face's point counted for its triple's pairs)."""
+        from relupipe.optim.contour import sym3
+
+        wd, q = self.wd, self.qd
+        wq = wd * q
+        x = torch.stack([wd, wq[0], wq[1], wq[2], wq[0] * q[0], wq[1] * q[1], wq[2] * q[2],
+                         wq[0] * q[1], wq[0] * q[2], wq[1] * q[2]])  # (10, M), contour._SYM order
+        t = triple_index(self.c, wd.device)[0].shape[0]
+        key = (self.tid[None, :] + t * torch.arange(10, device=wd.device)[:, None]).reshape(-1)
+        per_triple = torch.zeros(10 * t, dtype=wd.dtype, device=wd.device).index_add_(0, key, x.reshape(-1))
+        m = per_triple.reshape(10, t) @ triple_pair_incidence(self.c, n_pairs, wd.device)  # (10, P)
+        return m[0], m[1:4].T, sym3(m[4:10].T)
+
+    def residuals(self, normals, centres):
+        """Per pair, float64, with gradient: the triple points' total weight (P,) and
+        ``sum w (n . (q - c))^2`` (P,) about planes through ``centres`` with unit ``normals``
+        (P, 3), held fixed."""
+        out = TripleResiduals.apply(self, normals.detach().double(), centres.detach().double(), self.f)
+        return out[:, 0], out[:, 1]
+
+    def field_gradient(self, lw, lq):
+        """(N, C) gradient of the field from those of the weights ``lw`` (M,) and points ``lq``
+        (3, M) (field precision)."""
+        det, a, b, axy, bxy, xxy, axz, bxz, xxz, sa, sb, sg, inside, prob, P, minor = self._saved
+        v0, v1, v2 = self.corners
+        lprob = lw * inside
+        lt = lw * prob * inside * self.k  # d inside / d a = k inside (sg - sa), through g = 1 - a - b
+        la = (lq * (v0 - v2)).sum(0) * ((a >= -1) & (a <= 2)) + lt * (sg - sa)
+        lb = (lq * (v1 - v2)).sum(0) * ((b >= -1) & (b <= 2)) + lt * (sg - sb)
+        # Cramer's rule: a = A / det, b = B / det
+        lA, lB = la / det, lb / det
+        ld = -(lA * a + lB * b)
+        l_axy, l_bxy, l_xxy = lB * xxz + ld * bxz, -lA * xxz - ld * axz, lA * bxz - lB * axz
+        l_axz, l_bxz, l_xxz = -lB * xxy - ld * bxy, lA * xxy + ld * axy, -lA * bxy + lB * axy
+        lh1 = torch.stack([l_axy, l_bxy, -(l_axy + l_bxy + l_xxy)])  # (3 corners, M)
+        lh2 = torch.stack([l_axz, l_bxz, -(l_axz + l_bxz + l_xxz)])
+        lsel = torch.stack([lh1 + lh2, -lh1, -lh2])  # (3 slots, 3 corners, M)
+        if self.symmetric:
+            lP = lprob * minor
+        else:
+            lP = torch.zeros_like(P)
+            lP[0, 0], lP[1, 1], lP[2, 2] = lprob * P[1, 1] * P[2, 2], lprob * P[0, 0] * P[2, 2], lprob * P[0, 0] * P[1, 1]
+        # softmax over the channels at each corner: d pi_c = pi_c (d z_c - sum_s pi_s d z_s), z = beta_t f
+        dot = (lP * P).sum(0)  # (3 corners, M)
+        n = self.pi.shape[1]
+        D = torch.zeros(n, dtype=dot.dtype, device=dot.device).index_add_(0, self.faces.T.reshape(-1), dot.reshape(-1))
+        vals = lsel.add_(lP.mul_(P), alpha=self.beta_t)
+        g = torch.zeros(self.c * n, dtype=vals.dtype, device=vals.device).index_add_(0, self.idx, vals.reshape(-1))
+        g = g.reshape(self.c, n).sub_(self.pi * D, alpha=self.beta_t)
+        return g.T
+
+
+def triple_pair_incidence(c: int, n_pairs: int, device):
+    """(T, P) float64: 1 where pair p is one of triple t's three pairs."""
+    from relupipe.optim.contour import _INDEX
+
+    key = ("triple_pairs", c, str(device))
+    if key not in _INDEX:
+        tp = triple_index(c, device)[1]
+        _INDEX[key] = torch.zeros(len(tp), n_pairs, dtype=torch.float64, device=device).scatter_(1, tp, 1.0)
+    return _INDEX[key]
+
+
+class TripleResiduals(torch.autograd.Function):
+    """``TopTriples.residuals``: per pair ``[sum w, sum w r^2]`` (P, 2) with ``r = n . q - n . c``
+    over the faces whose triple has the pair, float64; the backward's gradients of ``w`` and
+    ``q`` go through ``TopTriples.field_gradient`` into the field."""
+
+    @staticmethod
+    def forward(ctx, tri, normals, centres, f):
+        pp = tri.pp.reshape(-1)
+        m = tri.pp.shape[1]
+        off = (normals * centres).sum(1)  # (P,): n . c
+        npp = normals.T.contiguous().index_select(1, pp).reshape(3, 3, m)  # (coordinate, pair k, M)
+        r = (npp * tri.qd[:, None, :]).sum(0).sub_(off.index_select(0, pp).reshape(3, m))  # (3 pairs, M)
+        wd3 = tri.wd.expand(3, m)
+        zeros = torch.zeros(len(normals), dtype=r.dtype, device=r.device)
+        W = zeros.index_add(0, pp, wd3.reshape(-1))
+        R = zeros.index_add(0, pp, (wd3 * r * r).reshape(-1))
+        ctx.tri = tri
+        ctx.save_for_backward(r, npp)
+        return torch.stack([W, R], dim=1)
+
+    @staticmethod
+    def backward(ctx, gout):
+        tri = ctx.tri
+        r, npp = ctx.saved_tensors
+        pp = tri.pp.reshape(-1)
+        gW, gN = (gout[:, k].index_select(0, pp).reshape(r.shape) for k in (0, 1))
+        lw = (gN * r * r + gW).sum(0)  # (M,)
+        lq = (npp * (2 * gN * r)[None]).sum(1).mul_(tri.wd)  # (3, M): w sum_k 2 gN_k r_k n_k
+        dt = tri.f.dtype
+        return None, None, None, tri.field_gradient(lw.to(dt), lq.to(dt))
