@@ -191,3 +191,49 @@ stages:
     assert np.array_equal(field[sharp], start[sharp])
     free = np.setdiff1d(np.arange(mesh.n_vertices), sharp)
     assert np.abs(field[free] - start[free]).max() > 1e-3
+
+
+@pytest.mark.parametrize("decoupled", [True, False])
+def test_written_out_adam_steps_equal_torch_optim(decoupled):
+    """``relupipe.optim.adam.Adam`` takes the same steps as torch's AdamW / Adam under a changing
+    learning rate, bit for bit, a parameter without a gradient at some steps included."""
+    import torch
+
+    from relupipe.optim.adam import Adam
+
+    g = torch.Generator().manual_seed(0)
+    start = [torch.randn(50, 6, generator=g), torch.randn(7, generator=g)]
+    ours = [torch.nn.Parameter(x.clone()) for x in start]
+    ref = [torch.nn.Parameter(x.clone()) for x in start]
+    kw = dict(lr=0.02, betas=(0.9, 0.99), eps=1e-8, weight_decay=0.01)
+    opt = Adam(ours, decoupled=decoupled, **kw)
+    ref_opt = (torch.optim.AdamW if decoupled else torch.optim.Adam)(ref, foreach=False, **kw)
+    for step in range(12):
+        lr = 0.02 * (0.5 + 0.5 * np.cos(step))
+        opt.param_groups[0]["lr"] = ref_opt.param_groups[0]["lr"] = lr
+        grads = [torch.randn(x.shape, generator=g) for x in start]
+        for params in (ours, ref):
+            for k, (p, gr) in enumerate(zip(params, grads)):
+                p.grad = None if (k == 1 and step % 3 == 1) else gr.clone()
+        opt.step()
+        ref_opt.step()
+    for a, b in zip(ours, ref):
+        assert torch.equal(a, b)
+
+
+def test_optimize_does_not_import_the_compiler(tmp_path):
+    """torch.optim's optimizers import torch._dynamo (seconds of a run's wall time); the loop's
+    own Adam does not."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from relupipe.pipeline import parse_spec, run\n"
+        f"spec, _ = parse_spec({SMALL.format(iterations=3, init='normals', contour='contour')!r})\n"
+        f"run(spec, {str(tmp_path / 'out')!r})\n"
+        "print('torch._dynamo' in sys.modules)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip().splitlines()[-1] == "False"

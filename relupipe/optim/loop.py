@@ -15,6 +15,7 @@ import numpy as np
 from relupipe.errors import StageError
 from relupipe.field.evaluate import face_labels
 from relupipe.mesh.graph import sharp_vertices
+from relupipe.optim.adam import Adam
 from relupipe.optim.schedule import beta_at, lr_factor
 
 
@@ -71,10 +72,9 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
     for loss in losses:
         loss.setup(ctx)
     params = [field] + [p for loss in losses for p in loss.parameters()]
-    opt_cls = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
-    opt = opt_cls(params, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay)
+    opt = Adam(params, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay,
+               decoupled=cfg.optimizer == "adamw")
     total_steps = cfg.iterations
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda t: lr_factor(cfg, t, total_steps))
 
     use_amp = cfg.mixed_precision and device.type == "cuda"
     amp_dtype = torch.bfloat16 if cfg.amp_dtype == "bfloat16" else torch.float16
@@ -101,6 +101,7 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
     while converged_at is None and step < total_steps:
         progress = step / (total_steps - 1) if total_steps > 1 else 1.0
         ctx.beta, ctx.progress, ctx.step = beta_at(cfg, progress), progress, step
+        opt.param_groups[0]["lr"] = cfg.lr * lr_factor(cfg, step, total_steps)
         opt.zero_grad(set_to_none=True)
         with torch.autocast(device_type=device.type, dtype=amp_dtype, enabled=use_amp):
             terms = []
@@ -135,7 +136,6 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
             scaler.update()
         else:
             opt.step()
-        sched.step()
         with torch.no_grad():
             field[pin_idx] = pin_val
         step += 1
