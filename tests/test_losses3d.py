@@ -405,3 +405,24 @@ def test_top_triple_residuals_backward_matches_finite_differences(symmetric):
 
     x = torch.tensor(f, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(fn, (x,), eps=1e-6, atol=1e-6)
+
+
+def test_top_triples_outside_their_faces_drop_out_with_the_active_set():
+    """With ``tau``, faces whose triple point lies beyond ``tau / sharpness`` outside them are
+    dropped (weights below sigmoid(-tau)): fewer faces, the same residuals and gradient."""
+    from relupipe.optim import contour as K
+    from relupipe.optim.triple_points import TopTriples
+
+    f, V, faces, tid, n, mu = _top_triple_inputs(torch.float32)
+    out = []
+    for tau in (None, 12.0):
+        x = torch.tensor(f, dtype=torch.float32, requires_grad=True)
+        top = TopTriples(x, faces, K.corner_rows(V, faces), tid, 3.0, 20.0, True, tau=tau)
+        Wt, R = top.residuals(n, mu)
+        value = (R / (Wt + 1.0)).sum()
+        value.backward()
+        out.append((len(top.faces), float(value.detach()), x.grad))
+    (m_all, v_all, g_all), (m_cut, v_cut, g_cut) = out
+    assert m_all == len(faces) and m_cut < 0.8 * m_all
+    assert v_cut == pytest.approx(v_all, rel=1e-5)
+    assert torch.allclose(g_cut, g_all, rtol=1e-4, atol=1e-4 * float(g_all.abs().max()))

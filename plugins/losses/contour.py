@@ -63,8 +63,9 @@ class Contour(ContourLoss):
         W, S1, S2 = cr.plane_moments()  # float64
         tri = top = None
         if use_triples and cfg.triples == "top":
+            # with the active set, faces whose point is far outside them (weight < sigmoid(-tau)) drop out
             top = TopTriples(f, faces, corners, K.top_triples(f, faces, c), beta_t, cfg.inside_sharpness,
-                             cfg.symmetric_triples)
+                             cfg.symmetric_triples, tau=cfg.active_tau if self.active is not None else None)
             W, S1, S2 = (a + b for a, b in zip((W, S1, S2), top.moments(len(pairs))))
         elif use_triples:
             wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)

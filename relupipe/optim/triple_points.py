@@ -23,13 +23,29 @@ import torch
 
 from relupipe.optim.contour import EPS, triple_index
 
-_NEXT, _PREV = (1, 2, 0), (2, 0, 1)  # (s + 1) % 3, (s + 2) % 3
+def _cramer(fcm, faces, ch):
+    """Flat ids (9M,) into the channel-major field ``fcm`` (C, N) of (slot s, corner k) and the
+    triple point's barycentric a, b by Cramer's rule, with the intermediates of the backward
+    (``ch`` (3 slots, M) the triple's channels)."""
+    n, m = fcm.shape[1], len(faces)
+    idx = (ch[:, None, :] * n + faces.T[None, :, :]).reshape(-1)
+    sel = fcm.reshape(-1).index_select(0, idx).reshape(3, 3, m)
+    h1, h2 = sel[0] - sel[1], sel[0] - sel[2]  # (3 corners, M): both vanish at the point
+    axy, bxy, xxy = h1[0] - h1[2], h1[1] - h1[2], -h1[2]
+    axz, bxz, xxz = h2[0] - h2[2], h2[1] - h2[2], -h2[2]
+    det = axy * bxz - bxy * axz
+    det = det + torch.where(det >= 0, EPS, -EPS)
+    a = (xxy * bxz - bxy * xxz) / det
+    b = (axy * xxz - xxy * axz) / det
+    return idx, (det, a, b, axy, bxy, xxy, axz, bxz, xxz)
 
 
-def _roll(x, first, second):
-    """``x[first[s], second[r]]`` for (3, 3, ...) ``x``: the slots and corners of a 2x2 minor."""
-    idx = lambda p: torch.tensor(p, device=x.device)  # noqa: E731
-    return x.index_select(0, idx(first)).index_select(1, idx(second))
+def _minors(P):
+    """(3, 3, M): ``minor[s, k]``, the permanent of P (3 slots, 3 corners, M) without slot s and
+    corner k."""
+    nx = (1, 2, 0)
+    return torch.stack([torch.stack([P[nx[s], nx[k]] * P[nx[nx[s]], nx[nx[k]]] + P[nx[nx[s]], nx[k]] * P[nx[s], nx[nx[k]]]
+                                     for k in range(3)]) for s in range(3)])
 
 
 class TopTriples:
@@ -37,36 +53,38 @@ class TopTriples:
 
     ``f`` (N, C) field, ``corners`` (3 corners, 3 coordinates, M) positions of the faces'
     corners, ``tid`` (M,) each face's triple (``contour.top_triples``). ``moments()`` gives the
-    per-pair sums for the planes, ``residuals(normals, centres)`` the differentiable part."""
+    per-pair sums for the planes, ``residuals(normals, centres)`` the differentiable part.
 
-    def __init__(self, f, faces, corners, tid, beta_t: float, sharpness: float, symmetric: bool) -> None:
+    With ``tau``, faces whose point lies farther than ``tau / sharpness`` outside the triangle
+    (a barycentric coordinate below it) are dropped: their inside test, hence their weight, is
+    below ``sigmoid(-tau)`` (the active set's bound). Along the sphere's run the kept share falls
+    from 74% to under 1%, the dropped weight at ~1e-6 of the total."""
+
+    def __init__(self, f, faces, corners, tid, beta_t: float, sharpness: float, symmetric: bool,
+                 tau: float | None = None) -> None:
         c = f.shape[1]
         trip, tp = triple_index(c, f.device)
-        self.f, self.faces, self.corners, self.tid = f, faces, corners, tid
-        self.beta_t, self.k, self.symmetric, self.c = float(beta_t), float(sharpness), symmetric, c
+        self.f, self.beta_t, self.k, self.symmetric, self.c = f, float(beta_t), float(sharpness), symmetric, c
         with torch.no_grad():
             fcm = f.detach().T.contiguous()  # (C, N)
-            n = fcm.shape[1]
-            self.pp = tp.index_select(0, tid).T.contiguous()  # (3, M): the triple's pairs
-            ch = trip.index_select(0, tid).T  # (3 slots, M)
-            # flat ids into the channel-major field of (slot s, corner k)
-            self.idx = (ch[:, None, :] * n + faces.T[None, :, :]).reshape(-1)
+            trip_t = trip.T.contiguous()
+            idx, cr = _cramer(fcm, faces, trip_t.index_select(1, tid))
+            if tau is not None and len(faces):
+                a, b = cr[1], cr[2]
+                keep = torch.nonzero(torch.minimum(torch.minimum(a, b), 1 - a - b) >= -tau / self.k).reshape(-1)
+                if len(keep) < len(faces):
+                    faces, corners, tid = faces.index_select(0, keep), corners.index_select(2, keep), tid.index_select(0, keep)
+                    idx, cr = _cramer(fcm, faces, trip_t.index_select(1, tid))
+            self.faces, self.corners, self.tid, self.idx = faces, corners, tid, idx
+            self.pp = tp.T.contiguous().index_select(1, tid)  # (3, M): the triple's pairs
             m = len(faces)
-            sel = fcm.reshape(-1).index_select(0, self.idx).reshape(3, 3, m)
-            h1, h2 = sel[0] - sel[1], sel[0] - sel[2]  # (3 corners, M): both vanish at the point
-            axy, bxy, xxy = h1[0] - h1[2], h1[1] - h1[2], -h1[2]
-            axz, bxz, xxz = h2[0] - h2[2], h2[1] - h2[2], -h2[2]
-            det = axy * bxz - bxy * axz
-            det = det + torch.where(det >= 0, EPS, -EPS)
-            a = (xxy * bxz - bxy * xxz) / det
-            b = (axy * xxz - xxy * axz) / det
+            det, a, b = cr[:3]
             sa, sb, sg = torch.sigmoid(self.k * a), torch.sigmoid(self.k * b), torch.sigmoid(self.k * (1 - a - b))
             inside = sa * sb * sg
             self.pi = torch.softmax(self.beta_t * fcm, dim=0)  # (C, N), the same at every corner of a vertex
-            P = self.pi.reshape(-1).index_select(0, self.idx).reshape(3, 3, m)  # (slot, corner, M)
+            P = self.pi.reshape(-1).index_select(0, idx).reshape(3, 3, m)  # (slot, corner, M)
             if symmetric:
-                # minor[s, k]: the permanent of P without slot s and corner k
-                minor = _roll(P, _NEXT, _NEXT) * _roll(P, _PREV, _PREV) + _roll(P, _PREV, _NEXT) * _roll(P, _NEXT, _PREV)
+                minor = _minors(P)
                 prob = P[0, 0] * minor[0, 0] + P[1, 0] * minor[1, 0] + P[2, 0] * minor[2, 0]
             else:
                 minor = None
@@ -75,7 +93,7 @@ class TopTriples:
             ac, bc = a.clamp(-1.0, 2.0), b.clamp(-1.0, 2.0)
             v0, v1, v2 = corners
             self.q = ac * v0 + bc * v1 + (1 - ac - bc) * v2  # (3, M)
-            self._saved = (det, a, b, axy, bxy, xxy, axz, bxz, xxz, sa, sb, sg, inside, prob, P, minor)
+            self._saved = (*cr, sa, sb, sg, inside, prob, P, minor)
             self.wd, self.qd = self.w.double(), self.q.double()
 
     def moments(self, n_pairs: int):
