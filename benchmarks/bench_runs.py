@@ -21,7 +21,8 @@ Each sample is a fresh subprocess (imports included in ``wall s``):
 
 For the relupipe runs ``loop s`` is the optimize stage's own ``seconds`` (its iterations,
 convergence checks included; for polycube the sum over best_of's candidates' optimize stages),
-``ms/it`` its ``ms_per_iteration`` (for polycube the kept candidate's, when it optimized), ``run s`` the
+``ms/it`` its ``ms_per_iteration`` (for polycube the kept candidate's, when it optimized), ``cpu ms/it`` its
+``cpu_ms_per_iteration`` (the process's CPU time: fairer on a shared machine), ``run s`` the
 pipeline's ``timing_s.total``. The table gives medians of ``--runs`` samples, the cases
 interleaved (naive, then each case, repeated) so that a changing load shifts them alike, and
 ratios against the baseline's median (``naive_edges`` when it runs, else ``naive``): ``loop / naive100`` (the whole optimization against the
@@ -85,7 +86,7 @@ def naive_loop(iterations: int, threads: int | None, triples: bool = True) -> di
                                                 div_factor=oc.div_factor, final_div_factor=oc.final_div_factor)
     with torch.no_grad():
         field[pin_idx] = pin_val
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(iterations):
         ctx.beta = oc.beta_start + (oc.beta_end - oc.beta_start) * k / max(iterations - 1, 1)
         opt.zero_grad(set_to_none=True)
@@ -97,8 +98,9 @@ def naive_loop(iterations: int, threads: int | None, triples: bool = True) -> di
         sched.step()
         with torch.no_grad():
             field[pin_idx] = pin_val
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"loop_s": seconds, "iterations": iterations, "ms_it": 1000 * seconds / iterations,
+            "cpu_ms_it": 1000 * cpu / iterations,
             "faces": mesh.n_faces, "vertices": mesh.n_vertices}
 
 
@@ -117,11 +119,12 @@ def relupipe_run(args: list[str], threads: int | None) -> dict:
     secs = opt["seconds"] if opt else 0.0
     iters = opt["iterations"] if opt else 0
     ms_it = opt["ms_per_iteration"] if opt else float("nan")
+    cpu_ms_it = opt.get("cpu_ms_per_iteration", float("nan")) if opt else float("nan")
     cands = [c for v in m.values() if isinstance(v, dict) for c in v.get("candidates", []) if isinstance(c, dict)]
     if cands:  # best_of: every candidate's optimize stage (the winner's own metrics may have none)
         secs = sum(c.get("timing_s", {}).get("optimize", 0.0) for c in cands)
     out = {"wall_s": wall, "run_s": m["timing_s"]["total"], "loop_s": secs, "iterations": iters,
-           "ms_it": ms_it, "timing_s": m["timing_s"]}
+           "ms_it": ms_it, "cpu_ms_it": cpu_ms_it, "timing_s": m["timing_s"]}
     ev = (opt or {}).get("evaluation")
     if ev:
         out["max_area_deviation"] = ev["max_area_deviation"]
@@ -206,24 +209,28 @@ def main() -> None:
             samples[c].append(r)
             extra = f" stop={r.get('stop_reason')} dev={r.get('max_area_deviation')}" if "stop_reason" in r else ""
             print(f"  run {k + 1} {c:34s} wall {r['wall_s']:7.1f} s  loop {r['loop_s']:7.2f} s  "
-                  f"{r['iterations']:5d} it  {r['ms_it']:8.1f} ms/it  load {load:.1f}{extra}", file=sys.stderr)
+                  f"{r['iterations']:5d} it  {r['ms_it']:8.1f} ms/it  cpu {r['cpu_ms_it']:8.1f} ms/it  load {load:.1f}{extra}",
+                  file=sys.stderr)
     med = lambda c, key: statistics.median(s[key] for s in samples[c]) if samples[c] else float("nan")  # noqa: E731
-    naive_loop_s, naive_it = med(base, "loop_s"), med(base, "ms_it")
+    naive_loop_s, naive_it, naive_cpu = med(base, "loop_s"), med(base, "ms_it"), med(base, "cpu_ms_it")
     print(f"\nratios against {base}")
     print(f"{'case':34s} {'n':>2s} {'wall s':>8s} {'run s':>8s} {'loop s':>8s} {'iters':>6s} {'ms/it':>8s} "
-          f"{'loop/base100':>13s} {'it/base':>8s}")
+          f"{'loop/base100':>13s} {'it/base':>8s} {'cpu ms/it':>9s} {'cpu it/base':>11s}")
     rows = []
     for c in cases:
         if not samples[c]:
             print(f"{c:34s}  failed")
             continue
-        row = {"case": c, "n": len(samples[c]), **{k: med(c, k) for k in ("wall_s", "run_s", "loop_s", "iterations", "ms_it")},
+        row = {"case": c, "n": len(samples[c]),
+               **{k: med(c, k) for k in ("wall_s", "run_s", "loop_s", "iterations", "ms_it", "cpu_ms_it")},
                "load": [s["load"] for s in samples[c]], "samples": samples[c]}
         row["loop_ratio"] = row["loop_s"] / naive_loop_s
         row["it_ratio"] = row["ms_it"] / naive_it  # nan where a polycube winner did not optimize
+        row["cpu_it_ratio"] = row["cpu_ms_it"] / naive_cpu
         rows.append(row)
         print(f"{c:34s} {row['n']:>2d} {row['wall_s']:8.1f} {row['run_s']:8.2f} {row['loop_s']:8.2f} "
-              f"{row['iterations']:6.0f} {row['ms_it']:8.1f} {row['loop_ratio']:13.2f} {row['it_ratio']:8.2f}")
+              f"{row['iterations']:6.0f} {row['ms_it']:8.1f} {row['loop_ratio']:13.2f} {row['it_ratio']:8.2f} "
+              f"{row['cpu_ms_it']:9.1f} {row['cpu_it_ratio']:11.2f}")
     for c in cases:
         if c.startswith("polycube:") and samples[c]:
             keys = samples[c][0]["timing_s"].keys()

@@ -61,6 +61,7 @@ def test_outputs_pins_exact_and_metrics(tmp_path):
     assert np.array_equal(field[pins], expected)  # exactly, after every step
     m = metrics["optimize"]
     assert m["iterations"] == 15 and m["stop_reason"] == "iterations" and not m["stopped_early"]
+    assert 0 < m["cpu_seconds"] and m["cpu_ms_per_iteration"] == pytest.approx(1000 * m["cpu_seconds"] / 15, rel=1e-3)
     assert set(m["final_losses"]) == {"contour", "area_balance", "smoothness"}
     assert all(np.isfinite(v) for v in m["final_losses"].values())
     ev = m["evaluation"]

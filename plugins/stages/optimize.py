@@ -157,6 +157,9 @@ class Optimize(Stage):
             "iterations": r.steps,
             "seconds": round(r.seconds, 4),
             "ms_per_iteration": round(1000 * r.seconds / max(r.steps, 1), 3),
+            # CPU time: on a shared machine a fairer figure than wall time (it includes spinning threads)
+            "cpu_seconds": round(r.cpu_seconds, 4),
+            "cpu_ms_per_iteration": round(1000 * r.cpu_seconds / max(r.steps, 1), 3),
             "init_seconds": round(init_seconds, 4),
             "initializer": cfg.initializer,
             "held_vertices": r.held_vertices,

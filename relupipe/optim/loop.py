@@ -29,6 +29,7 @@ class OptimizeResult:
     stop_reason: str
     converged_at: int | None
     seconds: float
+    cpu_seconds: float  # the process's CPU time over the steps (all threads)
     header: list[str]
     rows: list[list[float]]
     names: list[str]
@@ -94,7 +95,7 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
             stop_reason, converged_at = "converged", 0
 
     bar = _progress_bar(cfg, total_steps)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     step = 0
     with torch.no_grad():
         field[pin_idx] = pin_val
@@ -164,7 +165,7 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
                 if since_best >= cfg.patience and step >= cfg.min_iterations:
                     stop_reason = "patience"
                     break
-    seconds = time.perf_counter() - t0
+    seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
     if bar is not None:
         bar.close()
 
@@ -173,7 +174,8 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
     result[pins.vertices] = pins.values
     reports = {name: loss.report() for name, loss in zip(names, losses) if hasattr(loss, "report")}
     return OptimizeResult(field=result, steps=step, total_steps=total_steps, stop_reason=stop_reason,
-                          converged_at=converged_at, seconds=seconds, header=header, rows=rows, names=names,
+                          converged_at=converged_at, seconds=seconds, cpu_seconds=cpu_seconds, header=header,
+                          rows=rows, names=names,
                           last_total=last_total, last_raw=last_raw, final_beta=ctx.beta,
                           held_vertices=int(len(held) - len(pins.vertices)), mixed_precision=use_amp,
                           loss_reports=reports)
