@@ -15,6 +15,7 @@ import numpy as np
 from relupipe.errors import StageError
 from relupipe.field.evaluate import face_labels
 from relupipe.mesh.graph import sharp_vertices
+from relupipe.optim.adam import Adam
 from relupipe.optim.schedule import beta_at, lr_factor
 
 
@@ -28,6 +29,7 @@ class OptimizeResult:
     stop_reason: str
     converged_at: int | None
     seconds: float
+    cpu_seconds: float  # the process's CPU time over the steps (all threads)
     header: list[str]
     rows: list[list[float]]
     names: list[str]
@@ -71,10 +73,9 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
     for loss in losses:
         loss.setup(ctx)
     params = [field] + [p for loss in losses for p in loss.parameters()]
-    opt_cls = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
-    opt = opt_cls(params, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay)
+    opt = Adam(params, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay,
+               decoupled=cfg.optimizer == "adamw")
     total_steps = cfg.iterations
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda t: lr_factor(cfg, t, total_steps))
 
     use_amp = cfg.mixed_precision and device.type == "cuda"
     amp_dtype = torch.bfloat16 if cfg.amp_dtype == "bfloat16" else torch.float16
@@ -94,13 +95,14 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
             stop_reason, converged_at = "converged", 0
 
     bar = _progress_bar(cfg, total_steps)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     step = 0
     with torch.no_grad():
         field[pin_idx] = pin_val
     while converged_at is None and step < total_steps:
         progress = step / (total_steps - 1) if total_steps > 1 else 1.0
         ctx.beta, ctx.progress, ctx.step = beta_at(cfg, progress), progress, step
+        opt.param_groups[0]["lr"] = cfg.lr * lr_factor(cfg, step, total_steps)
         opt.zero_grad(set_to_none=True)
         with torch.autocast(device_type=device.type, dtype=amp_dtype, enabled=use_amp):
             terms = []
@@ -135,7 +137,6 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
             scaler.update()
         else:
             opt.step()
-        sched.step()
         with torch.no_grad():
             field[pin_idx] = pin_val
         step += 1
@@ -164,7 +165,7 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
                 if since_best >= cfg.patience and step >= cfg.min_iterations:
                     stop_reason = "patience"
                     break
-    seconds = time.perf_counter() - t0
+    seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
     if bar is not None:
         bar.close()
 
@@ -173,7 +174,8 @@ def optimize_field(mesh, pins, f0: np.ndarray, cfg, *, device, dtype, seed: int 
     result[pins.vertices] = pins.values
     reports = {name: loss.report() for name, loss in zip(names, losses) if hasattr(loss, "report")}
     return OptimizeResult(field=result, steps=step, total_steps=total_steps, stop_reason=stop_reason,
-                          converged_at=converged_at, seconds=seconds, header=header, rows=rows, names=names,
+                          converged_at=converged_at, seconds=seconds, cpu_seconds=cpu_seconds, header=header,
+                          rows=rows, names=names,
                           last_total=last_total, last_raw=last_raw, final_beta=ctx.beta,
                           held_vertices=int(len(held) - len(pins.vertices)), mixed_precision=use_amp,
                           loss_reports=reports)
