@@ -316,3 +316,95 @@ def test_untangle_hexes_slides_boundary_vertices_in_their_tangent_plane():
     assert scaled_jacobian(U, H).min() > 0
     assert np.allclose(U[free, 2], 1.0)  # still in the top plane
     assert np.array_equal(U[~free], V[~free])
+
+
+def _grid(n):
+    """(positions, hexes) of an n x n x n block of unit cells, VTK corner order."""
+    m = n + 1
+    g = np.stack(np.meshgrid(*[np.arange(m)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(float)
+    idx = lambda i, j, k: (i * m + j) * m + k  # noqa: E731
+    H = np.array([[idx(i, j, k), idx(i + 1, j, k), idx(i + 1, j + 1, k), idx(i, j + 1, k),
+                   idx(i, j, k + 1), idx(i + 1, j, k + 1), idx(i + 1, j + 1, k + 1), idx(i, j + 1, k + 1)]
+                  for i in range(n) for j in range(n) for k in range(n)])
+    return g, H
+
+
+def test_padding_puts_a_layer_of_hexes_between_the_grid_and_the_boundary():
+    from relupipe.volume.hexmesh import hex_boundary_quads, pad_grid
+
+    g, H = _grid(2)
+    ref, Hp = pad_grid(g, H)
+    assert len(Hp) == 8 + 24 and len(ref) == 27 + 26  # one hex per boundary quad, one copy per boundary vertex
+    assert scaled_jacobian(ref, Hp).min() > 0.5
+    boundary = np.zeros(len(ref), bool)
+    boundary[hex_boundary_quads(Hp).ravel()] = True
+    assert np.array_equal(np.flatnonzero(boundary), np.arange(27, 53))  # the copies are the boundary
+    assert (~boundary[Hp]).any(axis=1).all()  # every hex has a vertex off the boundary
+    assert np.allclose(ref[27:], g[np.unique(hex_boundary_quads(H))])  # at the grid's old boundary
+
+
+def test_padding_opens_a_corner_the_surface_folds():
+    """One hex whose corner sits at a dent of the surface: all its vertices are on the boundary
+    (and features), so nothing can move and the corner stays inverted; padded, the old vertices
+    are interior and the untangling opens every corner, the boundary still on the surface."""
+    import trimesh
+
+    from relupipe.volume.hexmesh import SurfaceProjector, pad_grid, project_and_untangle
+
+    g, H = _grid(1)
+    dent = np.array([0.3, 0.3, 0.3])
+    box = trimesh.creation.box(extents=(1, 1, 1))
+    box.apply_translation((0.5, 0.5, 0.5))
+    SV = np.asarray(box.vertices).copy()
+    SV[np.all(np.isclose(SV, 1.0), axis=1)] = dent  # the corner (1, 1, 1) pushed in
+    proj = SurfaceProjector(SV, np.asarray(box.faces))
+    V = g.copy()
+    V[6] = dent
+    U, boundary, _, _ = project_and_untangle(V, H, g, proj)
+    assert boundary.all() and scaled_jacobian(U, H).min() < 0
+    ref, Hp = pad_grid(g, H)
+    Vp = ref.copy()
+    Vp[8 + 6] = dent  # the copy of corner 6 is on the surface at the dent
+    assert (scaled_jacobian(Vp, Hp) <= 0).any()
+    U, boundary, _, _ = project_and_untangle(Vp, Hp, ref, proj)
+    assert scaled_jacobian(U, Hp).min() > 0
+    assert proj.project(U[boundary])[1].max() < 1e-9
+
+
+def test_a_curved_chart_asks_for_cells_enough_to_resolve_its_bulge():
+    """A quarter cylinder (normals turning by 90 degrees around z) needs n cells across with
+    bulge / n^2 within the tolerance; along its axis, and for a flat chart, one."""
+    from relupipe.volume.hexmesh import chart_min_cells
+
+    R, L, k = 2.0, 6.0, 64
+    phi = np.linspace(-np.pi / 4, np.pi / 4, k + 1)
+    zz = np.array([0.0, L])
+    P = np.array([[R * np.cos(p), R * np.sin(p), z] for p in phi for z in zz])
+    X = np.array([[R, R * p, z] for p in phi for z in zz])  # unrolled onto the plane x = R
+    i = np.arange(k)
+    F = np.concatenate([np.stack([2 * i, 2 * i + 2, 2 * i + 3], 1), np.stack([2 * i, 2 * i + 3, 2 * i + 1], 1)])
+    labels = np.zeros(len(F), np.int64)  # +x
+    charts = np.zeros(len(F), np.int64)
+    diag = np.linalg.norm(P.max(0) - P.min(0))
+    bulge = R * (np.pi / 2) * (np.pi / 2) * 0.9 / 8  # arc length x turning (5th-95th percentile) / 8
+    for tol in (1e-3, 1e-2):
+        need = chart_min_cells(P, X, F, labels, charts, tol)
+        assert need[0, 0] == 1 and need[0, 2] == 1
+        assert need[0, 1] == pytest.approx(np.sqrt(bulge / (tol * diag)), abs=1.0)
+    flat = chart_min_cells(X, X, F, labels, charts, 1e-3)
+    assert (flat == 1).all()
+
+
+def test_min_cells_keep_a_chart_that_many_cells_across():
+    from relupipe.volume.hexmesh import chart_planes, quantize_planes
+
+    mesh = _box((1.0, 1.0, 1.0))
+    labels, charts = _axis_aligned(mesh)
+    axis, z, area, nbrs = chart_planes(mesh.vertices, mesh.faces, labels, charts)
+    q, _ = quantize_planes(axis, z, area, nbrs, 0.5)
+    spread = lambda q, d: np.ptp(q[axis == d])  # noqa: E731
+    assert [spread(q, d) for d in range(3)] == [2, 2, 2]
+    need = np.ones((len(z), 3), np.int64)
+    need[np.flatnonzero(axis == 0), 1] = 5  # the x charts want 5 cells along y
+    q, _ = quantize_planes(axis, z, area, nbrs, 0.5, min_cells=need)
+    assert [spread(q, d) for d in range(3)] == [2, 5, 2]

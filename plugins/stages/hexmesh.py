@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 from pydantic import Field
 
@@ -25,6 +27,11 @@ class HexMesh(Stage):
     class Config(StageConfig):
         size: float = Field(0.04, gt=0, description="Cell size as a fraction of the polycube's bbox diagonal (when cells is 0).")
         cells: int = Field(0, ge=0, description="Target number of hexes (0: use size).")
+        distance_max: float = Field(0.01, gt=0, description="Target: largest distance between the hex boundary and the surface, over the diagonal.")
+        distance_mean: float = Field(0.002, gt=0, description="Target: mean distance between the hex boundary and the surface, over the diagonal.")
+        volume_error: float = Field(0.03, gt=0, description="Target: relative error of the hex mesh's volume.")
+        chord_tolerances: list[float] = Field([0.002, 0.001, 0.0005, 0.00025], description="While a target is missed, the extraction is redone with curved charts getting cells enough that their bulge over one cell is at most each of these fractions of the diagonal in turn ([]: never).")
+        padding: Literal["auto", "always", "never"] = Field("auto", description="A layer of hexes between the grid and the surface, so no hex has all its corners on the boundary: 'auto' adds it when the grid alone keeps inverted hexes (and keeps it if it has fewer).")
         smooth_iterations: int = Field(20, ge=0, description="Laplacian smoothing iterations with rollback.")
         keep_above: float = Field(0.5, le=1.0, description="A smoothing move may not lower a hex's scaled Jacobian below both its previous value and this.")
         filename: OutputName() = Field("hex", description="Stem of hex.mesh and hex.vtk ('' to skip the files).")
@@ -34,7 +41,7 @@ class HexMesh(Stage):
 
     def run(self, state) -> None:
         from relupipe.errors import StageError
-        from relupipe.volume.hexmesh import hex_mesh, hex_metrics
+        from relupipe.volume.hexmesh import hex_mesh_to_tolerance
         from relupipe.volume.io import write_cells
 
         cfg = self.config
@@ -47,10 +54,11 @@ class HexMesh(Stage):
         labels = np.asarray(poly.face_attributes["label"], np.int64)
         charts = np.asarray(poly.face_attributes["chart"], np.int64)
 
-        V, H, info = hex_mesh(P, T, X, nb, poly.faces, labels, charts, surface.vertices, surface.faces,
-                              size=cfg.size, cells=cfg.cells, smooth_iterations=cfg.smooth_iterations,
-                              keep_above=cfg.keep_above)
-        metrics = hex_metrics(V, H, surface.vertices, surface.faces, abs(surface.signed_volume))
+        V, H, info, metrics = hex_mesh_to_tolerance(
+            P, T, X, nb, poly.faces, labels, charts, surface.vertices, surface.faces,
+            distance_max=cfg.distance_max, distance_mean=cfg.distance_mean, volume=cfg.volume_error,
+            chord_tolerances=tuple(cfg.chord_tolerances), size=cfg.size, cells=cfg.cells, padding=cfg.padding,
+            smooth_iterations=cfg.smooth_iterations, keep_above=cfg.keep_above)
         vm = state.metrics.get("volume_map", {})
         folded = int(vm.get("polycube_folded_faces", 0))
         metrics.update(info, polycube_folded_faces=folded, tets_inverted=int(vm.get("inverted", 0)))

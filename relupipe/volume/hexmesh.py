@@ -24,7 +24,15 @@ Steps (``hex_mesh``):
    vertices sliding in their tangent plane, feature ones kept); then vertices are smoothed
    (Laplacian; boundary ones tangentially and reprojected, feature ones, on two or three
    planes, kept), a move being undone on every hex whose scaled Jacobian it lowers below its
-   previous value and below ``keep_above``, so no hex gets inverted.
+   previous value and below ``keep_above``, so no hex gets inverted;
+6. padding (``pad_grid``): where the grid alone keeps inverted hexes (corners whose four
+   vertices are all on the boundary, which the surface can fold), a layer of hexes between
+   the grid and the surface gives every corner an inner vertex, and steps 4-5 run again;
+7. fidelity (``hex_mesh_to_tolerance``): while the hex boundary misses the surface by more
+   than the targets (distance, volume), the extraction is redone with curved charts keeping
+   more cells across them (``chart_min_cells``: a chart's bulge over one cell within a
+   tolerance of the diagonal, each tolerance in turn), so a thin curved wall (a tube) gets
+   cells around it without a smaller cell everywhere.
 
 Hex corner order is VTK's (and Medit's): bottom 0-1-2-3 counter-clockwise seen from the
 top, top 4-5-6-7 above them; a positive hex has positive corner Jacobians.
@@ -236,9 +244,72 @@ def chart_planes(V: np.ndarray, F: np.ndarray, labels: np.ndarray, charts: np.nd
     return axis, z, A, nbrs
 
 
+def chart_min_cells(P: np.ndarray, X: np.ndarray, F: np.ndarray, labels: np.ndarray, charts: np.ndarray,
+                    tolerance: float, max_cells: int = 16) -> np.ndarray:
+    """(charts, 3) cells each chart needs across it along each axis so that its curvature is
+    resolved: a chart whose normals turn by ``theta`` along axis ``e`` over a length ``L`` bulges
+    by ``S = L theta / 8`` from its chord (a circular arc), and ``n`` cells leave ``S / n^2``;
+    ``n`` is the least with ``S / n^2 <= tolerance`` x the diagonal (1 along the chart's own
+    axis and for flat charts, at most ``max_cells``).
+
+    ``P``: the surface's vertices, ``X``: their polycube positions (faces ``F``). ``theta`` is
+    the range (5th to 95th area percentile) of the normals' angle in the plane of the chart's
+    axis and ``e``; ``L`` the chart's polycube extent along ``e`` times the chart's scale (the
+    square root of its area over its polycube area)."""
+    n = int(charts.max()) + 1
+    nrm = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+    area = 0.5 * np.linalg.norm(nrm, axis=1)
+    nrm = nrm / np.maximum(2 * area, 1e-300)[:, None]
+    area_pc = 0.5 * np.linalg.norm(np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]), axis=1)
+    scale = np.sqrt(np.bincount(charts, weights=area, minlength=n)
+                    / np.maximum(np.bincount(charts, weights=area_pc, minlength=n), 1e-300))
+    d = labels // 2
+    sign = np.where(labels % 2 == 0, 1.0, -1.0)
+    along = sign * nrm[np.arange(len(F)), d]
+    w = np.maximum(area, 1e-300)
+    diag = float(np.linalg.norm(P.max(0) - P.min(0))) or 1.0
+    need = np.ones((n, 3), np.int64)
+    for e in range(3):
+        m = d != e
+        if not m.any():
+            continue
+        ang = np.arctan2(nrm[m, e], along[m])
+        c, wm = charts[m], w[m]
+        o = np.lexsort((ang, c))
+        c, ang, wm = c[o], ang[o], wm[o]
+        cum = np.cumsum(wm)
+        start = np.searchsorted(c, np.arange(n))
+        end = np.searchsorted(c, np.arange(n), side="right")
+        has = end > start
+        base = np.where(start > 0, cum[np.maximum(start - 1, 0)], 0.0)
+        tot = np.where(has, cum[np.maximum(end - 1, 0)] - base, 0.0)
+        # per chart: the angles at 5% and 95% of its area
+        lo_i = np.searchsorted(cum, base + 0.05 * tot)
+        hi_i = np.searchsorted(cum, base + 0.95 * tot)
+        lo_i = np.clip(lo_i, start, np.maximum(end - 1, start))
+        hi_i = np.clip(hi_i, start, np.maximum(end - 1, start))
+        theta = np.where(has, np.clip(ang[np.minimum(hi_i, len(ang) - 1)] - ang[np.minimum(lo_i, len(ang) - 1)], 0, np.pi), 0.0)
+        # polycube extent of each chart along e
+        xe = X[F[m], e]
+        cf = charts[m]
+        ext = np.zeros(n)
+        lo = np.full(n, np.inf)
+        hi = np.full(n, -np.inf)
+        np.minimum.at(lo, cf, xe.min(axis=1))
+        np.maximum.at(hi, cf, xe.max(axis=1))
+        ext[has] = (hi - lo)[has]
+        bulge = ext * scale * theta / 8.0
+        k = np.ceil(np.sqrt(bulge / (tolerance * diag)) - 1e-9)
+        need[:, e] = np.clip(np.where(has, k, 1), 1, max_cells).astype(np.int64)
+    return need
+
+
 def quantize_planes(axis: np.ndarray, z: np.ndarray, area: np.ndarray, nbrs: list[set[int]], h: float,
-                    *, tol: float = 1e-6, time_limit: float = 20.0) -> tuple[np.ndarray, dict]:
-    """Integer heights ``q`` (in cells of size ``h``) of the chart planes (module docstring)."""
+                    *, min_cells: np.ndarray | None = None, tol: float = 1e-6,
+                    time_limit: float = 20.0) -> tuple[np.ndarray, dict]:
+    """Integer heights ``q`` (in cells of size ``h``) of the chart planes (module docstring);
+    ``min_cells`` (charts, 3): cells each chart keeps between its outermost neighbours along
+    each other axis (default 1)."""
     from scipy.optimize import Bounds, LinearConstraint, milp
     from scipy.sparse import coo_matrix
 
@@ -263,17 +334,21 @@ def quantize_planes(axis: np.ndarray, z: np.ndarray, area: np.ndarray, nbrs: lis
             else:
                 add(a, b, 0.0, r)
                 r += 1
-    extent = set()
+    extent = {}  # (a, b) -> cells at least between the planes a < b
     for c in range(n):
         for d in range(3):
             if d == axis[c]:
                 continue
             around = sorted((z[o], o) for o in nbrs[c] if axis[o] == d)
             for (za, a), (zb, b) in zip(around[:-1], around[1:]):
-                if zb - za > scale and (a, b) not in extent:
-                    extent.add((a, b))
-                    add(a, b, 1.0, r)
-                    r += 1
+                if zb - za > scale:
+                    extent[a, b] = max(extent.get((a, b), 1), 1)
+            if min_cells is not None and len(around) > 1 and around[-1][0] - around[0][0] > scale:
+                a, b = around[0][1], around[-1][1]
+                extent[a, b] = max(extent.get((a, b), 1), int(min_cells[c, d]))
+    for (a, b), k in extent.items():
+        add(a, b, float(k), r)
+        r += 1
     n_ineq = r
     up = [np.inf] * n_ineq
     for a, b in eq_pairs:
@@ -287,7 +362,7 @@ def quantize_planes(axis: np.ndarray, z: np.ndarray, area: np.ndarray, nbrs: lis
     Amat = coo_matrix((vals, (rows, cols)), shape=(r, 2 * n)).tocsr()
     c_obj = np.concatenate([np.zeros(n), area / max(area.sum(), 1e-300)])
     q0 = np.round(z / h)
-    span = n + 2
+    span = n + 2 + sum(extent.values())
     bounds = Bounds(np.concatenate([q0 - span, np.zeros(n)]), np.concatenate([q0 + span, np.full(n, np.inf)]))
     res = milp(c_obj, constraints=LinearConstraint(Amat, np.asarray(lo, float), np.asarray(up, float)),
                integrality=np.concatenate([np.ones(n), np.zeros(n)]), bounds=bounds,
@@ -454,12 +529,16 @@ def smooth_hexes(V, H, movable, boundary, projector, *, iterations=20, step=0.5,
 # ----------------------------------------------------------------------------------------------
 def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np.ndarray, labels: np.ndarray,
              charts: np.ndarray, surface_V: np.ndarray, surface_F: np.ndarray, *, size: float = 0.04,
-             cells: int = 0, smooth_iterations: int = 20, keep_above: float = 0.5, log=None) -> tuple[np.ndarray, np.ndarray, dict]:
+             cells: int = 0, chord_tolerance: float = 0.0, padding: str = "auto", smooth_iterations: int = 20,
+             keep_above: float = 0.5, log=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Hex mesh (vertices, hexes) of the tet mesh (P, T) with polycube positions X.
 
     ``F``, ``labels``, ``charts``: the cut surface (its vertices are X[:n_boundary]);
     ``surface_V``, ``surface_F``: the surface to project onto and measure against.
     ``cells`` > 0: aim at that many hexes; else the cell is ``size`` x the polycube diagonal.
+    ``chord_tolerance`` > 0: curved charts get cells enough across them (:func:`chart_min_cells`).
+    ``padding``: a layer of hexes between the grid and the surface (:func:`pad_grid`):
+    "always", "never", or "auto" (when the grid alone keeps inverted hexes, kept if it has fewer).
     """
     times = {}
     t0 = time.perf_counter()
@@ -470,7 +549,8 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     diag_pc = float(np.linalg.norm(Xb.max(0) - Xb.min(0)))
     h = (vol_pc / cells) ** (1.0 / 3.0) if cells > 0 else size * diag_pc
     axis, z, area, nbrs = chart_planes(Xb, F, labels, charts)
-    q, qinfo = quantize_planes(axis, z, area, nbrs, h)
+    need = chart_min_cells(P[:n_boundary], Xb, F, labels, charts, chord_tolerance) if chord_tolerance > 0 else None
+    q, qinfo = quantize_planes(axis, z, area, nbrs, h, min_cells=need)
     maps = axis_maps(axis, z, q, h)
     Xq = apply_axis_maps(Xb, maps)  # the quantized polycube's surface: only its extent is used
     times["quantize_s"] = time.perf_counter() - t0
@@ -495,20 +575,95 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     ulin, inv = np.unique(lin, return_inverse=True)
     H = inv.reshape(-1, 8).astype(np.int64)
     gp = np.stack([ulin // (nd[1] * nd[2]), (ulin // nd[2]) % nd[1], ulin % nd[2]], axis=1)
-    grid_pts = (gp + lo) * h
-    tet, bary, ok = locate(invert_axis_maps(grid_pts, maps), X, T)
-    V = np.einsum("nk,nkd->nd", bary, P[T[tet]])
     times["grid_s"] = time.perf_counter() - t1
-    # projection onto the input surface and smoothing
     t2 = time.perf_counter()
+    proj = SurfaceProjector(surface_V, surface_F)
+
+    def fit(ref, H):
+        """The grid (positions ``ref`` in cells, hexes ``H``) mapped back, its boundary projected,
+        inverted corners untangled."""
+        tet, bary, ok = locate(invert_axis_maps((ref + lo) * h, maps), X, T)
+        V = np.einsum("nk,nkd->nd", bary, P[T[tet]])
+        V, boundary, feature, untangled = project_and_untangle(V, H, ref, proj, log)
+        return V, H, boundary, feature, {"unlocated_vertices": int(np.sum(~ok)), "untangle": untangled}
+
+    ref = gp.astype(float)
+    V, H, boundary, feature, finfo = fit(ref, H)
+    inverted = int(np.sum(scaled_jacobian(V, H) <= 0))
+    if padding == "always" or (padding == "auto" and inverted):
+        # hexes with all their corners on the boundary cannot be opened on the surface: a layer
+        # of hexes between the grid and the surface gives every corner an inner vertex to move
+        ref_p, H_p = pad_grid(ref, H)
+        fitted = fit(ref_p, H_p)
+        inv_p = int(np.sum(scaled_jacobian(fitted[0], fitted[1]) <= 0))
+        finfo["padding"] = {"inverted_without": inverted, "inverted_with": inv_p}
+        if padding == "always" or inv_p < inverted:
+            V, H, boundary, feature, pinfo = fitted
+            finfo.update(pinfo, padded=True)
+    finfo.setdefault("padded", False)
+    sj0 = scaled_jacobian(V, H)
+    times["fit_s"] = time.perf_counter() - t2  # mapped back, projected, untangled
+    t2 = time.perf_counter()
+    V, sinfo = smooth_hexes(V, H, ~feature, boundary, proj, iterations=smooth_iterations, keep_above=keep_above)
+    times["smooth_s"] = time.perf_counter() - t2
+    sj = scaled_jacobian(V, H)
+    info = {"cell_size": float(h), "cell_size_rel": float(h / diag_pc) if diag_pc else float("nan"),
+            "grid": [int(x) for x in dims], "quantization": qinfo, **finfo,
+            "scaled_jacobian_min_before_smoothing": float(sj0.min()),
+            **sinfo, **{k: round(v, 3) for k, v in times.items()}}
+    return V, H, info
+
+
+
+def fidelity_misses(m: dict, distance_max: float, distance_mean: float, volume: float) -> float:
+    """How far the hex metrics ``m`` (:func:`hex_metrics`) are from the targets: the largest of
+    distance max / mean over their targets and the volume error over its target (<= 1: met)."""
+    return max(m["distance_max"] / distance_max, m["distance_mean"] / distance_mean,
+               abs(m["volume_ratio"] - 1.0) / volume)
+
+
+def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F, *,
+                          distance_max: float = 0.01, distance_mean: float = 0.002, volume: float = 0.03,
+                          chord_tolerances=(0.002, 0.001, 0.0005, 0.00025), log=None, **options):
+    """:func:`hex_mesh` and its :func:`hex_metrics`; while the hex boundary misses the surface
+    by more than the targets (fractions of the diagonal; volume: relative error), again with
+    curved charts resolved to each of ``chord_tolerances`` in turn (:func:`chart_min_cells`).
+    The first mesh with no more inverted hexes than the plain grid's that meets the targets is
+    kept, else the one nearest to them among those with the fewest inverted. Returns
+    (V, H, info, metrics); ``info['refinement']`` lists every try."""
+    vol_in = abs(float(np.einsum("ij,ij->i", surface_V[surface_F[:, 0]],
+                                 np.cross(surface_V[surface_F[:, 1]], surface_V[surface_F[:, 2]])).sum()) / 6.0)
+    best, tries = None, []
+    for tol in (0.0, *chord_tolerances):
+        V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
+                              chord_tolerance=tol, log=log, **options)
+        m = hex_metrics(V, H, surface_V, surface_F, vol_in)
+        miss = fidelity_misses(m, distance_max, distance_mean, volume)
+        tries.append({"chord_tolerance": tol, "hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3)})
+        key = (m["inverted"], max(miss, 1.0), m["hexes"])
+        if best is None or key < best[0]:
+            best = (key, V, H, info, m)
+        if miss <= 1.0 and m["inverted"] <= tries[0]["inverted"]:
+            break
+    _, V, H, info, m = best
+    info["refinement"] = tries
+    return V, H, info, m
+
+
+def project_and_untangle(V, H, ref, proj, log=None):
+    """Boundary vertices projected onto the surface; where a hex corner is then inverted, the
+    interior is untangled first, then the boundary too (feature vertices kept), boundary
+    vertices sliding in the tangent plane of the hex boundary (quad normals summed) and
+    projected back; each pass kept only when fewer hexes are inverted. Returns (V, boundary
+    mask, feature mask, info)."""
     Qb = hex_boundary_quads(H)
     boundary = np.zeros(len(V), bool)
     boundary[Qb.ravel()] = True
-    proj = SurfaceProjector(surface_V, surface_F)
+    V = V.copy()
     V[boundary] = proj.project(V[boundary])[0]
     # feature vertices: on two or three boundary planes of the grid (polycube edges, corners)
     # -> the normals of their boundary quads in grid space span more than one axis
-    qn_axis = _quad_axes(gp, Qb)
+    qn_axis = _quad_axes(ref, Qb)
     nax = np.zeros((len(V), 3), bool)
     for k in range(4):
         nax[Qb[:, k], qn_axis] = True
@@ -516,10 +671,6 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     sj0 = scaled_jacobian(V, H)
     untangled = {}
     if (sj0 <= 0).any():
-        # corners the map's distortion at the cell's scale, or the projection, folded: untangle
-        # the interior first, then the boundary too (feature vertices kept), boundary vertices
-        # sliding in the tangent plane of the hex boundary (quad normals summed) and projected
-        # back; each pass kept only when fewer hexes are inverted
         untangled = {"inverted_before": int(np.sum(sj0 <= 0))}
         Qn = np.cross(V[Qb[:, 2]] - V[Qb[:, 0]], V[Qb[:, 3]] - V[Qb[:, 1]])
         vn = np.zeros_like(V)
@@ -527,7 +678,9 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
             np.add.at(vn, Qb[:, c], Qn)
         vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
         for name, free, outer, nrm in (("interior", ~boundary, 40, None), ("boundary", ~feature, 15, vn)):
-            U, _ = untangle_hexes(V, H, gp.astype(float), free, max_outer=outer, normals=nrm, log=log)
+            if not free.any():
+                continue
+            U, _ = untangle_hexes(V, H, ref, free, max_outer=outer, normals=nrm, log=log)
             U[boundary] = proj.project(U[boundary])[0]
             sj_u = scaled_jacobian(U, H)
             untangled[f"inverted_after_{name}"] = int(np.sum(sj_u <= 0))
@@ -535,17 +688,33 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
                 V, sj0 = U, sj_u
             if not (sj0 <= 0).any():
                 break
-    times["untangle_s"] = time.perf_counter() - t2
-    t2 = time.perf_counter()
-    V, sinfo = smooth_hexes(V, H, ~feature, boundary, proj, iterations=smooth_iterations, keep_above=keep_above)
-    times["smooth_s"] = time.perf_counter() - t2
-    sj = scaled_jacobian(V, H)
-    info = {"cell_size": float(h), "cell_size_rel": float(h / diag_pc) if diag_pc else float("nan"),
-            "grid": [int(x) for x in dims], "quantization": qinfo,
-            "unlocated_vertices": int(np.sum(~ok)), "scaled_jacobian_min_before_smoothing": float(sj0.min()),
-            "untangle": untangled,
-            **sinfo, **{k: round(v, 3) for k, v in times.items()}}
-    return V, H, info
+    return V, boundary, feature, untangled
+
+
+def pad_grid(ref: np.ndarray, H: np.ndarray, depth: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """One layer of hexes between the grid's boundary and the surface (pillowing).
+
+    Every boundary vertex of the grid (positions ``ref``, in cells) gets a copy at its place,
+    which becomes the boundary; the vertex itself goes ``depth`` cells inward along each
+    boundary axis it lies on (the signed sum of its boundary quads' distinct outward axes),
+    and each boundary quad becomes a hex between the vertex and its copy. Returns
+    (positions, hexes): the old vertices first, the copies after them; old hexes first."""
+    Qb = hex_boundary_quads(H)
+    b = np.unique(Qb)
+    out = np.cross(ref[Qb[:, 1]] - ref[Qb[:, 0]], ref[Qb[:, 3]] - ref[Qb[:, 0]])  # outward (grid axes)
+    ax = np.argmax(np.abs(out), axis=1)
+    sgn = np.sign(out[np.arange(len(Qb)), ax]).astype(np.int64)
+    pos = np.zeros((len(ref), 3), bool)
+    neg = np.zeros((len(ref), 3), bool)
+    for k in range(4):
+        pos[Qb[sgn > 0, k], ax[sgn > 0]] = True
+        neg[Qb[sgn < 0, k], ax[sgn < 0]] = True
+    inner = ref - depth * (pos.astype(float) - neg)
+    copy = np.full(len(ref), -1, np.int64)
+    copy[b] = len(ref) + np.arange(len(b))
+    # the boundary quad (outward) is the bottom, counter-clockwise seen from its copy on top
+    Hp = np.concatenate([Qb, copy[Qb]], axis=1)
+    return np.concatenate([inner, ref[b]]), np.concatenate([H, Hp])
 
 
 def _quad_axes(gp: np.ndarray, Q: np.ndarray) -> np.ndarray:
