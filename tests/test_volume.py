@@ -408,3 +408,25 @@ def test_min_cells_keep_a_chart_that_many_cells_across():
     need[np.flatnonzero(axis == 0), 1] = 5  # the x charts want 5 cells along y
     q, _ = quantize_planes(axis, z, area, nbrs, 0.5, min_cells=need)
     assert [spread(q, d) for d in range(3)] == [2, 5, 2]
+
+
+def test_padding_where_the_grid_touches_itself_along_an_edge_still_untangles():
+    """Two cells sharing only an edge: the edge's vertices have no inward direction along x and
+    y, so some padded corners are flat in the reference; the untangling leaves them out
+    instead of failing on a singular reference."""
+    from relupipe.volume.hexmesh import pad_grid, untangle_hexes
+
+    g, H = _grid(2)
+    H = H[[0, 6]]  # cells (0, 0, 0) and (1, 1, 0)
+    used = np.unique(H)
+    remap = np.full(len(g), -1)
+    remap[used] = np.arange(len(used))
+    g, H = g[used], remap[H]
+    ref, Hp = pad_grid(g, H)
+    assert (scaled_jacobian(ref, Hp) <= 1e-12).any()  # flat corners at the shared edge
+    V = ref.copy()
+    V[0] += [0.6, 0.0, 0.0]  # an inner vertex pushed across its cell
+    free = np.zeros(len(V), bool)
+    free[: len(g)] = True
+    U, _ = untangle_hexes(V, Hp, ref, free)
+    assert np.isfinite(U).all() and np.array_equal(U[~free], V[~free])

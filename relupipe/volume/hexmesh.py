@@ -91,6 +91,10 @@ def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np
     from .volume_map import reference_gradients, untangle_local
 
     T = hex_corner_tets(H)
+    # corners flat in the reference (a padded vertex where the grid's boundary touches itself
+    # has no inward direction) have no shape to restore: left out
+    v_ref = tet_volumes(reference, T)
+    T = T[v_ref > 1e-9 * np.abs(v_ref).max()]
     vol = float(tet_volumes(V, T).sum())
     vol_ref = float(tet_volumes(reference, T).sum())
     scale = np.cbrt(vol / vol_ref) if vol > 0 and vol_ref > 0 else 1.0
@@ -529,14 +533,14 @@ def smooth_hexes(V, H, movable, boundary, projector, *, iterations=20, step=0.5,
 # ----------------------------------------------------------------------------------------------
 def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np.ndarray, labels: np.ndarray,
              charts: np.ndarray, surface_V: np.ndarray, surface_F: np.ndarray, *, size: float = 0.04,
-             cells: int = 0, chord_tolerance: float = 0.0, padding: str = "auto", smooth_iterations: int = 20,
+             cells: int = 0, min_cells: np.ndarray | None = None, padding: str = "auto", smooth_iterations: int = 20,
              keep_above: float = 0.5, log=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Hex mesh (vertices, hexes) of the tet mesh (P, T) with polycube positions X.
 
     ``F``, ``labels``, ``charts``: the cut surface (its vertices are X[:n_boundary]);
     ``surface_V``, ``surface_F``: the surface to project onto and measure against.
     ``cells`` > 0: aim at that many hexes; else the cell is ``size`` x the polycube diagonal.
-    ``chord_tolerance`` > 0: curved charts get cells enough across them (:func:`chart_min_cells`).
+    ``min_cells`` (charts, 3): cells each chart keeps across it along each axis (:func:`chart_min_cells`).
     ``padding``: a layer of hexes between the grid and the surface (:func:`pad_grid`):
     "always", "never", or "auto" (when the grid alone keeps inverted hexes, kept if it has fewer).
     """
@@ -549,8 +553,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     diag_pc = float(np.linalg.norm(Xb.max(0) - Xb.min(0)))
     h = (vol_pc / cells) ** (1.0 / 3.0) if cells > 0 else size * diag_pc
     axis, z, area, nbrs = chart_planes(Xb, F, labels, charts)
-    need = chart_min_cells(P[:n_boundary], Xb, F, labels, charts, chord_tolerance) if chord_tolerance > 0 else None
-    q, qinfo = quantize_planes(axis, z, area, nbrs, h, min_cells=need)
+    q, qinfo = quantize_planes(axis, z, area, nbrs, h, min_cells=min_cells)
     maps = axis_maps(axis, z, q, h)
     Xq = apply_axis_maps(Xb, maps)  # the quantized polycube's surface: only its extent is used
     times["quantize_s"] = time.perf_counter() - t0
@@ -633,10 +636,15 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
     (V, H, info, metrics); ``info['refinement']`` lists every try."""
     vol_in = abs(float(np.einsum("ij,ij->i", surface_V[surface_F[:, 0]],
                                  np.cross(surface_V[surface_F[:, 1]], surface_V[surface_F[:, 2]])).sum()) / 6.0)
-    best, tries = None, []
+    best, tries, need = None, [], None
     for tol in (0.0, *chord_tolerances):
+        if tol > 0:
+            more = chart_min_cells(P[:n_boundary], X[:n_boundary], F, labels, charts, tol)
+            if need is not None and np.array_equal(more, need) or (more == 1).all():
+                continue  # the same grid again
+            need = more
         V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
-                              chord_tolerance=tol, log=log, **options)
+                              min_cells=need, log=log, **options)
         m = hex_metrics(V, H, surface_V, surface_F, vol_in)
         miss = fidelity_misses(m, distance_max, distance_mean, volume)
         tries.append({"chord_tolerance": tol, "hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3)})
