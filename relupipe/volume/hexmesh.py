@@ -632,7 +632,8 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
     by more than the targets (fractions of the diagonal; volume: relative error), again with
     curved charts resolved to each of ``chord_tolerances`` in turn (:func:`chart_min_cells`).
     The first mesh with no more inverted hexes than the plain grid's that meets the targets is
-    kept, else the one nearest to them among those with the fewest inverted. Returns
+    kept, else the one nearest to them among those with the fewest inverted; a plain grid with
+    inverted hexes is not refined (the cost of each try is then its untangling). Returns
     (V, H, info, metrics); ``info['refinement']`` lists every try."""
     vol_in = abs(float(np.einsum("ij,ij->i", surface_V[surface_F[:, 0]],
                                  np.cross(surface_V[surface_F[:, 1]], surface_V[surface_F[:, 2]])).sum()) / 6.0)
@@ -651,8 +652,8 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
         key = (m["inverted"], max(miss, 1.0), m["hexes"])
         if best is None or key < best[0]:
             best = (key, V, H, info, m)
-        if miss <= 1.0 and m["inverted"] <= tries[0]["inverted"]:
-            break
+        if tries[0]["inverted"] or (miss <= 1.0 and m["inverted"] == 0):
+            break  # met; or inverted hexes (an inverted volume map): finer charts would not mend them
     _, V, H, info, m = best
     info["refinement"] = tries
     return V, H, info, m
