@@ -173,7 +173,8 @@ def run_summary(run_dir: Path) -> str | None:
 
 def invalid_result(run_dir: Path) -> str | None:
     """'the result is not valid: 4 invalid charts' when the run's metrics say ``valid: false``, and
-    'the polycube is not an embedding: 3 flipped' when ``polycube.embedding`` is false."""
+    'the polycube is not an embedding: 3 flipped' when ``polycube.embedding`` is false, and 'the hex
+    mesh has 2 inverted hexes' when ``hexmesh.inverted`` is positive."""
     import json
 
     try:
@@ -194,6 +195,9 @@ def invalid_result(run_dir: Path) -> str | None:
         if poly.get("feasible") is False:
             parts.insert(0, "no polycube with positive edge lengths exists for this labeling")
         problems.append("the polycube is not an embedding" + (f": {', '.join(parts)}" if parts else ""))
+    hexes = metrics.get("hexmesh")
+    if isinstance(hexes, dict) and (hexes.get("inverted") or 0) > 0:
+        problems.append(f"the hex mesh has {hexes['inverted']} inverted hexes")
     export = metrics.get("export") if isinstance(metrics.get("export"), dict) else {}
     if export.get("input_valid") is False:  # the labels transferred to the user's own mesh
         counts = [f"{v} invalid {k.removeprefix('input_invalid_').replace('_', ' ')}"
@@ -371,6 +375,13 @@ def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeo
         click.secho(f"warning: {len(invalid)} {what} not valid (valid or export.input_valid false in "
                     f"metrics.json): {shown}",
                     fg="yellow", err=True)
+    folded = [r["run"] for r in result.rows if r["status"] == "ok" and r["run"] not in invalid and (
+        (r.get("metrics") or {}).get("polycube.embedding") is False or ((r.get("metrics") or {}).get("hexmesh.inverted") or 0) > 0)]
+    if folded:  # a valid labeling whose map is not usable
+        shown = ", ".join(folded[:5]) + (f" and {len(folded) - 5} more" if len(folded) > 5 else "")
+        what = "result's map is" if len(folded) == 1 else "results' maps are"
+        click.secho(f"warning: {len(folded)} {what} not usable (polycube.embedding false or hexmesh.inverted > 0 "
+                    f"in metrics.json): {shown}", fg="yellow", err=True)
     click.echo(f"{c['ok']} ok" + (f" ({c['reused']} reused)" if c["reused"] else "") + f", {c['failed']} failed"
                + (f", {c['pending'] + c['interrupted']} not done (interrupted)" if result.interrupted else "")
                + f"; summary: {result.out / 'summary.csv'}, report: {result.out / 'report.html'}")

@@ -74,6 +74,16 @@ class Crash(Stage):
             ctypes.string_at(0)
 
 
+class Fold(Stage):
+    """Report a polycube that is no embedding when the input's name contains ``when``."""
+    class Config(StageConfig):
+        when: str = Field("folded", description="substring of the input file name")
+
+    def run(self, state):
+        folded = self.config.when in state.input_path.name
+        state.metrics["polycube"] = {"embedding": not folded, "flipped": 3 if folded else 0}
+
+
 class Sleep(Stage):
     """Sleep when the input's name contains ``when`` ('' matches every input)."""
     class Config(StageConfig):
@@ -479,3 +489,22 @@ def test_ray_engine_matches_local(tmp_path, stages_dir, local_ray):
     assert rows["slow_one.stl"]["status"] == "failed"
     assert rows["slow_one.stl"]["error"] == f"timed out after 3 s in stage '{STAGES_MODULE}:Sleep' (Ray task cancelled)"
     assert not list((tmp_path / "ray_slow").glob(".*partial*"))
+
+
+def test_a_batch_names_the_results_whose_map_is_not_usable(tmp_path, stages_dir):
+    """A valid labeling whose polycube folds is not usable: the batch's warning names it, as a
+    run's last line does."""
+    src = tmp_path / "in"
+    src.mkdir()
+    for n in ("box.stl", "box_folded.stl"):
+        shutil.copy(shared_mesh("cad_unit_cube.stl"), src / n)
+    pipeline = tmp_path / "p.yaml"
+    pipeline.write_text(f"name: b\nstages:\n  - type: load\n  - type: export\n  - type: {STAGES_MODULE}:Fold\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(stages_dir), str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    r = subprocess.run([sys.executable, "-m", "relupipe.cli", "batch", str(src), "--pipeline", str(pipeline),
+                        "--out", str(tmp_path / "out"), "--workers", "1", "-q"],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.strip().splitlines()[-1] == ("warning: 1 result's map is not usable (polycube.embedding false "
+                                                 "or hexmesh.inverted > 0 in metrics.json): box_folded")
+    assert r.stdout.startswith("2 ok, 0 failed;")

@@ -628,3 +628,13 @@ stages:
     chains = p.stages[1].config._chains
     assert [c[0].config.iterations for c in chains] == [3, 3]
     assert [c[-1].enabled for c in chains] == [True, False]
+
+
+def test_a_run_whose_hex_mesh_has_inverted_hexes_says_so(tmp_path):
+    from relupipe.cli import invalid_result
+
+    (tmp_path / "metrics.json").write_text(json.dumps({"valid": True, "polycube": {"embedding": True},
+                                                       "hexmesh": {"inverted": 2, "hexes": 900}}))
+    assert invalid_result(tmp_path) == "the hex mesh has 2 inverted hexes"
+    (tmp_path / "metrics.json").write_text(json.dumps({"valid": True, "hexmesh": {"inverted": 0}}))
+    assert invalid_result(tmp_path) is None
