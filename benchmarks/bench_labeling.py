@@ -79,6 +79,7 @@ def summarize(run_dir: Path) -> dict:
         "computed_here": False,
         "chosen": _chosen(m),
         "straighten": m.get("straighten"),
+        "map": m.get("map"),
     }
     if row["valid"] is None and (run_dir / "labels.txt").exists() and (run_dir / "surface.ply").exists():
         import numpy as np
@@ -140,12 +141,18 @@ def field_report(results: dict, names: list[str], baseline: str = "graphcut_repa
     """What straighten (the field's cut) changed per mesh, and each pipeline against the baseline:
     boundary planarity over the boundaries of >= 4 points, fidelity."""
     for pipe in names:
-        rows = [(mesh, r[pipe]) for mesh, r in results.items() if r[pipe].get("straighten")]
+        rows = [(mesh, r[pipe]) for mesh, r in results.items()
+                if r[pipe].get("straighten") or (r[pipe].get("map") or {}).get("candidates")]
         if not rows:
             continue
         print(f"{pipe}: straighten, the labels-only cut -> the field's (planarity over the diagonal, fidelity)")
         for mesh, r in rows:
-            s = r["straighten"]
+            s = r.get("straighten")
+            if not s:  # best_of 'map' kept the labeling as it was: the straightened one's polycube folded
+                first = r["map"]["candidates"][0].get("score", {})
+                print(f"  {mesh[:30]:30s} not kept: the straightened labeling (planarity "
+                      f"{first.get('charts.planarity_rms_mean', float('nan')):.2e}) gave no embedding")
+                continue
             if "planarity_after" in s:
                 print(f"  {mesh[:30]:30s} planarity {s['planarity_before']:.2e} -> {s['planarity_after']:.2e} "
                       f"({s['planarity_after'] / max(s['planarity_before'], 1e-300):.2f}x), fidelity "
