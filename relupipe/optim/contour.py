@@ -409,15 +409,25 @@ def rows(x, idx):
     return x.index_select(0, idx.reshape(-1)).reshape(*idx.shape, *x.shape[1:])
 
 
-def _cramer(h1, h2, sharpness: float):
-    """Barycentric (a, b, g) where both linear functions vanish (corner values h (..., 3, ...) on
-    dim 1), by Cramer's rule, and the soft inside-the-triangle test."""
-    axy, bxy, xxy = h1[:, 0] - h1[:, 2], h1[:, 1] - h1[:, 2], -h1[:, 2]
-    axz, bxz, xxz = h2[:, 0] - h2[:, 2], h2[:, 1] - h2[:, 2], -h2[:, 2]
+def cramer_terms(h1, h2, dim: int):
+    """Barycentric a, b where both linear functions vanish (their corner values ``h1``, ``h2``
+    with the 3 corners along ``dim``), by Cramer's rule: (det, a, b, axy, bxy, xxy, axz, bxz,
+    xxz), the intermediates too (``triple_points`` writes the backward with them)."""
+    h10, h11, h12 = (h1.select(dim, k) for k in range(3))
+    h20, h21, h22 = (h2.select(dim, k) for k in range(3))
+    axy, bxy, xxy = h10 - h12, h11 - h12, -h12
+    axz, bxz, xxz = h20 - h22, h21 - h22, -h22
     det = axy * bxz - bxy * axz
     det = det + torch.where(det >= 0, EPS, -EPS)
     a = (xxy * bxz - bxy * xxz) / det
     b = (axy * xxz - xxy * axz) / det
+    return det, a, b, axy, bxy, xxy, axz, bxz, xxz
+
+
+def _cramer(h1, h2, sharpness: float):
+    """Barycentric (a, b, g) where both linear functions vanish (corner values h (..., 3, ...) on
+    dim 1), by Cramer's rule, and the soft inside-the-triangle test."""
+    a, b = cramer_terms(h1, h2, 1)[1:3]
     g = 1 - a - b
     inside = torch.sigmoid(sharpness * a) * torch.sigmoid(sharpness * b) * torch.sigmoid(sharpness * g)
     return a, b, inside

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from relupipe.optim.contour import EPS, triple_index
+from relupipe.optim.contour import cramer_terms, triple_index
 
 def _cramer(fcm, faces, ch):
     """Flat ids (9M,) into the channel-major field ``fcm`` (C, N) of (slot s, corner k) and the
@@ -31,13 +31,7 @@ def _cramer(fcm, faces, ch):
     idx = (ch[:, None, :] * n + faces.T[None, :, :]).reshape(-1)
     sel = fcm.reshape(-1).index_select(0, idx).reshape(3, 3, m)
     h1, h2 = sel[0] - sel[1], sel[0] - sel[2]  # (3 corners, M): both vanish at the point
-    axy, bxy, xxy = h1[0] - h1[2], h1[1] - h1[2], -h1[2]
-    axz, bxz, xxz = h2[0] - h2[2], h2[1] - h2[2], -h2[2]
-    det = axy * bxz - bxy * axz
-    det = det + torch.where(det >= 0, EPS, -EPS)
-    a = (xxy * bxz - bxy * xxz) / det
-    b = (axy * xxz - xxy * axz) / det
-    return idx, (det, a, b, axy, bxy, xxy, axz, bxz, xxz)
+    return idx, cramer_terms(h1, h2, 0)
 
 
 def _minors(P):
