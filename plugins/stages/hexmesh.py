@@ -55,7 +55,7 @@ class HexMesh(Stage):
         charts = np.asarray(poly.face_attributes["chart"], np.int64)
 
         V, H, info, metrics = hex_mesh_to_tolerance(
-            P, T, X, nb, poly.faces, labels, charts, surface.vertices, surface.faces,
+            P, T, X, nb, poly.faces, labels, charts, surface.vertices, surface.faces, abs(surface.signed_volume),
             distance_max=cfg.distance_max, distance_mean=cfg.distance_mean, volume=cfg.volume_error,
             chord_tolerances=tuple(cfg.chord_tolerances), size=cfg.size, cells=cfg.cells, padding=cfg.padding,
             smooth_iterations=cfg.smooth_iterations, keep_above=cfg.keep_above)

@@ -617,7 +617,6 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     return V, H, info
 
 
-
 def fidelity_misses(m: dict, distance_max: float, distance_mean: float, volume: float) -> float:
     """How far the hex metrics ``m`` (:func:`hex_metrics`) are from the targets: the largest of
     distance max / mean over their targets and the volume error over its target (<= 1: met)."""
@@ -625,7 +624,7 @@ def fidelity_misses(m: dict, distance_max: float, distance_mean: float, volume: 
                abs(m["volume_ratio"] - 1.0) / volume)
 
 
-def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F, *,
+def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F, input_volume: float, *,
                           distance_max: float = 0.01, distance_mean: float = 0.002, volume: float = 0.03,
                           chord_tolerances=(0.002, 0.001, 0.0005, 0.00025), log=None, **options):
     """:func:`hex_mesh` and its :func:`hex_metrics`; while the hex boundary misses the surface
@@ -633,10 +632,9 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
     curved charts resolved to each of ``chord_tolerances`` in turn (:func:`chart_min_cells`).
     The first mesh with no more inverted hexes than the plain grid's that meets the targets is
     kept, else the one nearest to them among those with the fewest inverted; a plain grid with
-    inverted hexes is not refined (the cost of each try is then its untangling). Returns
-    (V, H, info, metrics); ``info['refinement']`` lists every try."""
-    vol_in = abs(float(np.einsum("ij,ij->i", surface_V[surface_F[:, 0]],
-                                 np.cross(surface_V[surface_F[:, 1]], surface_V[surface_F[:, 2]])).sum()) / 6.0)
+    inverted hexes is not refined (the cost of each try is then its untangling). ``input_volume``:
+    the surface's enclosed volume, as :func:`hex_metrics` takes it. Returns (V, H, info,
+    metrics); ``info['refinement']`` lists every try."""
     best, tries, need = None, [], None
     for tol in (0.0, *chord_tolerances):
         if tol > 0:
@@ -646,7 +644,7 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
             need = more
         V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
                               min_cells=need, log=log, **options)
-        m = hex_metrics(V, H, surface_V, surface_F, vol_in)
+        m = hex_metrics(V, H, surface_V, surface_F, input_volume)
         miss = fidelity_misses(m, distance_max, distance_mean, volume)
         tries.append({"chord_tolerance": tol, "hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3)})
         key = (m["inverted"], max(miss, 1.0), m["hexes"])
