@@ -147,9 +147,9 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
     scores: list[dict | None] = []
     first_error: RelupipeError | None = None
     skipped: list[dict] = []
+    met: int | None = None  # the first candidate whose stop_when metrics are all true
     for k, (cand_cfg, entries) in enumerate(zip(candidates, chains)):
-        if stop_when and any(s is not None and all(bool(s.get(m)) for m in stop_when) for s in scores):
-            met = next(i for i, s in enumerate(scores) if s is not None and all(bool(s.get(m)) for m in stop_when))
+        if met is not None:
             skipped.append({"stages": [e.name for e in entries[:len(cand_cfg.stages)]], "set": cand_cfg.set,
                             "skipped": f"candidate {met + 1} met stop_when ({', '.join(stop_when)})"})
             continue
@@ -211,6 +211,8 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
         info.update(score=score, seconds=time.perf_counter() - t0, timing_s=timing)
         results.append({"state": cand, "dir": sub, "info": info})
         scores.append(score)
+        if stop_when and all(bool(score.get(m)) for m in stop_when):
+            met = k
     for _, _, hold in snapshots.values():
         shutil.rmtree(hold, ignore_errors=True)
     if all(s is None for s in scores):
