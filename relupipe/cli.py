@@ -369,19 +369,18 @@ def batch(input_dir, pipeline_file, out, workers, engine, address, resume, timeo
     c = result.counts
     invalid = [r["run"] for r in result.rows if r["status"] == "ok" and False in (
         (r.get("metrics") or {}).get("valid"), (r.get("metrics") or {}).get("export.input_valid"))]
-    if invalid:
-        shown = ", ".join(invalid[:5]) + (f" and {len(invalid) - 5} more" if len(invalid) > 5 else "")
-        what = "result is" if len(invalid) == 1 else "results are"
-        click.secho(f"warning: {len(invalid)} {what} not valid (valid or export.input_valid false in "
-                    f"metrics.json): {shown}",
-                    fg="yellow", err=True)
+
+    def warn(runs, one, many, what):
+        if runs:
+            shown = ", ".join(runs[:5]) + (f" and {len(runs) - 5} more" if len(runs) > 5 else "")
+            click.secho(f"warning: {len(runs)} {one if len(runs) == 1 else many} {what}: {shown}",
+                        fg="yellow", err=True)
+
+    warn(invalid, "result is", "results are", "not valid (valid or export.input_valid false in metrics.json)")
     folded = [r["run"] for r in result.rows if r["status"] == "ok" and r["run"] not in invalid and (
         (r.get("metrics") or {}).get("polycube.embedding") is False or ((r.get("metrics") or {}).get("hexmesh.inverted") or 0) > 0)]
-    if folded:  # a valid labeling whose map is not usable
-        shown = ", ".join(folded[:5]) + (f" and {len(folded) - 5} more" if len(folded) > 5 else "")
-        what = "result's map is" if len(folded) == 1 else "results' maps are"
-        click.secho(f"warning: {len(folded)} {what} not usable (polycube.embedding false or hexmesh.inverted > 0 "
-                    f"in metrics.json): {shown}", fg="yellow", err=True)
+    warn(folded, "result's map is", "results' maps are",  # a valid labeling whose map is not usable
+         "not usable (polycube.embedding false or hexmesh.inverted > 0 in metrics.json)")
     click.echo(f"{c['ok']} ok" + (f" ({c['reused']} reused)" if c["reused"] else "") + f", {c['failed']} failed"
                + (f", {c['pending'] + c['interrupted']} not done (interrupted)" if result.interrupted else "")
                + f"; summary: {result.out / 'summary.csv'}, report: {result.out / 'report.html'}")

@@ -199,10 +199,9 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
         # the plane moves the boundary over the vertices it puts on the other side, as far as they
         # reach from the boundary; elsewhere (past its ends, where the surface folds back across
         # the plane) each side keeps its own
-        flip = (np.sign(h) != side) & (side != 0)
-        if not B.closed[b]:
-            flip &= ~_past_ends(mesh.vertices[band], mesh.vertices[vb])
-        keep = (np.sign(h) != side) & (side != 0) & ~_reached(mesh, band, flip, side == 0)
+        other = (np.sign(h) != side) & (side != 0)  # put on the other side by the plane
+        flip = other & ~_past_ends(mesh.vertices[band], mesh.vertices[vb]) if not B.closed[b] else other
+        keep = other & ~_reached(mesh, band, flip, side == 0)
         h[keep] = side[keep] * np.maximum(np.abs(h[keep]), 1e-3)
         # the band's rim (vertices also on faces outside it) must stay on its own side
         rim = np.zeros(V, dtype=bool)
