@@ -516,3 +516,47 @@ def test_nearly_whole_active_set_takes_every_edge_and_face(sphere_field, monkeyp
     loss = _loss("contour", ctx)
     assert float(loss(field, ctx)) == pytest.approx(dense, rel=1e-5)
     assert loss.active.edges is None and loss.active.whole
+
+
+def test_dense_grid_keeps_its_buffers_between_steps_but_never_shares_them_while_pending(sphere_field):
+    """At low beta the contour loss computes the whole (edge, pair) grid; its tables stay
+    allocated from one step to the next (no page faults each step), and two evaluations
+    awaiting their backward each keep their own: their gradients equal those of the same
+    evaluations one at a time, and those equal the loss without an active set (which allocates
+    its tables afresh) up to the triple points the active set drops."""
+    mesh, f = sphere_field
+    ctx = _ctx(mesh, beta=2.0, c=6, axes=LABEL_AXES)
+    loss = _loss("contour", ctx)
+    fresh = _loss("contour", ctx, active_set=False)
+    rng = np.random.default_rng(5)
+    fields = [f + rng.normal(0, 0.05, f.shape) for _ in range(4)]
+
+    def evaluate(l, g):
+        x = torch.tensor(g, dtype=torch.float32, requires_grad=True)
+        return x, l(x, ctx)
+
+    def gradient(l, g):
+        x, v = evaluate(l, g)
+        v.backward()
+        return float(v.detach()), x.grad
+
+    buffers, alone = [], []
+    for g in fields:  # one evaluation at a time, as the loop runs
+        value, grad = gradient(loss, g)
+        assert loss.active.entries is None  # the dense grid
+        buffers.append({k: b.data_ptr() for k, b in loss.active.scratch.buffers.items()})
+        alone.append(grad)
+        value_fresh, grad_fresh = gradient(fresh, g)
+        assert value == pytest.approx(value_fresh, rel=1e-4)
+        assert torch.allclose(grad, grad_fresh, rtol=1e-3, atol=1e-3 * float(grad_fresh.abs().max()))
+    assert buffers[0] and all(b == buffers[0] for b in buffers)
+    # two evaluations before one backward: the second must not write over the first's tables
+    (x1, v1), (x2, v2) = evaluate(loss, fields[2]), evaluate(loss, fields[3])
+    (v1 + v2).backward()
+    assert torch.equal(x1.grad, alone[2]) and torch.equal(x2.grad, alone[3])
+    # a second backward through a grid whose buffers a later evaluation has taken over says so
+    x1, v1 = evaluate(loss, fields[0])
+    v1.backward(retain_graph=True)
+    gradient(loss, fields[1])
+    with pytest.raises(RuntimeError, match="evaluate it again"):
+        v1.backward()

@@ -41,6 +41,7 @@ beta dropped, whichever comes first (one max over the field per step to check).
 from __future__ import annotations
 
 import math
+import weakref
 from itertools import combinations, permutations
 
 import torch
@@ -127,6 +128,41 @@ class Entries:
         return torch.segment_reduce(x, "sum", lengths=self.lengths, axis=0)
 
 
+class Scratch:
+    """The dense grid's (E, P) buffers, kept from one step to the next for the ``Crossings`` that
+    holds them. Each step's grid is a dozen fresh tables of the same shape; allocated anew, glibc
+    hands some back to the kernel at the end of a step and every page faults in again at the next
+    (1,600 faults and ~4 ms of system time per step on the 20k-face sphere). One holder at a time:
+    a ``Crossings`` until its backward has run (while nothing else refers to it), or the active set
+    during a refresh; while a ``Crossings`` waits for its backward, any other grid or refresh is
+    computed in fresh tensors."""
+
+    def __init__(self) -> None:
+        self.buffers: dict = {}
+        self._holder = None  # weakref to the Crossings holding the buffers
+
+    def claim(self, owner) -> bool:
+        """Take the buffers for ``owner`` (a ``Crossings``, or the ``ActiveSet`` for the tables of
+        a refresh), unless another ``Crossings`` still waits for its backward."""
+        held = self._holder() if self._holder is not None else None
+        if held is not None and held is not owner and not getattr(held, "backward_done", True):
+            return False
+        self._holder = weakref.ref(owner)
+        return True
+
+    def holds(self, cr) -> bool:
+        return self._holder is not None and self._holder() is cr
+
+    def get(self, name: str, shape, like):
+        t = self.buffers.get(name)
+        if t is None or t.shape != shape or t.dtype != like.dtype or t.device != like.device:
+            t = self.buffers[name] = like.new_empty(shape)
+        return t
+
+    def clear(self) -> None:
+        self.buffers = {}
+
+
 class ActiveSet:
     """Edges (and faces) near the region boundaries, refreshed every few steps."""
 
@@ -140,6 +176,7 @@ class ActiveSet:
         self.whole = False  # the last refresh kept every edge (dense grid) and every face
         self.face_cache: dict = {}
         self.edge_cache: dict = {}  # per-refresh gathers of the active edges' rows
+        self.scratch = Scratch()  # the dense grid's buffers (sparse entries need none)
 
     def _current(self, f, step: int, beta: float, triple_beta) -> bool:
         """Whether the set computed at ``self.step`` still bounds every dropped weight: same step,
@@ -188,12 +225,16 @@ class ActiveSet:
                 # are 5-10x slower on CPU): the gate's margin per vertex, >= 0 where it passes
                 gv = (f @ Sm - f.gather(1, om)).add_(lim + 2 * slack)
                 a, b = e[:, 0], e[:, 1]
-                da, db = d.index_select(0, a), d.index_select(0, b)  # (E, P)
-                prod = da * db
+                shape = (len(e), len(pairs))  # the (E, P) tables: in the scratch buffers when free
+                buf = ((lambda name: self.scratch.get(name, shape, f)) if self.scratch.claim(self)
+                       else (lambda name: f.new_empty(shape)))
+                da, db = (torch.index_select(d, 0, k, out=buf(n)) for k, n in ((a, "da"), (b, "db")))
+                prod = torch.mul(da, db, out=buf("w1"))
                 if slack > 0:
                     prod.add_(da.abs_().add_(db.abs_()), alpha=-2 * slack)
                 prod.sub_(lim + 4 * slack * slack)  # <= 0 where the crossing factor passes
-                gate = torch.maximum(gv.index_select(0, a), gv.index_select(0, b))
+                gate = torch.maximum(torch.index_select(gv, 0, a, out=buf("ga")),
+                                     torch.index_select(gv, 0, b, out=buf("gb")), out=buf("s"))
                 mask = torch.le(torch.maximum(prod, gate.neg_(), out=prod), 0.0, out=gate)  # 1.0: active
                 per_edge = mask @ torch.ones(len(pairs), dtype=mask.dtype, device=mask.device)
                 act = per_edge > 0
@@ -224,6 +265,8 @@ class ActiveSet:
         # every edge on the dense grid and every face: kept until the next scheduled refresh
         self.whole = self.entries is None and self.edges is None and self.faces is None
         self.face_cache, self.edge_cache = {}, {}
+        if self.entries is not None:
+            self.scratch.clear()
         return self.edges, self.faces
 
     def face_rows(self, mt, V):
@@ -356,19 +399,20 @@ def edge_moment_rows(mt, geo):
     return mt.cache[key]
 
 
-def dense_values(da, db, ga, gb, beta: float):
+def dense_values(da, db, ga, gb, beta: float, buf=None):
     """``crossing_values`` of the dense grid, computed in place on its gathered tables (no
     gradient; ``ga``, ``gb`` None without the gate): ``(da, db, gb - ga)`` for the backward and
-    ``(w1, s, alpha, gate, w)``."""
-    w1 = torch.mul(da, db).mul_(-beta).sigmoid_()
-    ada = da.abs()
-    s = db.abs().add_(ada).add_(EPS)
+    ``(w1, s, alpha, gate, w)``. ``buf(name)``: where to write the new tables (None: fresh)."""
+    buf = buf or (lambda name: torch.empty_like(da))
+    w1 = torch.mul(da, db, out=buf("w1")).mul_(-beta).sigmoid_()
+    ada = torch.abs(da, out=buf("alpha"))
+    s = torch.abs(db, out=buf("s")).add_(ada).add_(EPS)
     alpha = ada.div_(s)
     if ga is None:
         return (da, db, None), (w1, s, alpha, None, w1)
     gdiff = gb.sub_(ga)
     gt = ga.addcmul_(alpha, gdiff).mul_(beta).sigmoid_()  # sigmoid(beta lerp(ga, gb, alpha))
-    return (da, db, gdiff), (w1, s, alpha, gt, w1 * gt)
+    return (da, db, gdiff), (w1, s, alpha, gt, torch.mul(w1, gt, out=buf("w")))
 
 
 class DenseResiduals(torch.autograd.Function):
@@ -383,11 +427,15 @@ class DenseResiduals(torch.autograd.Function):
     def forward(ctx, cr, z, *inputs):
         _, _, (_, _, alpha, _, w) = cr._vals
         a, b = cr.edges[:, 0], cr.edges[:, 1]
-        r = z.index_select(0, a)
-        t = z.index_select(0, b).sub_(r)  # n . (v_b - v_a)
+        buf = cr.buffer
+        r = torch.index_select(z, 0, a, out=buf("r"))
+        t = torch.index_select(z, 0, b, out=buf("t")).sub_(r)  # n . (v_b - v_a)
         r.addcmul_(alpha, t)
-        wr = w * r
-        wrr = wr * r
+        # what the backward keeps: in the scratch buffers on the grid's first residuals only
+        keep = buf if cr.residual_calls == 0 else None
+        cr.residual_calls += 1
+        wr = torch.mul(w, r, out=keep("wr")) if keep else w * r
+        wrr = torch.mul(wr, r, out=keep("wrr")) if keep else wr * r
         ones = w.new_ones(1, len(w))  # column sums as GEMVs: 3x faster than sum(dim=0) on CPU
         out = torch.cat([ones @ w, ones @ wrr], dim=0).T
         ctx.cr = cr
@@ -397,33 +445,38 @@ class DenseResiduals(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gout):
         cr = ctx.cr
+        if cr.scratch is not None and not cr.scratch.holds(cr):
+            raise RuntimeError("backward through a contour loss's dense grid after a later evaluation of "
+                               "the same loss took over its buffers; evaluate it again")
         wrt, wrr = ctx.saved_tensors
         _, (da, db, gdiff), (w1, s, alpha, gt, w) = cr._vals
         beta = float(cr.beta)
         gw, gn = gout[:, 0].to(w.dtype), gout[:, 1].to(w.dtype)
+        buf = cr.buffer  # the forward's r and t are free again
         # L = beta w dloss/dw = beta w (gw + gn r^2); the weight's factors: d w1 = -beta w1 (1 - w1) d(da db),
         # d gate = beta gate (1 - gate) d(ga + alpha (gb - ga))
-        L = torch.mul(w, beta * gw).addcmul_(wrr, beta * gn)
-        la = wrt * (2 * gn)  # dloss/dalpha through the point: 2 gn w r t (saved tensors stay as they are)
+        L = torch.mul(w, beta * gw, out=buf("r")).addcmul_(wrr, beta * gn)
+        la = torch.mul(wrt, 2 * gn, out=buf("t"))  # dloss/dalpha through the point: 2 gn w r t (saved tensors stay as they are)
         Sa, Sb = cr._edge_scatter()
         if gt is not None:
-            lh = torch.addcmul(L, L, gt, value=-1.0)  # L (1 - gate)
+            lh = torch.addcmul(L, L, gt, value=-1.0, out=buf("lh"))  # L (1 - gate)
             la.addcmul_(lh, gdiff)
-            lgb = lh * alpha
+            lgb = torch.mul(lh, alpha, out=buf("lgb"))
             lga = lh.sub_(lgb)
             Gg = torch.addmm(Sa @ lga, Sb, lgb)  # (N, P): of the margins' table
             del lh, lga, lgb
         m = L.addcmul_(L, w1, value=-1.0)  # L (1 - w1): dloss/d(da db) = -m
         # alpha = |da| / s, s = |da| + |db| + eps: d alpha / d|da| = (1 - alpha) / s, d alpha / d|db| = -alpha / s
         k = la.div_(s)
-        ka = k * alpha
-        sign = torch.sign(da)
+        ka = torch.mul(k, alpha, out=buf("lh"))
+        sign = torch.sign(da, out=buf("lgb"))
         lda = k.sub_(ka).mul_(sign).addcmul_(m, db, value=-1.0)
         nldb = ka.mul_(torch.sign(db, out=sign)).addcmul_(m, da)  # minus dloss/d db
         Gd = torch.addmm(Sa @ lda, Sb, nldb, alpha=-1.0)  # (N, P): of the differences' table
         # the tables: d = f D, g = f S - f[om] (the other maximum's value)
         Dm, Sm = pair_operators(cr.f.shape[1], cr.pairs, Gd.dtype)
         # channel-major products: (C, P) @ (P, N) is 5x faster on CPU than (N, P) @ (P, C)
+        cr.backward_done = True
         if gt is None:
             return None, None, (Dm @ Gd.T).T
         grad = torch.addmm(Sm @ Gg.T, Dm, Gd.T).T.contiguous()
@@ -669,6 +722,8 @@ class Crossings:
         self._w = self._alpha = self._points = self._vals = None
         self.entries = None
         self.eidx = None
+        self.scratch = None  # the active set's buffers for the dense grid, once claimed
+        self.residual_calls, self.backward_done = 0, False
         if active is not None:
             active.update(f, mt, ctx.beta, ctx.step, None, False, pairs, om)
             self.entries = active.entries if sparse else None
@@ -759,19 +814,31 @@ class Crossings:
                     terms = entry_terms(self.flat, self.entries.pair_ids, self.oidx)
             else:
                 a, b = self.edges[:, 0], self.edges[:, 1]
+                if self.active is not None and self.active.scratch.claim(self):
+                    self.scratch = self.active.scratch
                 with torch.no_grad():  # DenseResiduals writes the tables' backward out too
                     Dm, Sm = pair_operators(self.f.shape[1], self.pairs, self.f.dtype)
                     f = self.f.detach()
                     d = f @ Dm  # (N, P)
                     g = f @ Sm - f.gather(1, self.om) if self.visible else None
                     inputs = (self.f,)
-                    da, db = d.index_select(0, a), d.index_select(0, b)
-                    ga, gb = (g.index_select(0, a), g.index_select(0, b)) if g is not None else (None, None)
-                    self._vals = (inputs, *dense_values(da, db, ga, gb, float(self.beta)))
+                    buf = self.buffer
+                    da, db = (torch.index_select(d, 0, k, out=buf(n)) for k, n in ((a, "da"), (b, "db")))
+                    ga, gb = ((torch.index_select(g, 0, k, out=buf(n)) for k, n in ((a, "ga"), (b, "gb")))
+                              if g is not None else (None, None))
+                    self._vals = (inputs, *dense_values(da, db, ga, gb, float(self.beta), buf))
                 return self._vals
             with torch.no_grad():
                 self._vals = (inputs, terms, crossing_values(*terms, float(self.beta)))
         return self._vals
+
+    def buffer(self, name: str):
+        """An (E, P) table of the dense grid to write into: the scratch buffer ``name`` while this
+        grid holds the scratch, else a fresh one."""
+        shape = (len(self.edges), self.P)
+        if self.scratch is not None:
+            return self.scratch.get(name, shape, self.f)
+        return self.f.new_empty(shape)
 
     def plane_moments(self):
         """``moments()`` without gradient (float64), from the values ``plane_residuals`` uses."""
@@ -779,7 +846,7 @@ class Crossings:
         with torch.no_grad():
             if not self.sparse:
                 Y0, Y1, Y2 = self._edge_rows()
-                wa = w * alpha
+                wa = torch.mul(w, alpha, out=self.buffer("r"))  # the residuals' r is not yet written
                 m = Y0 @ w  # (10, P): rows W, S1 (3), S2's 6 entries
                 m[1:] += Y1 @ wa
                 m[4:] += Y2 @ wa.mul_(alpha)

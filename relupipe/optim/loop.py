@@ -191,11 +191,11 @@ class _ConvergenceCheck:
         from relupipe.field.evaluate import area_fractions, region_components
 
         labels = face_labels(field, self.mesh.faces)
-        # cheap tests first: connectivity, and the centroid-label area estimate
-        if not np.all(region_components(self.mesh, labels, self.c) == 1):
-            return False
+        # cheap tests first: the centroid-label area estimate (a weighted count), then connectivity
         rough = np.bincount(labels, weights=self.mesh.face_areas, minlength=self.c) / self.mesh.area
         if np.max(np.abs(rough - 1.0 / self.c)) > 3 * self.tol:
+            return False
+        if not np.all(region_components(self.mesh, labels, self.c) == 1):
             return False
         frac = area_fractions(self.mesh, field)
         return bool(np.max(np.abs(frac - 1.0 / self.c)) <= self.tol)
