@@ -162,7 +162,12 @@ def evaluate_field(mesh, field: np.ndarray) -> dict:
 
 def face_labels(field: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Per-face argmax of the field at the centroid (C = 1: 0 where the field is >= 0, else 1)."""
-    fc = field[faces].mean(axis=1)
+    field = np.asarray(field)
+    if not np.issubdtype(field.dtype, np.floating):
+        field = field.astype(np.float64)
+    fc = field[faces[:, 0]] + field[faces[:, 1]]  # the mean over the corners, as field[faces].mean(axis=1)
+    fc += field[faces[:, 2]]  # sums in the same order, in half the time
+    fc /= 3
     if fc.shape[1] == 1:
         return (fc[:, 0] < 0).astype(np.int64)
     return np.argmax(fc, axis=1).astype(np.int64)
