@@ -202,6 +202,15 @@ class Mesh:
         return pairs[np.argsort(pairs[:, 0], kind="stable")]
 
     @cached_property
+    def face_adjacency_csr(self) -> tuple[np.ndarray, np.ndarray]:
+        """``face_adjacency_by_first`` as a CSR graph's (M + 1,) row offsets and (K,) int32
+        column indices."""
+        pairs = self.face_adjacency_by_first
+        offsets = np.zeros(self.n_faces + 1, dtype=np.int64)
+        np.cumsum(np.bincount(pairs[:, 0], minlength=self.n_faces), out=offsets[1:])
+        return offsets, pairs[:, 1].astype(np.int32)
+
+    @cached_property
     def vertex_incidence(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The (face, corner) incidences sorted by vertex: their vertex ids, their face ids, and
         the (V + 1,) offsets of each vertex's rows."""
@@ -211,11 +220,16 @@ class Mesh:
         np.cumsum(np.bincount(v, minlength=self.n_vertices), out=offsets[1:])
         return v[order].astype(np.int64), (order // 3).astype(np.int64), offsets
 
-    @property
+    @cached_property
     def face_adjacency(self) -> np.ndarray:
-        """(K, 2) pairs of faces sharing an edge."""
+        """(K, 2) pairs of faces sharing an edge (the edges with two faces, in edge order)."""
         ef = self.edge_faces
         return ef[ef[:, 1] >= 0]
+
+    @cached_property
+    def face_adjacency_lengths(self) -> np.ndarray:
+        """(K,) length of the edge each ``face_adjacency`` pair shares."""
+        return self.edge_lengths[self.edge_faces[:, 1] >= 0]
 
     @property
     def boundary_edges(self) -> np.ndarray:

@@ -68,17 +68,17 @@ class FaceChartGraph:
         labels = np.asarray(labels, dtype=np.int64).reshape(-1)
         self.labels = labels
         M = mesh.n_faces
-        ef = mesh.edge_faces
-        inner = ef[:, 1] >= 0
-        fa = ef[inner]
+        fa = mesh.face_adjacency
         same = labels[fa[:, 0]] == labels[fa[:, 1]]
         # charts: components of the same-label pairs, a CSR graph from the mesh's sorted pairs
-        # (the components are numbered by their lowest face, whatever the graph's storage)
+        # (the components are numbered by their lowest face, whatever the graph's storage);
+        # a row's kept pairs end where the running count of kept pairs stands at its end
         sp_pairs = mesh.face_adjacency_by_first
+        rows, cols = mesh.face_adjacency_csr
         keep = labels[sp_pairs[:, 0]] == labels[sp_pairs[:, 1]]
-        offsets = np.zeros(M + 1, dtype=np.int64)
-        np.cumsum(np.bincount(sp_pairs[keep, 0], minlength=M), out=offsets[1:])
-        g = sp.csr_matrix((np.ones(int(keep.sum())), sp_pairs[keep, 1], offsets), shape=(M, M))
+        kept = np.zeros(len(keep) + 1, dtype=np.int32)
+        np.cumsum(keep, out=kept[1:])
+        g = sp.csr_matrix((np.ones(int(kept[-1])), cols[keep], kept[rows]), shape=(M, M))
         self.n_charts, self.chart = connected_components(g, directed=False)
         self.chart = self.chart.astype(np.int64)
         C = self.n_charts
@@ -89,7 +89,7 @@ class FaceChartGraph:
 
         cut = ~same
         ca, cb = self.chart[fa[cut, 0]], self.chart[fa[cut, 1]]
-        lengths = mesh.edge_lengths[inner][cut]
+        lengths = mesh.face_adjacency_lengths[cut]
         lo, hi = np.minimum(ca, cb), np.maximum(ca, cb)
         key = lo * C + hi
         ukey, inv = np.unique(key, return_inverse=True)
