@@ -5,6 +5,16 @@ from __future__ import annotations
 import numpy as np
 
 
+def touching(faces: np.ndarray, vertex_mask: np.ndarray) -> np.ndarray:
+    """Whether each row of ``faces`` (faces, tets) has a vertex in ``vertex_mask``: the mask at
+    its corners, or'ed column by column (``vertex_mask[faces].any(axis=1)`` is the same, about
+    8x slower: numpy's reduction over a short last axis)."""
+    out = vertex_mask[faces[:, 0]]
+    for k in range(1, faces.shape[1]):
+        out |= vertex_mask[faces[:, k]]
+    return out
+
+
 def ring_grow(mesh, seed_faces: np.ndarray, allowed: np.ndarray, rings: int) -> np.ndarray:
     """Faces reachable from ``seed_faces`` within ``rings`` vertex-rings, restricted to ``allowed``."""
     F = mesh.faces
@@ -14,7 +24,7 @@ def ring_grow(mesh, seed_faces: np.ndarray, allowed: np.ndarray, rings: int) -> 
     for _ in range(max(0, rings - 1)):
         vmark = np.zeros(mesh.n_vertices, dtype=bool)
         vmark[F[sel].ravel()] = True
-        sel = (sel | vmark[F].any(axis=1)) & allowed
+        sel = (sel | touching(F, vmark)) & allowed
     return np.flatnonzero(sel)
 
 

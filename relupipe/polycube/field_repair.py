@@ -27,7 +27,7 @@ import numpy as np
 
 def _grow(mesh, faces_mask: np.ndarray, rings: int) -> np.ndarray:
     """Vertices of the marked faces, grown by ``rings`` vertex rings."""
-    from relupipe.mesh.graph import ring_grow
+    from relupipe.mesh.graph import ring_grow, touching
 
     faces = ring_grow(mesh, np.flatnonzero(faces_mask), np.ones(mesh.n_faces, dtype=bool), rings + 1)
     verts = np.zeros(mesh.n_vertices, dtype=bool)
@@ -53,7 +53,7 @@ def faces_to_patch(mesh, cut, graph, face_labels: np.ndarray, target: np.ndarray
     if len(corners):
         at = np.zeros(cut.n_vertices, dtype=bool)
         at[corners] = True
-        bad[parent[at[cut.faces].any(axis=1)]] = True
+        bad[parent[touching(cut.faces, at)]] = True
     return bad
 
 

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from relupipe.mesh.graph import ring_grow
+from relupipe.mesh.graph import ring_grow, touching
 from relupipe.polycube.charts import label_fidelity
 
 
@@ -444,7 +444,7 @@ def penalized_graphcut(mesh, labels, *, step: float = 0.02, iterations: int = 10
             if len(graph.invalid_corners):
                 at = np.zeros(mesh.n_vertices, dtype=bool)
                 at[graph.invalid_corners] = True
-                weight[at[F].any(axis=1)] += s * corner_weight
+                weight[touching(F, at)] += s * corner_weight
             penalty[rows, labels] += weight
             if rings is not None:  # the rings of the faces penalized so far, grown from the new ones
                 new = np.flatnonzero((weight > 0) & ~penalized)

@@ -46,6 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from relupipe.mesh.graph import ring_grow, touching
+
 
 TANGENCY_WEIGHT = 1.0  # squared mean edges of plane RMS that a plane tangent to the surface costs
 PARTIAL_MOVES = (0.25, 0.5, 0.75)  # fractions of the way to the plane also tried for a dear boundary
@@ -67,7 +69,7 @@ def _fidelity_and_rms(res, normals: np.ndarray, la: int, lb: int) -> tuple[float
     cut = res.mesh
     lab = np.asarray(cut.face_attributes["label"], dtype=np.int64)
     ef = cut.edge_faces
-    inner = (ef >= 0).all(axis=1)
+    inner = (ef[:, 0] >= 0) & (ef[:, 1] >= 0)
     f0, f1 = ef[inner, 0], ef[inner, 1]
     pair = np.zeros(len(ef), dtype=bool)
     pair[inner] = (lab[f0] == la) & (lab[f1] == lb) | (lab[f0] == lb) & (lab[f1] == la)
@@ -92,7 +94,7 @@ def cut_part(mesh, field: np.ndarray, where: np.ndarray, options: dict, grow: bo
         if not grow:
             break
         inside = np.where(ef >= 0, where[np.maximum(ef, 0)], False)
-        rim = np.flatnonzero((inside[:, 0] != inside[:, 1]) & (ef >= 0).all(axis=1))
+        rim = np.flatnonzero((inside[:, 0] != inside[:, 1]) & (ef[:, 0] >= 0) & (ef[:, 1] >= 0))
         pts = res.vertex_key[res.vertex_kind == 1, 1]
         hit = np.sort(used[part.edges[pts]], axis=1)
         crossed = rim[np.isin(e[rim, 0] * n + e[rim, 1], hit[:, 0] * n + hit[:, 1])]
@@ -156,7 +158,7 @@ def _reached(mesh, vertices: np.ndarray, moved: np.ndarray, line: np.ndarray) ->
     local[vertices] = np.arange(len(vertices))
     e = local[mesh.edges]
     on = moved | line
-    e = e[(e >= 0).all(axis=1)]
+    e = e[(e[:, 0] >= 0) & (e[:, 1] >= 0)]
     e = e[on[e[:, 0]] & on[e[:, 1]]]
     n = len(vertices)
     graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
@@ -189,8 +191,6 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
     the plane leaves is widened by ``rings`` rings at a time, up to ``widen`` times as wide."""
     from scipy.spatial import cKDTree
 
-    from relupipe.mesh.graph import ring_grow
-
     V = mesh.n_vertices
     fc = graph.face_chart
     # charts each vertex touches: count of distinct (vertex, chart) pairs
@@ -221,7 +221,7 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
         h[keep] = side[keep] * np.maximum(np.abs(h[keep]), 1e-3)
         # the band's rim (vertices also on faces outside it) must stay on its own side
         rim = np.zeros(V, dtype=bool)
-        rim[mesh.faces[mark[mesh.faces].any(axis=1) & ~near].ravel()] = True
+        rim[mesh.faces[touching(mesh.faces, mark) & ~near].ravel()] = True
         on_rim = rim[band] & (side != 0)
         if np.any(np.sign(h[on_rim]) != side[on_rim]):
             return None
@@ -264,7 +264,7 @@ def boundary_bands(mesh, labels: np.ndarray, graph, rings: int, widen: int = 3) 
         touch_b[mesh.faces[fc == cb].ravel()] = True
         at = np.zeros(V, dtype=bool)
         at[vb] = True
-        seeds = np.flatnonzero(at[mesh.faces].any(axis=1))
+        seeds = np.flatnonzero(touching(mesh.faces, at))
         allowed = (fc == ca) | (fc == cb)
         for n_, c_ in planes:
             for r in range(rings, widen * rings + 1, rings):
@@ -303,7 +303,7 @@ def score_bands(mesh, field: np.ndarray, labels: np.ndarray, bands: list[Band], 
         # with a field, the faces around the band keep their own cut (the field changes only at
         # band vertices, which no rim edge has), so the part need not grow along the field's
         # other boundaries; a labels' tie field must, to meet the faces kept whole
-        after, part, where, idx, _ = cut_part(mesh, apply_bands(field, [band]), at[mesh.faces].any(axis=1), options,
+        after, part, where, idx, _ = cut_part(mesh, apply_bands(field, [band]), touching(mesh.faces, at), options,
                                               grow=not has_field)
         if has_field:  # the input's own cut of those faces
             before = cut_part(mesh, field, where, options, grow=False)[0]
@@ -372,7 +372,7 @@ def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | Non
         else:  # away from the bands the labels stay exact (a tie field loses one-face strips)
             at = np.zeros(mesh.n_vertices, dtype=bool)
             at[np.concatenate([band.vertices for band in bands])] = True
-            res = cut_where(mesh, f, labels, at[mesh.faces].any(axis=1), options)[0]
+            res = cut_where(mesh, f, labels, touching(mesh.faces, at), options)[0]
         graph = chart_graph(res.mesh, res.mesh.face_attributes["label"])
         same = (len(graph.chart_label) == len(graph0.chart_label)
                 and len(graph.boundaries) == len(graph0.boundaries))
@@ -490,8 +490,6 @@ def chart_plane_field(mesh, labels: np.ndarray, graph, field: np.ndarray, rings:
     a band vertex on the rim would change label (the planes leave the band)."""
     import scipy.sparse as sp
 
-    from relupipe.mesh.graph import ring_grow
-
     F = mesh.faces
     N, M, K = mesh.n_vertices, mesh.n_faces, graph.n_charts
     fc = graph.face_chart
@@ -499,7 +497,7 @@ def chart_plane_field(mesh, labels: np.ndarray, graph, field: np.ndarray, rings:
     touch = (inc @ sp.coo_matrix((np.ones(M), (np.arange(M), fc)), shape=(M, K)).tocsr()) > 0
     n_touch = np.asarray(touch.sum(axis=1)).ravel()
     on_boundary = n_touch >= 2
-    seeds = np.flatnonzero(on_boundary[F].any(axis=1))
+    seeds = np.flatnonzero(touching(F, on_boundary))
     band_faces = ring_grow(mesh, seeds, np.ones(M, dtype=bool), rings)
     in_band = np.zeros(N, dtype=bool)
     in_band[F[band_faces].ravel()] = True
