@@ -16,7 +16,7 @@ stages:
   - type: best_of
     name: surface
     candidates:
-      - [{type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 40000}]
+      - [{type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 20000, fit_budget: true}]
       - [{type: remesh, edge_percent: 2.0}]
       # a finer remesh gives small charts room
       - [{type: remesh, edge_percent: 1.0}]

@@ -5,8 +5,9 @@ description: >
   its target polycube exists (relupipe.polycube.target's LP), then fidelity (within 0.001), then
   boundary planarity (a candidate whose graph cut is valid as it came and whose target polycube
   exists leaves the later ones unrun: they are there to give small charts room): the surface midpoint-subdivided until no edge is longer than 2% of the
-  bbox diagonal (every input edge kept: a CAD tessellation's lines, on which planar boundaries
-  lie), or remeshed isotropically at 2% or 1% (well-shaped triangles, feature edges kept). The
+  bbox diagonal, or than the least length whose subdivision stays within 20000 faces (every
+  input edge kept: a CAD tessellation's lines, on which planar boundaries lie; the polycube's
+  cost grows with the faces: the shared CAD meshes keep their validity, charts and fidelity, the tray at 18k faces instead of 32k), or remeshed isotropically at 2% or 1% (well-shaped triangles, feature edges kept). The
   chain: a graph cut with Evocube's costs, made valid by the better of the repair operators and
   a re-cut with growing costs on the invalid places (repair recut), cut along its edges. Then
   straighten moves each boundary of the kept labeling onto a plane, or part of the way there:
@@ -27,7 +28,7 @@ stages:
   - type: best_of
     name: surface
     candidates:
-      - [{type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 40000}]
+      - [{type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 20000, fit_budget: true}]
       - [{type: remesh, edge_percent: 2.0}]
       # a finer remesh gives small charts room
       - [{type: remesh, edge_percent: 1.0}]

@@ -243,6 +243,32 @@ def test_subdivide_face_budget_stops_before_exceeding(tmp_path):
     assert m["budget_reached"] and st.mesh.n_faces <= 5000 and st.mesh.n_faces * 4 > 5000
 
 
+def test_subdivide_fit_budget_raises_the_threshold_instead(tmp_path):
+    """With fit_budget the whole subdivision fits the budget at the lowest threshold found: every
+    edge within that threshold, which is below the longest edge that stopping an iteration short
+    leaves; the volume is kept as without a budget."""
+    import trimesh
+
+    box = Mesh.from_trimesh(trimesh.creation.box(extents=(1.0, 2.0, 4.0)))
+    cfg = dict(method="midpoint", edge_percent=1.0, iterations=12, max_faces=5000)
+    short = state_with(tmp_path / "short", box)
+    Subdivide(SubdivideConfig(**cfg)).run(short)
+    st = state_with(tmp_path / "fit", box)
+    Subdivide(SubdivideConfig(**cfg, fit_budget=True)).run(st)
+    m, out = st.metrics["subdivide"], st.mesh
+    assert not m["budget_reached"] and m["threshold"] > 0.01 * box.bbox_diagonal
+    assert out.n_faces <= 5000
+    lengths = np.linalg.norm(np.diff(out.vertices[out.edges], axis=1)[:, 0], axis=1)
+    short_lengths = np.linalg.norm(np.diff(short.mesh.vertices[short.mesh.edges], axis=1)[:, 0], axis=1)
+    assert lengths.max() <= m["threshold"] + 1e-12 < short_lengths.max()
+    assert out.is_closed and coherent(out)
+    assert out.signed_volume == pytest.approx(box.signed_volume, rel=1e-12)
+    # a budget the plain subdivision fits leaves it as it was
+    plain = state_with(tmp_path / "plain", box)
+    Subdivide(SubdivideConfig(**{**cfg, "max_faces": 1_000_000}, fit_budget=True)).run(plain)
+    assert plain.metrics["subdivide"]["threshold"] == pytest.approx(0.01 * box.bbox_diagonal)
+
+
 # --- export ---------------------------------------------------------------------------------
 
 

@@ -24,6 +24,10 @@ class SubdivideConfig(StageConfig):
     max_faces: int = Field(2_000_000, ge=1, le=1_000_000_000, description="Without a threshold: an error rather than more faces. "
                                                         "With one: a face budget; subdividing stops before it is "
                                                         "exceeded (metric budget_reached).")
+    fit_budget: bool = Field(
+        False, description="With a threshold: where the budget would stop the subdivision (leaving the last "
+                           "iteration's edges, up to twice the threshold), raise the threshold instead, to the "
+                           "lowest whose whole subdivision fits the budget (metric threshold: the one used).")
 
 
 class Subdivide(Stage):
@@ -42,7 +46,7 @@ class Subdivide(Stage):
 
     def run(self, state) -> None:
         from relupipe.errors import StageError
-        from relupipe.mesh.meshlab import subdivide
+        from relupipe.mesh.meshlab import subdivide, subdivide_within
 
         mesh = state.require("mesh")
         cfg = self.config
@@ -50,8 +54,12 @@ class Subdivide(Stage):
         if threshold == 0 and mesh.n_faces * 4 ** cfg.iterations > cfg.max_faces:
             raise StageError(f"{cfg.iterations} iterations would make {mesh.n_faces * 4 ** cfg.iterations} "
                              f"faces (max_faces {cfg.max_faces})", field="iterations")
-        out, done, budget_reached = subdivide(mesh, method=cfg.method, iterations=cfg.iterations,
-                                              threshold=threshold, max_faces=cfg.max_faces)
+        if cfg.fit_budget and threshold > 0:
+            out, done, budget_reached, threshold = subdivide_within(
+                mesh, method=cfg.method, iterations=cfg.iterations, threshold=threshold, max_faces=cfg.max_faces)
+        else:
+            out, done, budget_reached = subdivide(mesh, method=cfg.method, iterations=cfg.iterations,
+                                                  threshold=threshold, max_faces=cfg.max_faces)
         out.validate()
         state.mesh = out
         state.metrics["subdivide"] = {"method": cfg.method, "iterations": done, "threshold": threshold,

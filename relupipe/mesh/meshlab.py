@@ -168,6 +168,32 @@ def subdivide(mesh, *, method: str = "loop", iterations: int = 1, threshold: flo
     return out, done, budget_reached
 
 
+def subdivide_within(mesh, *, method: str = "midpoint", iterations: int = 12, threshold: float,
+                     max_faces: int, steps: int = 6):
+    """``subdivide`` until no edge is longer than ``threshold``, or, where that would make more
+    than ``max_faces`` faces, than the lowest threshold found whose whole subdivision fits
+    (bisection over ``steps`` subdivisions between ``threshold`` and one that fits). Stopping an
+    iteration short of the threshold instead leaves edges up to twice as long and a quarter of
+    the faces. Returns (Mesh, iterations done, whether the budget stopped it, threshold used)."""
+    out, done, reached = subdivide(mesh, method=method, iterations=iterations, threshold=threshold,
+                                   max_faces=max_faces)
+    if not reached:
+        return out, done, False, threshold
+    lo, hi, best = threshold, None, None
+    t = threshold
+    for _ in range(steps):
+        # the faces grow as the inverse square of the threshold: aim at the budget from the last try
+        t = 2.0 * t if hi is None else float(np.sqrt(lo * hi))
+        got = subdivide(mesh, method=method, iterations=iterations, threshold=t, max_faces=max_faces)
+        if got[2] or (len(got[0].edge_lengths) and got[0].edge_lengths.max() > t):
+            lo = t  # still over the budget (or not done within the iterations)
+        else:
+            hi, best = t, got
+    if best is None:
+        return out, done, True, threshold
+    return best[0], best[1], False, hi
+
+
 def simplify(mesh, target_faces: int, *, quality_threshold: float = 0.3, planar_weight: float = 1e-3,
              preserve_normals: bool = True, preserve_topology: bool = True, preserve_boundary: bool = True):
     """``mesh`` simplified by quadric edge collapse to about ``target_faces`` faces (a new Mesh)."""
