@@ -104,14 +104,14 @@ class FaceChartGraph:
         # corners: vertices touched by >= 3 charts
         # (vertex, chart) pairs, unique, sorted by vertex (one int64 key: far faster than rows;
         # sort + mask: numpy 2's hashing np.unique takes 7x as long here, 2.8 ms on 17.6k faces)
-        # only at vertices whose faces are not all of one chart (their lowest and highest differ)
+        # only at vertices whose faces are not all of one chart (one is not in its first face's)
         inc_v, inc_f, offs = mesh.vertex_incidence
         inc_c = self.chart[inc_f]
         counts = (np.diff(offs) > 0).astype(np.int64)
-        has = np.flatnonzero(counts)
         mixed = np.zeros(mesh.n_vertices, dtype=bool)
-        if len(has):
-            mixed[has] = (np.minimum.reduceat(inc_c, offs[has]) != np.maximum.reduceat(inc_c, offs[has]))
+        if len(inc_c):
+            first = inc_c[np.minimum(offs[:-1], len(inc_c) - 1)]
+            mixed[inc_v[inc_c != first[inc_v]]] = True
         at = mixed[inc_v]
         key = np.sort(inc_v[at] * C + inc_c[at])
         key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
