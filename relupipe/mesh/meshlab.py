@@ -177,8 +177,8 @@ def subdivide_within(mesh, *, method: str = "midpoint", iterations: int = 12, th
     the faces. Returns (Mesh, iterations done, whether the budget stopped it, threshold used)."""
     out, done, reached = subdivide(mesh, method=method, iterations=iterations, threshold=threshold,
                                    max_faces=max_faces)
-    if not reached:
-        return out, done, False, threshold
+    if not reached or mesh.n_faces > max_faces:  # done, or no subdivision can fit
+        return out, done, reached, threshold
     lo, hi, best = threshold, None, None
     t = threshold
     for _ in range(steps):
