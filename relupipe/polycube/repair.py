@@ -146,6 +146,13 @@ class FaceChartGraph:
         }
 
 
+def _faces_by_chart(graph: FaceChartGraph) -> np.ndarray:
+    """Face ids sorted by chart, each chart's in face order: numpy's stable sort is a radix
+    sort on 16-bit integers, 7x its merge sort of int64 ids (0.08 against 0.6 ms, 17.6k faces)."""
+    small = graph.n_charts <= np.iinfo(np.int16).max
+    return np.argsort(graph.chart.astype(np.int16) if small else graph.chart, kind="stable")
+
+
 def _badness(graph: FaceChartGraph, lexicographic: bool = False):
     """Invalidity count; lexicographic: (opposite boundaries, bad charts, bad corners, charts)."""
     if lexicographic:
@@ -214,7 +221,7 @@ def relabel_small_charts(mesh, labels, graph: FaceChartGraph, *, tiny_area: floa
         return labels, 0
     cands = cands[np.argsort(graph.chart_area[cands], kind="stable")]
     normals, areas = mesh.face_normals, mesh.face_areas
-    order = np.argsort(graph.chart, kind="stable")
+    order = _faces_by_chart(graph)
     starts = np.concatenate([[0], np.cumsum(graph.chart_faces)])
     changed = np.zeros(graph.n_charts, dtype=bool)
     new = labels.copy()
@@ -472,7 +479,7 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
     dots = mesh.face_normals @ LABEL_AXES.T
     rows = np.arange(mesh.n_faces)
     ref = FaceChartGraph(mesh, reference)
-    order = np.argsort(ref.chart, kind="stable")
+    order = _faces_by_chart(ref)
     starts = np.concatenate([[0], np.cumsum(ref.chart_faces)])
     current, score, kept = labels.copy(), label_fidelity(mesh, labels), 0
     for _ in range(passes):
