@@ -195,11 +195,15 @@ class Mesh:
         return cos
 
     @cached_property
+    def face_adjacency_order(self) -> np.ndarray:
+        """(K,) the rows of ``face_adjacency`` sorted by their first face (stable)."""
+        return np.argsort(self.face_adjacency[:, 0], kind="stable")
+
+    @cached_property
     def face_adjacency_by_first(self) -> np.ndarray:
         """``face_adjacency`` sorted by its first face (stable): the rows of a CSR graph of the
         faces, each pair once."""
-        pairs = self.face_adjacency
-        return pairs[np.argsort(pairs[:, 0], kind="stable")]
+        return self.face_adjacency[self.face_adjacency_order]
 
     @cached_property
     def face_adjacency_csr(self) -> tuple[np.ndarray, np.ndarray]:

@@ -73,9 +73,8 @@ class FaceChartGraph:
         # charts: components of the same-label pairs, a CSR graph from the mesh's sorted pairs
         # (the components are numbered by their lowest face, whatever the graph's storage);
         # a row's kept pairs end where the running count of kept pairs stands at its end
-        sp_pairs = mesh.face_adjacency_by_first
         rows, cols = mesh.face_adjacency_csr
-        keep = labels[sp_pairs[:, 0]] == labels[sp_pairs[:, 1]]
+        keep = same[mesh.face_adjacency_order]
         kept = np.zeros(len(keep) + 1, dtype=np.int32)
         np.cumsum(keep, out=kept[1:])
         g = sp.csr_matrix((np.ones(int(kept[-1])), cols[keep], kept[rows]), shape=(M, M))
@@ -88,14 +87,14 @@ class FaceChartGraph:
         self.chart_faces = np.bincount(self.chart, minlength=C)
 
         cut = ~same
-        ca, cb = self.chart[fa[cut, 0]], self.chart[fa[cut, 1]]
+        self.cut_face_pairs = fa[cut]  # face pairs across chart boundaries
+        ca, cb = self.chart[self.cut_face_pairs[:, 0]], self.chart[self.cut_face_pairs[:, 1]]
         lengths = mesh.face_adjacency_lengths[cut]
         lo, hi = np.minimum(ca, cb), np.maximum(ca, cb)
         key = lo * C + hi
         ukey, inv = np.unique(key, return_inverse=True)
         self.pairs = np.stack([ukey // C, ukey % C], axis=1) if len(ukey) else np.zeros((0, 2), np.int64)
         self.pair_length = np.bincount(inv, weights=lengths, minlength=len(ukey))
-        self.cut_face_pairs = fa[cut]  # face pairs across chart boundaries
         self.n_neighbours = np.bincount(self.pairs.ravel(), minlength=C)
         la = self.chart_label[self.pairs[:, 0]]
         lb = self.chart_label[self.pairs[:, 1]]
