@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from relupipe.mesh.graph import ring_grow
+from relupipe.mesh.graph import ring_grow, touching
 from relupipe.polycube.charts import label_fidelity
 
 
@@ -68,17 +68,16 @@ class FaceChartGraph:
         labels = np.asarray(labels, dtype=np.int64).reshape(-1)
         self.labels = labels
         M = mesh.n_faces
-        ef = mesh.edge_faces
-        inner = ef[:, 1] >= 0
-        fa = ef[inner]
+        fa = mesh.face_adjacency
         same = labels[fa[:, 0]] == labels[fa[:, 1]]
         # charts: components of the same-label pairs, a CSR graph from the mesh's sorted pairs
-        # (the components are numbered by their lowest face, whatever the graph's storage)
-        sp_pairs = mesh.face_adjacency_by_first
-        keep = labels[sp_pairs[:, 0]] == labels[sp_pairs[:, 1]]
-        offsets = np.zeros(M + 1, dtype=np.int64)
-        np.cumsum(np.bincount(sp_pairs[keep, 0], minlength=M), out=offsets[1:])
-        g = sp.csr_matrix((np.ones(int(keep.sum())), sp_pairs[keep, 1], offsets), shape=(M, M))
+        # (the components are numbered by their lowest face, whatever the graph's storage);
+        # a row's kept pairs end where the running count of kept pairs stands at its end
+        rows, cols = mesh.face_adjacency_csr
+        keep = same[mesh.face_adjacency_order]
+        kept = np.zeros(len(keep) + 1, dtype=np.int32)
+        np.cumsum(keep, out=kept[1:])
+        g = sp.csr_matrix((np.ones(int(kept[-1])), cols[keep], kept[rows]), shape=(M, M))
         self.n_charts, self.chart = connected_components(g, directed=False)
         self.chart = self.chart.astype(np.int64)
         C = self.n_charts
@@ -88,14 +87,14 @@ class FaceChartGraph:
         self.chart_faces = np.bincount(self.chart, minlength=C)
 
         cut = ~same
-        ca, cb = self.chart[fa[cut, 0]], self.chart[fa[cut, 1]]
-        lengths = mesh.edge_lengths[inner][cut]
+        self.cut_face_pairs = fa[cut]  # face pairs across chart boundaries
+        ca, cb = self.chart[self.cut_face_pairs[:, 0]], self.chart[self.cut_face_pairs[:, 1]]
+        lengths = mesh.face_adjacency_lengths[cut]
         lo, hi = np.minimum(ca, cb), np.maximum(ca, cb)
         key = lo * C + hi
         ukey, inv = np.unique(key, return_inverse=True)
         self.pairs = np.stack([ukey // C, ukey % C], axis=1) if len(ukey) else np.zeros((0, 2), np.int64)
         self.pair_length = np.bincount(inv, weights=lengths, minlength=len(ukey))
-        self.cut_face_pairs = fa[cut]  # face pairs across chart boundaries
         self.n_neighbours = np.bincount(self.pairs.ravel(), minlength=C)
         la = self.chart_label[self.pairs[:, 0]]
         lb = self.chart_label[self.pairs[:, 1]]
@@ -104,14 +103,14 @@ class FaceChartGraph:
         # corners: vertices touched by >= 3 charts
         # (vertex, chart) pairs, unique, sorted by vertex (one int64 key: far faster than rows;
         # sort + mask: numpy 2's hashing np.unique takes 7x as long here, 2.8 ms on 17.6k faces)
-        # only at vertices whose faces are not all of one chart (their lowest and highest differ)
+        # only at vertices whose faces are not all of one chart (one is not in its first face's)
         inc_v, inc_f, offs = mesh.vertex_incidence
         inc_c = self.chart[inc_f]
         counts = (np.diff(offs) > 0).astype(np.int64)
-        has = np.flatnonzero(counts)
         mixed = np.zeros(mesh.n_vertices, dtype=bool)
-        if len(has):
-            mixed[has] = (np.minimum.reduceat(inc_c, offs[has]) != np.maximum.reduceat(inc_c, offs[has]))
+        if len(inc_c):
+            first = inc_c[np.minimum(offs[:-1], len(inc_c) - 1)]
+            mixed[inc_v[inc_c != first[inc_v]]] = True
         at = mixed[inc_v]
         key = np.sort(inc_v[at] * C + inc_c[at])
         key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
@@ -144,6 +143,13 @@ class FaceChartGraph:
             "invalid_corners": int(len(self.invalid_corners)),
             "valid": bool(self.valid),
         }
+
+
+def _faces_by_chart(graph: FaceChartGraph) -> np.ndarray:
+    """Face ids sorted by chart, each chart's in face order: numpy's stable sort is a radix
+    sort on 16-bit integers, 7x its merge sort of int64 ids (0.08 against 0.6 ms, 17.6k faces)."""
+    small = graph.n_charts <= np.iinfo(np.int16).max
+    return np.argsort(graph.chart.astype(np.int16) if small else graph.chart, kind="stable")
 
 
 def _badness(graph: FaceChartGraph, lexicographic: bool = False):
@@ -214,7 +220,7 @@ def relabel_small_charts(mesh, labels, graph: FaceChartGraph, *, tiny_area: floa
         return labels, 0
     cands = cands[np.argsort(graph.chart_area[cands], kind="stable")]
     normals, areas = mesh.face_normals, mesh.face_areas
-    order = np.argsort(graph.chart, kind="stable")
+    order = _faces_by_chart(graph)
     starts = np.concatenate([[0], np.cumsum(graph.chart_faces)])
     changed = np.zeros(graph.n_charts, dtype=bool)
     new = labels.copy()
@@ -444,7 +450,7 @@ def penalized_graphcut(mesh, labels, *, step: float = 0.02, iterations: int = 10
             if len(graph.invalid_corners):
                 at = np.zeros(mesh.n_vertices, dtype=bool)
                 at[graph.invalid_corners] = True
-                weight[at[F].any(axis=1)] += s * corner_weight
+                weight[touching(F, at)] += s * corner_weight
             penalty[rows, labels] += weight
             if rings is not None:  # the rings of the faces penalized so far, grown from the new ones
                 new = np.flatnonzero((weight > 0) & ~penalized)
@@ -472,7 +478,7 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
     dots = mesh.face_normals @ LABEL_AXES.T
     rows = np.arange(mesh.n_faces)
     ref = FaceChartGraph(mesh, reference)
-    order = np.argsort(ref.chart, kind="stable")
+    order = _faces_by_chart(ref)
     starts = np.concatenate([[0], np.cumsum(ref.chart_faces)])
     current, score, kept = labels.copy(), label_fidelity(mesh, labels), 0
     for _ in range(passes):
