@@ -27,6 +27,14 @@ def subdivided_box(levels=2, extents=(1, 1, 1)):
     return Mesh(tm.vertices, tm.faces)
 
 
+def bent_box(m):
+    """``m`` (a once-subdivided box) with the +X/+Z edge running from y = 1.5 down to y = 0.5."""
+    V = m.vertices.copy()
+    for y, to in ((-0.5, 1.5), (0.0, 1.0)):
+        V[np.flatnonzero(np.all(np.isclose(V, [0.5, y, 0.5]), axis=1))[0], 1] = to
+    return Mesh(V, m.faces)
+
+
 def assert_embedding(q):
     assert q["flipped"] == 0 and q["collapsed"] == 0 and q["self_intersections"] == 0, q
     assert q["embedding"]
@@ -84,19 +92,69 @@ def test_unit_cube_labeling_maps_to_the_cube():
 
 
 def test_a_labeling_whose_edge_runs_both_ways_has_no_polycube():
-    # the +X/+Z and +X/-Z boundaries both run from the -Y to the +Y chart; move one corner so
-    # that the first runs the other way: no polycube with positive edge lengths exists
+    # the +X/+Z and +X/-Z boundaries both run from the -Y to the +Y chart; move one corner and
+    # the boundary's middle so that the first runs the other way, monotonically (no turning
+    # point, which would leave its direction free): no polycube with positive edge lengths exists
     m = subdivided_box(1)
     labels = argmax_labels(m)
     g = chart_graph(m, labels)
     assert g.valid
-    V = m.vertices.copy()
-    c = np.flatnonzero(np.all(np.isclose(V, [0.5, -0.5, 0.5]), axis=1))[0]
-    V[c, 1] = 1.5
-    bent = Mesh(V, m.faces)
+    bent = bent_box(m)
     t = solve_target(bent, labels, g.face_chart, chart_graph(bent, labels))
     assert not t.feasible and "infeasible" in t.reason
     assert solve_target(m, labels, g.face_chart, g).feasible
+
+
+def test_inverted_charts_are_the_ones_a_mirrored_target_turns_inside_out():
+    from relupipe.polycube.target import inverted_charts
+
+    m = subdivided_box(1)
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    t = solve_target(m, labels, g.face_chart, g)
+    assert inverted_charts(m, labels, g, t) == []
+    # the +X plane below the -X one: the four charts around the X axis are mirrored
+    t.heights[0] = t.heights[0][::-1].copy()
+    inv = inverted_charts(m, labels, g, t)
+    assert sorted(g.chart_label[inv].tolist()) == [2, 3, 4, 5]
+
+
+def test_a_target_whose_chart_polygons_are_inverted_is_no_target():
+    # the box mirrored in X with the labels it had: every boundary keeps a direction, the LP
+    # is feasible, but it puts the +X plane below the -X one and four charts inside out
+    m = subdivided_box(1)
+    labels = argmax_labels(m)
+    V = m.vertices * [-1.0, 1.0, 1.0]
+    mirrored = Mesh(V, m.faces)
+    g = chart_graph(mirrored, labels)
+    assert g.valid
+    t = solve_target(mirrored, labels, g.face_chart, g)
+    assert not t.feasible and "no embedding target" in t.reason
+    assert len(t.info["inverted"]) == 4
+
+
+def test_a_boundary_with_a_turning_point_may_run_the_other_way():
+    # the +X/+Z boundary from the -Y to the +Y chart, its -Y corner pulled past the +Y end
+    # (y = 0.5 -> 0.7) while its middle stays: it turns back, its ends alone give it the
+    # direction that makes the LP infeasible; the MILP lets it run the other way, the cube
+    m = subdivided_box(1)
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    V = m.vertices.copy()
+    c = np.flatnonzero(np.all(np.isclose(V, [0.5, -0.5, 0.5]), axis=1))[0]
+    V[c, 1] = 0.7
+    bent = Mesh(V, m.faces)
+    gb = chart_graph(bent, labels)
+    t = solve_target(bent, labels, gb.face_chart, gb)
+    assert t.feasible, t.reason
+    b = gb.boundaries
+    (i,) = t.info["reversed"]
+    assert sorted(gb.chart_label[b.charts[i]].tolist()) == [0, 4] and b.axis[i] == 1
+    from relupipe.polycube.target import inverted_charts
+
+    y = {int(lab): t.heights[1][t.var[1][m.faces[labels == lab][0, 0]]] for lab in (2, 3)}
+    assert y[3] < y[2]  # -Y below +Y: a box
+    assert inverted_charts(bent, labels, gb, t) == []
 
 
 def test_charts_stage_says_whether_the_target_polycube_exists(tmp_path):
@@ -107,10 +165,8 @@ def test_charts_stage_says_whether_the_target_polycube_exists(tmp_path):
 
     m = subdivided_box(1)
     labels = argmax_labels(m)
-    V = m.vertices.copy()
-    V[np.flatnonzero(np.all(np.isclose(V, [0.5, -0.5, 0.5]), axis=1))[0], 1] = 1.5
     found = {}
-    for name, mesh in (("box", m), ("bent", Mesh(V, m.faces))):
+    for name, mesh in (("box", m), ("bent", bent_box(m))):
         state = State(out_dir=tmp_path)
         state.mesh, state.labels = mesh, labels
         entries, problems = stage_entries([{"type": "charts", "write": False}])

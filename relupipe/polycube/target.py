@@ -19,6 +19,16 @@ infeasible LP means that *no* polycube with these charts, boundaries and corners
 edge lengths exists; ``info['cyclic']`` then lists the boundaries on such cycles. So does a
 boundary that starts and ends on the same group, or a closed boundary between two charts of
 different axes (it would have to lie on a line): ``info['degenerate']`` lists them.
+
+A boundary with a *turning point* (its polyline runs beyond its two ends' interval along ``e``
+by more than ``floor``: an arm that curls; Dumery et al.'s non-monotone boundary) has no
+direction of its own: its end-to-end sign is an accident of where it turns. When the LP is
+infeasible, or its solution turns a chart inside out, those of the boundaries involved get a
+free direction in a MILP (``_orient``, HiGHS through ``scipy.optimize.milp``, each reversal
+costing the boundary's monotone length); ``info['reversed']`` lists the ones it reverses.
+Positive edge lengths alone do not make an embedding target: a chart's polygon can still be
+mirrored (:func:`inverted_charts`), which every solution is checked for; a target with an
+inside-out chart is no target (``info['inverted']``).
 """
 
 from __future__ import annotations
@@ -92,6 +102,106 @@ def cyclic_boundaries(order, n: int) -> list[int]:
     return sorted(set(bid[comp[lo] == comp[hi]].tolist()))
 
 
+def inverted_charts(mesh, labels, graph, target: Target) -> list[int]:
+    """Charts whose polygon on ``target`` is inside out: a signed area <= 0 in their plane seen
+    from outside. Positive edge lengths do not rule it out: boundaries whose directions mirror a
+    chart (a turning point's free direction, or the input's own for a chart folded over itself
+    in its plane's projection) leave every edge positive and the chart mirrored. The area is the
+    shoelace sum over the chart's faces with the target's fixed coordinates (0 where free):
+    interior edges cancel, and any point of a polygon edge's line gives the same sum."""
+    F = np.asarray(mesh.faces, np.int64)
+    labels = np.asarray(labels, np.int64)
+    _, val = target.fixed()
+    d = labels // 2
+    u, w = (d + 1) % 3, (d + 2) % 3
+    neg = labels % 2 == 1
+    u, w = np.where(neg, w, u), np.where(neg, u, w)
+    qu, qw = val[F, u[:, None]], val[F, w[:, None]]
+    signed = 0.5 * ((qu[:, 1] - qu[:, 0]) * (qw[:, 2] - qw[:, 0]) - (qu[:, 2] - qu[:, 0]) * (qw[:, 1] - qw[:, 0]))
+    area = np.bincount(graph.face_chart, weights=signed, minlength=len(graph.chart_label))
+    V = np.asarray(mesh.vertices, float)
+    diag = float(np.linalg.norm(V.max(0) - V.min(0))) or 1.0
+    return np.flatnonzero(area <= (1e-9 * diag) ** 2).tolist()
+
+
+def _orient(rows, evidence, flexible, h0, wt, diag, floor, check, free_ok, max_cuts: int = 40):
+    """The LP with a free direction for the boundaries ``flexible`` (a MILP, HiGHS through
+    ``scipy.optimize.milp``): boundary ``i`` keeps its input direction (its row ``rows[i]``:
+    end group, start group, sign, margin) or runs the other way by at least ``floor`` at a cost
+    of ``evidence[i]`` (how monotone it runs on the input) weighted 10 against the planes' L1 move.
+    ``check(heights)`` lists the sets of boundaries that make a chart polygon of a solution
+    inside out (:func:`inverted_charts`); each set's directions are then excluded
+    (a no-good cut) and the MILP solved again, at most ``max_cuts`` times; a set with boundaries
+    not yet free makes those of them that ``free_ok`` allows free too (and starts again).
+    Returns (result with ``x`` the heights first, reversed boundary ids) or None."""
+    from scipy.optimize import Bounds, LinearConstraint, milp
+    from scipy.sparse import coo_matrix
+
+    n = len(h0)
+    span = float(h0.max() - h0.min()) + 4.0 * diag  # no two heights differ by more (bounds below)
+    big = span + max(r[3] for r in rows.values())
+    bid = np.array(sorted(rows), np.int64)
+    R = np.array([rows[i] for i in bid], float).reshape(-1, 4)
+    ge, gs, sg, m = R[:, 0].astype(np.int64), R[:, 1].astype(np.int64), R[:, 2], R[:, 3]
+    eye = np.arange(n)
+    cuts = []  # (z columns, coefficients, bound) of the no-good cuts
+    flexible = set(flexible)
+    for _ in range(max_cuts + 1):
+        fl = np.isin(bid, list(flexible))
+        q = int(fl.sum())
+        if not q:
+            return None
+        zc = np.full(len(bid), -1, np.int64)
+        zc[fl] = 2 * n + np.arange(q)
+        k = len(bid)
+        # every boundary: -s (h_ge - h_gs) - big z <= -m; a free one also s (h_ge - h_gs) + big z <= big - floor
+        r1 = np.arange(k)
+        f = np.flatnonzero(fl)
+        r2 = k + np.arange(q)
+        rows_i = [r1, r1, r1[f], r2, r2, r2]
+        cols_i = [ge, gs, zc[f], ge[f], gs[f], zc[f]]
+        vals_i = [-sg, sg, np.full(q, -big), sg[f], -sg[f], np.full(q, big)]
+        hi = [-m, big - floor + np.zeros(q)]
+        # u >= |h - h0|
+        r3 = k + q + eye
+        r4 = k + q + n + eye
+        rows_i += [r3, r3, r4, r4]
+        cols_i += [eye, n + eye, eye, n + eye]
+        vals_i += [np.ones(n), -np.ones(n), -np.ones(n), -np.ones(n)]
+        hi += [h0, -h0]
+        nr = k + q + 2 * n
+        for cc, vv, bound in cuts:
+            rows_i.append(np.full(len(cc), nr)), cols_i.append(cc), vals_i.append(vv)
+            hi.append([bound])
+            nr += 1
+        A = coo_matrix((np.concatenate(vals_i), (np.concatenate(rows_i), np.concatenate(cols_i))),
+                       shape=(nr, 2 * n + q)).tocsr()
+        c = np.r_[np.zeros(n), wt, 10.0 * evidence[fl]]
+        lo = np.r_[np.full(n, h0.min() - 2 * diag), np.zeros(n + q)]
+        up = np.r_[np.full(n, h0.max() + 2 * diag), np.full(n, span), np.ones(q)]
+        res = milp(c, constraints=LinearConstraint(A, -np.inf, np.concatenate(hi)), bounds=Bounds(lo, up),
+                   integrality=np.r_[np.zeros(2 * n), np.ones(q)])
+        if res.status != 0 or res.x is None:
+            return None
+        z = np.zeros(len(bid), bool)
+        z[fl] = np.round(res.x[2 * n:]) > 0.5
+        bad = check(res.x[:n])  # sets of boundaries whose directions together make a defect
+        if not bad:
+            return res, bid[z].tolist()
+        more = {i for group in bad for i in group if i not in flexible and free_ok(i)}
+        if more:  # free those too; the cuts were on fewer free directions: drop them
+            flexible |= more
+            cuts = []
+            continue
+        for group in bad:
+            j = np.flatnonzero(np.isin(bid, list(group)) & fl)
+            if not len(j):
+                return None  # a defect no free direction is part of
+            # no-good cut: not these directions again, sum_{z=1} z - sum_{z=0} z <= #(z=1) - 1
+            cuts.append((zc[j], np.where(z[j], 1.0, -1.0), float(z[j].sum()) - 1.0))
+    return None
+
+
 def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0.5,
                  floor: float = 1e-3) -> Target:
     """Plane positions of the charts of ``graph`` (a :class:`relupipe.polycube.charts.ChartGraph` of
@@ -134,6 +244,9 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
     b = graph.boundaries
     rows, reasons, degenerate = [], [], []
     order = []  # (lower group, higher group, boundary): the order each boundary sets
+    rowof = {}  # boundary: its row
+    over = {}  # boundary: how far its polyline runs beyond its ends' interval along its axis
+    evidence = {}  # boundary: how far it runs monotonically (its end-to-end length less that)
     for i in range(len(b)):
         e = int(b.axis[i])
         if e < 0:
@@ -151,11 +264,15 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
             reasons.append(f"boundary {i} between charts {b.charts[i].tolist()} starts and ends on one plane")
             degenerate.append(i)
             continue
-        diff = float(V[pv[-1], e] - V[pv[0], e])
+        x = V[pv, e]
+        diff = float(x[-1] - x[0])
         s = 1.0 if diff >= 0 else -1.0
         m = max(shrink * abs(diff), floor * diag)
         rows.append((off[e] + ge, off[e] + gs, s, m))
+        rowof[i] = rows[-1]
         order.append((off[e] + (gs if s > 0 else ge), off[e] + (ge if s > 0 else gs), i))
+        over[i] = float(max(x.max() - max(x[0], x[-1]), min(x[0], x[-1]) - x.min()))
+        evidence[i] = max(abs(diff) - over[i], 0.0) + floor * diag
     if reasons:  # every zero-length boundary is listed (info degenerate), the reason names the first
         return Target(var, [np.zeros(k) for k in ng], False, reasons[0],
                       info={"degenerate": degenerate, "cyclic": cyclic_boundaries(order, n), "groups": ng})
@@ -179,6 +296,36 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
     ub = np.r_[-m if k else np.zeros(0), h0, -h0]
     c = np.r_[np.zeros(n), wt]
     res = linprog(c, A_ub=A, b_ub=ub, bounds=[(None, None)] * n + [(0, None)] * n, method="highs")
+    graph_charts = b.charts
+
+    def target_of(h):
+        return Target(var, [h[off[d]:off[d + 1]] for d in range(3)], True)
+
+    def defects(h):  # the boundaries of each chart whose polygon is inside out, and the charts
+        inv = inverted_charts(mesh, labels, graph, target_of(h))
+        return [set(np.flatnonzero((graph_charts == c).any(1)).tolist()) for c in inv], inv
+
+    reversed_, poly = [], None
+    flexible = set()
+    if res.status == 2:  # infeasible: boundaries with a turning point may run the other way
+        flexible = set(cyclic_boundaries(order, n))
+    elif res.status == 0 and res.x is not None:
+        bad, poly = defects(res.x[:n])
+        flexible = set().union(*bad) if bad else set()
+    if flexible:
+        def turning(i):  # a turning point: the polyline runs beyond its ends' interval
+            return over[i] > floor * diag
+
+        sol = _orient(rowof, np.array([evidence[i] for i in sorted(rowof)]),
+                      {i for i in flexible if i in rowof and turning(i)}, h0, wt, diag, floor * diag,
+                      lambda h: defects(h)[0], turning)
+        if sol is not None:
+            (res, reversed_), poly = sol, None
+        elif res.status == 0:  # the LP's solution stands, with its defects
+            return Target(var, [np.zeros(kk) for kk in ng], False,
+                          f"no embedding target: the polygons of charts {poly[:8]} are inside out "
+                          "(their boundaries' directions mirror them)", n_constraints=k,
+                          info={"inverted": poly, "groups": ng})
     if res.status != 0 or res.x is None:
         cyclic = cyclic_boundaries(order, n)
         return Target(var, [np.zeros(kk) for kk in ng], False,
@@ -188,8 +335,10 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
                       info={"cyclic": cyclic, "groups": ng})
     h = res.x[:n]
     heights = [h[off[d]:off[d + 1]] for d in range(3)]
-    lens = s * (h[ge] - h[gs]) / diag if k else np.zeros(0)
+    lens = np.abs(h[ge] - h[gs]) / diag if k else np.zeros(0)
+    info = {"moved": float(np.sum(wt * np.abs(h - h0))) / diag, "groups": ng}
+    if reversed_:
+        info["reversed"] = reversed_
     return Target(var, heights, True, "", n_constraints=k,
-                  edge_length_min=float(lens.min()) if k else float("nan"),
-                  info={"moved": float(np.sum(wt * np.abs(h - h0))) / diag, "groups": ng})
+                  edge_length_min=float(lens.min()) if k else float("nan"), info=info)
 
