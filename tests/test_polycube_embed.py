@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import SAMPLES
+from conftest import SAMPLES, shared_mesh
 from relupipe.polycube.charts import chart_graph, face_charts
 from relupipe.mesh.io import read_mesh
 from relupipe.mesh import Mesh
@@ -155,6 +155,46 @@ def test_a_boundary_with_a_turning_point_may_run_the_other_way():
     y = {int(lab): t.heights[1][t.var[1][m.faces[labels == lab][0, 0]]] for lab in (2, 3)}
     assert y[3] < y[2]  # -Y below +Y: a box
     assert inverted_charts(bent, labels, gb, t) == []
+
+
+def test_crossing_polygon_edges_get_the_order_the_input_keeps():
+    # one +Z chart (0) with an edge along X at the +Y chart's plane (boundary 0, from x-group 0
+    # to 1) and one along Y at the +X chart's plane (boundary 1, from y-group 3 to 4): on h each
+    # line lies inside the other's span, so they cross; the input has the +X plane (group 2)
+    # beyond the first edge's end (group 1): that order separates them
+    from types import SimpleNamespace
+
+    from relupipe.polycube.target import _separating_orders
+
+    b = SimpleNamespace(axis=np.array([0, 1]), charts=np.array([[0, 1], [0, 2]]))
+    chart_label = np.array([4, 2, 0, 1, 0, 3, 2])
+    cgroup = [np.array([-1, -1, 2, 0, 1, -1, -1]), np.array([-1, 2, -1, -1, -1, 0, 1]),
+              np.array([0, -1, -1, -1, -1, -1, -1])]
+    off = np.array([0, 3, 6])
+    rowof = {0: (1, 0, 1.0, 0.1), 1: (4, 3, 1.0, 0.1)}
+    h = np.array([0.0, 1.0, 0.5, 0.0, 1.0, 0.5, 0.0])
+    h_in = np.array([0.0, 1.0, 1.5, 0.0, 1.0, 0.5, 0.0])
+    assert _separating_orders(b, rowof, cgroup, off, chart_label, h, h_in, 0.01) == [(2, 1, 0.01, 0)]
+    h[2] = 1.2  # no longer crossing
+    assert _separating_orders(b, rowof, cgroup, off, chart_label, h, h_in, 0.01) == []
+
+
+def test_stray_holes_find_a_hole_moved_out_of_its_chart():
+    from relupipe.polycube.target import stray_holes
+
+    m = read_mesh(shared_mesh("cad_plate_holes.stl"))
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    t = solve_target(m, labels, g.face_chart, g)
+    assert t.feasible and stray_holes(m, labels, g, t) == []
+    # the walls of the five holes along X (all but the two outer X charts) far beyond the plate
+    area = np.bincount(g.face_chart, weights=m.face_areas)
+    xs = np.flatnonzero(g.chart_label // 2 == 0)
+    outer = xs[np.argsort(-area[xs])[:2]]
+    holes = np.setdiff1d(xs, outer)
+    groups = t.var[0][m.faces[[np.flatnonzero(g.face_chart == c)[0] for c in holes], 0]]
+    t.heights[0][groups] += 3 * np.ptp(m.vertices[:, 0])
+    assert sorted(g.chart_label[stray_holes(m, labels, g, t)].tolist()) == [4, 5]
 
 
 def test_charts_stage_says_whether_the_target_polycube_exists(tmp_path):

@@ -124,6 +124,89 @@ def inverted_charts(mesh, labels, graph, target: Target) -> list[int]:
     return np.flatnonzero(area <= (1e-9 * diag) ** 2).tolist()
 
 
+def _frame(label):
+    """The in-plane axes (u, w) of a chart of ``label``: e_u x e_w its outward normal."""
+    d = label // 2
+    u, w = (d + 1) % 3, (d + 2) % 3
+    return (w, u) if label % 2 else (u, w)
+
+
+def stray_holes(mesh, labels, graph, target: Target) -> list[int]:
+    """Charts with several outline loops (an annulus) whose polygon on ``target`` is not one
+    outer loop around its holes: a second loop that runs the outer way, or a hole with a corner
+    outside the outer loop (edges that do not cross, so :func:`_separating_orders` does not see
+    it, but the chart's faces would have to overlap)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    fc = graph.face_chart
+    ed, ef = mesh.edges, mesh.edge_faces
+    inner = ef[:, 1] >= 0
+    f0, f1 = ef[:, 0], np.maximum(ef[:, 1], 0)
+    out = np.flatnonzero(inner & (fc[f0] != fc[f1]))
+    if not len(out):
+        return []
+    F = np.asarray(mesh.faces, np.int64)
+    # each outline edge on both its charts, directed as that chart's face winds it
+    rows = []
+    for f in (f0[out], f1[out]):
+        a, b = ed[out, 0], ed[out, 1]
+        slot = np.argmax((F[f] == a[:, None]) & (np.roll(F[f], -1, axis=1) == b[:, None]), axis=1)
+        fwd = (F[f, slot] == a) & (F[f, (slot + 1) % 3] == b)
+        rows.append((fc[f], np.where(fwd, a, b), np.where(fwd, b, a)))
+    c, a, b = (np.concatenate(x) for x in zip(*rows))
+    nodes, idx = np.unique(np.r_[c * mesh.n_vertices + a, c * mesh.n_vertices + b], return_inverse=True)
+    ia, ib = idx[:len(c)], idx[len(c):]
+    _, loop_of_node = connected_components(coo_matrix((np.ones(len(ia)), (ia, ib)), shape=(len(nodes),) * 2),
+                                           directed=False)
+    loop = loop_of_node[ia]
+    per_chart = np.bincount(np.unique(np.stack([loop, c], 1), axis=0)[:, 1], minlength=len(graph.chart_label))
+    multi = np.flatnonzero(per_chart > 1)
+    if not len(multi):
+        return []
+    mask, val = target.fixed()
+    bad = []
+    for ch in multi:
+        u, w = _frame(int(graph.chart_label[ch]))
+        sel = c == ch
+        la, lb, lp = a[sel], b[sel], loop[sel]
+        cross = val[la, u] * val[lb, w] - val[lb, u] * val[la, w]
+        loops, li = np.unique(lp, return_inverse=True)
+        area = np.bincount(li, weights=cross)
+        if np.count_nonzero(area > 0) != 1:
+            bad.append(int(ch))
+            continue
+        outer = np.argmax(area)
+        # the outer polygon's edges: corner to corner, along each boundary of the outer loop
+        seg = []
+        bnds = graph.boundaries
+        for i in np.flatnonzero((bnds.charts == ch).any(1)):
+            pv = bnds.polyline_vertices(i)
+            if not (mask[pv[0]].all() and mask[pv[-1]].all()):
+                continue
+            on = (la == pv[0]) | (lb == pv[0])
+            if on.any() and li[np.flatnonzero(on)[0]] == outer:
+                seg.append((val[pv[0], [u, w]], val[pv[-1], [u, w]]))
+        if not seg:
+            continue
+        S = np.array(seg)  # (k, 2 ends, 2)
+        for hole in np.flatnonzero(np.arange(len(loops)) != outer):
+            vs = np.unique(np.r_[la[li == hole], lb[li == hole]])
+            vs = vs[mask[vs].all(1)]
+            if not len(vs):
+                continue
+            p = val[vs[0], [u, w]]
+            # ray along +u: edges straddling p's w (half-open) whose crossing lies beyond p
+            w0, w1 = S[:, 0, 1], S[:, 1, 1]
+            straddle = (w0 > p[1]) != (w1 > p[1])
+            t = (p[1] - w0) / np.where(w1 != w0, w1 - w0, 1.0)
+            x = S[:, 0, 0] + t * (S[:, 1, 0] - S[:, 0, 0])
+            if np.count_nonzero(straddle & (x > p[0])) % 2 == 0:
+                bad.append(int(ch))
+                break
+    return bad
+
+
 def _orient(rows, evidence, flexible, h0, wt, diag, floor, check, free_ok, max_cuts: int = 40):
     """The LP with a free direction for the boundaries ``flexible`` (a MILP, HiGHS through
     ``scipy.optimize.milp``): boundary ``i`` keeps its input direction (its row ``rows[i]``:
@@ -202,13 +285,79 @@ def _orient(rows, evidence, flexible, h0, wt, diag, floor, check, free_ok, max_c
     return None
 
 
+def _ids(bs):
+    return [i for i in bs if i >= 0]  # boundaries, not separating orders
+
+
+def _separating_orders(b, rowof, cgroup, off, chart_label, h, h0, margin):
+    """Orders that separate the edges of a chart polygon that cross or overlap on ``h``.
+
+    Every edge of a chart's polygon lies on the plane of the chart across it and runs between
+    two group positions along its axis: all are group heights, so two perpendicular edges
+    ``i``, ``j`` cross where each one's line lies strictly between the other's ends, and four
+    orders each undo it (``i``'s line below or above ``j``'s span, or the other way); two edges
+    on one line overlap where their spans do (two orders). Of each pair's options, the one the
+    input's group positions ``h0`` satisfy best (largest slack) is returned, as (higher group,
+    lower group, ``margin``, chart); none when the polygons are simple."""
+    ids = np.array([i for i in sorted(rowof) if i >= 0], np.int64)
+    if len(ids) < 2:
+        return []
+    R = np.array([rowof[i] for i in ids])
+    ga, gb = R[:, 0].astype(np.int64), R[:, 1].astype(np.int64)
+    lo = np.where(h[ga] <= h[gb], ga, gb)
+    hi = np.where(h[ga] <= h[gb], gb, ga)
+    e = b.axis[ids]
+    ch = b.charts[ids]
+    # each edge on the side of each of its charts: the chart, the plane it lies on (the other's)
+    CG = np.stack(cgroup)  # (3, charts): each chart's group along each axis
+    side, line, line_axis, edge = [], [], [], []
+    for k in (0, 1):
+        c, other = ch[:, k], ch[:, 1 - k]
+        ax = chart_label[other] // 2
+        side.append(c), line.append(off[ax] + CG[ax, other]), line_axis.append(ax), edge.append(np.arange(len(ids)))
+    side, line, line_axis, edge = (np.concatenate(x) for x in (side, line, line_axis, edge))
+    order = np.argsort(side, kind="stable")
+    side, line, line_axis, edge = side[order], line[order], line_axis[order], edge[order]
+    cut = np.flatnonzero(np.diff(side)) + 1
+    tol = 1e-12 * max(float(np.abs(h).max()), 1.0)
+    out = []
+    for part in np.split(np.arange(len(side)), cut):
+        if len(part) < 2:
+            continue
+        chart = int(side[part[0]])
+        i, j = np.triu_indices(len(part), 1)
+        i, j = part[i], part[j]
+        ei, ej = edge[i], edge[j]
+        shared = (lo[ei] == lo[ej]) | (lo[ei] == hi[ej]) | (hi[ei] == lo[ej]) | (hi[ei] == hi[ej])
+        li, lj = line[i], line[j]
+
+        def inside(x, a, c):  # strictly between, up to tol
+            return (h[x] > h[a] + tol) & (h[x] < h[c] - tol)
+
+        perp = (e[ei] == line_axis[j]) & (e[ej] == line_axis[i])
+        cross = perp & inside(lj, lo[ei], hi[ei]) & inside(li, lo[ej], hi[ej])
+        same = (e[ei] == e[ej]) & (li == lj) & ~shared
+        overlap = same & (h[lo[ei]] < h[hi[ej]] - tol) & (h[lo[ej]] < h[hi[ei]] - tol)
+        for a in np.flatnonzero(cross):
+            x, y = ei[a], ej[a]
+            opts = [(lo[x], lj[a]), (lj[a], hi[x]), (lo[y], li[a]), (li[a], hi[y])]
+            out.append(max(opts, key=lambda o: h0[o[0]] - h0[o[1]]) + (chart,))
+        for a in np.flatnonzero(overlap):
+            x, y = ei[a], ej[a]
+            opts = [(lo[y], hi[x]), (lo[x], hi[y])]
+            out.append(max(opts, key=lambda o: h0[o[0]] - h0[o[1]]) + (chart,))
+    return list({(int(p), int(q)): (int(p), int(q), margin, c) for p, q, c in out}.values())
+
+
 def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0.5,
-                 floor: float = 1e-3) -> Target:
+                 floor: float = 1e-3, separate: int = 8, _extra=()) -> Target:
     """Plane positions of the charts of ``graph`` (a :class:`relupipe.polycube.charts.ChartGraph` of
     ``mesh``/``labels``) for a polycube with every boundary of positive length (module docstring).
 
     ``targets``: optional (N, 3) positions whose group means the LP stays close to (default the
-    input's); ``shrink`` and ``floor`` (a fraction of the bbox diagonal) set the margins.
+    input's); ``shrink`` and ``floor`` (a fraction of the bbox diagonal) set the margins;
+    ``separate``: rounds of separating the edges of a chart polygon that cross (``_extra``: the
+    orders added so far, (higher group, lower group, margin)).
     """
     from scipy.optimize import linprog
     from scipy.sparse import coo_matrix
@@ -229,15 +378,17 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
     # targets and weights: area-weighted mean coordinate of each group's faces
     area = mesh.face_areas
     h0 = np.zeros(n)
+    h_in = np.zeros(n)  # the same on the input (which side of a crossing edge to keep)
     wt = np.zeros(n)
     for d in range(3):
         on = labels // 2 == d
         if not on.any():
             continue
         g = var[d][F[on, 0]]
-        c = T[F[on]][:, :, d].mean(1)
         w = np.bincount(g, weights=area[on], minlength=ng[d])
-        h0[off[d]:off[d + 1]] = np.bincount(g, weights=area[on] * c, minlength=ng[d]) / np.maximum(w, 1e-300)
+        for out, P in ((h0, T), (h_in, V)):
+            c = P[F[on]][:, :, d].mean(1)
+            out[off[d]:off[d + 1]] = np.bincount(g, weights=area[on] * c, minlength=ng[d]) / np.maximum(w, 1e-300)
         wt[off[d]:off[d + 1]] = w
     wt = wt / max(wt.sum(), 1e-300) + 1e-9
 
@@ -273,9 +424,14 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
         order.append((off[e] + (gs if s > 0 else ge), off[e] + (ge if s > 0 else gs), i))
         over[i] = float(max(x.max() - max(x[0], x[-1]), min(x[0], x[-1]) - x.min()))
         evidence[i] = max(abs(diff) - over[i], 0.0) + floor * diag
+    for j, (hi_g, lo_g, mj, _) in enumerate(_extra):  # separating orders (crossing edges, below)
+        rows.append((hi_g, lo_g, 1.0, mj))
+        rowof[-1 - j] = rows[-1]
+        order.append((lo_g, hi_g, -1 - j))
+        over[-1 - j], evidence[-1 - j] = 0.0, floor * diag
     if reasons:  # every zero-length boundary is listed (info degenerate), the reason names the first
         return Target(var, [np.zeros(k) for k in ng], False, reasons[0],
-                      info={"degenerate": degenerate, "cyclic": cyclic_boundaries(order, n), "groups": ng})
+                      info={"degenerate": degenerate, "cyclic": _ids(cyclic_boundaries(order, n)), "groups": ng})
     rows = sorted(set(rows))
     k = len(rows)
     # variables: h (n), u (n) with u >= |h - h0|; minimize sum wt u
@@ -327,16 +483,37 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
                           "(their boundaries' directions mirror them)", n_constraints=k,
                           info={"inverted": poly, "groups": ng})
     if res.status != 0 or res.x is None:
-        cyclic = cyclic_boundaries(order, n)
+        cyclic = _ids(cyclic_boundaries(order, n))
+        if _extra:  # the separating orders close a cycle
+            return Target(var, [np.zeros(kk) for kk in ng], False,
+                          "no embedding target: chart polygons whose edges cross and cannot be separated",
+                          n_constraints=k, info={"crossing": sorted({x[3] for x in _extra}), "cyclic": cyclic,
+                                                 "groups": ng})
         return Target(var, [np.zeros(kk) for kk in ng], False,
                       "no polycube with positive edge lengths exists for this labeling (the LP is infeasible: "
                       f"boundaries {cyclic[:8]} order their planes in a cycle)"
                       if res.status == 2 else f"LP failed: {res.message}", n_constraints=k,
                       info={"cyclic": cyclic, "groups": ng})
     h = res.x[:n]
+    sep = _separating_orders(b, rowof, cgroup, off, graph.chart_label, h, h_in, floor * diag)
+    if sep:
+        if separate <= 0:
+            return Target(var, [np.zeros(kk) for kk in ng], False,
+                          "no embedding target: chart polygons whose edges cross and cannot be separated",
+                          n_constraints=k, info={"crossing": sorted({x[3] for x in tuple(_extra) + tuple(sep)}),
+                                                 "groups": ng})
+        return solve_target(mesh, labels, charts, graph, targets=targets, shrink=shrink, floor=floor,
+                            separate=separate - 1, _extra=tuple(_extra) + tuple(sep))
+    stray = stray_holes(mesh, labels, graph, target_of(h))
+    if stray:
+        return Target(var, [np.zeros(kk) for kk in ng], False,
+                      f"no embedding target: charts {stray[:8]} have a hole outside their outer loop",
+                      n_constraints=k, info={"crossing": stray, "groups": ng})
     heights = [h[off[d]:off[d + 1]] for d in range(3)]
     lens = np.abs(h[ge] - h[gs]) / diag if k else np.zeros(0)
     info = {"moved": float(np.sum(wt * np.abs(h - h0))) / diag, "groups": ng}
+    if _extra:
+        info["separated"] = len(_extra)
     if reversed_:
         info["reversed"] = reversed_
     return Target(var, heights, True, "", n_constraints=k,
