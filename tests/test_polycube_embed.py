@@ -197,6 +197,25 @@ def test_stray_holes_find_a_hole_moved_out_of_its_chart():
     assert sorted(g.chart_label[stray_holes(m, labels, g, t)].tolist()) == [4, 5]
 
 
+def test_a_target_with_a_stray_hole_is_none_but_still_mapped_onto():
+    # the plate's five holes moved far out along X on the input (labels from the plate as it
+    # was): the LP puts the holes' walls out there, outside the top and bottom charts' outer loop
+    m = read_mesh(shared_mesh("cad_plate_holes.stl"))
+    labels = argmax_labels(m)
+    V = m.vertices.copy()
+    lo, hi = V.min(0), V.max(0)
+    inner = np.all((V[:, :2] > lo[:2] + 1e-6) & (V[:, :2] < hi[:2] - 1e-6), axis=1)
+    V[inner, 0] += 3 * np.ptp(V[:, 0])
+    moved = Mesh(V, m.faces)
+    g = chart_graph(moved, labels)
+    t = solve_target(moved, labels, g.face_chart, g)
+    assert not t.feasible and "hole outside" in t.reason and t.info["overlapping"]
+    assert sorted(g.chart_label[t.info["crossing"]].tolist()) == [4, 5]
+    # no target, but a map onto these heights is made (the stage keeps it where it folds less)
+    _, _, _, P, info = build_polycube(moved, labels, g.face_chart, refine=False, time_limit=5.0)
+    assert P is not None and not info["feasible"]
+
+
 def test_charts_stage_says_whether_the_target_polycube_exists(tmp_path):
     """metrics charts.polycube_target: what best_of ranks on, so that a labeling with no
     polycube loses to the next valid candidate."""

@@ -90,7 +90,7 @@ class Polycube(Stage):
                                                        "isometric_distortion") if k in quality}}
             if not binfo["feasible"]:
                 extra["reason"] = binfo["reason"]
-            else:
+            if V2 is not None:  # (a target whose polygons overlap is mapped onto too: it may fold less)
                 extra.update(edge_length_min=binfo["edge_length_min"], outer=binfo["outer"],
                              start=binfo["start"], time_limit_reached=binfo["time_limit_reached"])
                 q2 = polycube_quality(m2.vertices, V2, m2.faces, l2, intersections=cfg.self_intersections)

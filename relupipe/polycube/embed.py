@@ -573,7 +573,8 @@ def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
     """The whole construction: refine chords, solve the target LP, map foldover-free.
 
     Returns ``(mesh, labels, charts, V, info)``: the (possibly refined) source mesh with its
-    labels and charts, the polycube positions (None when no target exists) and an info dict
+    labels and charts, the polycube positions (None when no target exists; a map onto one whose
+    chart polygons overlap, ``target.info['overlapping']``, when that is all there is) and an info dict
     (``feasible``, ``reason``, ``splits``, LP and optimizer figures).
     """
     from relupipe.polycube.charts import chart_graph
@@ -594,8 +595,10 @@ def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
     target = solve_target(mesh, labels, graph.face_chart, graph, targets=start)
     info = {"splits": int(splits), "feasible": bool(target.feasible), "reason": target.reason,
             "lp_constraints": target.n_constraints, "edge_length_min": target.edge_length_min}
-    if not target.feasible:
+    if not target.feasible and not target.info.get("overlapping"):
         return mesh, labels, graph.face_chart, None, info
+    # (a target whose chart polygons overlap is mapped onto all the same: it may fold less than
+    # the deformation; ``feasible`` stays False)
     V, oinfo = embed(mesh, labels, target, graph, theta=theta, start=start, time_limit=time_limit)
     info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min", "time_limit_reached", "start")})
     return mesh, labels, graph.face_chart, V, info

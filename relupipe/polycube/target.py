@@ -496,19 +496,23 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
                       info={"cyclic": cyclic, "groups": ng})
     h = res.x[:n]
     sep = _separating_orders(b, rowof, cgroup, off, graph.chart_label, h, h_in, floor * diag)
+    # a target whose polygons still overlap is no target, but keeps its heights ("overlapping"):
+    # a map onto it may fold less than the deformation (the polycube stage measures both)
     if sep:
-        if separate <= 0:
-            return Target(var, [np.zeros(kk) for kk in ng], False,
-                          "no embedding target: chart polygons whose edges cross and cannot be separated",
-                          n_constraints=k, info={"crossing": sorted({x[3] for x in tuple(_extra) + tuple(sep)}),
-                                                 "groups": ng})
-        return solve_target(mesh, labels, charts, graph, targets=targets, shrink=shrink, floor=floor,
-                            separate=separate - 1, _extra=tuple(_extra) + tuple(sep))
+        if separate > 0:
+            deeper = solve_target(mesh, labels, charts, graph, targets=targets, shrink=shrink, floor=floor,
+                                  separate=separate - 1, _extra=tuple(_extra) + tuple(sep))
+            if deeper.feasible or deeper.info.get("overlapping"):
+                return deeper
+        return Target(var, target_of(h).heights, False,
+                      "no embedding target: chart polygons whose edges cross and cannot be separated",
+                      n_constraints=k, info={"crossing": sorted({x[3] for x in tuple(_extra) + tuple(sep)}),
+                                             "overlapping": True, "groups": ng})
     stray = stray_holes(mesh, labels, graph, target_of(h))
     if stray:
-        return Target(var, [np.zeros(kk) for kk in ng], False,
+        return Target(var, target_of(h).heights, False,
                       f"no embedding target: charts {stray[:8]} have a hole outside their outer loop",
-                      n_constraints=k, info={"crossing": stray, "groups": ng})
+                      n_constraints=k, info={"crossing": stray, "overlapping": True, "groups": ng})
     heights = [h[off[d]:off[d + 1]] for d in range(3)]
     lens = np.abs(h[ge] - h[gs]) / diag if k else np.zeros(0)
     info = {"moved": float(np.sum(wt * np.abs(h - h0))) / diag, "groups": ng}
