@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import SAMPLES
+from conftest import SAMPLES, shared_mesh
 from relupipe.polycube.charts import chart_graph, face_charts
 from relupipe.mesh.io import read_mesh
 from relupipe.mesh import Mesh
@@ -25,6 +25,14 @@ def subdivided_box(levels=2, extents=(1, 1, 1)):
     for _ in range(levels):
         tm = tm.subdivide()
     return Mesh(tm.vertices, tm.faces)
+
+
+def bent_box(m):
+    """``m`` (a once-subdivided box) with the +X/+Z edge running from y = 1.5 down to y = 0.5."""
+    V = m.vertices.copy()
+    for y, to in ((-0.5, 1.5), (0.0, 1.0)):
+        V[np.flatnonzero(np.all(np.isclose(V, [0.5, y, 0.5]), axis=1))[0], 1] = to
+    return Mesh(V, m.faces)
 
 
 def assert_embedding(q):
@@ -84,19 +92,128 @@ def test_unit_cube_labeling_maps_to_the_cube():
 
 
 def test_a_labeling_whose_edge_runs_both_ways_has_no_polycube():
-    # the +X/+Z and +X/-Z boundaries both run from the -Y to the +Y chart; move one corner so
-    # that the first runs the other way: no polycube with positive edge lengths exists
+    # the +X/+Z and +X/-Z boundaries both run from the -Y to the +Y chart; move one corner and
+    # the boundary's middle so that the first runs the other way, monotonically (no turning
+    # point, which would leave its direction free): no polycube with positive edge lengths exists
     m = subdivided_box(1)
     labels = argmax_labels(m)
     g = chart_graph(m, labels)
     assert g.valid
-    V = m.vertices.copy()
-    c = np.flatnonzero(np.all(np.isclose(V, [0.5, -0.5, 0.5]), axis=1))[0]
-    V[c, 1] = 1.5
-    bent = Mesh(V, m.faces)
+    bent = bent_box(m)
     t = solve_target(bent, labels, g.face_chart, chart_graph(bent, labels))
     assert not t.feasible and "infeasible" in t.reason
     assert solve_target(m, labels, g.face_chart, g).feasible
+
+
+def test_inverted_charts_are_the_ones_a_mirrored_target_turns_inside_out():
+    from relupipe.polycube.target import inverted_charts
+
+    m = subdivided_box(1)
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    t = solve_target(m, labels, g.face_chart, g)
+    assert inverted_charts(m, labels, g, t) == []
+    # the +X plane below the -X one: the four charts around the X axis are mirrored
+    t.heights[0] = t.heights[0][::-1].copy()
+    inv = inverted_charts(m, labels, g, t)
+    assert sorted(g.chart_label[inv].tolist()) == [2, 3, 4, 5]
+
+
+def test_a_target_whose_chart_polygons_are_inverted_is_no_target():
+    # the box mirrored in X with the labels it had: every boundary keeps a direction, the LP
+    # is feasible, but it puts the +X plane below the -X one and four charts inside out
+    m = subdivided_box(1)
+    labels = argmax_labels(m)
+    V = m.vertices * [-1.0, 1.0, 1.0]
+    mirrored = Mesh(V, m.faces)
+    g = chart_graph(mirrored, labels)
+    assert g.valid
+    t = solve_target(mirrored, labels, g.face_chart, g)
+    assert not t.feasible and "no embedding target" in t.reason
+    assert len(t.info["inverted"]) == 4
+
+
+def test_a_boundary_with_a_turning_point_may_run_the_other_way():
+    # the +X/+Z boundary from the -Y to the +Y chart, its -Y corner pulled past the +Y end
+    # (y = 0.5 -> 0.7) while its middle stays: it turns back, its ends alone give it the
+    # direction that makes the LP infeasible; the MILP lets it run the other way, the cube
+    m = subdivided_box(1)
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    V = m.vertices.copy()
+    c = np.flatnonzero(np.all(np.isclose(V, [0.5, -0.5, 0.5]), axis=1))[0]
+    V[c, 1] = 0.7
+    bent = Mesh(V, m.faces)
+    gb = chart_graph(bent, labels)
+    t = solve_target(bent, labels, gb.face_chart, gb)
+    assert t.feasible, t.reason
+    b = gb.boundaries
+    (i,) = t.info["reversed"]
+    assert sorted(gb.chart_label[b.charts[i]].tolist()) == [0, 4] and b.axis[i] == 1
+    from relupipe.polycube.target import inverted_charts
+
+    y = {int(lab): t.heights[1][t.var[1][m.faces[labels == lab][0, 0]]] for lab in (2, 3)}
+    assert y[3] < y[2]  # -Y below +Y: a box
+    assert inverted_charts(bent, labels, gb, t) == []
+
+
+def test_crossing_polygon_edges_get_the_order_the_input_keeps():
+    # one +Z chart (0) with an edge along X at the +Y chart's plane (boundary 0, from x-group 0
+    # to 1) and one along Y at the +X chart's plane (boundary 1, from y-group 3 to 4): on h each
+    # line lies inside the other's span, so they cross; the input has the +X plane (group 2)
+    # beyond the first edge's end (group 1): that order separates them
+    from types import SimpleNamespace
+
+    from relupipe.polycube.target import _separating_orders
+
+    b = SimpleNamespace(axis=np.array([0, 1]), charts=np.array([[0, 1], [0, 2]]))
+    chart_label = np.array([4, 2, 0, 1, 0, 3, 2])
+    cgroup = [np.array([-1, -1, 2, 0, 1, -1, -1]), np.array([-1, 2, -1, -1, -1, 0, 1]),
+              np.array([0, -1, -1, -1, -1, -1, -1])]
+    off = np.array([0, 3, 6])
+    rowof = {0: (1, 0, 1.0, 0.1), 1: (4, 3, 1.0, 0.1)}
+    h = np.array([0.0, 1.0, 0.5, 0.0, 1.0, 0.5, 0.0])
+    h_in = np.array([0.0, 1.0, 1.5, 0.0, 1.0, 0.5, 0.0])
+    assert _separating_orders(b, rowof, cgroup, off, chart_label, h, h_in, 0.01) == [(2, 1, 0.01, 0)]
+    h[2] = 1.2  # no longer crossing
+    assert _separating_orders(b, rowof, cgroup, off, chart_label, h, h_in, 0.01) == []
+
+
+def test_stray_holes_find_a_hole_moved_out_of_its_chart():
+    from relupipe.polycube.target import stray_holes
+
+    m = read_mesh(shared_mesh("cad_plate_holes.stl"))
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    t = solve_target(m, labels, g.face_chart, g)
+    assert t.feasible and stray_holes(m, labels, g, t) == []
+    # the walls of the five holes along X (all but the two outer X charts) far beyond the plate
+    area = np.bincount(g.face_chart, weights=m.face_areas)
+    xs = np.flatnonzero(g.chart_label // 2 == 0)
+    outer = xs[np.argsort(-area[xs])[:2]]
+    holes = np.setdiff1d(xs, outer)
+    groups = t.var[0][m.faces[[np.flatnonzero(g.face_chart == c)[0] for c in holes], 0]]
+    t.heights[0][groups] += 3 * np.ptp(m.vertices[:, 0])
+    assert sorted(g.chart_label[stray_holes(m, labels, g, t)].tolist()) == [4, 5]
+
+
+def test_a_target_with_a_stray_hole_is_none_but_still_mapped_onto():
+    # the plate's five holes moved far out along X on the input (labels from the plate as it
+    # was): the LP puts the holes' walls out there, outside the top and bottom charts' outer loop
+    m = read_mesh(shared_mesh("cad_plate_holes.stl"))
+    labels = argmax_labels(m)
+    V = m.vertices.copy()
+    lo, hi = V.min(0), V.max(0)
+    inner = np.all((V[:, :2] > lo[:2] + 1e-6) & (V[:, :2] < hi[:2] - 1e-6), axis=1)
+    V[inner, 0] += 3 * np.ptp(V[:, 0])
+    moved = Mesh(V, m.faces)
+    g = chart_graph(moved, labels)
+    t = solve_target(moved, labels, g.face_chart, g)
+    assert not t.feasible and "hole outside" in t.reason and t.info["overlapping"]
+    assert sorted(g.chart_label[t.info["crossing"]].tolist()) == [4, 5]
+    # no target, but a map onto these heights is made (the stage keeps it where it folds less)
+    _, _, _, P, info = build_polycube(moved, labels, g.face_chart, refine=False, time_limit=5.0)
+    assert P is not None and not info["feasible"]
 
 
 def test_charts_stage_says_whether_the_target_polycube_exists(tmp_path):
@@ -107,10 +224,8 @@ def test_charts_stage_says_whether_the_target_polycube_exists(tmp_path):
 
     m = subdivided_box(1)
     labels = argmax_labels(m)
-    V = m.vertices.copy()
-    V[np.flatnonzero(np.all(np.isclose(V, [0.5, -0.5, 0.5]), axis=1))[0], 1] = 1.5
     found = {}
-    for name, mesh in (("box", m), ("bent", Mesh(V, m.faces))):
+    for name, mesh in (("box", m), ("bent", bent_box(m))):
         state = State(out_dir=tmp_path)
         state.mesh, state.labels = mesh, labels
         entries, problems = stage_entries([{"type": "charts", "write": False}])
