@@ -520,3 +520,28 @@ def test_a_nearly_flat_hex_is_opened_by_the_quality_pass():
     assert np.allclose(U[boundary], V[boundary])
     U, _, _, _ = project_and_untangle(V, H, g, proj, improve_below=0.0)
     assert scaled_jacobian(U, H).min() == pytest.approx(sj.min())
+
+
+def test_tet_map_energy_gradient_matches_finite_differences():
+    """The written-out determinant, cofactors and energy of TetMapEnergy: its gradient is the
+    energy's (central differences), with inverted tets, an anchor and fixed vertices."""
+    from relupipe.volume.volume_map import TetMapEnergy, det3, jacobians, reference_gradients
+
+    rng = np.random.default_rng(3)
+    X = rng.random((12, 3))
+    T = np.array([[0, 1, 2, 3], [1, 2, 3, 4], [2, 3, 4, 5], [4, 5, 6, 7], [6, 7, 8, 9], [8, 9, 10, 11]])
+    ref = X.copy()
+    ref[T[:, 3]] += 0.5  # a reference shape different from X
+    G, w = reference_gradients(ref, T)
+    G *= np.sign(w)[:, None, None]
+    w = np.abs(w)
+    free = np.arange(2, 12)
+    Y = X + 0.3 * rng.standard_normal(X.shape)
+    e = TetMapEnergy(Y, T, G, w, free, 1.0 / 128, anchor=(np.array([0, 5, 7]), rng.random((3, 3)), 2.0))
+    z = Y[free].ravel()
+    E, g, D = e(z, 0.05)
+    assert np.allclose(D, det3(jacobians(Y, T, G)))
+    assert (D < 0).any()  # the inverted branch of chi is exercised
+    num = np.array([(e(z + dz, 0.05, grad=False)[0] - e(z - dz, 0.05, grad=False)[0]) / 2e-6
+                    for dz in 1e-6 * np.eye(len(z))])
+    assert np.allclose(g.ravel(), num, rtol=1e-5, atol=1e-6 * np.abs(num).max())

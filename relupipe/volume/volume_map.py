@@ -93,9 +93,12 @@ class TetMapEnergy:
     """The foldover-free energy of the tets (T, G, w) as a function of the free vertices.
 
     The transposed Jacobians are linear in the positions: ``J^T = B x`` with one sparse
-    (3K, n) matrix ``B`` (row ``3k + j``, column ``T[k, a]``: ``G[k, a, j]``), so an evaluation
+    (3K, n) matrix ``B`` (row ``j K + k``, column ``T[k, a]``: ``G[k, a, j]``), so an evaluation
     is one sparse product for the Jacobians (the fixed vertices' part precomputed) and one
-    with ``B^T`` for the gradient. ``f`` and the determinant are the same for ``J`` and ``J^T``.
+    with ``B^T`` per coordinate for the gradient. The nine entries of the K Jacobians
+    are then nine contiguous vectors, and the determinant, its cofactors and the energy are
+    written out on them (np.cross and strided (K, 3, 3) views cost twice as much).
+    ``f`` and the determinant are the same for ``J`` and ``J^T``.
 
     ``anchor``: optional (vertices, targets, weight): ``weight * sum |x_v - target_v|^2`` over
     those of the vertices that are free is added (a boundary held near the surface, not on it).
@@ -105,14 +108,15 @@ class TetMapEnergy:
         from scipy.sparse import csr_matrix
 
         K, n = len(T), len(X)
-        rows = np.broadcast_to(3 * np.arange(K)[:, None, None] + np.arange(3)[None, None, :], (K, 4, 3))
+        rows = np.broadcast_to(np.arange(3)[None, None, :] * K + np.arange(K)[:, None, None], (K, 4, 3))
         cols = np.broadcast_to(T[:, :, None], (K, 4, 3))
         B = csr_matrix((G.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * K, n))
         fixed = np.ones(n, bool)
         fixed[free] = False
         self.Bf = B[:, free].tocsr()
         self.BfT = self.Bf.T.tocsr()
-        self.J0 = B[:, np.flatnonzero(fixed)] @ X[fixed]
+        # (3 coordinates, 3 K): the fixed vertices' part of each coordinate's product
+        self.J0 = np.ascontiguousarray((B[:, np.flatnonzero(fixed)] @ X[fixed]).T)
         self.w, self.theta, self.K = w, theta, K
         self.anchor = None
         if anchor is not None:
@@ -124,29 +128,37 @@ class TetMapEnergy:
 
     def __call__(self, z, eps, grad=True):
         """(energy, gradient (len(free), 3) or None, determinants) at free positions ``z``."""
-        M = (self.Bf @ z.reshape(-1, 3) + self.J0).reshape(self.K, 3, 3)
-        D = det3(M)
-        c = _chi(D, eps)
-        tr = np.einsum("kij,kij->k", M, M)
+        K = self.K
+        Z = z.reshape(-1, 3)
+        # m[j][i]: entry (j, i) of J^T per tet, each a contiguous (K,) vector
+        cols = (self.Bf @ Z).T + self.J0
+        m = [[cols[i][j * K:(j + 1) * K] for i in range(3)] for j in range(3)]
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = m
+        # cofactors (d det / d m[j][i]): row j is the cross product of the other two rows
+        cof = [[b1 * c2 - b2 * c1, b2 * c0 - b0 * c2, b0 * c1 - b1 * c0],
+               [c1 * a2 - c2 * a1, c2 * a0 - c0 * a2, c0 * a1 - c1 * a0],
+               [a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]]
+        D = a0 * cof[0][0] + a1 * cof[0][1] + a2 * cof[0][2]
+        r = np.sqrt(eps * eps + D * D)
+        neg = D < 0
+        c = np.where(neg, eps * eps / (2.0 * np.where(neg, r - D, 1.0)), 0.5 * (D + r))  # _chi
+        tr = a0 * a0 + a1 * a1 + a2 * a2 + b0 * b0 + b1 * b1 + b2 * b2 + c0 * c0 + c1 * c1 + c2 * c2
         c23 = c ** (-2.0 / 3.0)
         theta, w = self.theta, self.w
         # not np.dot: its BLAS threads spin on a busy machine (a 30k-element dot took 28 ms)
         E = float(np.einsum("k,k->", w, (1 - theta) * tr * c23 + theta * (D * D + 1.0) / c))
         if self.anchor is not None:
             rows, targets, weight = self.anchor
-            off = z.reshape(-1, 3)[rows] - targets
+            off = Z[rows] - targets
             E += weight * float(np.einsum("ij,ij->", off, off))
         if not grad:
             return E, None, D
-        cd = _chi_d(D, eps)
-        cof = np.empty_like(M)  # d det / dM
-        cof[:, 0] = np.cross(M[:, 1], M[:, 2])
-        cof[:, 1] = np.cross(M[:, 2], M[:, 0])
-        cof[:, 2] = np.cross(M[:, 0], M[:, 1])
+        cd = c / r  # _chi_d
         a = w * (1 - theta) * 2.0 * c23
         b = w * ((1 - theta) * (-(2.0 / 3.0) * tr * c23 / c * cd) + theta * (2.0 * D / c - (D * D + 1.0) / (c * c) * cd))
-        dM = a[:, None, None] * M + b[:, None, None] * cof
-        g = self.BfT @ dM.reshape(-1, 3)
+        g = np.empty((self.BfT.shape[0], 3))
+        for i in range(3):
+            g[:, i] = self.BfT @ np.concatenate([a * m[j][i] + b * cof[j][i] for j in range(3)])
         if self.anchor is not None:
             g[rows] += 2.0 * weight * off
         return E, g, D
