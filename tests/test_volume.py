@@ -486,6 +486,7 @@ def test_refinement_stops_when_finer_charts_come_no_nearer(monkeypatch):
 
     misses = iter([3.0, 4.0, 2.0, 1.5, 1.2])
     monkeypatch.setattr(hm, "hex_mesh", lambda *a, **k: (np.zeros((8, 3)), np.arange(8)[None], {}))
+    monkeypatch.setattr(hm, "SurfaceProjector", lambda *a, **k: None)
     monkeypatch.setattr(hm, "hex_metrics", lambda *a, **k: {"hexes": 1, "inverted": 0, "distance_max": next(misses),
                                                              "distance_mean": 0.0, "volume_ratio": 1.0})
     calls = iter(range(2, 10))

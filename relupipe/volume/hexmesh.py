@@ -86,13 +86,14 @@ def hex_corner_tets(H: np.ndarray) -> np.ndarray:
 
 def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np.ndarray, *,
                    max_outer: int = 20, normals: np.ndarray | None = None, anchor=None,
-                   final_iterations: int = 0, log=None):
+                   final_iterations: int = 0, stall: int = 8, log=None):
     """Hex vertices with every corner Jacobian positive where the foldover-free energy of the
     corner tets (:mod:`relupipe.volume.volume_map`, reference: the same hexes at ``reference``,
     e.g. the integer grid) can get there moving only the ``free`` (mask) vertices. ``anchor``
     (vertices, targets, weight): those vertices are pulled towards their targets instead of
     held there; ``final_iterations``: a barrier solve once untangled (lower distortion, no
-    corner inverted). Returns (V, info)."""
+    corner inverted); ``stall``: epsilon steps with no fewer inverted corners before giving
+    up. Returns (V, info)."""
     from .tetrahedralize import tet_volumes
     from .volume_map import reference_gradients, untangle_local
 
@@ -107,7 +108,7 @@ def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np
     G, w = reference_gradients(reference, T, scale)
     if normals is None:
         V, info = untangle_local(V, T, G, w, free, max_outer=max_outer, final_iterations=final_iterations,
-                                 anchor=anchor, log=log)
+                                 anchor=anchor, stall=stall, log=log)
         return V, {"outer": info["outer"]}
     # vertices with a normal slide in their tangent plane, the others move freely
     from scipy.sparse import coo_matrix
@@ -126,7 +127,7 @@ def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np
     D = np.where(has[:, None, None], np.stack([u, v, np.zeros_like(u)], 1), np.eye(3)[None])  # (k, col, xyz)
     k, j, i = np.nonzero(np.broadcast_to((np.arange(3)[None, :] < ncol[:, None])[:, :, None], D.shape))
     basis = coo_matrix((D[k, j, i], (3 * k + i, off[k] + j)), shape=(3 * len(idx), int(ncol.sum()))).tocsr()
-    V, info = untangle(V, T, G, w, idx, max_outer=max_outer, final_iterations=0, basis=basis, log=log)
+    V, info = untangle(V, T, G, w, idx, max_outer=max_outer, final_iterations=0, basis=basis, stall=stall, log=log)
     return V, {"outer": info["outer"]}
 
 
@@ -541,7 +542,8 @@ def smooth_hexes(V, H, movable, boundary, projector, *, iterations=20, step=0.5,
 def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np.ndarray, labels: np.ndarray,
              charts: np.ndarray, surface_V: np.ndarray, surface_F: np.ndarray, *, size: float = 0.04,
              cells: int = 0, min_cells: np.ndarray | None = None, padding: str = "auto", smooth_iterations: int = 20,
-             keep_above: float = 0.5, anchor_weight: float = 100.0, log=None) -> tuple[np.ndarray, np.ndarray, dict]:
+             keep_above: float = 0.5, anchor_weight: float = 100.0, projector: "SurfaceProjector | None" = None,
+             log=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Hex mesh (vertices, hexes) of the tet mesh (P, T) with polycube positions X.
 
     ``F``, ``labels``, ``charts``: the cut surface (its vertices are X[:n_boundary]);
@@ -551,6 +553,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     ``padding``: a layer of hexes between the grid and the surface (:func:`pad_grid`):
     "always", "never", or "auto" (when the grid alone keeps inverted hexes, kept if it has fewer).
     ``anchor_weight``: of :func:`open_folds`, the last resort for hexes still inverted (0: none).
+    ``projector``: the :class:`SurfaceProjector` of the surface, when the caller has it.
     """
     times = {}
     t0 = time.perf_counter()
@@ -588,38 +591,37 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     gp = np.stack([ulin // (nd[1] * nd[2]), (ulin // nd[2]) % nd[1], ulin % nd[2]], axis=1)
     times["grid_s"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    proj = SurfaceProjector(surface_V, surface_F)
+    proj = projector if projector is not None else SurfaceProjector(surface_V, surface_F)
 
-    def fit(ref, H, anchor_weight):
+    def fit(ref, H):
         """The grid (positions ``ref`` in cells, hexes ``H``) mapped back, its boundary projected,
-        inverted corners untangled."""
+        inverted corners untangled with the boundary on the surface."""
         tet, bary, ok = locate(invert_axis_maps((ref + lo) * h, maps), X, T)
         V = np.einsum("nk,nkd->nd", bary, P[T[tet]])
-        V, boundary, feature, untangled = project_and_untangle(V, H, ref, proj, log, anchor_weight)
+        V, boundary, feature, untangled = project_onto_surface(V, H, ref, proj, log)
         return V, H, boundary, feature, {"unlocated_vertices": int(np.sum(~ok)), "untangle": untangled}
 
     ref = gp.astype(float)
-    # with padding to try, the anchored pass waits for the choice (padding keeps the boundary on
-    # the surface; the anchored pass only where neither the grid nor the padded grid untangles)
-    first = 0.0 if padding == "auto" else anchor_weight
-    V, H, boundary, feature, finfo = fit(ref, H, first)
+    if padding == "always":
+        ref, H = pad_grid(ref, H)
+    V, H, boundary, feature, finfo = fit(ref, H)
+    finfo["padded"] = padding == "always"
     inverted = int(np.sum(scaled_jacobian(V, H) <= 0))
-    if padding == "always" or (padding == "auto" and inverted):
+    if padding == "auto" and inverted:
         # hexes with all their corners on the boundary cannot be opened on the surface: a layer
         # of hexes between the grid and the surface gives every corner an inner vertex to move
         ref_p, H_p = pad_grid(ref, H)
-        fitted = fit(ref_p, H_p, first)
+        fitted = fit(ref_p, H_p)
         inv_p = int(np.sum(scaled_jacobian(fitted[0], fitted[1]) <= 0))
         finfo["padding"] = {"inverted_without": inverted, "inverted_with": inv_p}
-        if padding == "always" or inv_p < inverted:
+        if inv_p < inverted:
             V, H, boundary, feature, pinfo = fitted
             ref = ref_p
             finfo.update(pinfo, padded=True)
-    finfo.setdefault("padded", False)
-    if first == 0.0 and anchor_weight > 0 and (scaled_jacobian(V, H) <= 0).any():
-        V, oinfo = open_folds(V, H, ref, boundary, proj, anchor_weight, log=log)
-        V, qinfo = improve_quality(V, H, ref, boundary, log=log)
-        finfo["untangle"].update(oinfo, **qinfo)
+    # once, on the grid kept: the anchored pass where hexes are still inverted (it lets the
+    # boundary leave the surface a little), then the quality pass
+    V, tail = open_and_improve(V, H, ref, boundary, proj, anchor_weight, log=log)
+    finfo["untangle"].update(tail)
     sj0 = scaled_jacobian(V, H)
     times["fit_s"] = time.perf_counter() - t2  # mapped back, projected, untangled
     t2 = time.perf_counter()
@@ -654,6 +656,7 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
     the surface's enclosed volume, as :func:`hex_metrics` takes it. Returns (V, H, info,
     metrics); ``info['refinement']`` lists every try."""
     best, tries, need = None, [], None
+    proj = SurfaceProjector(surface_V, surface_F)
     for tol in (0.0, *chord_tolerances):
         if tol > 0:
             more = chart_min_cells(P[:n_boundary], X[:n_boundary], F, labels, charts, tol)
@@ -661,8 +664,8 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
                 continue  # the same grid again
             need = more
         V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
-                              min_cells=need, log=log, **options)
-        m = hex_metrics(V, H, surface_V, surface_F, input_volume)
+                              min_cells=need, projector=proj, log=log, **options)
+        m = hex_metrics(V, H, surface_V, surface_F, input_volume, projector=proj)
         miss = fidelity_misses(m, distance_max, distance_mean, volume)
         tries.append({"chord_tolerance": tol, "hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3)})
         key = (m["inverted"], max(miss, 1.0), m["hexes"])
@@ -679,12 +682,21 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
 
 
 def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0, improve_below: float = 0.5):
+    """:func:`project_onto_surface`, then :func:`open_and_improve`.
+    Returns (V, boundary mask, feature mask, info)."""
+    V, boundary, feature, info = project_onto_surface(V, H, ref, proj, log)
+    V, tail = open_and_improve(V, H, ref, boundary, proj, anchor_weight, improve_below, log)
+    info.update(tail)
+    return V, boundary, feature, info
+
+
+def project_onto_surface(V, H, ref, proj, log=None, stall: int = 8):
     """Boundary vertices projected onto the surface; where a hex corner is then inverted, the
     interior is untangled first, then the boundary too (feature vertices kept), boundary
     vertices sliding in the tangent plane of the hex boundary (quad normals summed) and
-    projected back; each pass kept only when fewer hexes are inverted; then, if some still
-    are, :func:`open_folds` (``anchor_weight`` > 0) and :func:`improve_quality`.
-    Returns (V, boundary mask, feature mask, info)."""
+    projected back; each pass kept only when fewer hexes are inverted, and stopped when
+    ``stall`` epsilon steps bring no fewer inverted corners (what is left is at a fold of the
+    surface, which the boundary on it cannot open). Returns (V, boundary mask, feature mask, info)."""
     Qb = hex_boundary_quads(H)
     boundary = np.zeros(len(V), bool)
     boundary[Qb.ravel()] = True
@@ -692,7 +704,7 @@ def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0
     V[boundary] = proj.project(V[boundary])[0]
     # feature vertices: on two or three boundary planes of the grid (polycube edges, corners)
     # -> the normals of their boundary quads in grid space span more than one axis
-    qn_axis = _quad_axes(ref, Qb)
+    qn_axis, _ = _quad_axes(ref, Qb)
     nax = np.zeros((len(V), 3), bool)
     for k in range(4):
         nax[Qb[:, k], qn_axis] = True
@@ -709,7 +721,7 @@ def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0
         for name, free, outer, nrm in (("interior", ~boundary, 40, None), ("boundary", ~feature, 15, vn)):
             if not free.any():
                 continue
-            U, _ = untangle_hexes(V, H, ref, free, max_outer=outer, normals=nrm, log=log)
+            U, _ = untangle_hexes(V, H, ref, free, max_outer=outer, normals=nrm, stall=stall, log=log)
             U[boundary] = proj.project(U[boundary])[0]
             sj_u = scaled_jacobian(U, H)
             untangled[f"inverted_after_{name}"] = int(np.sum(sj_u <= 0))
@@ -717,12 +729,19 @@ def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0
                 V, sj0 = U, sj_u
             if not (sj0 <= 0).any():
                 break
+    return V, boundary, feature, untangled
+
+
+def open_and_improve(V, H, ref, boundary, proj, anchor_weight: float = 100.0, improve_below: float = 0.5, log=None):
+    """Hexes still inverted: :func:`open_folds` (``anchor_weight`` > 0); then
+    :func:`improve_quality`. Returns (V, info)."""
+    info = {}
     if anchor_weight > 0:
         V, oinfo = open_folds(V, H, ref, boundary, proj, anchor_weight, log=log)
-        untangled.update(oinfo)
+        info.update(oinfo)
     V, qinfo = improve_quality(V, H, ref, boundary, improve_below, log=log)
-    untangled.update(qinfo)
-    return V, boundary, feature, untangled
+    info.update(qinfo)
+    return V, info
 
 
 def open_folds(V, H, ref, boundary, proj, anchor_weight: float = 100.0, log=None):
@@ -786,9 +805,7 @@ def pad_grid(ref: np.ndarray, H: np.ndarray, depth: float = 0.25) -> tuple[np.nd
     (positions, hexes): the old vertices first, the copies after them; old hexes first."""
     Qb = hex_boundary_quads(H)
     b = np.unique(Qb)
-    out = np.cross(ref[Qb[:, 1]] - ref[Qb[:, 0]], ref[Qb[:, 3]] - ref[Qb[:, 0]])  # outward (grid axes)
-    ax = np.argmax(np.abs(out), axis=1)
-    sgn = np.sign(out[np.arange(len(Qb)), ax]).astype(np.int64)
+    ax, sgn = _quad_axes(ref, Qb)
     pos = np.zeros((len(ref), 3), bool)
     neg = np.zeros((len(ref), 3), bool)
     for k in range(4):
@@ -802,22 +819,23 @@ def pad_grid(ref: np.ndarray, H: np.ndarray, depth: float = 0.25) -> tuple[np.nd
     return np.concatenate([inner, ref[b]]), np.concatenate([H, Hp])
 
 
-def _quad_axes(gp: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Axis (0, 1, 2) each boundary quad of the integer grid is perpendicular to."""
-    e1 = gp[Q[:, 1]] - gp[Q[:, 0]]
-    e2 = gp[Q[:, 3]] - gp[Q[:, 0]]
-    return np.argmax(np.abs(np.cross(e1, e2)), axis=1)
+def _quad_axes(gp: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis (0, 1, 2) each boundary quad of the integer grid is perpendicular to, and the sign
+    (+1, -1) of its outward normal along it."""
+    out = np.cross(gp[Q[:, 1]] - gp[Q[:, 0]], gp[Q[:, 3]] - gp[Q[:, 0]])
+    ax = np.argmax(np.abs(out), axis=1)
+    return ax, np.sign(out[np.arange(len(Q)), ax]).astype(np.int64)
 
 
-def hex_metrics(V, H, surface_V, surface_F, input_volume: float) -> dict:
+def hex_metrics(V, H, surface_V, surface_F, input_volume: float, projector: SurfaceProjector | None = None) -> dict:
     """Hexes, scaled Jacobian min / mean / histogram, inverted hexes, two-sided distance of
     the hex boundary to the surface (over its bbox diagonal: max and mean of both directions,
-    and each direction), volume ratio."""
+    and each direction), volume ratio. ``projector``: the surface's, when the caller has it."""
     sj = scaled_jacobian(V, H)
     Qb = hex_boundary_quads(H)
     bverts = np.unique(Qb)
     diag = float(np.linalg.norm(surface_V.max(0) - surface_V.min(0))) or 1.0
-    proj = SurfaceProjector(surface_V, surface_F)
+    proj = projector if projector is not None else SurfaceProjector(surface_V, surface_F)
     _, d_hex = proj.project(V[bverts])
     # other way: input vertices to the hex boundary (quads as two triangles)
     tris = np.concatenate([Qb[:, [0, 1, 2]], Qb[:, [0, 2, 3]]])
