@@ -375,28 +375,22 @@ def test_padding_opens_a_corner_the_surface_folds():
     assert proj.project(U[boundary])[1].max() < 1e-9
 
 
-def test_a_curved_chart_asks_for_cells_enough_to_resolve_its_bulge():
-    """A quarter cylinder (normals turning by 90 degrees around z) needs n cells across with
-    bulge / n^2 within the tolerance; along its axis, and for a flat chart, one."""
-    from relupipe.volume.hexmesh import chart_min_cells
+def test_a_chart_the_hex_boundary_misses_asks_for_more_cells_across_it():
+    """Cells from measured distances: a chart missing the max target by 2.25x (over the margin)
+    gets 1.5 times its cells across it, one missing the mean target 9x twice (the cap),
+    one within both targets none; along a chart's own axis, always one."""
+    from relupipe.volume.hexmesh import cells_for_error
 
-    R, L, k = 2.0, 6.0, 64
-    phi = np.linspace(-np.pi / 4, np.pi / 4, k + 1)
-    zz = np.array([0.0, L])
-    P = np.array([[R * np.cos(p), R * np.sin(p), z] for p in phi for z in zz])
-    X = np.array([[R, R * p, z] for p in phi for z in zz])  # unrolled onto the plane x = R
-    i = np.arange(k)
-    F = np.concatenate([np.stack([2 * i, 2 * i + 2, 2 * i + 3], 1), np.stack([2 * i, 2 * i + 3, 2 * i + 1], 1)])
-    labels = np.zeros(len(F), np.int64)  # +x
-    charts = np.zeros(len(F), np.int64)
-    diag = np.linalg.norm(P.max(0) - P.min(0))
-    bulge = R * (np.pi / 2) * (np.pi / 2) * 0.9 / 8  # arc length x turning (5th-95th percentile) / 8
-    for tol in (1e-3, 1e-2):
-        need = chart_min_cells(P, X, F, labels, charts, tol)
-        assert need[0, 0] == 1 and need[0, 2] == 1
-        assert need[0, 1] == pytest.approx(np.sqrt(bulge / (tol * diag)), abs=1.0)
-    flat = chart_min_cells(X, X, F, labels, charts, 1e-3)
-    assert (flat == 1).all()
+    F = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]])
+    labels = np.array([0, 2, 5])  # charts of axes x, y, z
+    charts = np.array([0, 1, 2])
+    cells = np.array([[0, 5, 3], [4, 0, 2], [6, 6, 0]])
+    error = np.zeros(9)
+    error[1] = 2.25 * 0.8 * 0.004  # chart 0: one vertex 2.25x over the max target (with the margin)
+    error[3:6] = 9 * 0.8 * 0.002  # chart 1: every vertex 9x over the mean target
+    error[6:] = 0.5 * 0.002  # chart 2: within both
+    need = cells_for_error(error, F, labels, charts, cells, 0.004, 0.002)
+    assert need.tolist() == [[1, 8, 5], [8, 1, 4], [1, 1, 1]]
 
 
 def test_min_cells_keep_a_chart_that_many_cells_across():
@@ -481,21 +475,31 @@ def test_anchored_untangling_opens_a_hex_whose_corners_are_all_on_the_boundary()
     assert moved.max() < 1.0 and moved[6] == moved.max()
 
 
-def test_refinement_stops_when_finer_charts_come_no_nearer(monkeypatch):
+@pytest.mark.parametrize("misses, kept", [([3.0, 4.0, 2.0, 1.5], [3.0, 4.0]),  # farther: stop
+                                          ([3.0, 2.8, 1.0, 0.5], [3.0, 2.8]),  # hardly nearer: stop
+                                          ([3.0, 2.0, 1.5, 0.5], [3.0, 2.0, 1.5, 0.5])])
+def test_refinement_stops_when_finer_charts_come_hardly_nearer(monkeypatch, misses, kept):
     import relupipe.volume.hexmesh as hm
 
-    misses = iter([3.0, 4.0, 2.0, 1.5, 1.2])
-    monkeypatch.setattr(hm, "hex_mesh", lambda *a, **k: (np.zeros((8, 3)), np.arange(8)[None], {}))
-    monkeypatch.setattr(hm, "SurfaceProjector", lambda *a, **k: None)
-    monkeypatch.setattr(hm, "hex_metrics", lambda *a, **k: {"hexes": 1, "inverted": 0, "distance_max": next(misses),
+    class Projector:
+        def __init__(self, V, F):
+            pass
+
+        def project(self, X):
+            return X, np.ones(len(X))
+
+    it = iter(misses)
+    monkeypatch.setattr(hm, "hex_mesh", lambda *a, **k: (np.eye(8, 3), np.arange(8)[None], {"chart_cells": None}))
+    monkeypatch.setattr(hm, "hex_metrics", lambda *a, **k: {"hexes": 1, "inverted": 0, "distance_max": next(it),
                                                              "distance_mean": 0.0, "volume_ratio": 1.0})
+    monkeypatch.setattr(hm, "SurfaceProjector", Projector)
     calls = iter(range(2, 10))
-    monkeypatch.setattr(hm, "chart_min_cells", lambda *a, **k: np.full((1, 3), next(calls)))
+    monkeypatch.setattr(hm, "cells_for_error", lambda *a, **k: np.full((1, 3), next(calls)))
     z = np.zeros((1, 3))
-    _, _, info, m = hm.hex_mesh_to_tolerance(z, None, z, 0, None, None, None, None, None, 1.0,
-                                              distance_max=1.0)
-    assert [t["misses"] for t in info["refinement"]] == [3.0, 4.0]
-    assert m["distance_max"] == 3.0
+    _, _, info, m = hm.hex_mesh_to_tolerance(z, None, z, 1, None, None, None, z, None, 1.0,
+                                              distance_max=1.0, refinements=3)
+    assert [t["misses"] for t in info["refinement"]] == kept
+    assert m["distance_max"] == min(kept)
 
 
 def test_a_nearly_flat_hex_is_opened_by_the_quality_pass():
@@ -546,3 +550,29 @@ def test_tet_map_energy_gradient_matches_finite_differences():
     num = np.array([(e(z + dz, 0.05, grad=False)[0] - e(z - dz, 0.05, grad=False)[0]) / 2e-6
                     for dz in 1e-6 * np.eye(len(z))])
     assert np.allclose(g.ravel(), num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+def test_snap_moves_boundary_vertices_onto_the_surface_as_far_as_their_hexes_allow():
+    """A 3 x 3 x 3 block in its box: a side vertex pushed out goes back onto the surface; a
+    top vertex, above an interior vertex that sticks out of the box, would invert its hexes
+    at the surface, so it stops part way, nearer than it was; no hex gets inverted."""
+    import trimesh
+
+    from relupipe.volume.hexmesh import SurfaceProjector, hex_boundary_quads, snap_to_surface
+
+    g, H = _grid(3)
+    idx = lambda i, j, k: (i * 4 + j) * 4 + k  # noqa: E731
+    box = trimesh.creation.box(extents=(3, 3, 3))
+    box.apply_translation((1.5, 1.5, 1.5))
+    proj = SurfaceProjector(np.asarray(box.vertices), np.asarray(box.faces))
+    V = g.copy()
+    V[idx(3, 2, 1)] = [3.4, 2, 1]
+    V[idx(1, 1, 3)] = [1, 1, 3.6]
+    V[idx(1, 1, 2)] = [1, 1, 3.3]
+    assert scaled_jacobian(V, H).min() > 0
+    b = np.unique(hex_boundary_quads(H))
+    U, moves = snap_to_surface(V, H, b, proj)
+    assert moves > 0 and scaled_jacobian(U, H).min() > 0
+    assert np.allclose(U[idx(3, 2, 1)], [3, 2, 1])
+    assert 3.3 < U[idx(1, 1, 3), 2] < 3.6
+    assert np.allclose(U[idx(1, 1, 2)], V[idx(1, 1, 2)])  # interior: not moved

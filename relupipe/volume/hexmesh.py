@@ -28,14 +28,16 @@ Steps (``hex_mesh``):
 6. padding (``pad_grid``): where the grid alone keeps inverted hexes (corners whose four
    vertices are all on the boundary, which the surface can fold), a layer of hexes between
    the grid and the surface gives every corner an inner vertex, and steps 4-5 run again;
-   hexes still inverted then are opened with every vertex free, the boundary anchored to
-   the surface and pulled back onto it under the barrier (``open_folds``); a hex left nearly
-   flat gets a barrier solve over the interior (``improve_quality``);
+   hexes still inverted then are opened, once, on the grid kept, with every vertex free, the
+   boundary anchored to the surface, pulled back towards it under the barrier
+   (``open_folds``) and moved the rest of the way as far as its hexes allow
+   (``snap_to_surface``); a hex left nearly flat gets a barrier solve over the interior
+   (``improve_quality``);
 7. fidelity (``hex_mesh_to_tolerance``): while the hex boundary misses the surface by more
-   than the targets (distance, volume), the extraction is redone with curved charts keeping
-   more cells across them (``chart_min_cells``: a chart's bulge over one cell within a
-   tolerance of the diagonal, each tolerance in turn), so a thin curved wall (a tube) gets
-   cells around it without a smaller cell everywhere.
+   than the targets (distance, volume), the extraction is redone with more cells across the
+   charts whose part of the surface is measured farthest from the hex boundary
+   (``cells_for_error``: a chord over ``n`` cells is off by ``1 / n^2``), so a thin curved
+   wall (a tube) or a part the map shrinks gets cells without a smaller cell everywhere.
 
 Hex corner order is VTK's (and Medit's): bottom 0-1-2-3 counter-clockwise seen from the
 top, top 4-5-6-7 above them; a positive hex has positive corner Jacobians.
@@ -254,66 +256,6 @@ def chart_planes(V: np.ndarray, F: np.ndarray, labels: np.ndarray, charts: np.nd
         nbrs[a].add(int(b))
         nbrs[b].add(int(a))
     return axis, z, A, nbrs
-
-
-def chart_min_cells(P: np.ndarray, X: np.ndarray, F: np.ndarray, labels: np.ndarray, charts: np.ndarray,
-                    tolerance: float, max_cells: int = 16) -> np.ndarray:
-    """(charts, 3) cells each chart needs across it along each axis so that its curvature is
-    resolved: a chart whose normals turn by ``theta`` along axis ``e`` over a length ``L`` bulges
-    by ``S = L theta / 8`` from its chord (a circular arc), and ``n`` cells leave ``S / n^2``;
-    ``n`` is the least with ``S / n^2 <= tolerance`` x the diagonal (1 along the chart's own
-    axis and for flat charts, at most ``max_cells``).
-
-    ``P``: the surface's vertices, ``X``: their polycube positions (faces ``F``). ``theta`` is
-    the range (5th to 95th area percentile) of the normals' angle in the plane of the chart's
-    axis and ``e``; ``L`` the chart's polycube extent along ``e`` times the chart's scale (the
-    square root of its area over its polycube area)."""
-    n = int(charts.max()) + 1
-    nrm = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
-    area = 0.5 * np.linalg.norm(nrm, axis=1)
-    nrm = nrm / np.maximum(2 * area, 1e-300)[:, None]
-    area_pc = 0.5 * np.linalg.norm(np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]), axis=1)
-    scale = np.sqrt(np.bincount(charts, weights=area, minlength=n)
-                    / np.maximum(np.bincount(charts, weights=area_pc, minlength=n), 1e-300))
-    d = labels // 2
-    sign = np.where(labels % 2 == 0, 1.0, -1.0)
-    along = sign * nrm[np.arange(len(F)), d]
-    w = np.maximum(area, 1e-300)
-    diag = float(np.linalg.norm(P.max(0) - P.min(0))) or 1.0
-    need = np.ones((n, 3), np.int64)
-    for e in range(3):
-        m = d != e
-        if not m.any():
-            continue
-        ang = np.arctan2(nrm[m, e], along[m])
-        c, wm = charts[m], w[m]
-        o = np.lexsort((ang, c))
-        c, ang, wm = c[o], ang[o], wm[o]
-        cum = np.cumsum(wm)
-        start = np.searchsorted(c, np.arange(n))
-        end = np.searchsorted(c, np.arange(n), side="right")
-        has = end > start
-        base = np.where(start > 0, cum[np.maximum(start - 1, 0)], 0.0)
-        tot = np.where(has, cum[np.maximum(end - 1, 0)] - base, 0.0)
-        # per chart: the angles at 5% and 95% of its area
-        lo_i = np.searchsorted(cum, base + 0.05 * tot)
-        hi_i = np.searchsorted(cum, base + 0.95 * tot)
-        lo_i = np.clip(lo_i, start, np.maximum(end - 1, start))
-        hi_i = np.clip(hi_i, start, np.maximum(end - 1, start))
-        theta = np.where(has, np.clip(ang[np.minimum(hi_i, len(ang) - 1)] - ang[np.minimum(lo_i, len(ang) - 1)], 0, np.pi), 0.0)
-        # polycube extent of each chart along e
-        xe = X[F[m], e]
-        cf = charts[m]
-        ext = np.zeros(n)
-        lo = np.full(n, np.inf)
-        hi = np.full(n, -np.inf)
-        np.minimum.at(lo, cf, xe.min(axis=1))
-        np.maximum.at(hi, cf, xe.max(axis=1))
-        ext[has] = (hi - lo)[has]
-        bulge = ext * scale * theta / 8.0
-        k = np.ceil(np.sqrt(bulge / (tolerance * diag)) - 1e-9)
-        need[:, e] = np.clip(np.where(has, k, 1), 1, max_cells).astype(np.int64)
-    return need
 
 
 def quantize_planes(axis: np.ndarray, z: np.ndarray, area: np.ndarray, nbrs: list[set[int]], h: float,
@@ -549,7 +491,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     ``F``, ``labels``, ``charts``: the cut surface (its vertices are X[:n_boundary]);
     ``surface_V``, ``surface_F``: the surface to project onto and measure against.
     ``cells`` > 0: aim at that many hexes; else the cell is ``size`` x the polycube diagonal.
-    ``min_cells`` (charts, 3): cells each chart keeps across it along each axis (:func:`chart_min_cells`).
+    ``min_cells`` (charts, 3): cells each chart keeps across it along each axis (:func:`cells_for_error`).
     ``padding``: a layer of hexes between the grid and the surface (:func:`pad_grid`):
     "always", "never", or "auto" (when the grid alone keeps inverted hexes, kept if it has fewer).
     ``anchor_weight``: of :func:`open_folds`, the last resort for hexes still inverted (0: none).
@@ -566,7 +508,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     axis, z, area, nbrs = chart_planes(Xb, F, labels, charts)
     q, qinfo = quantize_planes(axis, z, area, nbrs, h, min_cells=min_cells)
     maps = axis_maps(axis, z, q, h)
-    Xq = apply_axis_maps(Xb, maps)  # the quantized polycube's surface: only its extent is used
+    Xq = apply_axis_maps(Xb, maps)  # the quantized polycube's surface: its extent, its charts' cells
     times["quantize_s"] = time.perf_counter() - t0
     # the grid
     t1 = time.perf_counter()
@@ -630,6 +572,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     sj = scaled_jacobian(V, H)
     info = {"cell_size": float(h), "cell_size_rel": float(h / diag_pc) if diag_pc else float("nan"),
             "grid": [int(x) for x in dims], "quantization": qinfo, **finfo,
+            "chart_cells": chart_cells(Xq, F, charts, h),
             "scaled_jacobian_min_before_smoothing": float(sj0.min()),
             **sinfo, **{k: round(v, 3) for k, v in times.items()}}
     return V, H, info
@@ -642,40 +585,88 @@ def fidelity_misses(m: dict, distance_max: float, distance_mean: float, volume: 
                abs(m["volume_ratio"] - 1.0) / volume)
 
 
+def chart_cells(Xq: np.ndarray, F: np.ndarray, charts: np.ndarray, h: float) -> np.ndarray:
+    """(charts, 3) cells each chart spans along each axis in the quantized polycube ``Xq``."""
+    n = int(charts.max()) + 1
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    np.minimum.at(lo, charts, Xq[F].min(axis=1))
+    np.maximum.at(hi, charts, Xq[F].max(axis=1))
+    return np.maximum(np.round((hi - lo) / h), 0).astype(np.int64)
+
+
+def cells_for_error(error: np.ndarray, F: np.ndarray, labels: np.ndarray, charts: np.ndarray, cells: np.ndarray,
+                    distance_max: float, distance_mean: float, *, margin: float = 0.8,
+                    max_factor: float = 2.0) -> np.ndarray:
+    """(charts, 3) cells each chart should span so that the measured distances come within
+    the targets: a chart whose vertices (cut surface, ``error``: their distance to the hex
+    boundary over the diagonal) miss by up to ``e`` (their max over ``margin`` x
+    ``distance_max``, or their mean over ``margin`` x ``distance_mean``) gets ``sqrt(e)`` times
+    its ``cells`` across it (the chord of a curve over ``n`` cells is off by ``1 / n^2``), at
+    most ``max_factor`` times; along its own axis, and where it meets the targets, 1."""
+    n = len(cells)
+    fe = error[F]
+    e_max = np.zeros(n)
+    np.maximum.at(e_max, charts, fe.max(axis=1))
+    cnt = np.maximum(np.bincount(charts, minlength=n), 1)
+    e_mean = np.bincount(charts, weights=fe.mean(axis=1), minlength=n) / cnt
+    factor = np.sqrt(np.maximum(e_max / (margin * distance_max), e_mean / (margin * distance_mean)))
+    factor = np.clip(factor, 1.0, max_factor)
+    need = np.where(factor[:, None] > 1.0, np.ceil(np.maximum(cells, 1) * factor[:, None] - 1e-9), 1)
+    axis = np.zeros(n, np.int64)
+    axis[charts] = labels // 2
+    need[np.arange(n), axis] = 1
+    return need.astype(np.int64)
+
+
 def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F, input_volume: float, *,
                           distance_max: float = 0.01, distance_mean: float = 0.002, volume: float = 0.03,
-                          chord_tolerances=(0.002, 0.001, 0.0005, 0.00025), log=None, **options):
+                          refinements: int = 1, min_gain: float = 0.1, log=None, **options):
     """:func:`hex_mesh` and its :func:`hex_metrics`; while the hex boundary misses the surface
-    by more than the targets (fractions of the diagonal; volume: relative error), again with
-    curved charts resolved to each of ``chord_tolerances`` in turn (:func:`chart_min_cells`).
+    by more than the targets (fractions of the diagonal; volume: relative error), again, up to
+    ``refinements`` times, with more cells across the charts where the cut surface is
+    measured farthest from the hex boundary (:func:`cells_for_error`, each chart keeping at
+    least what the tries before asked of it).
     The first mesh with no more inverted hexes than the plain grid's that meets the targets is
     kept, else the one nearest to them among those with the fewest inverted; a plain grid with
     inverted hexes is not refined (the cost of each try is then its untangling), nor a try that
-    came no nearer than the best before it (org_bunny: the tries of 1193 to 9660 hexes were all
-    farther than the plain grid of 883, and cost 250 s). ``input_volume``:
-    the surface's enclosed volume, as :func:`hex_metrics` takes it. Returns (V, H, info,
-    metrics); ``info['refinement']`` lists every try."""
+    came less than ``min_gain`` (a fraction of the miss) nearer than the best before it (spot:
+    971 hexes 2.47% off, 3740 2.29%, 12596 2.68%). ``input_volume``: the surface's enclosed volume,
+    as :func:`hex_metrics` takes it. Returns (V, H, info, metrics); ``info['refinement']``
+    lists every try."""
     best, tries, need = None, [], None
     proj = SurfaceProjector(surface_V, surface_F)
-    for tol in (0.0, *chord_tolerances):
-        if tol > 0:
-            more = chart_min_cells(P[:n_boundary], X[:n_boundary], F, labels, charts, tol)
-            if need is not None and np.array_equal(more, need) or (more == 1).all():
-                continue  # the same grid again
-            need = more
-        V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
-                              min_cells=need, projector=proj, log=log, **options)
+    diag = float(np.linalg.norm(surface_V.max(0) - surface_V.min(0))) or 1.0
+    for k in range(1 + refinements):
+        try:
+            V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
+                                  min_cells=need, projector=proj, log=log, **options)
+        except MeshError:
+            if k == 0:
+                raise
+            break  # the refined grid is too large: the tries before stand
+        cells = info.pop("chart_cells")
         m = hex_metrics(V, H, surface_V, surface_F, input_volume, projector=proj)
         miss = fidelity_misses(m, distance_max, distance_mean, volume)
-        tries.append({"chord_tolerance": tol, "hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3)})
+        tries.append({"hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3),
+                      "distance_max": round(m["distance_max"], 5)})
         key = (m["inverted"], max(miss, 1.0), m["hexes"])
         improved = best is None or key < best[0]
+        gain = best is None or m["inverted"] < best[0][0] or miss <= (1.0 - min_gain) * best[0][1]
         if improved:
             best = (key, V, H, info, m)
         if tries[0]["inverted"] or (miss <= 1.0 and m["inverted"] == 0):
             break  # met; or inverted hexes (an inverted volume map): finer charts would not mend them
-        if not improved:
-            break  # finer charts brought the surface no nearer: the next, finer still, cost more
+        if not gain:
+            break  # finer charts brought the surface hardly nearer: the next, finer still, cost more
+        Qb = hex_boundary_quads(H)
+        tris = np.concatenate([Qb[:, [0, 1, 2]], Qb[:, [0, 2, 3]]])
+        error = SurfaceProjector(V, tris).project(P[:n_boundary])[1] / diag
+        more = cells_for_error(error, F, labels, charts, cells, distance_max, distance_mean)
+        more = more if need is None else np.maximum(more, need)
+        if need is not None and np.array_equal(more, need) or (more == 1).all():
+            break  # no chart asks for more cells: the same grid again
+        need = more
     _, V, H, info, m = best
     info["refinement"] = tries
     return V, H, info, m
@@ -690,7 +681,7 @@ def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0
     return V, boundary, feature, info
 
 
-def project_onto_surface(V, H, ref, proj, log=None, stall: int = 8):
+def project_onto_surface(V, H, ref, proj, log=None, stall: int = 3):
     """Boundary vertices projected onto the surface; where a hex corner is then inverted, the
     interior is untangled first, then the boundary too (feature vertices kept), boundary
     vertices sliding in the tangent plane of the hex boundary (quad normals summed) and
@@ -763,8 +754,47 @@ def open_folds(V, H, ref, boundary, proj, anchor_weight: float = 100.0, log=None
         return V, info
     if not (sj_u <= 0).any():
         U = pull_to_surface(U, H, ref, b_idx, proj, weight)
+        info["off_surface_pulled"] = float(proj.project(U[b_idx])[1].max())
+        U, info["snap_moves"] = snap_to_surface(U, H, b_idx, proj)
         info["off_surface_max"] = float(proj.project(U[b_idx])[1].max())
     return U, info
+
+
+def snap_to_surface(V, H, b_idx, proj, floor: float = 0.05, rounds: int = 8):
+    """Boundary vertices ``b_idx`` left off the surface moved onto it, each as far as its
+    hexes allow: all move to their projections at once; where a hex's scaled Jacobian drops
+    below both its previous value and ``floor``, its corners' moves are undone and their step
+    halves for the next round (so no hex gets inverted). Returns (V, accepted moves)."""
+    V = V.copy()
+    n = len(V)
+    step = np.ones(len(b_idx))
+    q = scaled_jacobian(V, H)
+    accepted = 0
+    for _ in range(rounds):
+        target, dist = proj.project(V[b_idx])
+        go = (dist > 0) & (step > 1e-3)
+        if not go.any():
+            break
+        Vn = V.copy()
+        Vn[b_idx[go]] += step[go, None] * (target[go] - V[b_idx[go]])
+        moved = np.zeros(n, bool)
+        moved[b_idx[go]] = True
+        back_all = np.zeros(n, bool)
+        while True:
+            qn = scaled_jacobian(Vn, H)
+            worse = (qn < q) & (qn < floor)
+            back = np.zeros(n, bool)
+            back[H[worse].ravel()] = True
+            back &= moved
+            if not back.any():
+                break
+            Vn[back] = V[back]
+            moved &= ~back
+            back_all |= back
+        step[back_all[b_idx]] *= 0.5
+        accepted += int(moved.sum())
+        V, q = Vn, qn
+    return V, accepted
 
 
 def improve_quality(V, H, ref, boundary, improve_below: float = 0.5, log=None):
