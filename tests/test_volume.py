@@ -576,3 +576,29 @@ def test_snap_moves_boundary_vertices_onto_the_surface_as_far_as_their_hexes_all
     assert np.allclose(U[idx(3, 2, 1)], [3, 2, 1])
     assert 3.3 < U[idx(1, 1, 3), 2] < 3.6
     assert np.allclose(U[idx(1, 1, 2)], V[idx(1, 1, 2)])  # interior: not moved
+
+
+def test_sliding_passes_leave_what_they_do_not_open_soon_to_the_anchored_pass(monkeypatch):
+    """The interior and boundary passes get 12 and 6 epsilon steps (stopped after 3 with no
+    fewer inverted corners): on bunny and spot their later steps cost 3/4 of hexmesh and
+    opened nothing the anchored pass after them does not."""
+    import trimesh
+
+    import relupipe.volume.hexmesh as hm
+
+    seen = []
+
+    def fake(V, H, ref, free, **kw):
+        seen.append((kw["max_outer"], kw["stall"]))
+        return V, {"outer": 0}
+
+    monkeypatch.setattr(hm, "untangle_hexes", fake)
+    g, H = _grid(2)
+    box = trimesh.creation.box(extents=(2, 2, 2))
+    box.apply_translation((1, 1, 1))
+    proj = hm.SurfaceProjector(np.asarray(box.vertices), np.asarray(box.faces))
+    V = g.copy()
+    V[13] = [1.9, 1.9, 1.9]  # the centre vertex past a corner: inverted hexes
+    assert (scaled_jacobian(V, H) <= 0).any()
+    hm.project_onto_surface(V, H, g, proj)
+    assert seen == [(12, 3), (6, 3)]

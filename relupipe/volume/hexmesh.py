@@ -681,13 +681,15 @@ def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0
     return V, boundary, feature, info
 
 
-def project_onto_surface(V, H, ref, proj, log=None, stall: int = 3):
+def project_onto_surface(V, H, ref, proj, log=None, stall: int = 3, outer: tuple[int, int] = (12, 6)):
     """Boundary vertices projected onto the surface; where a hex corner is then inverted, the
     interior is untangled first, then the boundary too (feature vertices kept), boundary
     vertices sliding in the tangent plane of the hex boundary (quad normals summed) and
     projected back; each pass kept only when fewer hexes are inverted, and stopped when
     ``stall`` epsilon steps bring no fewer inverted corners (what is left is at a fold of the
-    surface, which the boundary on it cannot open). Returns (V, boundary mask, feature mask, info)."""
+    surface, which the boundary on it cannot open) or after ``outer`` (interior, boundary)
+    steps: the anchored pass after them opens what they leave, faster than their last steps.
+    Returns (V, boundary mask, feature mask, info)."""
     Qb = hex_boundary_quads(H)
     boundary = np.zeros(len(V), bool)
     boundary[Qb.ravel()] = True
@@ -709,10 +711,10 @@ def project_onto_surface(V, H, ref, proj, log=None, stall: int = 3):
         for c in range(4):
             np.add.at(vn, Qb[:, c], Qn)
         vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
-        for name, free, outer, nrm in (("interior", ~boundary, 40, None), ("boundary", ~feature, 15, vn)):
+        for name, free, steps, nrm in (("interior", ~boundary, outer[0], None), ("boundary", ~feature, outer[1], vn)):
             if not free.any():
                 continue
-            U, _ = untangle_hexes(V, H, ref, free, max_outer=outer, normals=nrm, stall=stall, log=log)
+            U, _ = untangle_hexes(V, H, ref, free, max_outer=steps, normals=nrm, stall=stall, log=log)
             U[boundary] = proj.project(U[boundary])[0]
             sj_u = scaled_jacobian(U, H)
             untangled[f"inverted_after_{name}"] = int(np.sum(sj_u <= 0))
