@@ -393,6 +393,31 @@ def test_a_chart_the_hex_boundary_misses_asks_for_more_cells_across_it():
     assert need.tolist() == [[1, 8, 5], [8, 1, 4], [1, 1, 1]]
 
 
+def test_a_curved_chart_asks_for_cells_enough_to_resolve_its_bulge():
+    """A quarter cylinder (normals turning by 90 degrees around z) needs n cells across with
+    bulge / n^2 within the tolerance; along its axis, and for a flat chart, one."""
+    from relupipe.volume.hexmesh import chart_min_cells
+
+    R, L, k = 2.0, 6.0, 64
+    phi = np.linspace(-np.pi / 4, np.pi / 4, k + 1)
+    zz = np.array([0.0, L])
+    P = np.array([[R * np.cos(p), R * np.sin(p), z] for p in phi for z in zz])
+    X = np.array([[R, R * p, z] for p in phi for z in zz])  # unrolled onto the plane x = R
+    i = np.arange(k)
+    F = np.concatenate([np.stack([2 * i, 2 * i + 2, 2 * i + 3], 1), np.stack([2 * i, 2 * i + 3, 2 * i + 1], 1)])
+    labels = np.zeros(len(F), np.int64)  # +x
+    charts = np.zeros(len(F), np.int64)
+    diag = np.linalg.norm(P.max(0) - P.min(0))
+    bulge = R * (np.pi / 2) * (np.pi / 2) * 0.9 / 8  # arc length x turning (5th-95th percentile) / 8
+    for tol in (1e-3, 1e-2):
+        need = chart_min_cells(P, X, F, labels, charts, tol)
+        assert need[0, 0] == 1 and need[0, 2] == 1
+        assert need[0, 1] == pytest.approx(np.sqrt(bulge / (tol * diag)), abs=1.0)
+    flat = chart_min_cells(X, X, F, labels, charts, 1e-3)
+    assert (flat == 1).all()
+
+
+
 def test_min_cells_keep_a_chart_that_many_cells_across():
     from relupipe.volume.hexmesh import chart_planes, quantize_planes
 
@@ -478,7 +503,7 @@ def test_anchored_untangling_opens_a_hex_whose_corners_are_all_on_the_boundary()
 @pytest.mark.parametrize("misses, kept", [([3.0, 4.0, 2.0, 1.5], [3.0, 4.0]),  # farther: stop
                                           ([3.0, 2.8, 1.0, 0.5], [3.0, 2.8]),  # hardly nearer: stop
                                           ([3.0, 2.0, 1.5, 0.5], [3.0, 2.0, 1.5, 0.5])])
-def test_refinement_stops_when_finer_charts_come_hardly_nearer(monkeypatch, misses, kept):
+def test_measured_refinement_stops_when_finer_charts_come_hardly_nearer(monkeypatch, misses, kept):
     import relupipe.volume.hexmesh as hm
 
     class Projector:
@@ -497,7 +522,7 @@ def test_refinement_stops_when_finer_charts_come_hardly_nearer(monkeypatch, miss
     monkeypatch.setattr(hm, "cells_for_error", lambda *a, **k: np.full((1, 3), next(calls)))
     z = np.zeros((1, 3))
     _, _, info, m = hm.hex_mesh_to_tolerance(z, None, z, 1, None, None, None, z, None, 1.0,
-                                              distance_max=1.0, refinements=3)
+                                              distance_max=1.0, chord_tolerances=(), refinements=3, min_gain=0.1)
     assert [t["misses"] for t in info["refinement"]] == kept
     assert m["distance_max"] == min(kept)
 
@@ -602,3 +627,39 @@ def test_sliding_passes_leave_what_they_do_not_open_soon_to_the_anchored_pass(mo
     assert (scaled_jacobian(V, H) <= 0).any()
     hm.project_onto_surface(V, H, g, proj)
     assert seen == [(12, 3), (6, 3)]
+
+
+def test_chord_refinement_comes_first_and_the_measured_one_starts_from_the_best_try(monkeypatch):
+    """Chord tries while they gain (a chord try asking for the same cells is skipped), then the
+    measured refinement from the best try's cells (at least what that try asked for)."""
+    import relupipe.volume.hexmesh as hm
+
+    class Projector:
+        def __init__(self, V, F):
+            pass
+
+        def project(self, X):
+            return X, np.ones(len(X))
+
+    it = iter([4.0, 2.0, 1.9, 1.5])
+    asked = []
+
+    def fake_hex_mesh(*a, min_cells=None, **k):
+        asked.append(None if min_cells is None else min_cells.tolist())
+        return np.eye(8, 3), np.arange(8)[None], {"chart_cells": np.ones((1, 3), np.int64)}
+
+    monkeypatch.setattr(hm, "hex_mesh", fake_hex_mesh)
+    monkeypatch.setattr(hm, "hex_metrics", lambda *a, **k: {"hexes": 1, "inverted": 0, "distance_max": next(it),
+                                                             "distance_mean": 0.0, "volume_ratio": 1.0})
+    monkeypatch.setattr(hm, "SurfaceProjector", Projector)
+    chord = iter([2, 2, 3, 4])
+    monkeypatch.setattr(hm, "chart_min_cells", lambda *a, **k: np.full((1, 3), next(chord)))
+    monkeypatch.setattr(hm, "cells_for_error", lambda *a, **k: np.array([[1, 1, 5]]))
+    z = np.zeros((1, 3))
+    _, _, info, m = hm.hex_mesh_to_tolerance(z, None, z, 1, None, None, None, z, None, 1.0, distance_max=1.0,
+                                              chord_tolerances=(1e-3, 5e-4, 2e-4, 1e-4), refinements=1)
+    assert [t["refinement"] for t in info["refinement"]] == ["plain", "chord 0.001", "chord 0.0002", "measured"]
+    # chord 0.0002 (1.9) gained too little to go on but is the best: the measured try asks
+    # for what it measured, and at least that try's cells
+    assert asked == [None, [[2, 2, 2]], [[3, 3, 3]], [[3, 3, 5]]]
+    assert m["distance_max"] == 1.5

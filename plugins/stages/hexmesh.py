@@ -30,7 +30,8 @@ class HexMesh(Stage):
         distance_max: float = Field(0.01, gt=0, description="Target: largest distance between the hex boundary and the surface, over the diagonal.")
         distance_mean: float = Field(0.002, gt=0, description="Target: mean distance between the hex boundary and the surface, over the diagonal.")
         volume_error: float = Field(0.03, gt=0, description="Target: relative error of the hex mesh's volume.")
-        refinements: int = Field(1, ge=0, description="While a target is missed, the extraction is redone (at most this many times) with more cells across the charts whose surface is farthest from the hex boundary (0: never).")
+        chord_tolerances: list[float] = Field([0.002, 0.001, 0.0005, 0.00025], description="While a target is missed, the extraction is redone with curved charts getting cells enough that their bulge over one cell is at most each of these fractions of the diagonal in turn ([]: never).")
+        refinements: int = Field(1, ge=0, description="Then, while a target is missed, it is redone (at most this many times) with more cells across the charts of the best try whose surface is measured farthest from its hex boundary (0: never).")
         padding: Literal["auto", "always", "never"] = Field("auto", description="A layer of hexes between the grid and the surface, so no hex has all its corners on the boundary: 'auto' adds it when the grid alone keeps inverted hexes (and keeps it if it has fewer).")
         anchor_weight: float = Field(100.0, ge=0, description="Hexes still inverted after the untangling (and padding) are opened with every vertex free, the boundary pulled towards the surface with this weight (times the mean squared offset over the squared hex edge) and then back onto it; 0: never.")
         smooth_iterations: int = Field(20, ge=0, description="Laplacian smoothing iterations with rollback.")
@@ -58,7 +59,7 @@ class HexMesh(Stage):
         V, H, info, metrics = hex_mesh_to_tolerance(
             P, T, X, nb, poly.faces, labels, charts, surface.vertices, surface.faces, abs(surface.signed_volume),
             distance_max=cfg.distance_max, distance_mean=cfg.distance_mean, volume=cfg.volume_error,
-            refinements=cfg.refinements, size=cfg.size, cells=cfg.cells, padding=cfg.padding,
+            chord_tolerances=tuple(cfg.chord_tolerances), refinements=cfg.refinements, size=cfg.size, cells=cfg.cells, padding=cfg.padding,
             smooth_iterations=cfg.smooth_iterations, keep_above=cfg.keep_above, anchor_weight=cfg.anchor_weight)
         vm = state.metrics.get("volume_map", {})
         folded = int(vm.get("polycube_folded_faces", 0))

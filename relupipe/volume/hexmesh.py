@@ -34,10 +34,12 @@ Steps (``hex_mesh``):
    (``snap_to_surface``); a hex left nearly flat gets a barrier solve over the interior
    (``improve_quality``);
 7. fidelity (``hex_mesh_to_tolerance``): while the hex boundary misses the surface by more
-   than the targets (distance, volume), the extraction is redone with more cells across the
-   charts whose part of the surface is measured farthest from the hex boundary
-   (``cells_for_error``: a chord over ``n`` cells is off by ``1 / n^2``), so a thin curved
-   wall (a tube) or a part the map shrinks gets cells without a smaller cell everywhere.
+   than the targets (distance, volume), the extraction is redone with curved charts keeping
+   more cells across them (``chart_min_cells``: a chart's bulge over one cell within a
+   tolerance of the diagonal, each tolerance in turn), so a thin curved wall (a tube) gets
+   cells around it without a smaller cell everywhere; then with more cells across the charts
+   whose part of the surface is measured farthest from the hex boundary (``cells_for_error``:
+   a chord over ``n`` cells is off by ``1 / n^2``), where the map shrinks a part.
 
 Hex corner order is VTK's (and Medit's): bottom 0-1-2-3 counter-clockwise seen from the
 top, top 4-5-6-7 above them; a positive hex has positive corner Jacobians.
@@ -256,6 +258,66 @@ def chart_planes(V: np.ndarray, F: np.ndarray, labels: np.ndarray, charts: np.nd
         nbrs[a].add(int(b))
         nbrs[b].add(int(a))
     return axis, z, A, nbrs
+
+
+def chart_min_cells(P: np.ndarray, X: np.ndarray, F: np.ndarray, labels: np.ndarray, charts: np.ndarray,
+                    tolerance: float, max_cells: int = 16) -> np.ndarray:
+    """(charts, 3) cells each chart needs across it along each axis so that its curvature is
+    resolved: a chart whose normals turn by ``theta`` along axis ``e`` over a length ``L`` bulges
+    by ``S = L theta / 8`` from its chord (a circular arc), and ``n`` cells leave ``S / n^2``;
+    ``n`` is the least with ``S / n^2 <= tolerance`` x the diagonal (1 along the chart's own
+    axis and for flat charts, at most ``max_cells``).
+
+    ``P``: the surface's vertices, ``X``: their polycube positions (faces ``F``). ``theta`` is
+    the range (5th to 95th area percentile) of the normals' angle in the plane of the chart's
+    axis and ``e``; ``L`` the chart's polycube extent along ``e`` times the chart's scale (the
+    square root of its area over its polycube area)."""
+    n = int(charts.max()) + 1
+    nrm = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+    area = 0.5 * np.linalg.norm(nrm, axis=1)
+    nrm = nrm / np.maximum(2 * area, 1e-300)[:, None]
+    area_pc = 0.5 * np.linalg.norm(np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]), axis=1)
+    scale = np.sqrt(np.bincount(charts, weights=area, minlength=n)
+                    / np.maximum(np.bincount(charts, weights=area_pc, minlength=n), 1e-300))
+    d = labels // 2
+    sign = np.where(labels % 2 == 0, 1.0, -1.0)
+    along = sign * nrm[np.arange(len(F)), d]
+    w = np.maximum(area, 1e-300)
+    diag = float(np.linalg.norm(P.max(0) - P.min(0))) or 1.0
+    need = np.ones((n, 3), np.int64)
+    for e in range(3):
+        m = d != e
+        if not m.any():
+            continue
+        ang = np.arctan2(nrm[m, e], along[m])
+        c, wm = charts[m], w[m]
+        o = np.lexsort((ang, c))
+        c, ang, wm = c[o], ang[o], wm[o]
+        cum = np.cumsum(wm)
+        start = np.searchsorted(c, np.arange(n))
+        end = np.searchsorted(c, np.arange(n), side="right")
+        has = end > start
+        base = np.where(start > 0, cum[np.maximum(start - 1, 0)], 0.0)
+        tot = np.where(has, cum[np.maximum(end - 1, 0)] - base, 0.0)
+        # per chart: the angles at 5% and 95% of its area
+        lo_i = np.searchsorted(cum, base + 0.05 * tot)
+        hi_i = np.searchsorted(cum, base + 0.95 * tot)
+        lo_i = np.clip(lo_i, start, np.maximum(end - 1, start))
+        hi_i = np.clip(hi_i, start, np.maximum(end - 1, start))
+        theta = np.where(has, np.clip(ang[np.minimum(hi_i, len(ang) - 1)] - ang[np.minimum(lo_i, len(ang) - 1)], 0, np.pi), 0.0)
+        # polycube extent of each chart along e
+        xe = X[F[m], e]
+        cf = charts[m]
+        ext = np.zeros(n)
+        lo = np.full(n, np.inf)
+        hi = np.full(n, -np.inf)
+        np.minimum.at(lo, cf, xe.min(axis=1))
+        np.maximum.at(hi, cf, xe.max(axis=1))
+        ext[has] = (hi - lo)[has]
+        bulge = ext * scale * theta / 8.0
+        k = np.ceil(np.sqrt(bulge / (tolerance * diag)) - 1e-9)
+        need[:, e] = np.clip(np.where(has, k, 1), 1, max_cells).astype(np.int64)
+    return need
 
 
 def quantize_planes(axis: np.ndarray, z: np.ndarray, area: np.ndarray, nbrs: list[set[int]], h: float,
@@ -621,53 +683,74 @@ def cells_for_error(error: np.ndarray, F: np.ndarray, labels: np.ndarray, charts
 
 def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F, input_volume: float, *,
                           distance_max: float = 0.01, distance_mean: float = 0.002, volume: float = 0.03,
-                          refinements: int = 1, min_gain: float = 0.1, log=None, **options):
+                          chord_tolerances=(0.002, 0.001, 0.0005, 0.00025), refinements: int = 1,
+                          min_gain: float = 0.25, log=None, **options):
     """:func:`hex_mesh` and its :func:`hex_metrics`; while the hex boundary misses the surface
-    by more than the targets (fractions of the diagonal; volume: relative error), again, up to
-    ``refinements`` times, with more cells across the charts where the cut surface is
-    measured farthest from the hex boundary (:func:`cells_for_error`, each chart keeping at
-    least what the tries before asked of it).
-    The first mesh with no more inverted hexes than the plain grid's that meets the targets is
-    kept, else the one nearest to them among those with the fewest inverted; a plain grid with
-    inverted hexes is not refined (the cost of each try is then its untangling), nor a try that
-    came less than ``min_gain`` (a fraction of the miss) nearer than the best before it (spot:
-    971 hexes 2.47% off, 3740 2.29%, 12596 2.68%). ``input_volume``: the surface's enclosed volume,
-    as :func:`hex_metrics` takes it. Returns (V, H, info, metrics); ``info['refinement']``
-    lists every try."""
-    best, tries, need = None, [], None
+    by more than the targets (fractions of the diagonal; volume: relative error), again with
+    curved charts resolved to each of ``chord_tolerances`` in turn (:func:`chart_min_cells`:
+    cheap, cells only across a bend, a tube's round), then up to ``refinements`` times with
+    more cells across the charts of the best try whose cut-surface vertices are measured
+    farthest from its hex boundary (:func:`cells_for_error`: a part the map shrinks, which
+    the curvature does not tell). Each sequence stops at a try that came less than
+    ``min_gain`` (a fraction of the miss) nearer than the best before it. The first mesh
+    with no more inverted hexes than the plain grid's that meets the targets is kept, else the
+    one nearest to them among those with the fewest inverted; a plain grid with inverted
+    hexes is not refined (the cost of each try is then its untangling). ``input_volume``: the
+    surface's enclosed volume, as :func:`hex_metrics` takes it. Returns (V, H, info,
+    metrics); ``info['refinement']`` lists every try."""
     proj = SurfaceProjector(surface_V, surface_F)
     diag = float(np.linalg.norm(surface_V.max(0) - surface_V.min(0))) or 1.0
-    for k in range(1 + refinements):
+    tries, best = [], None  # best: (key, V, H, info, metrics, min_cells, chart cells)
+
+    def attempt(need, how):
+        """One try; True when the refinement should go on in this sequence."""
+        nonlocal best
         try:
             V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
                                   min_cells=need, projector=proj, log=log, **options)
         except MeshError:
-            if k == 0:
+            if best is None:
                 raise
-            break  # the refined grid is too large: the tries before stand
+            return False  # the refined grid is too large: the tries before stand
         cells = info.pop("chart_cells")
         m = hex_metrics(V, H, surface_V, surface_F, input_volume, projector=proj)
         miss = fidelity_misses(m, distance_max, distance_mean, volume)
-        tries.append({"hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3),
+        tries.append({"refinement": how, "hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3),
                       "distance_max": round(m["distance_max"], 5)})
         key = (m["inverted"], max(miss, 1.0), m["hexes"])
-        improved = best is None or key < best[0]
         gain = best is None or m["inverted"] < best[0][0] or miss <= (1.0 - min_gain) * best[0][1]
-        if improved:
-            best = (key, V, H, info, m)
-        if tries[0]["inverted"] or (miss <= 1.0 and m["inverted"] == 0):
-            break  # met; or inverted hexes (an inverted volume map): finer charts would not mend them
-        if not gain:
+        if best is None or key < best[0]:
+            best = (key, V, H, info, m, need, cells)
+        return gain
+
+    def done():
+        return tries[0]["inverted"] or (best[0][1] <= 1.0 and best[0][0] == 0)
+
+    attempt(None, "plain")
+    need = None
+    for tol in chord_tolerances:
+        if done():
+            break
+        more = chart_min_cells(P[:n_boundary], X[:n_boundary], F, labels, charts, tol)
+        if need is not None and np.array_equal(more, need) or (more == 1).all():
+            continue  # the same grid again
+        need = more
+        if not attempt(need, f"chord {tol:g}"):
             break  # finer charts brought the surface hardly nearer: the next, finer still, cost more
+    for _ in range(refinements):
+        if done():
+            break
+        _, V, H, _, _, need, cells = best
         Qb = hex_boundary_quads(H)
         tris = np.concatenate([Qb[:, [0, 1, 2]], Qb[:, [0, 2, 3]]])
         error = SurfaceProjector(V, tris).project(P[:n_boundary])[1] / diag
         more = cells_for_error(error, F, labels, charts, cells, distance_max, distance_mean)
         more = more if need is None else np.maximum(more, need)
         if need is not None and np.array_equal(more, need) or (more == 1).all():
-            break  # no chart asks for more cells: the same grid again
-        need = more
-    _, V, H, info, m = best
+            break  # no chart asks for more cells
+        if not attempt(more, "measured"):
+            break
+    _, V, H, info, m, _, _ = best
     info["refinement"] = tries
     return V, H, info, m
 
