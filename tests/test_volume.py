@@ -375,6 +375,24 @@ def test_padding_opens_a_corner_the_surface_folds():
     assert proj.project(U[boundary])[1].max() < 1e-9
 
 
+def test_a_chart_the_hex_boundary_misses_asks_for_more_cells_across_it():
+    """Cells from measured distances: a chart missing the max target by 2.25x (over the margin)
+    gets 1.5 times its cells across it, one missing the mean target 9x twice (the cap),
+    one within both targets none; along a chart's own axis, always one."""
+    from relupipe.volume.hexmesh import cells_for_error
+
+    F = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]])
+    labels = np.array([0, 2, 5])  # charts of axes x, y, z
+    charts = np.array([0, 1, 2])
+    cells = np.array([[0, 5, 3], [4, 0, 2], [6, 6, 0]])
+    error = np.zeros(9)
+    error[1] = 2.25 * 0.8 * 0.004  # chart 0: one vertex 2.25x over the max target (with the margin)
+    error[3:6] = 9 * 0.8 * 0.002  # chart 1: every vertex 9x over the mean target
+    error[6:] = 0.5 * 0.002  # chart 2: within both
+    need = cells_for_error(error, F, labels, charts, cells, 0.004, 0.002)
+    assert need.tolist() == [[1, 8, 5], [8, 1, 4], [1, 1, 1]]
+
+
 def test_a_curved_chart_asks_for_cells_enough_to_resolve_its_bulge():
     """A quarter cylinder (normals turning by 90 degrees around z) needs n cells across with
     bulge / n^2 within the tolerance; along its axis, and for a flat chart, one."""
@@ -397,6 +415,7 @@ def test_a_curved_chart_asks_for_cells_enough_to_resolve_its_bulge():
         assert need[0, 1] == pytest.approx(np.sqrt(bulge / (tol * diag)), abs=1.0)
     flat = chart_min_cells(X, X, F, labels, charts, 1e-3)
     assert (flat == 1).all()
+
 
 
 def test_min_cells_keep_a_chart_that_many_cells_across():
@@ -481,20 +500,31 @@ def test_anchored_untangling_opens_a_hex_whose_corners_are_all_on_the_boundary()
     assert moved.max() < 1.0 and moved[6] == moved.max()
 
 
-def test_refinement_stops_when_finer_charts_come_no_nearer(monkeypatch):
+@pytest.mark.parametrize("misses, kept", [([3.0, 4.0, 2.0, 1.5], [3.0, 4.0]),  # farther: stop
+                                          ([3.0, 2.8, 1.0, 0.5], [3.0, 2.8]),  # hardly nearer: stop
+                                          ([3.0, 2.0, 1.5, 0.5], [3.0, 2.0, 1.5, 0.5])])
+def test_measured_refinement_stops_when_finer_charts_come_hardly_nearer(monkeypatch, misses, kept):
     import relupipe.volume.hexmesh as hm
 
-    misses = iter([3.0, 4.0, 2.0, 1.5, 1.2])
-    monkeypatch.setattr(hm, "hex_mesh", lambda *a, **k: (np.zeros((8, 3)), np.arange(8)[None], {}))
-    monkeypatch.setattr(hm, "hex_metrics", lambda *a, **k: {"hexes": 1, "inverted": 0, "distance_max": next(misses),
+    class Projector:
+        def __init__(self, V, F):
+            pass
+
+        def project(self, X):
+            return X, np.ones(len(X))
+
+    it = iter(misses)
+    monkeypatch.setattr(hm, "hex_mesh", lambda *a, **k: (np.eye(8, 3), np.arange(8)[None], {"chart_cells": None}))
+    monkeypatch.setattr(hm, "hex_metrics", lambda *a, **k: {"hexes": 1, "inverted": 0, "distance_max": next(it),
                                                              "distance_mean": 0.0, "volume_ratio": 1.0})
+    monkeypatch.setattr(hm, "SurfaceProjector", Projector)
     calls = iter(range(2, 10))
-    monkeypatch.setattr(hm, "chart_min_cells", lambda *a, **k: np.full((1, 3), next(calls)))
+    monkeypatch.setattr(hm, "cells_for_error", lambda *a, **k: np.full((1, 3), next(calls)))
     z = np.zeros((1, 3))
-    _, _, info, m = hm.hex_mesh_to_tolerance(z, None, z, 0, None, None, None, None, None, 1.0,
-                                              distance_max=1.0)
-    assert [t["misses"] for t in info["refinement"]] == [3.0, 4.0]
-    assert m["distance_max"] == 3.0
+    _, _, info, m = hm.hex_mesh_to_tolerance(z, None, z, 1, None, None, None, z, None, 1.0,
+                                              distance_max=1.0, chord_tolerances=(), refinements=3, min_gain=0.1)
+    assert [t["misses"] for t in info["refinement"]] == kept
+    assert m["distance_max"] == min(kept)
 
 
 def test_a_nearly_flat_hex_is_opened_by_the_quality_pass():
@@ -520,3 +550,116 @@ def test_a_nearly_flat_hex_is_opened_by_the_quality_pass():
     assert np.allclose(U[boundary], V[boundary])
     U, _, _, _ = project_and_untangle(V, H, g, proj, improve_below=0.0)
     assert scaled_jacobian(U, H).min() == pytest.approx(sj.min())
+
+
+def test_tet_map_energy_gradient_matches_finite_differences():
+    """The written-out determinant, cofactors and energy of TetMapEnergy: its gradient is the
+    energy's (central differences), with inverted tets, an anchor and fixed vertices."""
+    from relupipe.volume.volume_map import TetMapEnergy, det3, jacobians, reference_gradients
+
+    rng = np.random.default_rng(3)
+    X = rng.random((12, 3))
+    T = np.array([[0, 1, 2, 3], [1, 2, 3, 4], [2, 3, 4, 5], [4, 5, 6, 7], [6, 7, 8, 9], [8, 9, 10, 11]])
+    ref = X.copy()
+    ref[T[:, 3]] += 0.5  # a reference shape different from X
+    G, w = reference_gradients(ref, T)
+    G *= np.sign(w)[:, None, None]
+    w = np.abs(w)
+    free = np.arange(2, 12)
+    Y = X + 0.3 * rng.standard_normal(X.shape)
+    e = TetMapEnergy(Y, T, G, w, free, 1.0 / 128, anchor=(np.array([0, 5, 7]), rng.random((3, 3)), 2.0))
+    z = Y[free].ravel()
+    E, g, D = e(z, 0.05)
+    assert np.allclose(D, det3(jacobians(Y, T, G)))
+    assert (D < 0).any()  # the inverted branch of chi is exercised
+    num = np.array([(e(z + dz, 0.05, grad=False)[0] - e(z - dz, 0.05, grad=False)[0]) / 2e-6
+                    for dz in 1e-6 * np.eye(len(z))])
+    assert np.allclose(g.ravel(), num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+def test_snap_moves_boundary_vertices_onto_the_surface_as_far_as_their_hexes_allow():
+    """A 3 x 3 x 3 block in its box: a side vertex pushed out goes back onto the surface; a
+    top vertex, above an interior vertex that sticks out of the box, would invert its hexes
+    at the surface, so it stops part way, nearer than it was; no hex gets inverted."""
+    import trimesh
+
+    from relupipe.volume.hexmesh import SurfaceProjector, hex_boundary_quads, snap_to_surface
+
+    g, H = _grid(3)
+    idx = lambda i, j, k: (i * 4 + j) * 4 + k  # noqa: E731
+    box = trimesh.creation.box(extents=(3, 3, 3))
+    box.apply_translation((1.5, 1.5, 1.5))
+    proj = SurfaceProjector(np.asarray(box.vertices), np.asarray(box.faces))
+    V = g.copy()
+    V[idx(3, 2, 1)] = [3.4, 2, 1]
+    V[idx(1, 1, 3)] = [1, 1, 3.6]
+    V[idx(1, 1, 2)] = [1, 1, 3.3]
+    assert scaled_jacobian(V, H).min() > 0
+    b = np.unique(hex_boundary_quads(H))
+    U, moves = snap_to_surface(V, H, b, proj)
+    assert moves > 0 and scaled_jacobian(U, H).min() > 0
+    assert np.allclose(U[idx(3, 2, 1)], [3, 2, 1])
+    assert 3.3 < U[idx(1, 1, 3), 2] < 3.6
+    assert np.allclose(U[idx(1, 1, 2)], V[idx(1, 1, 2)])  # interior: not moved
+
+
+def test_sliding_passes_leave_what_they_do_not_open_soon_to_the_anchored_pass(monkeypatch):
+    """The interior and boundary passes get 12 and 6 epsilon steps (stopped after 3 with no
+    fewer inverted corners): on bunny and spot their later steps cost 3/4 of hexmesh and
+    opened nothing the anchored pass after them does not."""
+    import trimesh
+
+    import relupipe.volume.hexmesh as hm
+
+    seen = []
+
+    def fake(V, H, ref, free, **kw):
+        seen.append((kw["max_outer"], kw["stall"]))
+        return V, {"outer": 0}
+
+    monkeypatch.setattr(hm, "untangle_hexes", fake)
+    g, H = _grid(2)
+    box = trimesh.creation.box(extents=(2, 2, 2))
+    box.apply_translation((1, 1, 1))
+    proj = hm.SurfaceProjector(np.asarray(box.vertices), np.asarray(box.faces))
+    V = g.copy()
+    V[13] = [1.9, 1.9, 1.9]  # the centre vertex past a corner: inverted hexes
+    assert (scaled_jacobian(V, H) <= 0).any()
+    hm.project_onto_surface(V, H, g, proj)
+    assert seen == [(12, 3), (6, 3)]
+
+
+def test_chord_refinement_comes_first_and_the_measured_one_starts_from_the_best_try(monkeypatch):
+    """Chord tries while they gain (a chord try asking for the same cells is skipped), then the
+    measured refinement from the best try's cells (at least what that try asked for)."""
+    import relupipe.volume.hexmesh as hm
+
+    class Projector:
+        def __init__(self, V, F):
+            pass
+
+        def project(self, X):
+            return X, np.ones(len(X))
+
+    it = iter([4.0, 2.0, 1.9, 1.5])
+    asked = []
+
+    def fake_hex_mesh(*a, min_cells=None, **k):
+        asked.append(None if min_cells is None else min_cells.tolist())
+        return np.eye(8, 3), np.arange(8)[None], {"chart_cells": np.ones((1, 3), np.int64)}
+
+    monkeypatch.setattr(hm, "hex_mesh", fake_hex_mesh)
+    monkeypatch.setattr(hm, "hex_metrics", lambda *a, **k: {"hexes": 1, "inverted": 0, "distance_max": next(it),
+                                                             "distance_mean": 0.0, "volume_ratio": 1.0})
+    monkeypatch.setattr(hm, "SurfaceProjector", Projector)
+    chord = iter([2, 2, 3, 4])
+    monkeypatch.setattr(hm, "chart_min_cells", lambda *a, **k: np.full((1, 3), next(chord)))
+    monkeypatch.setattr(hm, "cells_for_error", lambda *a, **k: np.array([[1, 1, 5]]))
+    z = np.zeros((1, 3))
+    _, _, info, m = hm.hex_mesh_to_tolerance(z, None, z, 1, None, None, None, z, None, 1.0, distance_max=1.0,
+                                              chord_tolerances=(1e-3, 5e-4, 2e-4, 1e-4), refinements=1)
+    assert [t["refinement"] for t in info["refinement"]] == ["plain", "chord 0.001", "chord 0.0002", "measured"]
+    # chord 0.0002 (1.9) gained too little to go on but is the best: the measured try asks
+    # for what it measured, and at least that try's cells
+    assert asked == [None, [[2, 2, 2]], [[3, 3, 3]], [[3, 3, 5]]]
+    assert m["distance_max"] == 1.5

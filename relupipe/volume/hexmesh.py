@@ -28,14 +28,18 @@ Steps (``hex_mesh``):
 6. padding (``pad_grid``): where the grid alone keeps inverted hexes (corners whose four
    vertices are all on the boundary, which the surface can fold), a layer of hexes between
    the grid and the surface gives every corner an inner vertex, and steps 4-5 run again;
-   hexes still inverted then are opened with every vertex free, the boundary anchored to
-   the surface and pulled back onto it under the barrier (``open_folds``); a hex left nearly
-   flat gets a barrier solve over the interior (``improve_quality``);
+   hexes still inverted then are opened, once, on the grid kept, with every vertex free, the
+   boundary anchored to the surface, pulled back towards it under the barrier
+   (``open_folds``) and moved the rest of the way as far as its hexes allow
+   (``snap_to_surface``); a hex left nearly flat gets a barrier solve over the interior
+   (``improve_quality``);
 7. fidelity (``hex_mesh_to_tolerance``): while the hex boundary misses the surface by more
    than the targets (distance, volume), the extraction is redone with curved charts keeping
    more cells across them (``chart_min_cells``: a chart's bulge over one cell within a
    tolerance of the diagonal, each tolerance in turn), so a thin curved wall (a tube) gets
-   cells around it without a smaller cell everywhere.
+   cells around it without a smaller cell everywhere; then with more cells across the charts
+   whose part of the surface is measured farthest from the hex boundary (``cells_for_error``:
+   a chord over ``n`` cells is off by ``1 / n^2``), where the map shrinks a part.
 
 Hex corner order is VTK's (and Medit's): bottom 0-1-2-3 counter-clockwise seen from the
 top, top 4-5-6-7 above them; a positive hex has positive corner Jacobians.
@@ -86,13 +90,14 @@ def hex_corner_tets(H: np.ndarray) -> np.ndarray:
 
 def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np.ndarray, *,
                    max_outer: int = 20, normals: np.ndarray | None = None, anchor=None,
-                   final_iterations: int = 0, log=None):
+                   final_iterations: int = 0, stall: int = 8, log=None):
     """Hex vertices with every corner Jacobian positive where the foldover-free energy of the
     corner tets (:mod:`relupipe.volume.volume_map`, reference: the same hexes at ``reference``,
     e.g. the integer grid) can get there moving only the ``free`` (mask) vertices. ``anchor``
     (vertices, targets, weight): those vertices are pulled towards their targets instead of
     held there; ``final_iterations``: a barrier solve once untangled (lower distortion, no
-    corner inverted). Returns (V, info)."""
+    corner inverted); ``stall``: epsilon steps with no fewer inverted corners before giving
+    up. Returns (V, info)."""
     from .tetrahedralize import tet_volumes
     from .volume_map import reference_gradients, untangle_local
 
@@ -107,7 +112,7 @@ def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np
     G, w = reference_gradients(reference, T, scale)
     if normals is None:
         V, info = untangle_local(V, T, G, w, free, max_outer=max_outer, final_iterations=final_iterations,
-                                 anchor=anchor, log=log)
+                                 anchor=anchor, stall=stall, log=log)
         return V, {"outer": info["outer"]}
     # vertices with a normal slide in their tangent plane, the others move freely
     from scipy.sparse import coo_matrix
@@ -126,7 +131,7 @@ def untangle_hexes(V: np.ndarray, H: np.ndarray, reference: np.ndarray, free: np
     D = np.where(has[:, None, None], np.stack([u, v, np.zeros_like(u)], 1), np.eye(3)[None])  # (k, col, xyz)
     k, j, i = np.nonzero(np.broadcast_to((np.arange(3)[None, :] < ncol[:, None])[:, :, None], D.shape))
     basis = coo_matrix((D[k, j, i], (3 * k + i, off[k] + j)), shape=(3 * len(idx), int(ncol.sum()))).tocsr()
-    V, info = untangle(V, T, G, w, idx, max_outer=max_outer, final_iterations=0, basis=basis, log=log)
+    V, info = untangle(V, T, G, w, idx, max_outer=max_outer, final_iterations=0, basis=basis, stall=stall, log=log)
     return V, {"outer": info["outer"]}
 
 
@@ -541,16 +546,18 @@ def smooth_hexes(V, H, movable, boundary, projector, *, iterations=20, step=0.5,
 def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np.ndarray, labels: np.ndarray,
              charts: np.ndarray, surface_V: np.ndarray, surface_F: np.ndarray, *, size: float = 0.04,
              cells: int = 0, min_cells: np.ndarray | None = None, padding: str = "auto", smooth_iterations: int = 20,
-             keep_above: float = 0.5, anchor_weight: float = 100.0, log=None) -> tuple[np.ndarray, np.ndarray, dict]:
+             keep_above: float = 0.5, anchor_weight: float = 100.0, projector: "SurfaceProjector | None" = None,
+             log=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Hex mesh (vertices, hexes) of the tet mesh (P, T) with polycube positions X.
 
     ``F``, ``labels``, ``charts``: the cut surface (its vertices are X[:n_boundary]);
     ``surface_V``, ``surface_F``: the surface to project onto and measure against.
     ``cells`` > 0: aim at that many hexes; else the cell is ``size`` x the polycube diagonal.
-    ``min_cells`` (charts, 3): cells each chart keeps across it along each axis (:func:`chart_min_cells`).
+    ``min_cells`` (charts, 3): cells each chart keeps across it along each axis (:func:`cells_for_error`).
     ``padding``: a layer of hexes between the grid and the surface (:func:`pad_grid`):
     "always", "never", or "auto" (when the grid alone keeps inverted hexes, kept if it has fewer).
     ``anchor_weight``: of :func:`open_folds`, the last resort for hexes still inverted (0: none).
+    ``projector``: the :class:`SurfaceProjector` of the surface, when the caller has it.
     """
     times = {}
     t0 = time.perf_counter()
@@ -563,7 +570,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     axis, z, area, nbrs = chart_planes(Xb, F, labels, charts)
     q, qinfo = quantize_planes(axis, z, area, nbrs, h, min_cells=min_cells)
     maps = axis_maps(axis, z, q, h)
-    Xq = apply_axis_maps(Xb, maps)  # the quantized polycube's surface: only its extent is used
+    Xq = apply_axis_maps(Xb, maps)  # the quantized polycube's surface: its extent, its charts' cells
     times["quantize_s"] = time.perf_counter() - t0
     # the grid
     t1 = time.perf_counter()
@@ -588,38 +595,37 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     gp = np.stack([ulin // (nd[1] * nd[2]), (ulin // nd[2]) % nd[1], ulin % nd[2]], axis=1)
     times["grid_s"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    proj = SurfaceProjector(surface_V, surface_F)
+    proj = projector if projector is not None else SurfaceProjector(surface_V, surface_F)
 
-    def fit(ref, H, anchor_weight):
+    def fit(ref, H):
         """The grid (positions ``ref`` in cells, hexes ``H``) mapped back, its boundary projected,
-        inverted corners untangled."""
+        inverted corners untangled with the boundary on the surface."""
         tet, bary, ok = locate(invert_axis_maps((ref + lo) * h, maps), X, T)
         V = np.einsum("nk,nkd->nd", bary, P[T[tet]])
-        V, boundary, feature, untangled = project_and_untangle(V, H, ref, proj, log, anchor_weight)
+        V, boundary, feature, untangled = project_onto_surface(V, H, ref, proj, log)
         return V, H, boundary, feature, {"unlocated_vertices": int(np.sum(~ok)), "untangle": untangled}
 
     ref = gp.astype(float)
-    # with padding to try, the anchored pass waits for the choice (padding keeps the boundary on
-    # the surface; the anchored pass only where neither the grid nor the padded grid untangles)
-    first = 0.0 if padding == "auto" else anchor_weight
-    V, H, boundary, feature, finfo = fit(ref, H, first)
+    if padding == "always":
+        ref, H = pad_grid(ref, H)
+    V, H, boundary, feature, finfo = fit(ref, H)
+    finfo["padded"] = padding == "always"
     inverted = int(np.sum(scaled_jacobian(V, H) <= 0))
-    if padding == "always" or (padding == "auto" and inverted):
+    if padding == "auto" and inverted:
         # hexes with all their corners on the boundary cannot be opened on the surface: a layer
         # of hexes between the grid and the surface gives every corner an inner vertex to move
         ref_p, H_p = pad_grid(ref, H)
-        fitted = fit(ref_p, H_p, first)
+        fitted = fit(ref_p, H_p)
         inv_p = int(np.sum(scaled_jacobian(fitted[0], fitted[1]) <= 0))
         finfo["padding"] = {"inverted_without": inverted, "inverted_with": inv_p}
-        if padding == "always" or inv_p < inverted:
+        if inv_p < inverted:
             V, H, boundary, feature, pinfo = fitted
             ref = ref_p
             finfo.update(pinfo, padded=True)
-    finfo.setdefault("padded", False)
-    if first == 0.0 and anchor_weight > 0 and (scaled_jacobian(V, H) <= 0).any():
-        V, oinfo = open_folds(V, H, ref, boundary, proj, anchor_weight, log=log)
-        V, qinfo = improve_quality(V, H, ref, boundary, log=log)
-        finfo["untangle"].update(oinfo, **qinfo)
+    # once, on the grid kept: the anchored pass where hexes are still inverted (it lets the
+    # boundary leave the surface a little), then the quality pass
+    V, tail = open_and_improve(V, H, ref, boundary, proj, anchor_weight, log=log)
+    finfo["untangle"].update(tail)
     sj0 = scaled_jacobian(V, H)
     times["fit_s"] = time.perf_counter() - t2  # mapped back, projected, untangled
     t2 = time.perf_counter()
@@ -628,6 +634,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     sj = scaled_jacobian(V, H)
     info = {"cell_size": float(h), "cell_size_rel": float(h / diag_pc) if diag_pc else float("nan"),
             "grid": [int(x) for x in dims], "quantization": qinfo, **finfo,
+            "chart_cells": chart_cells(Xq, F, charts, h),
             "scaled_jacobian_min_before_smoothing": float(sj0.min()),
             **sinfo, **{k: round(v, 3) for k, v in times.items()}}
     return V, H, info
@@ -640,50 +647,131 @@ def fidelity_misses(m: dict, distance_max: float, distance_mean: float, volume: 
                abs(m["volume_ratio"] - 1.0) / volume)
 
 
+def chart_cells(Xq: np.ndarray, F: np.ndarray, charts: np.ndarray, h: float) -> np.ndarray:
+    """(charts, 3) cells each chart spans along each axis in the quantized polycube ``Xq``."""
+    n = int(charts.max()) + 1
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    np.minimum.at(lo, charts, Xq[F].min(axis=1))
+    np.maximum.at(hi, charts, Xq[F].max(axis=1))
+    return np.maximum(np.round((hi - lo) / h), 0).astype(np.int64)
+
+
+def cells_for_error(error: np.ndarray, F: np.ndarray, labels: np.ndarray, charts: np.ndarray, cells: np.ndarray,
+                    distance_max: float, distance_mean: float, *, margin: float = 0.8,
+                    max_factor: float = 2.0) -> np.ndarray:
+    """(charts, 3) cells each chart should span so that the measured distances come within
+    the targets: a chart whose vertices (cut surface, ``error``: their distance to the hex
+    boundary over the diagonal) miss by up to ``e`` (their max over ``margin`` x
+    ``distance_max``, or their mean over ``margin`` x ``distance_mean``) gets ``sqrt(e)`` times
+    its ``cells`` across it (the chord of a curve over ``n`` cells is off by ``1 / n^2``), at
+    most ``max_factor`` times; along its own axis, and where it meets the targets, 1."""
+    n = len(cells)
+    fe = error[F]
+    e_max = np.zeros(n)
+    np.maximum.at(e_max, charts, fe.max(axis=1))
+    cnt = np.maximum(np.bincount(charts, minlength=n), 1)
+    e_mean = np.bincount(charts, weights=fe.mean(axis=1), minlength=n) / cnt
+    factor = np.sqrt(np.maximum(e_max / (margin * distance_max), e_mean / (margin * distance_mean)))
+    factor = np.clip(factor, 1.0, max_factor)
+    need = np.where(factor[:, None] > 1.0, np.ceil(np.maximum(cells, 1) * factor[:, None] - 1e-9), 1)
+    axis = np.zeros(n, np.int64)
+    axis[charts] = labels // 2
+    need[np.arange(n), axis] = 1
+    return need.astype(np.int64)
+
+
 def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F, input_volume: float, *,
                           distance_max: float = 0.01, distance_mean: float = 0.002, volume: float = 0.03,
-                          chord_tolerances=(0.002, 0.001, 0.0005, 0.00025), log=None, **options):
+                          chord_tolerances=(0.002, 0.001, 0.0005, 0.00025), refinements: int = 1,
+                          min_gain: float = 0.25, log=None, **options):
     """:func:`hex_mesh` and its :func:`hex_metrics`; while the hex boundary misses the surface
     by more than the targets (fractions of the diagonal; volume: relative error), again with
-    curved charts resolved to each of ``chord_tolerances`` in turn (:func:`chart_min_cells`).
-    The first mesh with no more inverted hexes than the plain grid's that meets the targets is
-    kept, else the one nearest to them among those with the fewest inverted; a plain grid with
-    inverted hexes is not refined (the cost of each try is then its untangling), nor a try that
-    came no nearer than the best before it (org_bunny: the tries of 1193 to 9660 hexes were all
-    farther than the plain grid of 883, and cost 250 s). ``input_volume``:
-    the surface's enclosed volume, as :func:`hex_metrics` takes it. Returns (V, H, info,
+    curved charts resolved to each of ``chord_tolerances`` in turn (:func:`chart_min_cells`:
+    cheap, cells only across a bend, a tube's round), then up to ``refinements`` times with
+    more cells across the charts of the best try whose cut-surface vertices are measured
+    farthest from its hex boundary (:func:`cells_for_error`: a part the map shrinks, which
+    the curvature does not tell). Each sequence stops at a try that came less than
+    ``min_gain`` (a fraction of the miss) nearer than the best before it. The first mesh
+    with no more inverted hexes than the plain grid's that meets the targets is kept, else the
+    one nearest to them among those with the fewest inverted; a plain grid with inverted
+    hexes is not refined (the cost of each try is then its untangling). ``input_volume``: the
+    surface's enclosed volume, as :func:`hex_metrics` takes it. Returns (V, H, info,
     metrics); ``info['refinement']`` lists every try."""
-    best, tries, need = None, [], None
-    for tol in (0.0, *chord_tolerances):
-        if tol > 0:
-            more = chart_min_cells(P[:n_boundary], X[:n_boundary], F, labels, charts, tol)
-            if need is not None and np.array_equal(more, need) or (more == 1).all():
-                continue  # the same grid again
-            need = more
-        V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
-                              min_cells=need, log=log, **options)
-        m = hex_metrics(V, H, surface_V, surface_F, input_volume)
+    proj = SurfaceProjector(surface_V, surface_F)
+    diag = float(np.linalg.norm(surface_V.max(0) - surface_V.min(0))) or 1.0
+    tries, best = [], None  # best: (key, V, H, info, metrics, min_cells, chart cells)
+
+    def attempt(need, how):
+        """One try; True when the refinement should go on in this sequence."""
+        nonlocal best
+        try:
+            V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
+                                  min_cells=need, projector=proj, log=log, **options)
+        except MeshError:
+            if best is None:
+                raise
+            return False  # the refined grid is too large: the tries before stand
+        cells = info.pop("chart_cells")
+        m = hex_metrics(V, H, surface_V, surface_F, input_volume, projector=proj)
         miss = fidelity_misses(m, distance_max, distance_mean, volume)
-        tries.append({"chord_tolerance": tol, "hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3)})
+        tries.append({"refinement": how, "hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3),
+                      "distance_max": round(m["distance_max"], 5)})
         key = (m["inverted"], max(miss, 1.0), m["hexes"])
-        improved = best is None or key < best[0]
-        if improved:
-            best = (key, V, H, info, m)
-        if tries[0]["inverted"] or (miss <= 1.0 and m["inverted"] == 0):
-            break  # met; or inverted hexes (an inverted volume map): finer charts would not mend them
-        if not improved:
-            break  # finer charts brought the surface no nearer: the next, finer still, cost more
-    _, V, H, info, m = best
+        gain = best is None or m["inverted"] < best[0][0] or miss <= (1.0 - min_gain) * best[0][1]
+        if best is None or key < best[0]:
+            best = (key, V, H, info, m, need, cells)
+        return gain
+
+    def done():
+        return tries[0]["inverted"] or (best[0][1] <= 1.0 and best[0][0] == 0)
+
+    attempt(None, "plain")
+    need = None
+    for tol in chord_tolerances:
+        if done():
+            break
+        more = chart_min_cells(P[:n_boundary], X[:n_boundary], F, labels, charts, tol)
+        if need is not None and np.array_equal(more, need) or (more == 1).all():
+            continue  # the same grid again
+        need = more
+        if not attempt(need, f"chord {tol:g}"):
+            break  # finer charts brought the surface hardly nearer: the next, finer still, cost more
+    for _ in range(refinements):
+        if done():
+            break
+        _, V, H, _, _, need, cells = best
+        Qb = hex_boundary_quads(H)
+        tris = np.concatenate([Qb[:, [0, 1, 2]], Qb[:, [0, 2, 3]]])
+        error = SurfaceProjector(V, tris).project(P[:n_boundary])[1] / diag
+        more = cells_for_error(error, F, labels, charts, cells, distance_max, distance_mean)
+        more = more if need is None else np.maximum(more, need)
+        if need is not None and np.array_equal(more, need) or (more == 1).all():
+            break  # no chart asks for more cells
+        if not attempt(more, "measured"):
+            break
+    _, V, H, info, m, _, _ = best
     info["refinement"] = tries
     return V, H, info, m
 
 
 def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0, improve_below: float = 0.5):
+    """:func:`project_onto_surface`, then :func:`open_and_improve`.
+    Returns (V, boundary mask, feature mask, info)."""
+    V, boundary, feature, info = project_onto_surface(V, H, ref, proj, log)
+    V, tail = open_and_improve(V, H, ref, boundary, proj, anchor_weight, improve_below, log)
+    info.update(tail)
+    return V, boundary, feature, info
+
+
+def project_onto_surface(V, H, ref, proj, log=None, stall: int = 3, outer: tuple[int, int] = (12, 6)):
     """Boundary vertices projected onto the surface; where a hex corner is then inverted, the
     interior is untangled first, then the boundary too (feature vertices kept), boundary
     vertices sliding in the tangent plane of the hex boundary (quad normals summed) and
-    projected back; each pass kept only when fewer hexes are inverted; then, if some still
-    are, :func:`open_folds` (``anchor_weight`` > 0) and :func:`improve_quality`.
+    projected back; each pass kept only when fewer hexes are inverted, and stopped when
+    ``stall`` epsilon steps bring no fewer inverted corners (what is left is at a fold of the
+    surface, which the boundary on it cannot open) or after ``outer`` (interior, boundary)
+    steps: the anchored pass after them opens what they leave, faster than their last steps.
     Returns (V, boundary mask, feature mask, info)."""
     Qb = hex_boundary_quads(H)
     boundary = np.zeros(len(V), bool)
@@ -692,7 +780,7 @@ def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0
     V[boundary] = proj.project(V[boundary])[0]
     # feature vertices: on two or three boundary planes of the grid (polycube edges, corners)
     # -> the normals of their boundary quads in grid space span more than one axis
-    qn_axis = _quad_axes(ref, Qb)
+    qn_axis, _ = _quad_axes(ref, Qb)
     nax = np.zeros((len(V), 3), bool)
     for k in range(4):
         nax[Qb[:, k], qn_axis] = True
@@ -706,10 +794,10 @@ def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0
         for c in range(4):
             np.add.at(vn, Qb[:, c], Qn)
         vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
-        for name, free, outer, nrm in (("interior", ~boundary, 40, None), ("boundary", ~feature, 15, vn)):
+        for name, free, steps, nrm in (("interior", ~boundary, outer[0], None), ("boundary", ~feature, outer[1], vn)):
             if not free.any():
                 continue
-            U, _ = untangle_hexes(V, H, ref, free, max_outer=outer, normals=nrm, log=log)
+            U, _ = untangle_hexes(V, H, ref, free, max_outer=steps, normals=nrm, stall=stall, log=log)
             U[boundary] = proj.project(U[boundary])[0]
             sj_u = scaled_jacobian(U, H)
             untangled[f"inverted_after_{name}"] = int(np.sum(sj_u <= 0))
@@ -717,12 +805,19 @@ def project_and_untangle(V, H, ref, proj, log=None, anchor_weight: float = 100.0
                 V, sj0 = U, sj_u
             if not (sj0 <= 0).any():
                 break
+    return V, boundary, feature, untangled
+
+
+def open_and_improve(V, H, ref, boundary, proj, anchor_weight: float = 100.0, improve_below: float = 0.5, log=None):
+    """Hexes still inverted: :func:`open_folds` (``anchor_weight`` > 0); then
+    :func:`improve_quality`. Returns (V, info)."""
+    info = {}
     if anchor_weight > 0:
         V, oinfo = open_folds(V, H, ref, boundary, proj, anchor_weight, log=log)
-        untangled.update(oinfo)
+        info.update(oinfo)
     V, qinfo = improve_quality(V, H, ref, boundary, improve_below, log=log)
-    untangled.update(qinfo)
-    return V, boundary, feature, untangled
+    info.update(qinfo)
+    return V, info
 
 
 def open_folds(V, H, ref, boundary, proj, anchor_weight: float = 100.0, log=None):
@@ -744,8 +839,47 @@ def open_folds(V, H, ref, boundary, proj, anchor_weight: float = 100.0, log=None
         return V, info
     if not (sj_u <= 0).any():
         U = pull_to_surface(U, H, ref, b_idx, proj, weight)
+        info["off_surface_pulled"] = float(proj.project(U[b_idx])[1].max())
+        U, info["snap_moves"] = snap_to_surface(U, H, b_idx, proj)
         info["off_surface_max"] = float(proj.project(U[b_idx])[1].max())
     return U, info
+
+
+def snap_to_surface(V, H, b_idx, proj, floor: float = 0.05, rounds: int = 8):
+    """Boundary vertices ``b_idx`` left off the surface moved onto it, each as far as its
+    hexes allow: all move to their projections at once; where a hex's scaled Jacobian drops
+    below both its previous value and ``floor``, its corners' moves are undone and their step
+    halves for the next round (so no hex gets inverted). Returns (V, accepted moves)."""
+    V = V.copy()
+    n = len(V)
+    step = np.ones(len(b_idx))
+    q = scaled_jacobian(V, H)
+    accepted = 0
+    for _ in range(rounds):
+        target, dist = proj.project(V[b_idx])
+        go = (dist > 0) & (step > 1e-3)
+        if not go.any():
+            break
+        Vn = V.copy()
+        Vn[b_idx[go]] += step[go, None] * (target[go] - V[b_idx[go]])
+        moved = np.zeros(n, bool)
+        moved[b_idx[go]] = True
+        back_all = np.zeros(n, bool)
+        while True:
+            qn = scaled_jacobian(Vn, H)
+            worse = (qn < q) & (qn < floor)
+            back = np.zeros(n, bool)
+            back[H[worse].ravel()] = True
+            back &= moved
+            if not back.any():
+                break
+            Vn[back] = V[back]
+            moved &= ~back
+            back_all |= back
+        step[back_all[b_idx]] *= 0.5
+        accepted += int(moved.sum())
+        V, q = Vn, qn
+    return V, accepted
 
 
 def improve_quality(V, H, ref, boundary, improve_below: float = 0.5, log=None):
@@ -786,9 +920,7 @@ def pad_grid(ref: np.ndarray, H: np.ndarray, depth: float = 0.25) -> tuple[np.nd
     (positions, hexes): the old vertices first, the copies after them; old hexes first."""
     Qb = hex_boundary_quads(H)
     b = np.unique(Qb)
-    out = np.cross(ref[Qb[:, 1]] - ref[Qb[:, 0]], ref[Qb[:, 3]] - ref[Qb[:, 0]])  # outward (grid axes)
-    ax = np.argmax(np.abs(out), axis=1)
-    sgn = np.sign(out[np.arange(len(Qb)), ax]).astype(np.int64)
+    ax, sgn = _quad_axes(ref, Qb)
     pos = np.zeros((len(ref), 3), bool)
     neg = np.zeros((len(ref), 3), bool)
     for k in range(4):
@@ -802,22 +934,23 @@ def pad_grid(ref: np.ndarray, H: np.ndarray, depth: float = 0.25) -> tuple[np.nd
     return np.concatenate([inner, ref[b]]), np.concatenate([H, Hp])
 
 
-def _quad_axes(gp: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Axis (0, 1, 2) each boundary quad of the integer grid is perpendicular to."""
-    e1 = gp[Q[:, 1]] - gp[Q[:, 0]]
-    e2 = gp[Q[:, 3]] - gp[Q[:, 0]]
-    return np.argmax(np.abs(np.cross(e1, e2)), axis=1)
+def _quad_axes(gp: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis (0, 1, 2) each boundary quad of the integer grid is perpendicular to, and the sign
+    (+1, -1) of its outward normal along it."""
+    out = np.cross(gp[Q[:, 1]] - gp[Q[:, 0]], gp[Q[:, 3]] - gp[Q[:, 0]])
+    ax = np.argmax(np.abs(out), axis=1)
+    return ax, np.sign(out[np.arange(len(Q)), ax]).astype(np.int64)
 
 
-def hex_metrics(V, H, surface_V, surface_F, input_volume: float) -> dict:
+def hex_metrics(V, H, surface_V, surface_F, input_volume: float, projector: SurfaceProjector | None = None) -> dict:
     """Hexes, scaled Jacobian min / mean / histogram, inverted hexes, two-sided distance of
     the hex boundary to the surface (over its bbox diagonal: max and mean of both directions,
-    and each direction), volume ratio."""
+    and each direction), volume ratio. ``projector``: the surface's, when the caller has it."""
     sj = scaled_jacobian(V, H)
     Qb = hex_boundary_quads(H)
     bverts = np.unique(Qb)
     diag = float(np.linalg.norm(surface_V.max(0) - surface_V.min(0))) or 1.0
-    proj = SurfaceProjector(surface_V, surface_F)
+    proj = projector if projector is not None else SurfaceProjector(surface_V, surface_F)
     _, d_hex = proj.project(V[bverts])
     # other way: input vertices to the hex boundary (quads as two triangles)
     tris = np.concatenate([Qb[:, [0, 1, 2]], Qb[:, [0, 2, 3]]])
