@@ -136,12 +136,12 @@ def run(pipeline_file, input_path, out, sets, var, device, seed, timeout, max_fa
     run_dir = run_pipeline(pipeline, out, device=device, seed=seed, log=log, timeout=timeout or None,
                            max_faces=max_faces)
     click.echo(f"results: {run_dir}")
-    problem = invalid_result(run_dir)
-    if problem:
-        click.secho(f"warning: {run_dir.name}: {problem}", fg="yellow", err=True)
     line = None if quiet else run_summary(run_dir)
     if line:  # on stderr, with the log: stdout keeps the one 'results:' line scripts read
         click.echo(line, err=True)
+    problem = invalid_result(run_dir)
+    if problem:  # the last line: a result that is not usable says so after its summary
+        click.secho(f"warning: {run_dir.name}: {problem}", fg="yellow", err=True)
 
 
 def run_summary(run_dir: Path) -> str | None:

@@ -116,6 +116,13 @@ def test_run_warns_when_the_result_is_not_valid(runner, tmp_path):
     assert metrics["valid"] is False
     n = metrics["charts"]["invalid_charts"]
     assert n > 0 and r.stderr.strip() == f"warning: hemi: the result is not valid: {n} invalid charts"
+    # without -q the summary comes first: the warning is the run's last line
+    r = invoke(runner, "run", PIPELINES / "graphcut.yaml", "--input", tmp_path / "hemi.obj",
+               "--out", tmp_path / "runs2")
+    assert r.exit_code == 0, r.output
+    last = r.stderr.strip().splitlines()
+    assert last[-2].startswith("summary: hemi: valid=no ")
+    assert last[-1] == f"warning: hemi: the result is not valid: {n} invalid charts"
     # a batch counts and names them
     (tmp_path / "in").mkdir()
     (tmp_path / "hemi.obj").rename(tmp_path / "in" / "hemi.obj")
