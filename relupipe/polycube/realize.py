@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from relupipe.mesh.graph import ring_grow
+from relupipe.mesh.graph import ring_grow, touching
 from relupipe.polycube.charts import chart_graph, label_fidelity
 from relupipe.polycube.target import solve_target
 
@@ -51,7 +51,7 @@ def collapse_candidates(mesh, graph, labels, boundary, widths):
     chart = graph.face_chart
     ends = np.zeros(mesh.n_vertices, dtype=bool)
     ends[[pv[0], pv[-1]]] = True
-    at_end = ends[F].any(axis=1) & (graph.chart_label[chart] // 2 == e)
+    at_end = touching(F, ends) & (graph.chart_label[chart] // 2 == e)
     if not at_end.any():
         return
     # the labels the band can fold onto, the one covering most of the faces at the ends first
@@ -61,7 +61,7 @@ def collapse_candidates(mesh, graph, labels, boundary, widths):
     on[pv] = True
     for side in b.charts[boundary]:
         inside = chart == side
-        seed = np.flatnonzero(on[F].any(axis=1) & inside)
+        seed = np.flatnonzero(touching(F, on) & inside)
         bands, last = [], -1
         for k in widths:
             faces = np.flatnonzero(inside) if k is None else ring_grow(mesh, seed, inside, k)

@@ -31,6 +31,8 @@ import time
 
 import numpy as np
 
+from relupipe.mesh.graph import touching
+
 
 def one_blas_thread(fn):
     """Run ``fn`` with BLAS limited to one thread (threadpoolctl): scipy's L-BFGS-B makes many
@@ -281,9 +283,9 @@ def untangle_local(X, T, G, w, free_mask, *, rings=1, max_outer=40, final_iterat
         region = np.zeros(len(X), bool)
         region[T[D <= 0].ravel()] = True
         for _ in range(r):
-            region[T[region[T].any(axis=1)].ravel()] = True
+            region[T[touching(T, region)].ravel()] = True
         fr = region & free_mask
-        tets = fr[T].any(axis=1)
+        tets = touching(T, fr)
         budget = max_outer - len(history)  # epsilon steps over all rounds, not per round
         X, info = untangle(X, T[tets], G[tets], w[tets], np.flatnonzero(fr), final_iterations=0, log=log,
                            max_outer=budget, **kw)
