@@ -36,16 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .target import Target
-
-
-def _face_frames(V, F, labels):
-    """(M,) in-plane axes (u, w) of each face: e_u x e_w = the label's outward axis."""
-    d = labels // 2
-    u = (d + 1) % 3
-    w = (d + 2) % 3
-    neg = labels % 2 == 1
-    return np.where(neg, w, u), np.where(neg, u, w)
+from .target import Target, label_frames
 
 
 def _reference_gradients(V0, F, scale):
@@ -95,7 +86,7 @@ class _Energy:
 
         self.P = P_fixed.copy()
         self.free = free
-        u, w = _face_frames(None, F, labels)
+        u, w = label_frames(labels)
         M = len(F)
         self.n = int(free.sum())
         slots = np.flatnonzero(free.ravel())
@@ -370,7 +361,7 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         P0[interior] = np.where(mask[interior], P0[interior], np.asarray(start, float)[interior])
     # polycube total area: every face's area in its plane, from the (straight) chart polygons;
     # the start has it exactly when no face is folded, so measure it there
-    u, w = _face_frames(None, F, labels)
+    u, w = label_frames(labels)
     A_in = float(mesh.face_areas.sum())
     q = P0[F]
     r = np.arange(len(F))[:, None]

@@ -102,6 +102,15 @@ def cyclic_boundaries(order, n: int) -> list[int]:
     return sorted(set(bid[comp[lo] == comp[hi]].tolist()))
 
 
+def label_frames(label):
+    """The in-plane axes (u, w) of a face or chart of ``label`` (an int or an array of them):
+    e_u x e_w is the label's outward axis."""
+    d = np.asarray(label) // 2
+    u, w = (d + 1) % 3, (d + 2) % 3
+    neg = np.asarray(label) % 2 == 1
+    return np.where(neg, w, u), np.where(neg, u, w)
+
+
 def inverted_charts(mesh, labels, graph, target: Target) -> list[int]:
     """Charts whose polygon on ``target`` is inside out: a signed area <= 0 in their plane seen
     from outside. Positive edge lengths do not rule it out: boundaries whose directions mirror a
@@ -112,23 +121,13 @@ def inverted_charts(mesh, labels, graph, target: Target) -> list[int]:
     F = np.asarray(mesh.faces, np.int64)
     labels = np.asarray(labels, np.int64)
     _, val = target.fixed()
-    d = labels // 2
-    u, w = (d + 1) % 3, (d + 2) % 3
-    neg = labels % 2 == 1
-    u, w = np.where(neg, w, u), np.where(neg, u, w)
+    u, w = label_frames(labels)
     qu, qw = val[F, u[:, None]], val[F, w[:, None]]
     signed = 0.5 * ((qu[:, 1] - qu[:, 0]) * (qw[:, 2] - qw[:, 0]) - (qu[:, 2] - qu[:, 0]) * (qw[:, 1] - qw[:, 0]))
     area = np.bincount(graph.face_chart, weights=signed, minlength=len(graph.chart_label))
     V = np.asarray(mesh.vertices, float)
     diag = float(np.linalg.norm(V.max(0) - V.min(0))) or 1.0
     return np.flatnonzero(area <= (1e-9 * diag) ** 2).tolist()
-
-
-def _frame(label):
-    """The in-plane axes (u, w) of a chart of ``label``: e_u x e_w its outward normal."""
-    d = label // 2
-    u, w = (d + 1) % 3, (d + 2) % 3
-    return (w, u) if label % 2 else (u, w)
 
 
 def stray_holes(mesh, labels, graph, target: Target) -> list[int]:
@@ -167,7 +166,7 @@ def stray_holes(mesh, labels, graph, target: Target) -> list[int]:
     mask, val = target.fixed()
     bad = []
     for ch in multi:
-        u, w = _frame(int(graph.chart_label[ch]))
+        u, w = (int(x) for x in label_frames(int(graph.chart_label[ch])))
         sel = c == ch
         la, lb, lp = a[sel], b[sel], loop[sel]
         cross = val[la, u] * val[lb, w] - val[lb, u] * val[la, w]
