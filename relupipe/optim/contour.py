@@ -399,11 +399,11 @@ def edge_moment_rows(mt, geo):
     return mt.cache[key]
 
 
-def dense_values(da, db, ga, gb, beta: float, buf=None):
+def dense_values(da, db, ga, gb, beta: float, buf):
     """``crossing_values`` of the dense grid, computed in place on its gathered tables (no
     gradient; ``ga``, ``gb`` None without the gate): ``(da, db, gb - ga)`` for the backward and
-    ``(w1, s, alpha, gate, w)``. ``buf(name)``: where to write the new tables (None: fresh)."""
-    buf = buf or (lambda name: torch.empty_like(da))
+    ``(w1, s, alpha, gate, w)``. ``buf(name)``: the table to write each new one into
+    (``Crossings.buffer``)."""
     w1 = torch.mul(da, db, out=buf("w1")).mul_(-beta).sigmoid_()
     ada = torch.abs(da, out=buf("alpha"))
     s = torch.abs(db, out=buf("s")).add_(ada).add_(EPS)
