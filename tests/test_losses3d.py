@@ -434,7 +434,7 @@ def test_other_max_and_top_triples_match_topk():
     from relupipe.optim import contour as K
 
     g = torch.Generator().manual_seed(0)
-    for c in (3, 4, 6, 9):
+    for c in (3, 4, 6, 9, 17):
         f = torch.randn(400, c, generator=g)
         pairs = K.pair_index(c, "cpu")
         om = K.other_max(f, pairs)
