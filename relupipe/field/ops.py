@@ -160,8 +160,24 @@ def edge_energy(field: torch.Tensor, B, Bt) -> torch.Tensor:
     """``sum_e w_e ||f_a - f_b||^2`` for (N, C) ``field`` with the operators of
     ``edge_difference_operator``; the differences are formed directly, not as ``f . L f``
     (which cancels for smooth fields)."""
-    d = sparse_apply(B, Bt, field)
-    return (d * d).sum()
+    return _EdgeEnergy.apply(field, B, Bt)
+
+
+class _EdgeEnergy(torch.autograd.Function):
+    """``edge_energy`` with its backward written out, ``Bt @ (2 g B f)``: one pass over the
+    (E, C) differences where autograd's square and sum took four and a copy."""
+
+    @staticmethod
+    def forward(ctx, x, B, Bt):
+        d = B @ x
+        ctx.save_for_backward(d)
+        ctx.Bt = Bt
+        return (d * d).sum()
+
+    @staticmethod
+    def backward(ctx, g):
+        (d,) = ctx.saved_tensors
+        return ctx.Bt @ d.mul(2 * g.to(d.dtype)), None, None
 
 
 def relu(x):

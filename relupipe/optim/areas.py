@@ -5,9 +5,10 @@ written-out backward.
 few vertices (face centroids: 3 corners, edge midpoints: 2 ends), with weights ``w_s`` (area
 shares). The samples are formed channel-major, from whole rows of the (C, N) field, and the
 softmax runs over the C rows of each (C, S) table (over rows of 6 values it does not
-vectorize); the backward is ``A^T (beta w_s p_s (g - p_s . g))`` with the sparse (N, S) ``A^T``:
-one GEMV, three passes and one sparse product per kind of sample, where autograd spent two
-transposed copies, a zero fill and the softmax backward.
+vectorize); the backward is ``A^T (beta w_s p_s (g - p_s . g))`` with ``A`` the samples'
+averaging: one GEMV, three passes and an ``index_add`` of whole rows into the channel-major
+gradient per end of a sample (faster on CPU than a sparse product, which needs the (S, C)
+transpose), where autograd spent two transposed copies, a zero fill and the softmax backward.
 """
 
 from __future__ import annotations
@@ -30,19 +31,20 @@ class SoftmaxAreas(torch.autograd.Function):
             probs.append(p)
             frac = frac + p @ ws
         ctx.save_for_backward(*probs)
-        ctx.samples, ctx.beta = samples, beta
+        ctx.samples, ctx.beta, ctx.n = samples, beta, f.shape[0]
         return frac
 
     @staticmethod
     def backward(ctx, g):
-        grad = None
-        for p, (_, (_, At), ws) in zip(ctx.saved_tensors, ctx.samples):
+        probs = ctx.saved_tensors
+        grad = probs[0].new_zeros(probs[0].shape[0], ctx.n)  # (C, N)
+        for p, (ends, _, ws) in zip(probs, ctx.samples):
             g = g.to(p.dtype)
-            # d frac_c / d x_{s,k} = beta w_s p_{s,c} (delta_ck - p_{s,k})
-            gx = (g[:, None] - (g @ p)[None, :]).mul_(p).mul_(ctx.beta * ws)  # (C, S)
-            part = At @ gx.T.contiguous()
-            grad = part if grad is None else grad.add_(part)
-        return grad, None, None
+            # d frac_c / d x_{s,k} = beta w_s p_{s,c} (delta_ck - p_{s,k}); x_s the mean of its ends
+            gx = (g[:, None] - (g @ p)[None, :]).mul_(p).mul_(ws * (ctx.beta / len(ends)))  # (C, S)
+            for k in ends:  # whole rows of the channel-major table
+                grad.index_add_(1, k, gx)
+        return grad.T, None, None
 
 
 def sample_groups(mt, samples: int):
