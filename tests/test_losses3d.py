@@ -347,7 +347,7 @@ def _top_triple_inputs(dtype, symmetric=True, seed=4):
     f = mesh.vertex_normals @ LABEL_AXES[:5].T + rng.normal(0, 0.3, (mesh.n_vertices, 5))
     V = torch.tensor(mesh.vertices, dtype=dtype)
     faces = torch.as_tensor(mesh.faces, dtype=torch.long)
-    tid = K.top_triples(torch.tensor(f), faces, 5)
+    tid = K.top_triples(torch.tensor(f), K.face_columns(faces), 5)
     n = torch.nn.functional.normalize(torch.tensor(rng.normal(size=(10, 3))), dim=1)
     mu = torch.tensor(rng.normal(0, 0.3, (10, 3)))
     return f, V, faces, tid, n, mu
@@ -366,7 +366,7 @@ def test_top_triple_residuals_equal_the_autograd_triple_points(symmetric):
     for fused in (True, False):
         x = torch.tensor(f, dtype=torch.float32, requires_grad=True)
         if fused:
-            top = TopTriples(x, faces, K.corner_rows(V, faces), tid, 3.0, 20.0, symmetric)
+            top = TopTriples(x, K.face_columns(faces), K.corner_rows(V, faces), tid, 3.0, 20.0, symmetric)
             W, S1, S2 = top.moments(10)
             Wt, R = top.residuals(n, mu)
         else:
@@ -400,7 +400,7 @@ def test_top_triple_residuals_backward_matches_finite_differences(symmetric):
     corners = K.corner_rows(V, faces)
 
     def fn(x):
-        Wt, R = TopTriples(x, faces, corners, tid, 3.0, 20.0, symmetric).residuals(n, mu)
+        Wt, R = TopTriples(x, K.face_columns(faces), corners, tid, 3.0, 20.0, symmetric).residuals(n, mu)
         return R / (Wt + 1.0)
 
     x = torch.tensor(f, dtype=torch.float64, requires_grad=True)
@@ -417,11 +417,11 @@ def test_top_triples_outside_their_faces_drop_out_with_the_active_set():
     out = []
     for tau in (None, 12.0):
         x = torch.tensor(f, dtype=torch.float32, requires_grad=True)
-        top = TopTriples(x, faces, K.corner_rows(V, faces), tid, 3.0, 20.0, True, tau=tau)
+        top = TopTriples(x, K.face_columns(faces), K.corner_rows(V, faces), tid, 3.0, 20.0, True, tau=tau)
         Wt, R = top.residuals(n, mu)
         value = (R / (Wt + 1.0)).sum()
         value.backward()
-        out.append((len(top.faces), float(value.detach()), x.grad))
+        out.append((top.cols.shape[1], float(value.detach()), x.grad))
     (m_all, v_all, g_all), (m_cut, v_cut, g_cut) = out
     assert m_all == len(faces) and m_cut < 0.8 * m_all
     assert v_cut == pytest.approx(v_all, rel=1e-5)
@@ -445,7 +445,7 @@ def test_other_max_and_top_triples_match_topk():
         assert torch.equal(K.top_channels(f.T, 3), f.topk(3, dim=1).indices.T), c
         faces = torch.randint(0, 400, (300, 3), generator=g)
         score = torch.maximum(torch.maximum(f[faces[:, 0]], f[faces[:, 1]]), f[faces[:, 2]])
-        trip = K.triple_index(c, "cpu")[0][K.top_triples(f, faces, c)]
+        trip = K.triple_index(c, "cpu")[0][K.top_triples(f, K.face_columns(faces), c)]
         assert torch.equal(trip, score.topk(3, dim=1).indices.sort(dim=1).values), c
     # ties go to the lower channel
     assert K.top_channels(torch.tensor([[0.0, 1.0, 1.0, 0.5]]).T, 3)[:, 0].tolist() == [1, 2, 3]

@@ -54,9 +54,9 @@ class Contour(ContourLoss):
         faces = mt.F
         if self.active is not None and use_triples:
             self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
-            faces, corners = self.active.face_rows(mt, V)  # cached until the set's next refresh
+            faces, cols, corners = self.active.face_rows(mt, V)  # cached until the set's next refresh
         elif use_triples and cfg.triples == "top":
-            corners = K.corner_rows(V, faces)
+            cols, corners = K.face_columns(faces), K.corner_rows(V, faces)
         cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
         # the planes: per pair the weighted mean and the normal of the smallest eigenvalue of the
         # scatter S2 - S1 S1^T / W (no gradient), of the crossings and the triple points
@@ -64,7 +64,7 @@ class Contour(ContourLoss):
         tri = top = None
         if use_triples and cfg.triples == "top":
             # with the active set, faces whose point is far outside them (weight < sigmoid(-tau)) drop out
-            top = TopTriples(f, faces, corners, K.top_triples(f, faces, c), beta_t, cfg.inside_sharpness,
+            top = TopTriples(f, cols, corners, K.top_triples(f, cols, c), beta_t, cfg.inside_sharpness,
                              cfg.symmetric_triples, tau=cfg.active_tau if self.active is not None else None)
             W, S1, S2 = (a + b for a, b in zip((W, S1, S2), top.moments(len(pairs))))
         elif use_triples:

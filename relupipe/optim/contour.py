@@ -76,6 +76,14 @@ def triple_index(c: int, device) -> tuple[torch.Tensor, torch.Tensor]:
     return _INDEX[key]
 
 
+def triple_rows(c: int, device) -> torch.Tensor:
+    """``triple_index``'s channel triples as contiguous int32 rows (3, T)."""
+    key = ("triple_rows", c, str(device))
+    if key not in _INDEX:
+        _INDEX[key] = triple_index(c, device)[0].to(torch.int32).T.contiguous()
+    return _INDEX[key]
+
+
 def positions(mt, normalize: bool) -> torch.Tensor:
     """Vertex positions (float32), centred and scaled by the bbox diagonal when ``normalize``."""
     key = ("contour_positions", normalize)
@@ -270,14 +278,20 @@ class ActiveSet:
         return self.edges, self.faces
 
     def face_rows(self, mt, V):
-        """The active faces' corner ids (M, 3) and corner positions as rows (3 corners, 3
-        coordinates, M) (``corner_rows``), kept until the next refresh (all faces when the set
-        has none)."""
+        """The active faces' corner ids (M, 3), the same as rows (3 corners, M) (``face_columns``)
+        and corner positions as rows (3 corners, 3 coordinates, M) (``corner_rows``), kept until
+        the next refresh (all faces when the set has none)."""
         key = id(V)
         if key not in self.face_cache:
             faces = mt.F if self.faces is None else mt.F.index_select(0, self.faces)
-            self.face_cache = {key: (faces, corner_rows(V, faces))}
+            self.face_cache = {key: (faces, face_columns(faces), corner_rows(V, faces))}
         return self.face_cache[key]
+
+
+def face_columns(faces):
+    """Corner ids of ``faces`` (M, 3) as contiguous int32 rows (3 corners, M), the triple
+    points' form (int64 arithmetic on the transposed faces is 10x slower on CPU)."""
+    return faces.to(torch.int32).T.contiguous()
 
 
 def corner_rows(V, faces):
@@ -631,9 +645,9 @@ def triple_crossings(field, V, faces, triples, beta_t: float, sharpness: float, 
     return w, pts
 
 
-def top_triples(field, faces, c: int):
+def top_triples(field, cols, c: int):
     """(M,) id (into ``triple_index``) of each face's most likely triple: its 3 channels with the
-    largest corner maximum."""
+    largest corner maximum (``cols`` (3, M): the faces' corners, ``face_columns``)."""
     key = ("triple_lut", c, str(field.device))
     if key not in _INDEX:  # every order of a triple's channels -> its id
         lut = torch.full((c, c, c), -1, dtype=torch.long, device=field.device)
@@ -644,8 +658,8 @@ def top_triples(field, faces, c: int):
     f = channels_first(field.detach())
     # per channel and face the largest corner value, as whole (C, M) rows (a reduction over the
     # 3 corners of a (M, 3, C) gather is 4x slower)
-    score = torch.maximum(torch.maximum(f.index_select(1, faces[:, 0]), f.index_select(1, faces[:, 1])),
-                          f.index_select(1, faces[:, 2]))
+    score = torch.maximum(torch.maximum(f.index_select(1, cols[0]), f.index_select(1, cols[1])),
+                          f.index_select(1, cols[2]))
     top = top_channels(score, 3)
     return _INDEX[key].index_select(0, (top[0] * c + top[1]) * c + top[2])
 

@@ -21,16 +21,15 @@ from __future__ import annotations
 
 import torch
 
-from relupipe.optim.contour import cramer_terms, triple_index
+from relupipe.optim.contour import cramer_terms, triple_index, triple_rows
 
-def _cramer(fcm, faces, ch):
+def _cramer(fcm, cols, ch):
     """Flat ids (9M,) into the channel-major field ``fcm`` (C, N) of (slot s, corner k) and the
     triple point's barycentric a, b by Cramer's rule, with the intermediates of the backward
-    (``ch`` (3 slots, M) the triple's channels)."""
-    n, m = fcm.shape[1], len(faces)
-    # int32 ids, from contiguous rows: int64 arithmetic on the transposed faces was 10x slower
-    corners = faces.to(torch.int32).T.contiguous()
-    idx = torch.add(corners[None, :, :], ch.to(torch.int32).contiguous()[:, None, :], alpha=n).reshape(-1)
+    (``cols`` (3 corners, M) and ``ch`` (3 slots, M): the faces' corners and their triple's
+    channels, int32 rows)."""
+    n, m = fcm.shape[1], cols.shape[1]
+    idx = torch.add(cols[None, :, :], ch[:, None, :], alpha=n).reshape(-1)
     sel = fcm.reshape(-1).index_select(0, idx).reshape(3, 3, m)
     h1, h2 = sel[0] - sel[1], sel[0] - sel[2]  # (3 corners, M): both vanish at the point
     return idx, cramer_terms(h1, h2, 0)
@@ -47,7 +46,8 @@ def _minors(P):
 
 
 class TopTriples:
-    """The leading triple's point and weight on every face of ``faces`` (M, 3), without gradient.
+    """The leading triple's point and weight on every face of ``cols`` (3 corners, M: int32
+    corner ids, ``contour.face_columns``), without gradient.
 
     ``f`` (N, C) field, ``corners`` (3 corners, 3 coordinates, M) positions of the faces'
     corners, ``tid`` (M,) each face's triple (``contour.top_triples``). ``moments()`` gives the
@@ -58,25 +58,25 @@ class TopTriples:
     below ``sigmoid(-tau)`` (the active set's bound). Along the sphere's run the kept share falls
     from 74% to under 1%, the dropped weight at ~1e-6 of the total."""
 
-    def __init__(self, f, faces, corners, tid, beta_t: float, sharpness: float, symmetric: bool,
+    def __init__(self, f, cols, corners, tid, beta_t: float, sharpness: float, symmetric: bool,
                  tau: float | None = None) -> None:
         c = f.shape[1]
         trip, tp = triple_index(c, f.device)
         self.f, self.beta_t, self.k, self.symmetric, self.c = f, float(beta_t), float(sharpness), symmetric, c
         with torch.no_grad():
             fcm = f.detach().T.contiguous()  # (C, N)
-            idx, cr = _cramer(fcm, faces, trip.index_select(0, tid).T)
-            if tau is not None and len(faces):
+            idx, cr = _cramer(fcm, cols, triple_rows(c, f.device).index_select(1, tid))
+            if tau is not None and cols.shape[1]:
                 a, b = cr[1], cr[2]
                 keep = torch.nonzero(torch.minimum(torch.minimum(a, b), 1 - a - b) >= -tau / self.k).reshape(-1)
-                if len(keep) < len(faces):
-                    faces, corners, tid = faces.index_select(0, keep), corners.index_select(2, keep), tid.index_select(0, keep)
+                if len(keep) < cols.shape[1]:
+                    cols, corners, tid = cols.index_select(1, keep), corners.index_select(2, keep), tid.index_select(0, keep)
                     # every term is per face: the kept faces' columns are their own
                     idx = idx.view(9, -1).index_select(1, keep).reshape(-1)
                     cr = tuple(t.index_select(0, keep) for t in cr)
-            self.faces, self.corners, self.tid, self.idx = faces, corners, tid, idx
+            self.cols, self.corners, self.tid, self.idx = cols, corners, tid, idx
             self.pp = tp.T.contiguous().index_select(1, tid)  # (3, M): the triple's pairs
-            m = len(faces)
+            m = cols.shape[1]
             det, a, b = cr[:3]
             sa, sb, sg = torch.sigmoid(self.k * a), torch.sigmoid(self.k * b), torch.sigmoid(self.k * (1 - a - b))
             inside = sa * sb * sg
@@ -142,7 +142,7 @@ class TopTriples:
         # softmax over the channels at each corner: d pi_c = pi_c (d z_c - sum_s pi_s d z_s), z = beta_t f
         dot = (lP * P).sum(0)  # (3 corners, M)
         n = self.pi.shape[1]
-        D = torch.zeros(n, dtype=dot.dtype, device=dot.device).index_add_(0, self.faces.T.reshape(-1), dot.reshape(-1))
+        D = torch.zeros(n, dtype=dot.dtype, device=dot.device).index_add_(0, self.cols.reshape(-1), dot.reshape(-1))
         vals = lsel.add_(lP.mul_(P), alpha=self.beta_t)
         g = torch.zeros(self.c * n, dtype=vals.dtype, device=vals.device).index_add_(0, self.idx, vals.reshape(-1))
         g = g.reshape(self.c, n).sub_(self.pi * D, alpha=self.beta_t)
