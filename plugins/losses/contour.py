@@ -40,6 +40,7 @@ class Contour(ContourLoss):
     Config = ContourConfig
 
     def contour_loss(self, f, pairs, ctx):
+        from relupipe.field.ops import channels_first
         from relupipe.optim import contour as K
         from relupipe.optim.triple_points import TopTriples
 
@@ -50,7 +51,8 @@ class Contour(ContourLoss):
         trip, tp = K.triple_index(c, f.device)
         beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
         use_triples = cfg.triples != "none" and c >= 3
-        om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
+        fcm = channels_first(f.detach())  # one channel-major copy for the maxima and the triples
+        om = K.other_max(f, pairs, fcm) if cfg.visible and c > 2 else None
         faces = mt.F
         if self.active is not None and use_triples:
             self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
@@ -64,8 +66,8 @@ class Contour(ContourLoss):
         tri = top = None
         if use_triples and cfg.triples == "top":
             # with the active set, faces whose point is far outside them (weight < sigmoid(-tau)) drop out
-            top = TopTriples(f, cols, corners, K.top_triples(f, cols, c), beta_t, cfg.inside_sharpness,
-                             cfg.symmetric_triples, tau=cfg.active_tau if self.active is not None else None)
+            top = TopTriples(f, cols, corners, K.top_triples(f, cols, c, fcm), beta_t, cfg.inside_sharpness,
+                             cfg.symmetric_triples, tau=cfg.active_tau if self.active is not None else None, fcm=fcm)
             W, S1, S2 = (a + b for a, b in zip((W, S1, S2), top.moments(len(pairs))))
         elif use_triples:
             wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)

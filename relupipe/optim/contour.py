@@ -327,13 +327,14 @@ def union_count(flags, faces):
     return _INDEX[key][u.long()]
 
 
-def top_channels(x, k: int):
+def top_channels(x, k: int, scratch: bool = False):
     """(k, K) long: per column of the channel-major ``x`` (C, K), its ``k`` largest channels,
     largest first, ties to the lower channel (as ``topk`` on distinct values). By max-reductions
     over the C rows with float masks: ``topk`` over rows of 6 values and bool tensors are slow on
-    CPU (1.5 ms against 0.35 ms for 20k columns)."""
+    CPU (1.5 ms against 0.35 ms for 20k columns). ``scratch``: ``x`` is a contiguous table of the
+    caller's own, overwritten here (else copied)."""
     c = x.shape[0]
-    x = x.detach().clone(memory_format=torch.contiguous_format)
+    x = x.detach() if scratch else x.detach().clone(memory_format=torch.contiguous_format)
     rank = torch.arange(c, 0, -1, dtype=x.dtype, device=x.device)[:, None]  # the lower channel ranks higher
     hit, first = torch.empty_like(x), torch.empty_like(x)
     out = []
@@ -346,13 +347,14 @@ def top_channels(x, k: int):
     return (c - torch.stack(out)).long().clamp_(0, c - 1)  # clamp: columns with a nan
 
 
-def other_max(field, pairs):
+def other_max(field, pairs, fcm=None):
     """(N, P) long channel ids, vertex-major: per vertex and pair, the channel with the largest
     value outside the pair (C >= 3; no gradient: the values are gathered where needed, with
-    theirs). Of the vertex's three leading channels the first outside the pair: a (C^3, P)
-    table of which channel, read at each vertex's first three by one gather of whole rows (8x
-    faster on CPU than gathering single entries of the leading three); up to 16 channels, then
-    the first outside among the first two, else the third."""
+    theirs; ``fcm``: the field's channel-major copy, ``channels_first``, when the caller has
+    one). Of the vertex's three leading channels the first outside the pair: a (C^3, P) table of
+    which channel, read at each vertex's first three by one gather of whole rows (8x faster on
+    CPU than gathering single entries of the leading three); up to 16 channels, then the first
+    outside among the first two, else the third."""
     c = field.shape[1]
     key = ("other_max", c, str(pairs.device))
     if key not in _INDEX:  # (C^3, P) or (C^2, P, 2): k1 if outside the pair, else k2 if outside, else k3
@@ -363,7 +365,8 @@ def other_max(field, pairs):
         _INDEX[key] = (torch.where(out1, ks[0], torch.where(out2, ks[1], ks[2])).contiguous() if c <= 16
                        else torch.stack([torch.where(out1, ks[0], ks[1]), (~out1 & ~out2).long()], dim=2))
     with torch.no_grad():
-        top = top_channels(channels_first(field.detach()), 3)  # (3, N)
+        top = (top_channels(channels_first(field.detach()), 3, scratch=True) if fcm is None
+               else top_channels(fcm, 3))  # (3, N)
         if c <= 16:
             return _INDEX[key].index_select(0, (top[0] * c + top[1]) * c + top[2])
         first, third = _INDEX[key].index_select(0, top[0] * c + top[1]).unbind(2)
@@ -645,9 +648,10 @@ def triple_crossings(field, V, faces, triples, beta_t: float, sharpness: float, 
     return w, pts
 
 
-def top_triples(field, cols, c: int):
+def top_triples(field, cols, c: int, fcm=None):
     """(M,) id (into ``triple_index``) of each face's most likely triple: its 3 channels with the
-    largest corner maximum (``cols`` (3, M): the faces' corners, ``face_columns``)."""
+    largest corner maximum (``cols`` (3, M): the faces' corners, ``face_columns``; ``fcm`` as in
+    ``other_max``)."""
     key = ("triple_lut", c, str(field.device))
     if key not in _INDEX:  # every order of a triple's channels -> its id
         lut = torch.full((c, c, c), -1, dtype=torch.long, device=field.device)
@@ -655,12 +659,12 @@ def top_triples(field, cols, c: int):
             for a, b, d in permutations(trip):
                 lut[a, b, d] = t
         _INDEX[key] = lut.reshape(-1)
-    f = channels_first(field.detach())
+    f = channels_first(field.detach()) if fcm is None else fcm
     # per channel and face the largest corner value, as whole (C, M) rows (a reduction over the
     # 3 corners of a (M, 3, C) gather is 4x slower)
     score = torch.maximum(torch.maximum(f.index_select(1, cols[0]), f.index_select(1, cols[1])),
                           f.index_select(1, cols[2]))
-    top = top_channels(score, 3)
+    top = top_channels(score, 3, scratch=True)
     return _INDEX[key].index_select(0, (top[0] * c + top[1]) * c + top[2])
 
 

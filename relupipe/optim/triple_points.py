@@ -56,15 +56,16 @@ class TopTriples:
     With ``tau``, faces whose point lies farther than ``tau / sharpness`` outside the triangle
     (a barycentric coordinate below it) are dropped: their inside test, hence their weight, is
     below ``sigmoid(-tau)`` (the active set's bound). Along the sphere's run the kept share falls
-    from 74% to under 1%, the dropped weight at ~1e-6 of the total."""
+    from 74% to under 1%, the dropped weight at ~1e-6 of the total. ``fcm``: the field's
+    channel-major copy when the caller has one (``contour.other_max``)."""
 
     def __init__(self, f, cols, corners, tid, beta_t: float, sharpness: float, symmetric: bool,
-                 tau: float | None = None) -> None:
+                 tau: float | None = None, fcm=None) -> None:
         c = f.shape[1]
         trip, tp = triple_index(c, f.device)
         self.f, self.beta_t, self.k, self.symmetric, self.c = f, float(beta_t), float(sharpness), symmetric, c
         with torch.no_grad():
-            fcm = f.detach().T.contiguous()  # (C, N)
+            fcm = f.detach().T.contiguous() if fcm is None else fcm  # (C, N)
             idx, cr = _cramer(fcm, cols, triple_rows(c, f.device).index_select(1, tid))
             if tau is not None and cols.shape[1]:
                 a, b = cr[1], cr[2]
