@@ -21,13 +21,13 @@ class SoftmaxAreas(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, f, samples, beta: float):
-        fcm = (f * beta).T.contiguous()  # (C, N)
         frac, probs = 0.0, []
         for ends, _, ws in samples:
+            fcm = torch.mul(f.T, beta / len(ends), out=f.new_empty(f.shape[::-1]))  # (C, N): beta / k f
             x = fcm.index_select(1, ends[0])
             for k in ends[1:]:
                 x.add_(fcm.index_select(1, k))
-            p = torch.softmax(x.mul_(1.0 / len(ends)), dim=0)  # (C, S)
+            p = torch.softmax(x, dim=0)  # (C, S)
             probs.append(p)
             frac = frac + p @ ws
         ctx.save_for_backward(*probs)

@@ -54,6 +54,7 @@ WHOLE_ABOVE = 0.95  # active edges (faces) above this share of the mesh: take th
 
 
 _INDEX: dict = {}  # (kind, C, device) -> index tensors; shared, never modified
+_ZERO = torch.zeros(())  # the 0-dim input of an addcmul that is a product only
 
 
 def pair_index(c: int, device) -> torch.Tensor:
@@ -423,17 +424,17 @@ def edge_moment_rows(mt, geo):
 
 def dense_values(da, db, ga, gb, beta: float, buf):
     """``crossing_values`` of the dense grid, computed in place on its gathered tables (no
-    gradient; ``ga``, ``gb`` None without the gate): ``(da, db, gb - ga)`` for the backward and
-    ``(w1, s, alpha, gate, w)``. ``buf(name)``: the table to write each new one into
-    (``Crossings.buffer``)."""
-    w1 = torch.mul(da, db, out=buf("w1")).mul_(-beta).sigmoid_()
+    gradient; ``ga``, ``gb`` None without the gate, else the margins times ``beta``): ``(da, db,
+    beta (gb - ga))`` for the backward and ``(w1, s, alpha, gate, w)``. ``buf(name)``: the table
+    to write each new one into (``Crossings.buffer``)."""
+    w1 = torch.addcmul(_ZERO, da, db, value=-beta, out=buf("w1")).sigmoid_()
     ada = torch.abs(da, out=buf("alpha"))
     s = torch.abs(db, out=buf("s")).add_(ada).add_(EPS)
     alpha = ada.div_(s)
     if ga is None:
         return (da, db, None), (w1, s, alpha, None, w1)
     gdiff = gb.sub_(ga)
-    gt = ga.addcmul_(alpha, gdiff).mul_(beta).sigmoid_()  # sigmoid(beta lerp(ga, gb, alpha))
+    gt = ga.addcmul_(alpha, gdiff).sigmoid_()  # sigmoid(beta lerp(ga, gb, alpha))
     return (da, db, gdiff), (w1, s, alpha, gt, torch.mul(w1, gt, out=buf("w")))
 
 
@@ -482,7 +483,7 @@ class DenseResiduals(torch.autograd.Function):
         Sa, Sb = cr._edge_scatter()
         if gt is not None:
             lh = torch.addcmul(L, L, gt, value=-1.0, out=buf("lh"))  # L (1 - gate)
-            la.addcmul_(lh, gdiff)
+            la.addcmul_(lh, gdiff, value=1.0 / beta)  # gdiff is beta (gb - ga)
             lgb = torch.mul(lh, alpha, out=buf("lgb"))
             lga = lh.sub_(lgb)
             Gg = torch.addmm(Sa @ lga, Sb, lgb)  # (N, P): of the margins' table
@@ -837,19 +838,21 @@ class Crossings:
                     terms = entry_terms(self.flat, self.entries.pair_ids, self.oidx)
             else:
                 a, b = self.edges[:, 0], self.edges[:, 1]
+                beta = float(self.beta)
                 if self.active is not None and self.active.scratch.claim(self):
                     self.scratch = self.active.scratch
                 with torch.no_grad():  # DenseResiduals writes the tables' backward out too
                     Dm, Sm = pair_operators(self.f.shape[1], self.pairs, self.f.dtype)
                     f = self.f.detach()
                     d = f @ Dm  # (N, P)
-                    g = f @ Sm - f.gather(1, self.om) if self.visible else None
+                    # the margins times beta (dense_values)
+                    g = torch.addmm(f.gather(1, self.om), f, Sm, beta=-beta, alpha=beta) if self.visible else None
                     inputs = (self.f,)
                     buf = self.buffer
                     da, db = (torch.index_select(d, 0, k, out=buf(n)) for k, n in ((a, "da"), (b, "db")))
                     ga, gb = ((torch.index_select(g, 0, k, out=buf(n)) for k, n in ((a, "ga"), (b, "gb")))
                               if g is not None else (None, None))
-                    self._vals = (inputs, *dense_values(da, db, ga, gb, float(self.beta), buf))
+                    self._vals = (inputs, *dense_values(da, db, ga, gb, beta, buf))
                 return self._vals
             with torch.no_grad():
                 self._vals = (inputs, terms, crossing_values(*terms, float(self.beta)))
