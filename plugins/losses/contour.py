@@ -40,6 +40,7 @@ class Contour(ContourLoss):
     Config = ContourConfig
 
     def contour_loss(self, f, pairs, ctx):
+        from relupipe.field.ops import channels_first
         from relupipe.optim import contour as K
         from relupipe.optim.triple_points import TopTriples
 
@@ -50,13 +51,14 @@ class Contour(ContourLoss):
         trip, tp = K.triple_index(c, f.device)
         beta_t = cfg.triple_beta if cfg.triple_beta is not None else ctx.beta
         use_triples = cfg.triples != "none" and c >= 3
-        om = K.other_max(f, pairs) if cfg.visible and c > 2 else None
+        fcm = channels_first(f.detach())  # one channel-major copy for the maxima and the triples
+        om = K.other_max(f, pairs, fcm) if cfg.visible and c > 2 else None
         faces = mt.F
         if self.active is not None and use_triples:
             self.active.update(f, mt, ctx.beta, ctx.step, beta_t, True, pairs, om)
-            faces, corners = self.active.face_rows(mt, V)  # cached until the set's next refresh
+            faces, cols, corners = self.active.face_rows(mt, V)  # cached until the set's next refresh
         elif use_triples and cfg.triples == "top":
-            corners = K.corner_rows(V, faces)
+            cols, corners = K.face_columns(faces), K.corner_rows(V, faces)
         cr = K.Crossings.of(f, ctx, pairs, self.active, cfg, V=V, om=om)
         # the planes: per pair the weighted mean and the normal of the smallest eigenvalue of the
         # scatter S2 - S1 S1^T / W (no gradient), of the crossings and the triple points
@@ -64,8 +66,8 @@ class Contour(ContourLoss):
         tri = top = None
         if use_triples and cfg.triples == "top":
             # with the active set, faces whose point is far outside them (weight < sigmoid(-tau)) drop out
-            top = TopTriples(f, faces, corners, K.top_triples(f, faces, c), beta_t, cfg.inside_sharpness,
-                             cfg.symmetric_triples, tau=cfg.active_tau if self.active is not None else None)
+            top = TopTriples(f, cols, corners, K.top_triples(f, cols, c, fcm), beta_t, cfg.inside_sharpness,
+                             cfg.symmetric_triples, tau=cfg.active_tau if self.active is not None else None, fcm=fcm)
             W, S1, S2 = (a + b for a, b in zip((W, S1, S2), top.moments(len(pairs))))
         elif use_triples:
             wt, qt = K.triple_crossings(f, V, faces, trip, beta_t, cfg.inside_sharpness, cfg.symmetric_triples)

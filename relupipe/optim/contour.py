@@ -54,6 +54,7 @@ WHOLE_ABOVE = 0.95  # active edges (faces) above this share of the mesh: take th
 
 
 _INDEX: dict = {}  # (kind, C, device) -> index tensors; shared, never modified
+_ZERO = torch.zeros(())  # the 0-dim input of an addcmul that is a product only
 
 
 def pair_index(c: int, device) -> torch.Tensor:
@@ -73,6 +74,14 @@ def triple_index(c: int, device) -> tuple[torch.Tensor, torch.Tensor]:
         tp = [[pid[(a, b)], pid[(a, d)], pid[(b, d)]] for a, b, d in trip]
         t = torch.tensor(trip, dtype=torch.long, device=device).reshape(-1, 3)
         _INDEX[key] = (t, torch.tensor(tp, dtype=torch.long, device=device).reshape(-1, 3))
+    return _INDEX[key]
+
+
+def triple_rows(c: int, device) -> torch.Tensor:
+    """``triple_index``'s channel triples as contiguous int32 rows (3, T)."""
+    key = ("triple_rows", c, str(device))
+    if key not in _INDEX:
+        _INDEX[key] = triple_index(c, device)[0].to(torch.int32).T.contiguous()
     return _INDEX[key]
 
 
@@ -270,14 +279,20 @@ class ActiveSet:
         return self.edges, self.faces
 
     def face_rows(self, mt, V):
-        """The active faces' corner ids (M, 3) and corner positions as rows (3 corners, 3
-        coordinates, M) (``corner_rows``), kept until the next refresh (all faces when the set
-        has none)."""
+        """The active faces' corner ids (M, 3), the same as rows (3 corners, M) (``face_columns``)
+        and corner positions as rows (3 corners, 3 coordinates, M) (``corner_rows``), kept until
+        the next refresh (all faces when the set has none)."""
         key = id(V)
         if key not in self.face_cache:
             faces = mt.F if self.faces is None else mt.F.index_select(0, self.faces)
-            self.face_cache = {key: (faces, corner_rows(V, faces))}
+            self.face_cache = {key: (faces, face_columns(faces), corner_rows(V, faces))}
         return self.face_cache[key]
+
+
+def face_columns(faces):
+    """Corner ids of ``faces`` (M, 3) as contiguous int32 rows (3 corners, M), the triple
+    points' form (int64 arithmetic on the transposed faces is 10x slower on CPU)."""
+    return faces.to(torch.int32).T.contiguous()
 
 
 def corner_rows(V, faces):
@@ -313,13 +328,14 @@ def union_count(flags, faces):
     return _INDEX[key][u.long()]
 
 
-def top_channels(x, k: int):
+def top_channels(x, k: int, scratch: bool = False):
     """(k, K) long: per column of the channel-major ``x`` (C, K), its ``k`` largest channels,
     largest first, ties to the lower channel (as ``topk`` on distinct values). By max-reductions
     over the C rows with float masks: ``topk`` over rows of 6 values and bool tensors are slow on
-    CPU (1.5 ms against 0.35 ms for 20k columns)."""
+    CPU (1.5 ms against 0.35 ms for 20k columns). ``scratch``: ``x`` is a contiguous table of the
+    caller's own, overwritten here (else copied)."""
     c = x.shape[0]
-    x = x.detach().clone(memory_format=torch.contiguous_format)
+    x = x.detach() if scratch else x.detach().clone(memory_format=torch.contiguous_format)
     rank = torch.arange(c, 0, -1, dtype=x.dtype, device=x.device)[:, None]  # the lower channel ranks higher
     hit, first = torch.empty_like(x), torch.empty_like(x)
     out = []
@@ -332,23 +348,30 @@ def top_channels(x, k: int):
     return (c - torch.stack(out)).long().clamp_(0, c - 1)  # clamp: columns with a nan
 
 
-def other_max(field, pairs):
+def other_max(field, pairs, fcm=None):
     """(N, P) long channel ids, vertex-major: per vertex and pair, the channel with the largest
     value outside the pair (C >= 3; no gradient: the values are gathered where needed, with
-    theirs). Of the vertex's three leading channels the first outside the pair: a (C^2, P)
-    table of which one, read at each vertex's first two."""
+    theirs; ``fcm``: the field's channel-major copy, ``channels_first``, when the caller has
+    one). Of the vertex's three leading channels the first outside the pair: a (C^3, P) table of
+    which channel, read at each vertex's first three by one gather of whole rows (8x faster on
+    CPU than gathering single entries of the leading three); up to 16 channels, then the first
+    outside among the first two, else the third."""
     c = field.shape[1]
-    key = ("other_slot", c, str(pairs.device))
-    if key not in _INDEX:  # (C * C, P): 0 if k1 is outside the pair, 1 if only k2 is, else 2
+    key = ("other_max", c, str(pairs.device))
+    if key not in _INDEX:  # (C^3, P) or (C^2, P, 2): k1 if outside the pair, else k2 if outside, else k3
         k = torch.arange(c, device=pairs.device)
-        k1, k2 = k.repeat_interleave(c)[:, None], k.repeat(c)[:, None]
+        ks = [t.reshape(-1, 1) for t in torch.meshgrid(*(k,) * (3 if c <= 16 else 2), indexing="ij")]
         i, j = pairs[:, 0][None, :], pairs[:, 1][None, :]
-        in1, in2 = (k1 == i) | (k1 == j), (k2 == i) | (k2 == j)
-        _INDEX[key] = (in1.long() * (1 + in2.long())).contiguous()
+        out1, out2 = ((t != i) & (t != j) for t in ks[:2])
+        _INDEX[key] = (torch.where(out1, ks[0], torch.where(out2, ks[1], ks[2])).contiguous() if c <= 16
+                       else torch.stack([torch.where(out1, ks[0], ks[1]), (~out1 & ~out2).long()], dim=2))
     with torch.no_grad():
-        top = top_channels(channels_first(field.detach()), 3)  # (3, N)
-        slot = _INDEX[key].index_select(0, top[0] * c + top[1])  # (N, P)
-        return top.T.contiguous().gather(1, slot)
+        top = (top_channels(channels_first(field.detach()), 3, scratch=True) if fcm is None
+               else top_channels(fcm, 3))  # (3, N)
+        if c <= 16:
+            return _INDEX[key].index_select(0, (top[0] * c + top[1]) * c + top[2])
+        first, third = _INDEX[key].index_select(0, top[0] * c + top[1]).unbind(2)
+        return torch.where(third.bool(), top[2][:, None], first)
 
 
 _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
@@ -401,17 +424,17 @@ def edge_moment_rows(mt, geo):
 
 def dense_values(da, db, ga, gb, beta: float, buf):
     """``crossing_values`` of the dense grid, computed in place on its gathered tables (no
-    gradient; ``ga``, ``gb`` None without the gate): ``(da, db, gb - ga)`` for the backward and
-    ``(w1, s, alpha, gate, w)``. ``buf(name)``: the table to write each new one into
-    (``Crossings.buffer``)."""
-    w1 = torch.mul(da, db, out=buf("w1")).mul_(-beta).sigmoid_()
+    gradient; ``ga``, ``gb`` None without the gate, else the margins times ``beta``): ``(da, db,
+    beta (gb - ga))`` for the backward and ``(w1, s, alpha, gate, w)``. ``buf(name)``: the table
+    to write each new one into (``Crossings.buffer``)."""
+    w1 = torch.addcmul(_ZERO, da, db, value=-beta, out=buf("w1")).sigmoid_()
     ada = torch.abs(da, out=buf("alpha"))
     s = torch.abs(db, out=buf("s")).add_(ada).add_(EPS)
     alpha = ada.div_(s)
     if ga is None:
         return (da, db, None), (w1, s, alpha, None, w1)
     gdiff = gb.sub_(ga)
-    gt = ga.addcmul_(alpha, gdiff).mul_(beta).sigmoid_()  # sigmoid(beta lerp(ga, gb, alpha))
+    gt = ga.addcmul_(alpha, gdiff).sigmoid_()  # sigmoid(beta lerp(ga, gb, alpha))
     return (da, db, gdiff), (w1, s, alpha, gt, torch.mul(w1, gt, out=buf("w")))
 
 
@@ -460,7 +483,7 @@ class DenseResiduals(torch.autograd.Function):
         Sa, Sb = cr._edge_scatter()
         if gt is not None:
             lh = torch.addcmul(L, L, gt, value=-1.0, out=buf("lh"))  # L (1 - gate)
-            la.addcmul_(lh, gdiff)
+            la.addcmul_(lh, gdiff, value=1.0 / beta)  # gdiff is beta (gb - ga)
             lgb = torch.mul(lh, alpha, out=buf("lgb"))
             lga = lh.sub_(lgb)
             Gg = torch.addmm(Sa @ lga, Sb, lgb)  # (N, P): of the margins' table
@@ -626,9 +649,10 @@ def triple_crossings(field, V, faces, triples, beta_t: float, sharpness: float, 
     return w, pts
 
 
-def top_triples(field, faces, c: int):
+def top_triples(field, cols, c: int, fcm=None):
     """(M,) id (into ``triple_index``) of each face's most likely triple: its 3 channels with the
-    largest corner maximum."""
+    largest corner maximum (``cols`` (3, M): the faces' corners, ``face_columns``; ``fcm`` as in
+    ``other_max``)."""
     key = ("triple_lut", c, str(field.device))
     if key not in _INDEX:  # every order of a triple's channels -> its id
         lut = torch.full((c, c, c), -1, dtype=torch.long, device=field.device)
@@ -636,12 +660,12 @@ def top_triples(field, faces, c: int):
             for a, b, d in permutations(trip):
                 lut[a, b, d] = t
         _INDEX[key] = lut.reshape(-1)
-    f = channels_first(field.detach())
+    f = channels_first(field.detach()) if fcm is None else fcm
     # per channel and face the largest corner value, as whole (C, M) rows (a reduction over the
     # 3 corners of a (M, 3, C) gather is 4x slower)
-    score = torch.maximum(torch.maximum(f.index_select(1, faces[:, 0]), f.index_select(1, faces[:, 1])),
-                          f.index_select(1, faces[:, 2]))
-    top = top_channels(score, 3)
+    score = torch.maximum(torch.maximum(f.index_select(1, cols[0]), f.index_select(1, cols[1])),
+                          f.index_select(1, cols[2]))
+    top = top_channels(score, 3, scratch=True)
     return _INDEX[key].index_select(0, (top[0] * c + top[1]) * c + top[2])
 
 
@@ -814,19 +838,21 @@ class Crossings:
                     terms = entry_terms(self.flat, self.entries.pair_ids, self.oidx)
             else:
                 a, b = self.edges[:, 0], self.edges[:, 1]
+                beta = float(self.beta)
                 if self.active is not None and self.active.scratch.claim(self):
                     self.scratch = self.active.scratch
                 with torch.no_grad():  # DenseResiduals writes the tables' backward out too
                     Dm, Sm = pair_operators(self.f.shape[1], self.pairs, self.f.dtype)
                     f = self.f.detach()
                     d = f @ Dm  # (N, P)
-                    g = f @ Sm - f.gather(1, self.om) if self.visible else None
+                    # the margins times beta (dense_values)
+                    g = torch.addmm(f.gather(1, self.om), f, Sm, beta=-beta, alpha=beta) if self.visible else None
                     inputs = (self.f,)
                     buf = self.buffer
                     da, db = (torch.index_select(d, 0, k, out=buf(n)) for k, n in ((a, "da"), (b, "db")))
                     ga, gb = ((torch.index_select(g, 0, k, out=buf(n)) for k, n in ((a, "ga"), (b, "gb")))
                               if g is not None else (None, None))
-                    self._vals = (inputs, *dense_values(da, db, ga, gb, float(self.beta), buf))
+                    self._vals = (inputs, *dense_values(da, db, ga, gb, beta, buf))
                 return self._vals
             with torch.no_grad():
                 self._vals = (inputs, terms, crossing_values(*terms, float(self.beta)))
