@@ -441,9 +441,12 @@ def tray_labeling():
     return m, labels
 
 
-def test_realize_folds_the_trays_zero_length_step_and_the_polycube_embeds():
+def test_realize_gives_the_tray_a_step_and_the_polycube_embeds():
+    """The +Y chart spans both ledge heights: it is split by a step (a band of +X between the
+    two heights), which keeps every chart a disk; folding the riser's band onto the ledge top
+    (fidelity 0.9972 against 0.9939) would close that chart around the recess."""
     from relupipe.polycube.charts import label_fidelity
-    from relupipe.polycube.realize import realize_labels, target_of
+    from relupipe.polycube.realize import non_disk_charts, realize_labels, target_of
 
     m, labels = tray_labeling()
     g, t = target_of(m, labels)
@@ -452,10 +455,13 @@ def test_realize_folds_the_trays_zero_length_step_and_the_polycube_embeds():
     new, report = realize_labels(m, labels)
     g2, t2 = target_of(m, new)
     assert report["realized"] and g2.valid and t2.feasible
-    assert label_fidelity(m, labels) - label_fidelity(m, new) < 0.005  # a band of the riser, no more
+    assert report.get("split") and non_disk_charts(m, g2) == non_disk_charts(m, g) == 0
+    assert label_fidelity(m, labels) - label_fidelity(m, new) < 0.01  # a band across one chart, no more
     m2, l2, c2, V2, info = build_polycube(m, new, g2.face_chart)
     assert info["feasible"]
-    assert_embedding(polycube_quality(m2.vertices, V2, m2.faces, l2))
+    q = polycube_quality(m2.vertices, V2, m2.faces, l2)
+    assert_embedding(q)
+    assert q["isometric_distortion"] < 1.2
 
 
 def test_realize_leaves_a_realizable_labeling_alone():
@@ -495,3 +501,75 @@ def test_repair_stage_realize_option_gives_the_charts_stage_a_target(tmp_path):
     assert found[False]["charts"]["valid"] and not found[False]["charts"]["polycube_target"]
     assert found[True]["repair"]["realize"]["realized"] and found[True]["repair"]["realize"]["degenerate"] == 1
     assert found[True]["charts"]["valid"] and found[True]["charts"]["polycube_target"]
+
+
+def octopus_labeling():
+    """The octopus remeshed at 2% of its diagonal, labeled by graph cut and repaired with the
+    re-cut (the default pipeline's second surface): valid, but its curled arms leave a chart that
+    would have to lie at two heights (a zero-length boundary, and a cycle of plane orders no free
+    direction breaks), so no target polycube exists."""
+    from conftest import shared_mesh
+    from relupipe.mesh.meshlab import clean_mesh, isotropic_remesh
+    from relupipe.polycube.graphcut import graphcut_labels
+    from relupipe.polycube.repair import recut_labels, repair_with_schedule
+
+    m = clean_mesh(read_mesh(shared_mesh("tet_octopus_low.mesh")))[0]
+    m = isotropic_remesh(m, edge_percent=2.0)
+    cut = graphcut_labels(m)
+    labels, report = repair_with_schedule(m, cut)
+    labels, _ = recut_labels(m, cut, labels, report)
+    return m, labels
+
+
+def test_realize_splits_the_octopus_chart_that_spans_two_heights():
+    """Folding a band at the zero-length boundary (the operator the tray needs) closes the +Y
+    chart around an arm, or leaves the cycle; splitting the chart with a step between its two
+    sides (split_candidates) and folding the inside-out arm tip gives a target."""
+    from relupipe.polycube.realize import non_disk_charts, realize_labels, split_sites, target_of
+
+    m, labels = octopus_labeling()
+    g, t = target_of(m, labels)
+    assert g.valid and not t.feasible
+    assert t.info["rigid_cyclic"] and split_sites(g, t)
+    new, report = realize_labels(m, labels)
+    g2, t2 = target_of(m, new)
+    assert report["realized"] and report.get("split") and g2.valid and t2.feasible
+    assert non_disk_charts(m, g2) <= non_disk_charts(m, g)
+    # without the split, the folds alone do not realize it
+    from relupipe.polycube import realize as R
+
+    orig = R.split_sites
+    try:
+        R.split_sites = lambda graph, target: []
+        _, report_fold = realize_labels(m, labels)
+    finally:
+        R.split_sites = orig
+    assert not report_fold["realized"]
+
+
+def test_rigid_cycles_are_the_input_orders_on_a_cycle():
+    """target info rigid_cyclic / rigid_orders: boundaries whose input order (no turning point)
+    lies on a cycle; split_sites turns each group on one into (corners above, corners below)."""
+    from relupipe.polycube.realize import split_sites, target_of
+
+    m, labels = octopus_labeling()
+    g, t = target_of(m, labels)
+    assert set(t.info["rigid_cyclic"]) <= set(t.info["cyclic"]) | set(t.info.get("degenerate", []))
+    for d, lo, hi, bd, a, b in t.info["rigid_orders"]:
+        assert bd in t.info["rigid_cyclic"]
+        assert t.var[d][a] == lo and t.var[d][b] == hi
+    for d, grp, above, below in split_sites(g, t):
+        assert (t.var[d][above] == grp).all() and (t.var[d][below] == grp).all()
+
+
+def test_non_disk_charts_counts_an_annulus():
+    """A box whose four side faces carry one label: that chart is an annulus (Euler 0)."""
+    from relupipe.polycube.charts import chart_graph
+    from relupipe.polycube.realize import non_disk_charts
+
+    m = subdivided_box(2)
+    labels = argmax_labels(m)
+    assert non_disk_charts(m, chart_graph(m, labels)) == 0
+    side = labels // 2 != 2
+    labels[side] = 0
+    assert non_disk_charts(m, chart_graph(m, labels)) == 1

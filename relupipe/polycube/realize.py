@@ -13,12 +13,20 @@ have to span two heights, and the step between them collapses.
 ``realize_labels`` removes such a boundary by folding the step onto that plane: a band of one of
 the boundary's two charts (1 to 16 vertex rings wide, or the whole chart) takes the label of the
 chart it collapses onto (the tray's riser band becomes ledge top), so the boundary is gone and
-the chart meets the plane's chart along a longer boundary with distinct corner planes. Every
-candidate is made valid by the repair's operators (``relupipe.polycube.repair.repair_labels``)
-and kept only when it is valid and has fewer zero-length boundaries without more boundaries on
-cycles of plane orders (the LP's other way to be infeasible, ``info['cyclic']``, which this does
-not fix); of those, a realizable one, then the one with the most fidelity wins. Returns the input
-unchanged when it is already realizable, invalid, or no candidate realizes it.
+the chart meets the plane's chart along a longer boundary with distinct corner planes. Or the
+chart ``c`` is split in two (``split_candidates``): a band across it, between the corners where
+it must lie high and those where it must lie low, takes a label of another axis, a step between
+two charts at their own heights. The split also breaks the LP's other way to be infeasible, a
+cycle of plane orders that the input fixes (``info['rigid_cyclic']``: no boundary on it has a
+turning point, so no free direction helps): the octopus's +Y chart runs over the top of one arm
+and under the curl of another. A chart the free directions would turn inside out (a twisted arm
+tip, ``info['inverted']``) is folded into a neighbour. Every candidate is made valid by the
+repair's operators (``relupipe.polycube.repair.repair_labels``) and kept only when it is valid
+and leaves fewer defects (zero-length boundaries, then rigid cycles, then inverted charts); of
+those, a realizable one, then the fewest defects, then the fewest charts closed into an annulus,
+then the most fidelity wins (the tray: the split, fidelity 0.9939, whose polycube has isometric
+distortion 1.06, before the fold, 0.9972, which closes the ledge top around the recess: 1.24).
+Returns the input unchanged when it is already realizable, invalid, or no candidate realizes it.
 """
 
 from __future__ import annotations
@@ -77,18 +85,125 @@ def collapse_candidates(mesh, graph, labels, boundary, widths):
                 yield int(side), target, k, new
 
 
+def split_sites(graph, target):
+    """Groups of charts that would have to lie at two heights, each as (axis, group, corners
+    where it must lie above, corners where it must lie below).
+
+    A cycle of the input's plane orders (``target.info['rigid_orders']``: boundaries without a
+    turning point, so no free direction breaks it) enters each of its groups ``G`` (of axis
+    ``d``) at corners where ``G`` must lie above the group below, and leaves it at corners where
+    ``G`` must lie below the next: ``G`` is a chart spanning two heights (an octopus's +Y chart
+    over the top of one arm and under the curl of another). A zero-length boundary (both ends on
+    ``G``, ``target.info['degenerate']``) is the shortest such cycle: its two ends."""
+    sites = []
+    b = graph.boundaries
+    for i in target.info.get("degenerate", []):
+        e = int(b.axis[i])
+        pv = b.polyline_vertices(i)
+        if e >= 0 and not b.closed[i] and target.var[e][pv[0]] >= 0:
+            sites.append((e, int(target.var[e][pv[0]]), np.array([pv[0]]), np.array([pv[-1]])))
+    orders = target.info.get("rigid_orders") or []
+    if orders:
+        R = np.array(orders, np.int64)  # (axis, lower group, higher group, boundary, lower corner, higher corner)
+        for d, grp in np.unique(np.r_[R[:, [0, 1]], R[:, [0, 2]]], axis=0):
+            above = R[(R[:, 0] == d) & (R[:, 2] == grp), 5]
+            below = R[(R[:, 0] == d) & (R[:, 1] == grp), 4]
+            if len(above) and len(below):
+                sites.append((int(d), int(grp), above, below))
+    return sites
+
+
+def split_candidates(mesh, labels, target, site, widths=(1, 2)):
+    """Relabelings that split a group of charts at a ``split_sites`` site into two, each free to
+    lie at its own height, with a step between them.
+
+    The cut is the bisector between the site's two sets of corners (geodesic distance over the
+    group's faces): a band of the group's faces along it (``k`` vertex rings, for each ``k`` in
+    ``widths``) takes a label of another axis (each of the four is tried: the step's side is
+    whichever the target and the repair accept). Yields (rings, label, labels)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    d, grp, a, b = site
+    a, b = np.unique(a), np.unique(b)
+    if np.intersect1d(a, b).size:
+        return
+    F = np.asarray(mesh.faces, np.int64)
+    V = np.asarray(mesh.vertices, float)
+    E = mesh.edges
+    inside = (labels // 2 == d) & (target.var[d][F[:, 0]] == grp)
+    on = np.zeros(len(V), bool)
+    on[F[inside].ravel()] = True
+    em = on[E[:, 0]] & on[E[:, 1]]
+    length = np.linalg.norm(V[E[em, 0]] - V[E[em, 1]], axis=1)
+    W = coo_matrix((length, (E[em, 0], E[em, 1])), shape=(len(V), len(V))).tocsr()
+    da = dijkstra(W, directed=False, indices=a, min_only=True)
+    db = dijkstra(W, directed=False, indices=b, min_only=True)
+    reach = np.isfinite(da) & np.isfinite(db)
+    with np.errstate(invalid="ignore"):
+        side = np.where(reach, np.sign(da - db), np.nan)  # nan: reached from one set only, or neither
+    fs = np.where(np.isnan(side[F]), 0.0, side[F])
+    band = inside & (((fs.max(1) > 0) & (fs.min(1) < 0)) | (reach[F].all(1) & (side[F] == 0).any(1)))
+    if not band.any():
+        return
+    seed = np.flatnonzero(band)
+    last = -1
+    for k in widths:
+        faces = ring_grow(mesh, seed, inside, k)
+        if len(faces) == last or len(faces) == np.count_nonzero(inside):
+            break
+        last = len(faces)
+        for lab in (2 * x + s for x in range(3) if x != d for s in (0, 1)):
+            new = labels.copy()
+            new[faces] = lab
+            yield k, lab, new
+
+
+def non_disk_charts(mesh, graph) -> int:
+    """How many charts of ``graph`` are not disks (Euler characteristic V - E + F of the chart's
+    faces other than 1: an annulus, a chart with a handle). A relabeling may close a chart
+    around another (a band folded onto a chart that wraps around an arm); the map's start (a
+    Tutte-like solve per chart) and the untangling need disks."""
+    F = np.asarray(mesh.faces, np.int64)
+    fc = graph.face_chart
+    n = graph.n_charts
+    nv = np.bincount(np.unique(fc[:, None] * mesh.n_vertices + F, axis=None) // mesh.n_vertices, minlength=n)
+    ne = np.bincount(np.unique(fc[:, None] * len(mesh.edges) + mesh.face_edges, axis=None) // len(mesh.edges),
+                     minlength=n)
+    chi = nv - ne + np.bincount(fc, minlength=n)
+    return int(np.count_nonzero(chi != 1))
+
+
+def _defects(target) -> tuple[int, int, int]:
+    """What keeps ``target`` from existing, in the order realize_labels removes it: zero-length
+    boundaries, boundaries on cycles of the input's plane orders, charts the free directions turn
+    inside out (1 for any other reason, 0 when the target exists)."""
+    if target.feasible:
+        return (0, 0, 0)
+    i = target.info
+    deg, rig = len(i.get("degenerate", [])), len(i.get("rigid_cyclic", []))
+    return (deg, rig, len(i.get("inverted", [])) or int(not deg and not rig))
+
+
 def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: float = 0.01,
-                   rounds: int = 8) -> tuple[np.ndarray, dict]:
+                   rounds: int = 8, split_widths=(1, 2)) -> tuple[np.ndarray, dict]:
     """A valid labeling whose target polycube exists, near ``labels`` (module docstring).
 
-    Each round takes the first zero-length boundary and tries its ``collapse_candidates``
-    (``widths`` in vertex rings, None the whole chart), each made valid by the repair's operators
-    (``max_merge_area`` ``merge_area``); of those that are valid, leave fewer zero-length
-    boundaries and put no more boundaries on cycles of plane orders, the one whose target exists,
-    then with the fewest left, then with the most fidelity wins. A labeling whose LP is
-    infeasible for a cycle alone is left as it is (``reason`` says so). Returns labels and a
-    report (``realized``, ``rounds``, ``degenerate`` / ``cyclic`` before, fidelity before / after,
-    ``changed_faces``, ``folded``: chart, label and rings of each change).
+    Each round takes the first defect of the target (:func:`_defects`) and tries the relabelings
+    that may remove it: for a zero-length boundary or a cycle of the input's plane orders, the
+    ``split_candidates`` of the groups that would have to lie at two heights (``split_sites``,
+    ``split_widths`` rings) and the ``collapse_candidates`` of the boundaries (``widths`` in
+    vertex rings, None the whole chart; at most four sites and four boundaries a round); for a
+    chart the free directions turn inside out, the collapse candidates of its boundaries. Each
+    is made valid by the repair's operators (``max_merge_area`` ``merge_area``); of those that
+    are valid and leave fewer defects (zero-length boundaries first, then rigid cycles, then
+    inverted charts), the one whose target exists, then with the fewest defects, then with the
+    fewest charts closed into an annulus (:func:`non_disk_charts`), then with the most fidelity
+    wins. A labeling whose target is missing for
+    another reason (chart polygons that cross) is left as it is (``reason`` says so). Returns
+    labels and a report (``realized``, ``rounds``, ``degenerate`` / ``cyclic`` /
+    ``rigid_cyclic`` before, fidelity before / after, ``changed_faces``, ``folded`` and
+    ``split``: what each round changed).
     """
     from relupipe.polycube.repair import repair_labels
 
@@ -98,36 +213,53 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
     if target is None or target.feasible:
         return labels, report
 
-    def counts(t):
-        return len(t.info.get("degenerate", [])), len(t.info.get("cyclic", []))
-
-    bad, cyc = counts(target)
-    report.update(degenerate=bad, cyclic=cyc, reason=target.reason, fidelity_before=label_fidelity(mesh, labels),
-                  rounds=0, evaluated=0)
+    report.update(degenerate=len(target.info.get("degenerate", [])), cyclic=len(target.info.get("cyclic", [])),
+                  rigid_cyclic=len(target.info.get("rigid_cyclic", [])), reason=target.reason,
+                  fidelity_before=label_fidelity(mesh, labels), rounds=0, evaluated=0)
     current, cur_graph, cur_target = labels, graph, target
+    bad = _defects(target)
+    holes = non_disk_charts(mesh, graph)
+
+    def candidates(cur, g, t):
+        info = t.info
+        if info.get("degenerate") or info.get("rigid_cyclic"):
+            for site in split_sites(g, t)[:4]:
+                for k, lab, new in split_candidates(mesh, cur, t, site, split_widths):
+                    yield {"split": {"axis": site[0], "group": site[1], "label": lab, "rings": k}}, new
+            for bd in (info.get("degenerate") or info["rigid_cyclic"])[:4]:
+                for side, lab, k, new in collapse_candidates(mesh, g, cur, bd, widths):
+                    yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
+        elif info.get("inverted"):
+            chart = info["inverted"][0]
+            for bd in np.flatnonzero((g.boundaries.charts == chart).any(1)):
+                for side, lab, k, new in collapse_candidates(mesh, g, cur, int(bd), widths):
+                    yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
+
     for r in range(1, rounds + 1):
-        if not bad:
-            break  # infeasible for a cycle of plane orders: not a zero-length boundary
         best = None
-        for side, lab, k, trial in collapse_candidates(mesh, cur_graph, current,
-                                                      cur_target.info["degenerate"][0], widths):
+        for what, trial in candidates(current, cur_graph, cur_target):
             trial, _ = repair_labels(mesh, trial, max_merge_area=merge_area)
             report["evaluated"] += 1
             tg, tt = target_of(mesh, trial)
             if tt is None:
                 continue
-            left, left_cyc = (0, 0) if tt.feasible else counts(tt)
-            if not tt.feasible and (left >= bad or left_cyc > cyc):
+            left = _defects(tt)
+            if not left < bad:
                 continue  # no progress
-            key = (not tt.feasible, left, -label_fidelity(mesh, trial))
+            # a chart closed into an annulus (a band folded onto a chart that wraps around an
+            # arm) ranks after one without: the map onto an annulus may fold (octopus: 14 flipped
+            # faces, against none for the split that kept every chart a disk)
+            closed = max(non_disk_charts(mesh, tg) - holes, 0)
+            key = (not tt.feasible, left, closed, -label_fidelity(mesh, trial))
             if best is None or key < best[0]:
-                best = (key, trial, tg, tt, side, lab, k)
+                best = (key, trial, tg, tt, what)
         if best is None:
             break
-        _, current, cur_graph, cur_target, side, lab, k = best
-        bad, cyc = (0, 0) if cur_target.feasible else counts(cur_target)
+        _, current, cur_graph, cur_target, what = best
+        bad = _defects(cur_target)
         report["rounds"] = r
-        report.setdefault("folded", []).append({"chart": side, "label": lab, "rings": k})
+        for k, v in what.items():
+            report.setdefault(k, []).append(v)
         if cur_target.feasible:
             report.update(realized=True, fidelity_after=label_fidelity(mesh, current),
                           changed_faces=int(np.count_nonzero(current != labels)))

@@ -206,6 +206,24 @@ def stray_holes(mesh, labels, graph, target: Target) -> list[int]:
     return bad
 
 
+def _rigid_info(rigid, n: int, off) -> dict:
+    """``rigid_cyclic``: the boundaries whose input order (no turning point) lies on a cycle of
+    such orders, which no free direction breaks; ``rigid_orders``: those orders, each as (axis,
+    lower group, higher group, boundary, corner on the lower group, corner on the higher one),
+    groups numbered per axis as in ``Target.var``."""
+    if not rigid:
+        return {"rigid_cyclic": []}
+    on = set(cyclic_boundaries([r[:3] for r in rigid], n))
+    if not on:
+        return {"rigid_cyclic": []}
+    out = []
+    for lo, hi, i, a, b in rigid:
+        if i in on:
+            d = int(np.searchsorted(off, lo, side="right") - 1)
+            out.append((d, int(lo - off[d]), int(hi - off[d]), int(i), a, b))
+    return {"rigid_cyclic": sorted(on), "rigid_orders": out}
+
+
 def _orient(rows, evidence, flexible, h0, wt, diag, floor, check, free_ok, max_cuts: int = 40):
     """The LP with a free direction for the boundaries ``flexible`` (a MILP, HiGHS through
     ``scipy.optimize.milp``): boundary ``i`` keeps its input direction (its row ``rows[i]``:
@@ -397,6 +415,7 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
     rowof = {}  # boundary: its row
     over = {}  # boundary: how far its polyline runs beyond its ends' interval along its axis
     evidence = {}  # boundary: how far it runs monotonically (its end-to-end length less that)
+    corners = {}  # boundary: its corner vertices on its lower group and on its higher group
     for i in range(len(b)):
         e = int(b.axis[i])
         if e < 0:
@@ -421,8 +440,13 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
         rows.append((off[e] + ge, off[e] + gs, s, m))
         rowof[i] = rows[-1]
         order.append((off[e] + (gs if s > 0 else ge), off[e] + (ge if s > 0 else gs), i))
+        corners[i] = (int(pv[0]), int(pv[-1])) if s > 0 else (int(pv[-1]), int(pv[0]))
         over[i] = float(max(x.max() - max(x[0], x[-1]), min(x[0], x[-1]) - x.min()))
         evidence[i] = max(abs(diff) - over[i], 0.0) + floor * diag
+    # the orders the input fixes (no turning point), as (lower group, higher group, boundary, the
+    # boundary's corner on the lower group, its corner on the higher one): on a cycle of these no
+    # free direction helps (``info['rigid_cyclic']``); relupipe.polycube.realize splits a group there
+    rigid = [(lo_g, hi_g, i) + corners[i] for lo_g, hi_g, i in order if over[i] <= floor * diag]
     for j, (hi_g, lo_g, mj, _) in enumerate(_extra):  # separating orders (crossing edges, below)
         rows.append((hi_g, lo_g, 1.0, mj))
         rowof[-1 - j] = rows[-1]
@@ -430,7 +454,8 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
         over[-1 - j], evidence[-1 - j] = 0.0, floor * diag
     if reasons:  # every zero-length boundary is listed (info degenerate), the reason names the first
         return Target(var, [np.zeros(k) for k in ng], False, reasons[0],
-                      info={"degenerate": degenerate, "cyclic": _ids(cyclic_boundaries(order, n)), "groups": ng})
+                      info={"degenerate": degenerate, "cyclic": _ids(cyclic_boundaries(order, n)), "groups": ng,
+                            **_rigid_info(rigid, n, off)})
     rows = sorted(set(rows))
     k = len(rows)
     # variables: h (n), u (n) with u >= |h - h0|; minimize sum wt u
@@ -456,8 +481,12 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
     def target_of(h):
         return Target(var, [h[off[d]:off[d + 1]] for d in range(3)], True)
 
+    met = {}  # chart: how many solutions of the MILP turned it inside out
+
     def defects(h):  # the boundaries of each chart whose polygon is inside out, and the charts
         inv = inverted_charts(mesh, labels, graph, target_of(h))
+        for c in inv:
+            met[c] = met.get(c, 0) + 1
         return [set(np.flatnonzero((graph_charts == c).any(1)).tolist()) for c in inv], inv
 
     reversed_, poly = [], None
@@ -488,11 +517,13 @@ def solve_target(mesh, labels, charts, graph, *, targets=None, shrink: float = 0
                           "no embedding target: chart polygons whose edges cross and cannot be separated",
                           n_constraints=k, info={"crossing": sorted({x[3] for x in _extra}), "cyclic": cyclic,
                                                  "groups": ng})
+        info = {"cyclic": cyclic, "groups": ng, **_rigid_info(rigid, n, off)}
+        if met:  # the charts the free directions turned inside out, most often first
+            info["inverted"] = sorted(met, key=lambda c: (-met[c], c))
         return Target(var, [np.zeros(kk) for kk in ng], False,
                       "no polycube with positive edge lengths exists for this labeling (the LP is infeasible: "
                       f"boundaries {cyclic[:8]} order their planes in a cycle)"
-                      if res.status == 2 else f"LP failed: {res.message}", n_constraints=k,
-                      info={"cyclic": cyclic, "groups": ng})
+                      if res.status == 2 else f"LP failed: {res.message}", n_constraints=k, info=info)
     h = res.x[:n]
     sep = _separating_orders(b, rowof, cgroup, off, graph.chart_label, h, h_in, floor * diag)
     # a target whose polygons still overlap is no target, but keeps its heights ("overlapping"):
