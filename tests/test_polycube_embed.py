@@ -573,3 +573,34 @@ def test_non_disk_charts_counts_an_annulus():
     side = labels // 2 != 2
     labels[side] = 0
     assert non_disk_charts(m, chart_graph(m, labels)) == 1
+
+
+def test_phase_one_untangles_each_chart_with_its_own_eps():
+    """With every boundary vertex fixed the charts are independent: a chart whose start is
+    folded far (its interior positions shuffled) is untangled alone, and the charts embedded at
+    the start keep their positions exactly (one eps for the whole mesh, set by the folded
+    chart, took their barrier away: the octopus's straightened labeling kept 40 faces inverted)."""
+    from relupipe.polycube.embed import _reference_gradients, _untangle_charts, start_positions
+    from relupipe.polycube.target import solve_target
+
+    m = subdivided_box(3)
+    labels = argmax_labels(m)
+    g = chart_graph(m, labels)
+    t = solve_target(m, labels, g.face_chart, g)
+    P, mask = start_positions(m, t, g)
+    fixed = mask | ((~mask).sum(1) == 1)[:, None]  # boundary vertices held, as phase 1 holds them
+    interior = (~fixed).sum(1) == 2
+    on0 = np.zeros(m.n_vertices, bool)
+    on0[m.faces[g.face_chart == 0].ravel()] = True
+    shuffled = np.flatnonzero(interior & on0)
+    S = P.copy()
+    S[shuffled] = P[np.random.default_rng(0).permutation(shuffled)]
+    G, area = _reference_gradients(m.vertices, m.faces, 1.0)
+    out, info = _untangle_charts(S, fixed, m.faces, labels, G, area / area.sum(), 0.5, 20, 100, np.inf,
+                                 g.face_chart)
+    folded = flipped_collapsed(m.vertices, S, m.faces, labels)[0]
+    assert folded.sum() > 20 and set(g.face_chart[folded].tolist()) == {0}
+    assert info["inverted"] == 0
+    assert not flipped_collapsed(m.vertices, out, m.faces, labels)[0].any()
+    others = ~on0
+    np.testing.assert_array_equal(out[others], S[others])

@@ -398,8 +398,8 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
         starts.insert(0 if n_inverted(P0) < n_inverted(P_tutte) else 1, ("given", P0))
     firsts, evaluations = [], 0
     for name, S0 in starts:
-        P1, info1 = _untangle(S0, mask | onb[:, None], F, labels, G, weight, theta, max_outer // 2, max_iter,
-                              deadline, untangle_only=True)
+        P1, info1 = _untangle_charts(S0, mask | onb[:, None], F, labels, G, weight, theta, max_outer, max_iter,
+                                     deadline, graph.face_chart)
         evaluations += info1["evaluations"]
         firsts.append((info1["inverted"], len(firsts), name, P1))
         if not info1["inverted"] or time.perf_counter() > deadline:
@@ -447,6 +447,37 @@ def embed(mesh, labels, target: Target, graph, *, theta: float = 0.5, start=None
     return P, info
 
 
+def _untangle_charts(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadline, face_chart):
+    """Phase 1 chart by chart: with every boundary vertex fixed, the charts are independent
+    problems, and each is untangled with its own ``eps`` (Garanzha's rule sets one from the
+    worst face: a chart folded far over its reflex corners gave the whole mesh eps 28, where
+    the faces of charts already embedded lose their barrier and fold in turn; octopus,
+    straightened: 275 inverted after phase 1, 40 at the end). Charts with no inverted face at
+    the start are left as they are; a chart's rounds do not stop for want of progress (at a
+    large eps the count of inverted faces says little: the octopus's +Y chart, its Tutte start
+    folded far over reflex corners, went 53 -> 77 inverted in 5 rounds and 0 in 12). Returns
+    (positions, info) as ``_untangle``."""
+    P = P0.copy()
+    free = ~fixed
+    en = _Energy(P, free, F, labels, G, weight, theta)
+    bad = en.det(P[free]) <= 0
+    info = {"outer": 0, "evaluations": 0, "inverted": 0, "det_min": float("inf")}
+    for c in np.unique(face_chart[bad]):
+        faces = np.flatnonzero(face_chart == c)
+        inside = np.zeros(len(P), bool)
+        inside[F[faces].ravel()] = True
+        Pc, ic = _untangle(P, fixed | ~inside[:, None], F[faces], labels[faces], G[faces], weight[faces], theta,
+                           max_outer, max_iter, deadline, untangle_only=True, patience=max_outer)
+        P = Pc
+        info["outer"] = max(info["outer"], ic["outer"])
+        info["evaluations"] += ic["evaluations"]
+        info["inverted"] += ic["inverted"]
+        info["det_min"] = min(info["det_min"], ic["det_min"])
+        if time.perf_counter() > deadline:
+            break
+    return P, info
+
+
 #: eps falls at least by this factor per outer round while faces stay inverted: Garanzha's rule
 #: alone lowers it by ~5% a round when a few faces are far inverted (det_min << 0), and the rest
 #: of the map waits for a small eps (knight: 20 rounds took eps from 1.5 to 0.12, 19 faces left)
@@ -464,7 +495,14 @@ def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadl
     # a start with nearly collapsed faces is treated as tangled, with eps at least 0.1 (a barrier
     # at det ~ 1e-11 makes the first steps hopelessly small; a start with every face at det 0,
     # eps 1e-6, did not move); eps then decreases by the rule below
-    en.eps = max(0.2 * -detmin, 0.1) if detmin < 1e-3 else 1e-10
+    # (eps then decreases by the rule below); a start with none inverted and its smallest
+    # determinant above ``1e-8`` keeps a barrier of that size: at eps 0.1 a phase-2 start whose
+    # charts phase 1 left alone (untangled, a few faces nearly collapsed) folded a face
+    # (octopus, straightened: 1 inverted at the end, 0 with this)
+    if detmin < 1e-3:
+        en.eps = 1e-3 if detmin > 1e-8 else max(0.2 * -detmin, 0.1)
+    else:
+        en.eps = 1e-10
     E_prev = en(x, grad=False)
     outer = 0
     evals = 0
