@@ -186,7 +186,7 @@ def _defects(target) -> tuple[int, int, int]:
 
 
 def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: float = 0.01,
-                   rounds: int = 8, split_widths=(1, 2)) -> tuple[np.ndarray, dict]:
+                   rounds: int = 8, split_widths=(1, 2), max_evaluations: int = 300) -> tuple[np.ndarray, dict]:
     """A valid labeling whose target polycube exists, near ``labels`` (module docstring).
 
     Each round takes the first defect of the target (:func:`_defects`) and tries the relabelings
@@ -194,12 +194,14 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
     ``split_candidates`` of the groups that would have to lie at two heights (``split_sites``,
     ``split_widths`` rings) and the ``collapse_candidates`` of the boundaries (``widths`` in
     vertex rings, None the whole chart; at most four sites and four boundaries a round); for a
-    chart the free directions turn inside out, the collapse candidates of its boundaries. Each
+    chart the free directions turn inside out, its own collapse candidates at (four of) its
+    boundaries. Each
     is made valid by the repair's operators (``max_merge_area`` ``merge_area``); of those that
     are valid and leave fewer defects (zero-length boundaries first, then rigid cycles, then
     inverted charts), the one whose target exists, then with the fewest defects, then with the
     fewest charts closed into an annulus (:func:`non_disk_charts`), then with the most fidelity
-    wins. A labeling whose target is missing for
+    wins. At most ``max_evaluations`` candidates are evaluated in all (a count, so the result
+    does not depend on the machine; the octopus needs 111, about 40 ms each at 7.5k faces). A labeling whose target is missing for
     another reason (chart polygons that cross) is left as it is (``reason`` says so). Returns
     labels and a report (``realized``, ``rounds``, ``degenerate`` / ``cyclic`` /
     ``rigid_cyclic`` before, fidelity before / after, ``changed_faces``, ``folded`` and
@@ -229,15 +231,18 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
             for bd in (info.get("degenerate") or info["rigid_cyclic"])[:4]:
                 for side, lab, k, new in collapse_candidates(mesh, g, cur, bd, widths):
                     yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
-        elif info.get("inverted"):
+        elif info.get("inverted"):  # fold the inside-out chart itself, at each of its boundaries
             chart = info["inverted"][0]
-            for bd in np.flatnonzero((g.boundaries.charts == chart).any(1)):
+            for bd in np.flatnonzero((g.boundaries.charts == chart).any(1))[:4]:
                 for side, lab, k, new in collapse_candidates(mesh, g, cur, int(bd), widths):
-                    yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
+                    if side == chart:
+                        yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
 
     for r in range(1, rounds + 1):
         best = None
         for what, trial in candidates(current, cur_graph, cur_target):
+            if report["evaluated"] >= max_evaluations:
+                break
             trial, _ = repair_labels(mesh, trial, max_merge_area=merge_area)
             report["evaluated"] += 1
             tg, tt = target_of(mesh, trial)
