@@ -24,7 +24,7 @@ stages:
       - type: graphcut
       - type: repair
         recut: true  # also re-cut with growing costs on the invalid places; keep the better
-        realize: true  # and fold a zero-length boundary's step onto its plane, so the target polycube exists
+        realize: true  # and split a chart that would lie at two heights by a step (or fold the step onto its plane), so the target polycube exists
       - type: boundaries
         snap_value: 0.01  # a boundary within ~1% of a vertex passes through it: no sliver sub-faces
         snap: 0.001  # nor one within 0.1% of an edge from its end (tet_B0: 15 collapsed triangles -> 0)

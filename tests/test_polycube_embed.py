@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import trimesh
@@ -503,6 +505,7 @@ def test_repair_stage_realize_option_gives_the_charts_stage_a_target(tmp_path):
     assert found[True]["charts"]["valid"] and found[True]["charts"]["polycube_target"]
 
 
+@functools.lru_cache(maxsize=1)
 def octopus_labeling():
     """The octopus remeshed at 2% of its diagonal, labeled by graph cut and repaired with the
     re-cut (the default pipeline's second surface): valid, but its curled arms leave a chart that

@@ -38,8 +38,11 @@ class RepairConfig(StageConfig):
                                "(GCO v3, research-only licence: pip install 'relupipe[gco]'); same energy, same labels")
     realize: bool = Field(
         False, description="also make the target polycube exist (relupipe.polycube.realize): a valid labeling "
-                           "with a boundary of zero length (both its ends on one plane of the third axis) has the "
-                           "collapsed step relabeled onto that plane, the change that keeps the most fidelity")
+                           "with a chart that would have to lie at two heights (a boundary of zero length, both its "
+                           "ends on one plane of the third axis, or a cycle of plane orders the input fixes) has "
+                           "that chart split by a step, or the collapsed step relabeled onto that plane, and a chart "
+                           "turned inside out folded into a neighbour: of the changes that leave fewer such defects, "
+                           "a realizable one, keeping every chart a disk, with the most fidelity")
     fallback: bool = Field(
         True, description="when the repaired labeling is still invalid, fall back to the last valid labeling of the "
                           "same mesh that an earlier repair stage produced (extras['valid_labels'])")
@@ -47,7 +50,7 @@ class RepairConfig(StageConfig):
 
 class Repair(Stage):
     """Make a per-face labeling valid: remove opposite-label boundaries, small charts, bad corners;
-    with ``realize``, also fold zero-length boundaries so that its target polycube exists."""
+    with ``realize``, also split or fold the charts that keep its target polycube from existing."""
 
     Config = RepairConfig
     reads = ("mesh", "labels")
