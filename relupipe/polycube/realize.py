@@ -194,8 +194,8 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
     ``split_candidates`` of the groups that would have to lie at two heights (``split_sites``,
     ``split_widths`` rings) and the ``collapse_candidates`` of the boundaries (``widths`` in
     vertex rings, None the whole chart; at most four sites and four boundaries a round); for a
-    chart the free directions turn inside out, its own collapse candidates at (four of) its
-    boundaries. Each
+    chart the free directions turn inside out, the collapse candidates of (four of) its
+    boundaries (the octopus's 1% surface: the fold that realizes it is of the neighbour). Each
     is made valid by the repair's operators (``max_merge_area`` ``merge_area``); of those that
     are valid and leave fewer defects (zero-length boundaries first, then rigid cycles, then
     inverted charts), the one whose target exists, then with the fewest defects, then with the
@@ -231,12 +231,11 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
             for bd in (info.get("degenerate") or info["rigid_cyclic"])[:4]:
                 for side, lab, k, new in collapse_candidates(mesh, g, cur, bd, widths):
                     yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
-        elif info.get("inverted"):  # fold the inside-out chart itself, at each of its boundaries
+        elif info.get("inverted"):  # fold the inside-out chart, or a neighbour, at (four of) its boundaries
             chart = info["inverted"][0]
             for bd in np.flatnonzero((g.boundaries.charts == chart).any(1))[:4]:
                 for side, lab, k, new in collapse_candidates(mesh, g, cur, int(bd), widths):
-                    if side == chart:
-                        yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
+                    yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
 
     for r in range(1, rounds + 1):
         best = None
