@@ -492,13 +492,12 @@ def _untangle(P0, fixed, F, labels, G, weight, theta, max_outer, max_iter, deadl
     en = _Energy(P0, free, F, labels, G, weight, theta, segments)
     x = P0[free].copy()
     detmin = float(en.det(x).min()) if len(F) else 1.0
-    # a start with nearly collapsed faces is treated as tangled, with eps at least 0.1 (a barrier
-    # at det ~ 1e-11 makes the first steps hopelessly small; a start with every face at det 0,
-    # eps 1e-6, did not move); eps then decreases by the rule below
-    # (eps then decreases by the rule below); a start with none inverted and its smallest
-    # determinant above ``1e-8`` keeps a barrier of that size: at eps 0.1 a phase-2 start whose
-    # charts phase 1 left alone (untangled, a few faces nearly collapsed) folded a face
-    # (octopus, straightened: 1 inverted at the end, 0 with this)
+    # a start with nearly collapsed faces (det < 1e-3) is treated as tangled, with eps at least
+    # 0.1 (a barrier at det ~ 1e-11 makes the first steps hopelessly small; a start with every
+    # face at det 0, eps 1e-6, did not move), except one whose smallest determinant is still above
+    # 1e-8, which starts at eps 1e-3: at 0.1 a phase-2 start whose charts phase 1 left alone
+    # folded a face (octopus, straightened: 1 inverted at the end, 0 with this); eps then
+    # decreases by the rule below
     if detmin < 1e-3:
         en.eps = 1e-3 if detmin > 1e-8 else max(0.2 * -detmin, 0.1)
     else:
