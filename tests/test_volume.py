@@ -522,7 +522,8 @@ def test_measured_refinement_stops_when_finer_charts_come_hardly_nearer(monkeypa
     monkeypatch.setattr(hm, "cells_for_error", lambda *a, **k: np.full((1, 3), next(calls)))
     z = np.zeros((1, 3))
     _, _, info, m = hm.hex_mesh_to_tolerance(z, None, z, 1, None, None, None, z, None, 1.0,
-                                              distance_max=1.0, chord_tolerances=(), refinements=3, min_gain=0.1)
+                                              distance_max=1.0, chord_tolerances=(), refinements=3, min_gain=0.1,
+                                              fit_rounds=0)
     assert [t["misses"] for t in info["refinement"]] == kept
     assert m["distance_max"] == min(kept)
 
@@ -657,9 +658,89 @@ def test_chord_refinement_comes_first_and_the_measured_one_starts_from_the_best_
     monkeypatch.setattr(hm, "cells_for_error", lambda *a, **k: np.array([[1, 1, 5]]))
     z = np.zeros((1, 3))
     _, _, info, m = hm.hex_mesh_to_tolerance(z, None, z, 1, None, None, None, z, None, 1.0, distance_max=1.0,
-                                              chord_tolerances=(1e-3, 5e-4, 2e-4, 1e-4), refinements=1)
+                                              chord_tolerances=(1e-3, 5e-4, 2e-4, 1e-4), refinements=1,
+                                              fit_rounds=0)
     assert [t["refinement"] for t in info["refinement"]] == ["plain", "chord 0.001", "chord 0.0002", "measured"]
     # chord 0.0002 (1.9) gained too little to go on but is the best: the measured try asks
     # for what it measured, and at least that try's cells
     assert asked == [None, [[2, 2, 2]], [[3, 3, 3]], [[3, 3, 5]]]
     assert m["distance_max"] == 1.5
+
+
+def _bumped_box(n, height, subdivisions=4):
+    """The surface of the box [0, n]^3, finely triangulated, with a bump of ``height`` on its
+    top face inside the square [1, 2]^2 (zero on the square's edges)."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(n, n, n))
+    box.apply_translation((n / 2, n / 2, n / 2))
+    for _ in range(subdivisions):
+        box = box.subdivide()
+    V = np.asarray(box.vertices, float).copy()
+    x, y = V[:, 0] - 1.0, V[:, 1] - 1.0
+    inside = (np.abs(V[:, 2] - n) < 1e-9) & (x > 0) & (x < 1) & (y > 0) & (y < 1)
+    V[inside, 2] += height * np.sin(np.pi * x[inside]) * np.sin(np.pi * y[inside])
+    return V, np.asarray(box.faces)
+
+
+def test_fit_moves_the_boundary_off_the_surface_to_halve_a_bump_it_cuts_across():
+    """A 3 x 3 x 3 block whose boundary vertices are on the surface, which bulges by 0.3 inside
+    one top quad: the quad misses the bump's top by 0.3. The fit lifts that quad (its
+    vertices leave the flat surface) so the larger of the two distances comes near half of
+    it; no hex gets inverted, and with the reference grid the barrier rounds bring it nearer
+    still."""
+    from relupipe.volume.hexmesh import SurfaceProjector, fit_to_surface
+
+    g, H = _grid(3)
+    SV, SF = _bumped_box(3, 0.3)
+    proj = SurfaceProjector(SV, SF)
+
+    diag = np.linalg.norm(SV.max(0) - SV.min(0))
+
+    def two_sided(V):
+        return hex_metrics(V, H, SV, SF, 27.0, projector=proj)["distance_max"] * diag  # back to lengths
+
+    assert two_sided(g) == pytest.approx(0.3, abs=1e-3)
+    U, info = fit_to_surface(g, H, SV, proj, barrier_rounds=0)
+    assert info["rounds"] > 0 and info["moves"] > 0
+    assert scaled_jacobian(U, H).min() > 0
+    assert two_sided(U) < 0.2
+    lifted = U[[_grid_index(1, 1, 3), _grid_index(2, 2, 3)], 2]
+    assert (lifted > 3.05).all()  # the quad's corners left the (flat) surface upwards
+    W, winfo = fit_to_surface(g, H, SV, proj, reference=g)
+    assert scaled_jacobian(W, H).min() > 0
+    assert two_sided(W) <= two_sided(U) + 1e-12
+
+
+def _grid_index(i, j, k, n=3):
+    return (i * (n + 1) + j) * (n + 1) + k
+
+
+def test_the_fit_runs_only_where_the_targets_are_missed_and_is_kept_when_nearer():
+    """hex_mesh_to_tolerance on a box: the grid meets the targets, no fit; on the box with a
+    bump inside one cell of its top the plain grid misses the distance target, and the fitted
+    mesh is kept (nearer, no hex inverted)."""
+    from relupipe.volume.hexmesh import hex_mesh_to_tolerance
+    from relupipe.volume.tetrahedralize import split_boundary_edges, tetrahedralize
+
+    mesh = _box((1.0, 1.0, 1.0))
+    labels, charts = _axis_aligned(mesh)
+    V, F = mesh.vertices, mesh.faces
+    P, T, _ = tetrahedralize(V, F)
+    P, T, _ = split_boundary_edges(P, T, len(V))
+    X, _ = volume_map(P, T, np.arange(len(V)), V)
+    _, _, info, m = hex_mesh_to_tolerance(P, T, X, len(V), F, labels, charts, V, F, 1.0, size=0.25,
+                                          chord_tolerances=(), refinements=0)
+    assert "fit" not in info and m["distance_max"] < 1e-9
+    # the same volume map against a surface with a bump of 4% of the diagonal in one top cell
+    # (the grid has 4 cells of 0.25 along each side, the bump inside [0.25, 0.5]^2 of the top)
+    SV, SF = _bumped_box(4, 0.04 * np.sqrt(48.0))
+    SV = SV / 4.0 - 0.5
+    vol = abs(Mesh(SV, SF).signed_volume)
+    _, H, info, m = hex_mesh_to_tolerance(P, T, X, len(V), F, labels, charts, SV, SF, vol, size=0.25 / np.sqrt(3),
+                                          chord_tolerances=(), refinements=0)
+    plain = info["refinement"][0]
+    assert "fit" in info and info["fit"]["misses_before"] > 1.0
+    assert plain["misses"] < info["fit"]["misses_before"]
+    assert m["inverted"] == 0
+

@@ -32,6 +32,9 @@ class HexMesh(Stage):
         volume_error: float = Field(0.03, gt=0, description="Target: relative error of the hex mesh's volume.")
         chord_tolerances: list[float] = Field([0.002, 0.001, 0.0005, 0.00025], description="While a target is missed, the extraction is redone with curved charts getting cells enough that their bulge over one cell is at most each of these fractions of the diagonal in turn ([]: never).")
         refinements: int = Field(1, ge=0, description="Then, while a target is missed, it is redone (at most this many times) with more cells across the charts of the best try whose surface is measured farthest from its hex boundary (0: never).")
+        fit_rounds: int = Field(6, ge=0, description="A try that misses the targets has its boundary fitted to the surface: rounds of weighted least squares moving boundary vertices off the surface where the hex boundary cuts across it (a bulge between vertices, a tip), undone where a hex's scaled Jacobian would drop below fit_floor; kept when nearer (0: never).")
+        fit_barrier_rounds: int = Field(4, ge=0, description="Then rounds of the same fit where every vertex moves under the foldover-free barrier, the boundary anchored to its fitted place (the best round is kept).")
+        fit_floor: float = Field(0.1, ge=0, le=1.0, description="A boundary fit move may not lower a hex's scaled Jacobian below both its previous value and this.")
         padding: Literal["auto", "always", "never"] = Field("auto", description="A layer of hexes between the grid and the surface, so no hex has all its corners on the boundary: 'auto' adds it when the grid alone keeps inverted hexes (and keeps it if it has fewer).")
         anchor_weight: float = Field(100.0, ge=0, description="Hexes still inverted after the untangling (and padding) are opened with every vertex free, the boundary pulled towards the surface with this weight (times the mean squared offset over the squared hex edge) and then back onto it; 0: never.")
         smooth_iterations: int = Field(20, ge=0, description="Laplacian smoothing iterations with rollback.")
@@ -59,7 +62,8 @@ class HexMesh(Stage):
         V, H, info, metrics = hex_mesh_to_tolerance(
             P, T, X, nb, poly.faces, labels, charts, surface.vertices, surface.faces, abs(surface.signed_volume),
             distance_max=cfg.distance_max, distance_mean=cfg.distance_mean, volume=cfg.volume_error,
-            chord_tolerances=tuple(cfg.chord_tolerances), refinements=cfg.refinements, size=cfg.size, cells=cfg.cells, padding=cfg.padding,
+            chord_tolerances=tuple(cfg.chord_tolerances), refinements=cfg.refinements, fit_rounds=cfg.fit_rounds,
+            fit_barrier_rounds=cfg.fit_barrier_rounds, fit_floor=cfg.fit_floor, size=cfg.size, cells=cfg.cells, padding=cfg.padding,
             smooth_iterations=cfg.smooth_iterations, keep_above=cfg.keep_above, anchor_weight=cfg.anchor_weight)
         vm = state.metrics.get("volume_map", {})
         folded = int(vm.get("polycube_folded_faces", 0))

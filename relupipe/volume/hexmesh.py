@@ -39,7 +39,11 @@ Steps (``hex_mesh``):
    tolerance of the diagonal, each tolerance in turn), so a thin curved wall (a tube) gets
    cells around it without a smaller cell everywhere; then with more cells across the charts
    whose part of the surface is measured farthest from the hex boundary (``cells_for_error``:
-   a chord over ``n`` cells is off by ``1 / n^2``), where the map shrinks a part.
+   a chord over ``n`` cells is off by ``1 / n^2``), where the map shrinks a part; every try
+   that misses is first fitted (``fit_to_surface``): its boundary vertices leave the surface
+   where the hex boundary cuts across it (a bulge between vertices, a tip none reaches), by a
+   weighted least squares of both directions' distances, so a bump's chord goes to about half
+   its height; kept when nearer.
 
 Hex corner order is VTK's (and Medit's): bottom 0-1-2-3 counter-clockwise seen from the
 top, top 4-5-6-7 above them; a positive hex has positive corner Jacobians.
@@ -211,11 +215,12 @@ class SurfaceProjector:
         self.vertex_tree = cKDTree(self.V)
         self.radius = float(np.linalg.norm(P - P.mean(axis=1, keepdims=True), axis=2).max())
 
-    def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(closest points, distances) of the rows of ``X``."""
+    def project(self, X: np.ndarray, faces: bool = False):
+        """(closest points, distances) of the rows of ``X``; with ``faces``, also the index of
+        the triangle each closest point lies on."""
         X = np.asarray(X, float)
         if len(X) == 0:
-            return X.copy(), np.zeros(0)
+            return (X.copy(), np.zeros(0)) + ((np.zeros(0, np.int64),) if faces else ())
         k = min(self.k, len(self.F))
         _, fi = self.centroid_tree.query(X, k=k)
         fi = fi.reshape(len(X), -1)
@@ -228,7 +233,8 @@ class SurfaceProjector:
         q = closest_on_triangles(p, self.V[tri[:, 0]], self.V[tri[:, 1]], self.V[tri[:, 2]])
         d = np.linalg.norm(q - p, axis=1).reshape(n, m)
         best = np.argmin(d, axis=1)
-        return q.reshape(n, m, 3)[np.arange(n), best], d[np.arange(n), best]
+        out = q.reshape(n, m, 3)[np.arange(n), best], d[np.arange(n), best]
+        return out + (cand[np.arange(n), best],) if faces else out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -634,7 +640,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     sj = scaled_jacobian(V, H)
     info = {"cell_size": float(h), "cell_size_rel": float(h / diag_pc) if diag_pc else float("nan"),
             "grid": [int(x) for x in dims], "quantization": qinfo, **finfo,
-            "chart_cells": chart_cells(Xq, F, charts, h),
+            "chart_cells": chart_cells(Xq, F, charts, h), "reference": ref,
             "scaled_jacobian_min_before_smoothing": float(sj0.min()),
             **sinfo, **{k: round(v, 3) for k, v in times.items()}}
     return V, H, info
@@ -684,14 +690,18 @@ def cells_for_error(error: np.ndarray, F: np.ndarray, labels: np.ndarray, charts
 def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F, input_volume: float, *,
                           distance_max: float = 0.01, distance_mean: float = 0.002, volume: float = 0.03,
                           chord_tolerances=(0.002, 0.001, 0.0005, 0.00025), refinements: int = 1,
-                          min_gain: float = 0.25, log=None, **options):
+                          min_gain: float = 0.25, fit_rounds: int = 6, fit_barrier_rounds: int = 4,
+                          fit_floor: float = 0.1, log=None, **options):
     """:func:`hex_mesh` and its :func:`hex_metrics`; while the hex boundary misses the surface
     by more than the targets (fractions of the diagonal; volume: relative error), again with
     curved charts resolved to each of ``chord_tolerances`` in turn (:func:`chart_min_cells`:
     cheap, cells only across a bend, a tube's round), then up to ``refinements`` times with
     more cells across the charts of the best try whose cut-surface vertices are measured
     farthest from its hex boundary (:func:`cells_for_error`: a part the map shrinks, which
-    the curvature does not tell). Each sequence stops at a try that came less than
+    the curvature does not tell). A try that misses the targets is fitted first
+    (:func:`fit_to_surface`: ``fit_rounds`` rounds moving the boundary with rollback at
+    ``fit_floor``, ``fit_barrier_rounds`` moving every vertex under the barrier), the fitted
+    mesh kept when it misses by less. Each sequence stops at a try that came less than
     ``min_gain`` (a fraction of the miss) nearer than the best before it. The first mesh
     with no more inverted hexes than the plain grid's that meets the targets is kept, else the
     one nearest to them among those with the fewest inverted; a plain grid with inverted
@@ -713,10 +723,22 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
                 raise
             return False  # the refined grid is too large: the tries before stand
         cells = info.pop("chart_cells")
+        reference = info.pop("reference", None)
         m = hex_metrics(V, H, surface_V, surface_F, input_volume, projector=proj)
         miss = fidelity_misses(m, distance_max, distance_mean, volume)
+        fitted = None
+        if miss > 1.0 and fit_rounds:
+            # the boundary cuts across the surface: moved off it where that brings it nearer
+            U, finfo = fit_to_surface(V, H, surface_V, proj, reference=reference, rounds=fit_rounds,
+                                      barrier_rounds=fit_barrier_rounds, floor=fit_floor)
+            mu = hex_metrics(U, H, surface_V, surface_F, input_volume, projector=proj)
+            miss_u = fidelity_misses(mu, distance_max, distance_mean, volume)
+            fitted = round(miss_u, 3)
+            if miss_u < miss and mu["inverted"] <= m["inverted"]:
+                info["fit"] = dict(finfo, misses_before=round(miss, 3), distance_max_before=round(m["distance_max"], 5))
+                V, m, miss = U, mu, miss_u
         tries.append({"refinement": how, "hexes": m["hexes"], "inverted": m["inverted"], "misses": round(miss, 3),
-                      "distance_max": round(m["distance_max"], 5)})
+                      "distance_max": round(m["distance_max"], 5), "fitted": fitted})
         key = (m["inverted"], max(miss, 1.0), m["hexes"])
         gain = best is None or m["inverted"] < best[0][0] or miss <= (1.0 - min_gain) * best[0][1]
         if best is None or key < best[0]:
@@ -880,6 +902,125 @@ def snap_to_surface(V, H, b_idx, proj, floor: float = 0.05, rounds: int = 8):
         accepted += int(moved.sum())
         V, q = Vn, qn
     return V, accepted
+
+
+def triangle_barycentrics(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(n, 3) barycentric coordinates of points ``p`` in triangles (a, b, c), row by row (of
+    their projections onto the triangles' planes; a degenerate triangle gives its first corner)."""
+    e0, e1, e2 = b - a, c - a, p - a
+    d00, d01, d11 = (np.einsum("ij,ij->i", x, y) for x, y in ((e0, e0), (e0, e1), (e1, e1)))
+    d20, d21 = np.einsum("ij,ij->i", e2, e0), np.einsum("ij,ij->i", e2, e1)
+    den = d00 * d11 - d01 * d01
+    ok = np.abs(den) > 1e-300
+    safe = np.where(ok, den, 1.0)
+    v = np.where(ok, (d11 * d20 - d01 * d21) / safe, 0.0)
+    w = np.where(ok, (d00 * d21 - d01 * d20) / safe, 0.0)
+    return np.column_stack([1.0 - v - w, v, w])
+
+
+def fit_to_surface(V, H, surface_V, proj, *, reference: np.ndarray | None = None, rounds: int = 6,
+                   barrier_rounds: int = 4, floor: float = 0.1, power: float = 4.0, halvings: int = 6,
+                   anchor_weight: float = 1000.0, iterations: int = 100):
+    """Boundary vertices moved off the surface where the hex boundary cuts across it (a bulge
+    between its vertices, a tip none of them reaches), so that it passes nearer: the two-sided
+    distance is lowered, not only the one from the hex vertices (0 once they are projected).
+
+    Each round, every surface vertex ``s`` finds its closest point ``c_s`` on the hex boundary
+    (quads as two triangles), a combination ``sum_v beta_sv x_v`` of boundary vertices; the
+    moves ``d`` solve the weighted least squares
+
+        sum_s w_s |sum_v beta_sv (x_v + d_v) - s|^2 + sum_v lambda_v |x_v + d_v - p_v|^2,
+
+    ``p_v`` the closest surface point of ``x_v``, ``w_s = (|s - c_s| / max)^power`` (the far
+    samples count), ``lambda_v = sum_s w_s beta_sv`` (the weight of data the vertex carries):
+    where one far sample pulls, its vertices go about half way (the chord of a bump is moved
+    to half its height, which halves the larger of the two distances).
+
+    ``rounds`` rounds move the boundary alone, with rollback: where a hex's scaled Jacobian
+    drops below both its previous value and ``floor``, its corners' moves are undone and tried
+    again at half the step (``halvings`` times), so no hex gets inverted; the round with the
+    least two-sided largest distance is kept (the rounds are not monotone). Then, with the
+    hexes' ``reference`` (grid) positions, ``barrier_rounds`` rounds move every vertex: the
+    foldover-free energy of the corner tets with the boundary anchored to its moved place
+    (``anchor_weight`` x the mean squared offset over the squared mean hex edge), so the
+    interior makes room where the rollback stopped a move; the best of all rounds is kept.
+    Returns (V, info)."""
+    from scipy.sparse import coo_matrix, diags
+    from scipy.sparse.linalg import splu
+
+    Qb = hex_boundary_quads(H)
+    b = np.unique(Qb)
+    where = np.full(len(V), -1, np.int64)
+    where[b] = np.arange(len(b))
+    tris = np.concatenate([Qb[:, [0, 1, 2]], Qb[:, [0, 2, 3]]])
+    tl = where[tris]
+    info = {"rounds": 0, "moves": 0, "barrier_rounds": 0}
+
+    def moves(V):
+        """(the least-squares moves of the boundary vertices, the largest two-sided distance)."""
+        c, d, f = SurfaceProjector(V, tris).project(surface_V, faces=True)
+        pv, dv = proj.project(V[b])
+        far = max(float(d.max()), float(dv.max()))
+        if d.max() <= 0:
+            return np.zeros((len(b), 3)), far
+        beta = triangle_barycentrics(c, V[tris[f, 0]], V[tris[f, 1]], V[tris[f, 2]])
+        beta = np.clip(beta, 0.0, None)
+        beta /= np.maximum(beta.sum(axis=1, keepdims=True), 1e-300)
+        ws = (d / d.max()) ** power
+        rows = np.repeat(np.arange(len(surface_V)), 3)
+        A = coo_matrix((beta.ravel(), (rows, tl[f].ravel())), shape=(len(surface_V), len(b))).tocsr()
+        AtW = A.T.multiply(ws[None, :]).tocsr()
+        lam = np.asarray(AtW.sum(axis=1)).ravel()
+        lam = lam + 1e-6 * max(float(lam.max()), 1e-300)
+        M = (AtW @ A + diags(lam)).tocsc()
+        rhs = AtW @ (surface_V - A @ V[b]) + lam[:, None] * (pv - V[b])
+        return splu(M).solve(np.ascontiguousarray(rhs)), far
+
+    V = V.copy()
+    q = scaled_jacobian(V, H)
+    delta, far = moves(V)
+    best = (far, V, delta)
+    for _ in range(rounds):
+        step = np.ones(len(b))
+        for k in range(halvings + len(b) + 1):
+            Vn = V.copy()
+            Vn[b] += step[:, None] * delta
+            qn = scaled_jacobian(Vn, H)
+            worse = (qn < q) & (qn < floor)
+            if not worse.any():
+                break
+            bad = np.zeros(len(V), bool)
+            bad[H[worse].ravel()] = True
+            bad = bad[b] & (step > 0)
+            if not bad.any():
+                break  # cannot happen: a hex none of whose corners moved keeps its quality
+            # halved a few times, then undone (each later pass undoes at least one vertex)
+            step[bad] = 0.5 * step[bad] if k < halvings else 0.0
+        if worse.any():
+            break
+        info["rounds"] += 1
+        info["moves"] += int(np.sum(np.linalg.norm(Vn[b] - V[b], axis=1) > 0))
+        V, q = Vn, qn
+        delta, far = moves(V)
+        if far < best[0]:
+            best = (far, V, delta)
+    # the rounds are not monotone (a bump halved, the largest distance is elsewhere): the best
+    far, V, delta = best
+    best = (far, V, delta)
+    if reference is None or not barrier_rounds:
+        return V, info
+    h = float(np.linalg.norm(V[H[:, 1]] - V[H[:, 0]], axis=1).mean()) or 1.0
+    weight = anchor_weight / (max(len(b), 1) * h * h)
+    for _ in range(barrier_rounds):
+        U, _ = untangle_hexes(V, H, reference, np.ones(len(V), bool), anchor=(b, V[b] + delta, weight),
+                              final_iterations=iterations)
+        if (scaled_jacobian(U, H) <= 0).any():  # the barrier keeps them positive; checked all the same
+            break
+        V, (delta, far_u) = U, moves(U)
+        info["barrier_rounds"] += 1
+        if far_u < best[0]:
+            best = (far_u, V, delta)
+    return best[1], info
 
 
 def improve_quality(V, H, ref, boundary, improve_below: float = 0.5, log=None):
