@@ -744,3 +744,27 @@ def test_the_fit_runs_only_where_the_targets_are_missed_and_is_kept_when_nearer(
     assert plain["misses"] < info["fit"]["misses_before"]
     assert m["inverted"] == 0
 
+
+def test_a_flat_input_tet_gets_a_regular_reference_so_the_energy_stays_finite():
+    """A tet of mean ratio 1e-10 (a split interior edge along the boundary leaves such) has
+    gradients of 1e10 over its size; as a reference it overflows the untangling energy. It
+    gets the regular tet of its RMS edge length instead; a well-shaped tet keeps its own."""
+    from relupipe.volume.volume_map import REGULAR_TET, TetMapEnergy, mean_ratio, reference_gradients
+
+    good = REGULAR_TET * 2.0 + 1.0
+    flat = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.3, 0.3, 1e-15]])
+    V = np.concatenate([good, flat])
+    T = np.array([[0, 1, 2, 3], [4, 5, 6, 7]])
+    assert mean_ratio(V, T)[1] < 1e-8
+    G, w = reference_gradients(V, T)
+    assert np.abs(G).max() < 10.0 and (w > 0).all()
+    # the good tet's reference is its own shape: at its own positions the energy is 1
+    G0, w0 = reference_gradients(good, np.array([[0, 1, 2, 3]]))
+    assert np.allclose(G[0], G0[0]) and np.isclose(w[0], w0[0])
+    # the flat tet, opened to the regular shape of its size, has the least energy: J a rotation,
+    # f = (1 - theta) 3 + theta 2
+    X = V.copy()
+    rms = np.sqrt(np.mean([np.sum((flat[i] - flat[j]) ** 2) for i in range(4) for j in range(i + 1, 4)]))
+    X[4:] = rms * REGULAR_TET
+    E, _, D = TetMapEnergy(X, T[1:], G[1:], np.ones(1), np.arange(4, 8), 0.5)(X[4:].ravel(), 1e-12)
+    assert D[0] > 0 and E == pytest.approx(3.0 - 0.5, rel=1e-6)

@@ -49,10 +49,28 @@ def one_blas_thread(fn):
     return run
 
 
-def reference_gradients(V: np.ndarray, T: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+#: corners of the regular tet with unit edges, positively oriented
+REGULAR_TET = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, np.sqrt(3) / 2, 0.0],
+                        [0.5, np.sqrt(3) / 6, np.sqrt(2.0 / 3.0)]])
+
+
+def reference_gradients(V: np.ndarray, T: np.ndarray, scale: float = 1.0,
+                        min_quality: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
     """(K, 4, 3) gradients of the four linear basis functions of every tet of ``V * scale``,
-    and the (K,) reference volumes. ``J = X^T G`` for the (4, 3) corner positions ``X``."""
+    and the (K,) reference volumes. ``J = X^T G`` for the (4, 3) corner positions ``X``.
+
+    A tet flatter than ``min_quality`` (:func:`mean_ratio`; a split of an interior edge lying
+    along the boundary leaves some at 1e-10) is no shape to restore, and its gradients (the
+    inverse of its heights, 1e17 there) overflow the energy: its reference is the regular tet
+    of the same RMS edge length (the energy is invariant under rotations of the reference)."""
     P = V[T] * scale
+    flat = mean_ratio(V, T) < min_quality
+    if flat.any():
+        Pf = P[flat]
+        edges = Pf[:, [1, 2, 3, 2, 3, 3]] - Pf[:, [0, 0, 0, 1, 1, 2]]
+        rms = np.sqrt((edges ** 2).sum(axis=2).mean(axis=1))
+        P = P.copy()
+        P[flat] = Pf.mean(axis=1, keepdims=True) + rms[:, None, None] * (REGULAR_TET - REGULAR_TET.mean(0))
     E = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]], axis=2)  # columns
     vol = np.linalg.det(E) / 6.0
     Einv = np.linalg.inv(E)  # rows: gradients of barycentrics 1..3
