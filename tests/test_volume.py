@@ -768,3 +768,24 @@ def test_a_flat_input_tet_gets_a_regular_reference_so_the_energy_stays_finite():
     X[4:] = rms * REGULAR_TET
     E, _, D = TetMapEnergy(X, T[1:], G[1:], np.ones(1), np.arange(4, 8), 0.5)(X[4:].ravel(), 1e-12)
     assert D[0] > 0 and E == pytest.approx(3.0 - 0.5, rel=1e-6)
+
+
+def test_a_try_that_quantizes_to_a_grid_made_before_is_not_run_again():
+    """hex_mesh with known_grids: the box's grid is recorded, and asking for it again (the
+    min cells a chart has already) raises SameGrid instead of building the same mesh."""
+    from relupipe.volume.hexmesh import SameGrid
+
+    mesh = _box()
+    labels, charts = _axis_aligned(mesh)
+    V, F = mesh.vertices, mesh.faces
+    P, T, _ = tetrahedralize(V, F)
+    P, T, _ = split_boundary_edges(P, T, len(V))
+    X, _ = volume_map(P, T, np.arange(len(V)), V)
+    grids = []
+    _, H, _ = hex_mesh(P, T, X, len(V), F, labels, charts, V, F, size=0.1, known_grids=grids)
+    assert len(grids) == 1 and len(H) == 8 * 4 * 4
+    with pytest.raises(SameGrid):
+        hex_mesh(P, T, X, len(V), F, labels, charts, V, F, size=0.1, min_cells=np.ones((charts.max() + 1, 3), np.int64),
+                 known_grids=grids)
+    _, H2, _ = hex_mesh(P, T, X, len(V), F, labels, charts, V, F, size=0.05, known_grids=grids)
+    assert len(grids) == 2 and len(H2) == 8 * len(H)

@@ -69,6 +69,10 @@ HEX_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7
 # ----------------------------------------------------------------------------------------------
 # hex quality
 # ----------------------------------------------------------------------------------------------
+class SameGrid(MeshError):
+    """:func:`hex_mesh` would build the grid of a try before (``known_grids``)."""
+
+
 def corner_jacobians(V: np.ndarray, H: np.ndarray, scaled: bool = True) -> np.ndarray:
     """(K, 8) corner Jacobian determinants of hexes ``H`` (edges normalized when ``scaled``)."""
     P = V[H]  # (K, 8, 3)
@@ -553,7 +557,7 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
              charts: np.ndarray, surface_V: np.ndarray, surface_F: np.ndarray, *, size: float = 0.04,
              cells: int = 0, min_cells: np.ndarray | None = None, padding: str = "auto", smooth_iterations: int = 20,
              keep_above: float = 0.5, anchor_weight: float = 100.0, projector: "SurfaceProjector | None" = None,
-             log=None) -> tuple[np.ndarray, np.ndarray, dict]:
+             known_grids: list | None = None, log=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Hex mesh (vertices, hexes) of the tet mesh (P, T) with polycube positions X.
 
     ``F``, ``labels``, ``charts``: the cut surface (its vertices are X[:n_boundary]);
@@ -564,17 +568,18 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     "always", "never", or "auto" (when the grid alone keeps inverted hexes, kept if it has fewer).
     ``anchor_weight``: of :func:`open_folds`, the last resort for hexes still inverted (0: none).
     ``projector``: the :class:`SurfaceProjector` of the surface, when the caller has it.
+    ``known_grids``: integer chart heights of meshes made before; quantizing to one of them
+    raises :class:`SameGrid` (the same grid gives the same mesh), else this one is appended.
     """
     times = {}
     t0 = time.perf_counter()
     Xb = X[:n_boundary]
-    from .tetrahedralize import tet_volumes
-
-    vol_pc = float(tet_volumes(X, T).sum())
-    diag_pc = float(np.linalg.norm(Xb.max(0) - Xb.min(0)))
-    h = (vol_pc / cells) ** (1.0 / 3.0) if cells > 0 else size * diag_pc
-    axis, z, area, nbrs = chart_planes(Xb, F, labels, charts)
-    q, qinfo = quantize_planes(axis, z, area, nbrs, h, min_cells=min_cells)
+    h, diag_pc, axis, z, q, qinfo = quantized_planes(T, X, n_boundary, F, labels, charts, size=size, cells=cells,
+                                                     min_cells=min_cells)
+    if known_grids is not None:
+        if any(np.array_equal(q, g) for g in known_grids):
+            raise SameGrid("the chart planes quantize as in a try before")
+        known_grids.append(q)
     maps = axis_maps(axis, z, q, h)
     Xq = apply_axis_maps(Xb, maps)  # the quantized polycube's surface: its extent, its charts' cells
     times["quantize_s"] = time.perf_counter() - t0
@@ -646,6 +651,22 @@ def hex_mesh(P: np.ndarray, T: np.ndarray, X: np.ndarray, n_boundary: int, F: np
     return V, H, info
 
 
+def quantized_planes(T, X, n_boundary, F, labels, charts, *, size: float = 0.04, cells: int = 0,
+                     min_cells: np.ndarray | None = None):
+    """The cell size and the chart planes' integer heights :func:`hex_mesh` starts from:
+    (h, polycube diagonal, chart axes, heights, integer heights, quantization info). Two
+    calls with the same integer heights give the same grid, hence the same hex mesh."""
+    from .tetrahedralize import tet_volumes
+
+    Xb = X[:n_boundary]
+    vol_pc = float(tet_volumes(X, T).sum())
+    diag_pc = float(np.linalg.norm(Xb.max(0) - Xb.min(0)))
+    h = (vol_pc / cells) ** (1.0 / 3.0) if cells > 0 else size * diag_pc
+    axis, z, area, nbrs = chart_planes(Xb, F, labels, charts)
+    q, qinfo = quantize_planes(axis, z, area, nbrs, h, min_cells=min_cells)
+    return h, diag_pc, axis, z, q, qinfo
+
+
 def fidelity_misses(m: dict, distance_max: float, distance_mean: float, volume: float) -> float:
     """How far the hex metrics ``m`` (:func:`hex_metrics`) are from the targets: the largest of
     distance max / mean over their targets and the volume error over its target (<= 1: met)."""
@@ -712,12 +733,17 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
     diag = float(np.linalg.norm(surface_V.max(0) - surface_V.min(0))) or 1.0
     tries, best = [], None  # best: (key, V, H, info, metrics, min_cells, chart cells)
 
+    grids = []  # the integer chart heights of every try: one asking for the same grid is not run
+
     def attempt(need, how):
         """One try; True when the refinement should go on in this sequence."""
         nonlocal best
         try:
             V, H, info = hex_mesh(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F,
-                                  min_cells=need, projector=proj, log=log, **options)
+                                  min_cells=need, projector=proj, log=log, known_grids=grids, **options)
+        except SameGrid:
+            tries.append({"refinement": how, "same_grid": True})
+            return None  # the same grid as a try before: the same mesh
         except MeshError:
             if best is None:
                 raise
@@ -757,7 +783,10 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
         if need is not None and np.array_equal(more, need) or (more == 1).all():
             continue  # the same grid again
         need = more
-        if not attempt(need, f"chord {tol:g}"):
+        gain = attempt(need, f"chord {tol:g}")
+        if gain is None:
+            continue  # the same grid as a try before (its cells were there already): a finer tolerance may differ
+        if not gain:
             break  # finer charts brought the surface hardly nearer: the next, finer still, cost more
     for _ in range(refinements):
         if done():
@@ -771,7 +800,7 @@ def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, sur
         if need is not None and np.array_equal(more, need) or (more == 1).all():
             break  # no chart asks for more cells
         if not attempt(more, "measured"):
-            break
+            break  # hardly nearer, or the same grid as a try before
     _, V, H, info, m, _, _ = best
     info["refinement"] = tries
     return V, H, info, m
