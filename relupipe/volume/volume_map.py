@@ -18,7 +18,9 @@ harmonic extension of the boundary displacement (fewer inversions than harmonic 
 only the interior vertices near inverted tets move while some are inverted (one tet ring,
 doubled while inversions remain); eps decreases by at least 50% per step (the paper: 10%);
 the schedule stops when 8 steps bring no fewer inverted tets (a folded surface polycube can
-force some); once untangled, one barrier solve over every interior vertex lowers distortion.
+force some); once untangled, one barrier solve over every interior vertex lowers distortion;
+an input tet flatter than mean ratio 1e-3 has the regular tet of its size as reference
+(:func:`reference_gradients`: its own shape's gradients overflow the energy).
 
 The reference shapes are the input tets scaled to the polycube's volume, so an isometry up to
 one global scale has ``J = R`` and f = 1 per tet.
