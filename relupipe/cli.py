@@ -58,6 +58,9 @@ def guarded(fn):
                    "never searched unless named here ('--plugin-path .').")
 def main(debug: bool, plugin_path: tuple[str, ...]) -> None:
     """relupipe: polycube labelings from activated vertex fields on triangle meshes."""
+    from .allocator import keep_freed_memory
+
+    keep_freed_memory()  # freed blocks stay in the process: no page faults on every re-allocation
     if plugin_path:
         from .registry import add_plugin_path
 

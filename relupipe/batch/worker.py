@@ -37,6 +37,9 @@ def _prepare_worker(options: dict) -> None:
     pool from ``OMP_NUM_THREADS``, which covers a torch first imported by a stage), then the
     ``preload`` modules are imported and ``torch.set_num_threads(threads)`` is called.
     """
+    from relupipe.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as the CLI does: freed blocks stay in the process
     for entry in reversed(options.get("sys_path") or []):
         if entry not in sys.path:
             sys.path.insert(0, entry)
