@@ -215,6 +215,16 @@ class Mesh:
         return offsets, pairs[:, 1].astype(np.int32)
 
     @cached_property
+    def face_adjacency_csr_by_second(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The transpose of ``face_adjacency_csr``: the rows of ``face_adjacency`` sorted by their
+        second face (stable), the (M + 1,) row offsets and the (K,) int32 first faces."""
+        second = self.face_adjacency[:, 1]
+        order = np.argsort(second, kind="stable")
+        offsets = np.zeros(self.n_faces + 1, dtype=np.int64)
+        np.cumsum(np.bincount(second, minlength=self.n_faces), out=offsets[1:])
+        return order, offsets, self.face_adjacency[order, 0].astype(np.int32)
+
+    @cached_property
     def vertex_incidence(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The (face, corner) incidences sorted by vertex: their vertex ids, their face ids, and
         the (V + 1,) offsets of each vertex's rows."""
