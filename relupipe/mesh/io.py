@@ -536,19 +536,22 @@ def ply_bytes(vertices, faces, vertex_attributes=None, face_attributes=None, bin
     lines = _ascii_rows([a for _, a in vcols])
     flines = _ascii_rows([np.full(len(faces), 3)] + [faces[:, k] for k in range(faces.shape[1])]
                          + [a for _, a in fcols]) if len(faces) else []
-    return head + ("".join(line + "\n" for line in lines + flines)).encode("ascii")
+    rows = lines + flines
+    return head + ("\n".join(rows) + "\n" if rows else "").encode("ascii")
 
 
 def _ascii_rows(columns: list[np.ndarray]) -> list[str]:
     """Rows of space-separated values: floats as Python's shortest exact repr, ints as ints."""
+    # tolist() gives Python floats and ints (bools for a bool array): the builtins mapped over
+    # them, the same text as repr(float(x)) and str(int(x)) without a Python call per value
     texts = []
     for a in columns:
         a = np.asarray(a)
         if a.dtype.kind == "f":
-            texts.append([repr(float(x)) for x in a.astype(np.float64).tolist()])
+            texts.append(map(repr, a.astype(np.float64).tolist()))
         else:
-            texts.append([str(int(x)) for x in a.tolist()])
-    return [" ".join(row) for row in zip(*texts)]
+            texts.append(map(str, map(int, a.tolist())))
+    return list(map(" ".join, zip(*texts)))
 
 
 def _meshio_data(attrs: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
