@@ -272,3 +272,33 @@ def test_octopus_recut_keeps_the_tentacles(tmp_path):
     Repair(RepairConfig(recut=True)).run(state)
     assert FaceChartGraph(m, state.labels).valid
     assert label_fidelity(m, merged) < 0.55 and label_fidelity(m, state.labels) > 0.75  # 0.519 -> 0.774
+
+
+def test_chart_graphs_keeps_the_last_labelings_graphs(sphere):
+    from relupipe.polycube.repair import ChartGraphs
+
+    graphs = ChartGraphs(sphere, size=2)
+    a, b, c = centroid_labels(sphere), np.zeros(sphere.n_faces, dtype=np.int64), np.ones(sphere.n_faces, dtype=np.int64)
+    ga = graphs(a)
+    assert graphs(a.copy()) is ga  # by the labels, not the array
+    assert ga.n_charts == FaceChartGraph(sphere, a).n_charts == 6
+    gb = graphs(b)
+    graphs(a)  # a used last: b is the least recently used
+    graphs(c)  # b out
+    assert graphs(a) is ga
+    assert graphs(b) is not gb  # rebuilt; c out
+    graphs(c)  # a out
+    assert graphs(a) is not ga
+
+def test_repair_with_chart_graphs_gives_the_same_labels(sphere):
+    from relupipe.polycube.repair import ChartGraphs
+
+    rng = np.random.default_rng(3)
+    graphs = ChartGraphs(sphere, size=4)
+    for _ in range(4):
+        labels = centroid_labels(sphere)
+        for direction in rng.normal(size=(3, 3)):
+            labels[cap(sphere, direction / np.linalg.norm(direction), 0.97)] = rng.integers(0, 6)
+        plain, plain_report = repair_labels(sphere, labels, max_merge_area=0.02)
+        shared, shared_report = repair_labels(sphere, labels, max_merge_area=0.02, graphs=graphs)
+        assert np.array_equal(plain, shared) and plain_report == shared_report

@@ -170,6 +170,34 @@ class FaceChartGraph:
         }
 
 
+class ChartGraphs:
+    """The chart graphs of the last ``size`` labelings of one mesh, by their labels: a
+    ``FaceChartGraph`` built once per labeling while it is among them (least recently used
+    out). ``restore_charts`` repairs one trial labeling after another, and the repair of a
+    trial often passes through labelings an earlier trial's did (the restored chart merged
+    back: the labeling the trials start from): 472 of the 1006 chart graphs of the knight's
+    three restores are of one of the 4 labelings before them. The graphs are shared, so
+    nobody may change one."""
+
+    def __init__(self, mesh, size: int = 8) -> None:
+        from collections import OrderedDict
+
+        self.mesh, self.size = mesh, int(size)
+        self._graphs: "OrderedDict[bytes, FaceChartGraph]" = OrderedDict()
+
+    def __call__(self, labels: np.ndarray) -> FaceChartGraph:
+        labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+        key = labels.tobytes()
+        graph = self._graphs.get(key)
+        if graph is None:
+            graph = self._graphs[key] = FaceChartGraph(self.mesh, labels)
+            if len(self._graphs) > self.size:
+                self._graphs.popitem(last=False)
+        else:
+            self._graphs.move_to_end(key)
+        return graph
+
+
 def _faces_by_chart(graph: FaceChartGraph) -> np.ndarray:
     """Face ids sorted by chart, each chart's in face order: numpy's stable sort is a radix
     sort on 16-bit integers, 7x its merge sort of int64 ids (0.08 against 0.6 ms, 17.6k faces)."""
@@ -358,14 +386,17 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
                   min_faces: int = 0, strip_rings: int = 1, corner_keep_labels: bool = True,
                   split_threshold: float | None = None, merge_always: bool = False,
                   graphcut_rings: int = 2, use_graphcut: bool = False,
-                  lexicographic: bool = False, graphcut_backend: str = "maxflow") -> tuple[np.ndarray, dict]:
+                  lexicographic: bool = False, graphcut_backend: str = "maxflow",
+                  graphs: ChartGraphs | None = None) -> tuple[np.ndarray, dict]:
     """Apply the repair operators in rounds until the labeling is valid or nothing changes.
     ``graphcut_backend``: the graph cut's max-flow (``relupipe.polycube.graphcut.BACKENDS``).
+    ``graphs``: optional ``ChartGraphs`` of ``mesh`` the chart graphs come from (the same graphs).
 
     Returns the repaired labels and a report (validity before/after, operator counts, rounds).
     """
     labels = np.asarray(labels, dtype=np.int64).copy()
-    graph = FaceChartGraph(mesh, labels)
+    graph_of = graphs if graphs is not None else (lambda lab: FaceChartGraph(mesh, lab))
+    graph = graph_of(labels)
     before = graph.report()
     ops = {"graphcut": 0, "small_charts": 0, "opposite_boundaries": 0, "corners": 0, "splits": 0}
     rounds = 0
@@ -394,7 +425,7 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
             new, count = op(graph, labels)
             if not count or np.array_equal(new, labels):
                 continue
-            new_graph = FaceChartGraph(mesh, new)
+            new_graph = graph_of(new)
             # accept a step that lowers the invalidity count, or keeps it while removing charts
             # (merges make progress the count does not always show)
             merges = name == "small_charts" and merge_always
@@ -506,6 +537,7 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
     order = _faces_by_chart(ref)
     starts = np.concatenate([[0], np.cumsum(ref.chart_faces)])
     current, score, kept = labels.copy(), label_fidelity(mesh, labels), 0
+    graphs = ChartGraphs(mesh)  # the trials' repairs pass through the same labelings
     for _ in range(passes):
         lost = np.bincount(ref.chart, weights=areas * (dots[rows, reference] - dots[rows, current]),
                            minlength=ref.n_charts) / total
@@ -517,7 +549,7 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
             faces = order[starts[c]:starts[c + 1]]
             trial[faces] = reference[faces]
             # repair_labels returns a valid labeling unchanged after one chart graph
-            trial, report = repair_labels(mesh, trial, max_merge_area=merge_area)
+            trial, report = repair_labels(mesh, trial, max_merge_area=merge_area, graphs=graphs)
             if not report["after"]["valid"]:
                 continue
             s = label_fidelity(mesh, trial)
