@@ -129,11 +129,20 @@ class _AxisSolver:
     """Factorized least squares of one axis: minimize sum w (x_i - x_j - t_ij)^2, x = z[var]."""
 
     def __init__(self, var, n_vars, I, J, w, x0, reg, previous: "_AxisSolver | None" = None):
-        from scipy.sparse import coo_matrix, identity
+        from scipy.sparse import coo_matrix, csc_matrix, identity
 
         self.var = var
-        if previous is not None:  # same unknowns and edges, new weights
-            self.keep, self.vi, self.vj, self.G = previous.keep, previous.vi, previous.vj, previous.G
+        n = n_vars
+        if previous is not None:  # same unknowns and edges, new weights: the same matrix pattern
+            for name in ("keep", "vi", "vj", "G", "z0", "_pattern", "_sum_at", "_sum_edge", "_sum_sign", "_diag_at"):
+                setattr(self, name, getattr(previous, name))
+            self.w = wk = w[self.keep]
+            # A = G^T W G entry by entry, each a sum of +-w over the edges of its two unknowns in
+            # ascending edge order, as scipy's sparse product adds them (each term is +-w exactly,
+            # the rows of G being one +1 and one -1): the same doubles without the product
+            # (0.35x its time per reweighting, 3 axes per flipped iteration)
+            A = np.bincount(self._sum_at, weights=wk[self._sum_edge] * self._sum_sign, minlength=len(self._pattern[0]))
+            diag = A[self._diag_at]
         else:
             vi, vj = var[I], var[J]
             self.keep = vi != vj  # edges inside one chart of this axis carry no unknown
@@ -142,24 +151,30 @@ class _AxisSolver:
             self.G = coo_matrix((np.concatenate([np.ones(m), -np.ones(m)]),
                                  (np.tile(np.arange(m), 2), np.concatenate([self.vi, self.vj]))),
                                 shape=(m, n_vars)).tocsr()
-        G, n = self.G, n_vars
-        self.w = wk = w[self.keep]
-        A = (G.T.multiply(wk[None, :]) @ G).tocsc()
-        diag = A.diagonal()
+            self.w = wk = w[self.keep]
+            A = (self.G.T.multiply(wk[None, :]) @ self.G).tocsc()
+            diag = A.diagonal()
         # the energy sees only differences, so each connected component of unknowns is anchored
         # by lam * I alone; relative to the mean diagonal, lam is 0 when no edge joins two
         # unknowns (an open patch lying in one chart of this axis: one unknown, no energy), and
         # the matrix is exactly singular: such a component is anchored at unit scale instead
         scale = float(diag.mean()) if n and diag.size else 1.0
         self.lam = reg * (scale if scale > 0 else 1.0)
-        # initial value of each unknown: mean coordinate of its vertices
-        cnt = np.bincount(var, minlength=n).astype(float)
-        self.z0 = np.bincount(var, weights=x0, minlength=n) / np.maximum(cnt, 1)
+        if previous is None:
+            # initial value of each unknown: mean coordinate of its vertices
+            cnt = np.bincount(var, minlength=n).astype(float)
+            self.z0 = np.bincount(var, weights=x0, minlength=n) / np.maximum(cnt, 1)
         # symmetric positive definite: an LDL^T factorization with an approximate minimum
         # degree ordering (qdldl). SuperLU's symmetric mode took 13 s on a 28k-unknown
         # icosphere axis (qdldl: 1 s) and grows faster than the unknowns; the flip
         # reweighting refactorizes the same pattern numerically only (update)
-        K = (A + self.lam * identity(n, format="csc")).tocsc()
+        if previous is not None:
+            data = A.copy()
+            data[self._diag_at] = data[self._diag_at] + self.lam  # A_ii + lam, as the sparse sum
+            K = csc_matrix((data, *self._pattern), shape=(n, n))
+        else:
+            K = (A + self.lam * identity(n, format="csc")).tocsc()
+            self._index_sums(K, n)
         if previous is not None and previous.nnz == K.nnz:  # positive weights: same pattern
             previous.factor.update(K)
             self.factor = previous.factor
@@ -168,6 +183,29 @@ class _AxisSolver:
 
             self.factor = qdldl.Solver(K)
         self.nnz = K.nnz
+
+    def _index_sums(self, K, n: int) -> None:
+        """Where each edge's four terms of A (+w at (i, i) and (j, j), -w at (i, j) and (j, i))
+        fall in the data of ``K`` (CSC, as stored), ordered by entry, then by edge."""
+        self._pattern = (K.indices.copy(), K.indptr.copy())
+        cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(K.indptr))
+        keys = cols * n + K.indices  # column, then row
+        by_key = np.argsort(keys, kind="stable")
+        sorted_keys = keys[by_key]
+
+        def position(k):
+            return by_key[np.searchsorted(sorted_keys, k)]
+
+        m = len(self.vi)
+        a, b = self.vi.astype(np.int64), self.vj.astype(np.int64)
+        rows = np.stack([a, b, a, b], axis=1).ravel()  # per edge, in edge order
+        cols_ = np.stack([a, b, b, a], axis=1).ravel()
+        at = position(cols_ * n + rows)
+        order = np.argsort(at, kind="stable")  # by entry; each entry's terms in edge order
+        self._sum_at = at[order]
+        self._sum_edge = np.repeat(np.arange(m), 4)[order]
+        self._sum_sign = np.tile([1.0, 1.0, -1.0, -1.0], m)[order]
+        self._diag_at = position(np.arange(n, dtype=np.int64) * (n + 1))  # all in K (lam)
 
     def solve(self, t: np.ndarray) -> np.ndarray:
         rhs = self.G.T @ (self.w * t[self.keep]) + self.lam * self.z0
