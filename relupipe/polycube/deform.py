@@ -70,7 +70,8 @@ def _fit_rotations(E0: np.ndarray, E: np.ndarray, w: np.ndarray, n0: np.ndarray,
     S += scale[:, None, None] * n0[:, :, None] * a[:, None, :]
     U, _, Vt = np.linalg.svd(S)
     R = np.einsum("mji,mkj->mik", Vt, U)  # V U^T
-    det = np.linalg.det(R)
+    # the sign of det R (+-1 to round-off: R is orthogonal) from the triple product, without LU
+    det = np.einsum("mi,mi->m", R[:, 0], np.cross(R[:, 1], R[:, 2]))
     if np.any(det < 0):
         fix = det < 0
         Vt_fix = Vt[fix].copy()
@@ -250,7 +251,8 @@ def polycube_deform(
     # half-edges of every face: edge k joins corners k and k+1
     I = F[:, [0, 1, 2]].ravel()
     J = F[:, [1, 2, 0]].ravel()
-    E0 = V0[F[:, [1, 2, 0]]] - V0[F[:, [0, 1, 2]]]  # (M, 3, 3): edge k vector
+    F_next = J.reshape(-1, 3)
+    E0 = V0[F_next] - V0[F]  # (M, 3, 3): edge k vector
     W = _edge_weights(V0, F, weights)
     w = W.ravel()
     n0 = mesh.face_normals
@@ -297,7 +299,7 @@ def polycube_deform(
         if flip_reweight > 1 and flipped.any():
             boost[flipped] = np.minimum(boost[flipped] * flip_reweight, 1e2)
             solvers = make_solvers((W * boost[:, None]).ravel(), solvers)
-        E = V[F[:, [1, 2, 0]]] - V[F[:, [0, 1, 2]]]
+        E = V[F_next] - V[F]
         R = _fit_rotations(E0, E, W, n0, axes)
         V = global_step(R)
         it += 1
