@@ -16,7 +16,6 @@ uses), not memory used.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 
 #: mallopt parameter numbers (glibc malloc.h)
@@ -34,8 +33,8 @@ def keep_freed_memory() -> bool:
     system without glibc's ``mallopt``, where nothing changes)."""
     if not sys.platform.startswith("linux"):
         return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    try:  # glibc's soname (ctypes.util.find_library would run ldconfig: 90 ms per start)
+        libc = ctypes.CDLL("libc.so.6")
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False
