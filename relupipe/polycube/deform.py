@@ -70,7 +70,8 @@ def _fit_rotations(E0: np.ndarray, E: np.ndarray, w: np.ndarray, n0: np.ndarray,
     S += scale[:, None, None] * n0[:, :, None] * a[:, None, :]
     U, _, Vt = np.linalg.svd(S)
     R = np.einsum("mji,mkj->mik", Vt, U)  # V U^T
-    det = np.linalg.det(R)
+    # the sign of det R (+-1 to round-off: R is orthogonal) from the triple product, without LU
+    det = np.einsum("mi,mi->m", R[:, 0], np.cross(R[:, 1], R[:, 2]))
     if np.any(det < 0):
         fix = det < 0
         Vt_fix = Vt[fix].copy()
@@ -129,11 +130,20 @@ class _AxisSolver:
     """Factorized least squares of one axis: minimize sum w (x_i - x_j - t_ij)^2, x = z[var]."""
 
     def __init__(self, var, n_vars, I, J, w, x0, reg, previous: "_AxisSolver | None" = None):
-        from scipy.sparse import coo_matrix, identity
+        from scipy.sparse import coo_matrix, csc_matrix, identity
 
         self.var = var
-        if previous is not None:  # same unknowns and edges, new weights
-            self.keep, self.vi, self.vj, self.G = previous.keep, previous.vi, previous.vj, previous.G
+        n = n_vars
+        if previous is not None:  # same unknowns and edges, new weights: the same matrix pattern
+            for name in ("keep", "vi", "vj", "G", "z0", "_pattern", "_sum_at", "_sum_edge", "_sum_sign", "_diag_at"):
+                setattr(self, name, getattr(previous, name))
+            self.w = wk = w[self.keep]
+            # A = G^T W G entry by entry, each a sum of +-w over the edges of its two unknowns in
+            # ascending edge order, as scipy's sparse product adds them (each term is +-w exactly,
+            # the rows of G being one +1 and one -1): the same doubles without the product
+            # (0.35x its time per reweighting, 3 axes per flipped iteration)
+            A = np.bincount(self._sum_at, weights=wk[self._sum_edge] * self._sum_sign, minlength=len(self._pattern[0]))
+            diag = A[self._diag_at]
         else:
             vi, vj = var[I], var[J]
             self.keep = vi != vj  # edges inside one chart of this axis carry no unknown
@@ -142,24 +152,30 @@ class _AxisSolver:
             self.G = coo_matrix((np.concatenate([np.ones(m), -np.ones(m)]),
                                  (np.tile(np.arange(m), 2), np.concatenate([self.vi, self.vj]))),
                                 shape=(m, n_vars)).tocsr()
-        G, n = self.G, n_vars
-        self.w = wk = w[self.keep]
-        A = (G.T.multiply(wk[None, :]) @ G).tocsc()
-        diag = A.diagonal()
+            self.w = wk = w[self.keep]
+            A = (self.G.T.multiply(wk[None, :]) @ self.G).tocsc()
+            diag = A.diagonal()
         # the energy sees only differences, so each connected component of unknowns is anchored
         # by lam * I alone; relative to the mean diagonal, lam is 0 when no edge joins two
         # unknowns (an open patch lying in one chart of this axis: one unknown, no energy), and
         # the matrix is exactly singular: such a component is anchored at unit scale instead
         scale = float(diag.mean()) if n and diag.size else 1.0
         self.lam = reg * (scale if scale > 0 else 1.0)
-        # initial value of each unknown: mean coordinate of its vertices
-        cnt = np.bincount(var, minlength=n).astype(float)
-        self.z0 = np.bincount(var, weights=x0, minlength=n) / np.maximum(cnt, 1)
+        if previous is None:
+            # initial value of each unknown: mean coordinate of its vertices
+            cnt = np.bincount(var, minlength=n).astype(float)
+            self.z0 = np.bincount(var, weights=x0, minlength=n) / np.maximum(cnt, 1)
         # symmetric positive definite: an LDL^T factorization with an approximate minimum
         # degree ordering (qdldl). SuperLU's symmetric mode took 13 s on a 28k-unknown
         # icosphere axis (qdldl: 1 s) and grows faster than the unknowns; the flip
         # reweighting refactorizes the same pattern numerically only (update)
-        K = (A + self.lam * identity(n, format="csc")).tocsc()
+        if previous is not None:
+            data = A.copy()
+            data[self._diag_at] = data[self._diag_at] + self.lam  # A_ii + lam, as the sparse sum
+            K = csc_matrix((data, *self._pattern), shape=(n, n))
+        else:
+            K = (A + self.lam * identity(n, format="csc")).tocsc()
+            self._index_sums(K, n)
         if previous is not None and previous.nnz == K.nnz:  # positive weights: same pattern
             previous.factor.update(K)
             self.factor = previous.factor
@@ -168,6 +184,29 @@ class _AxisSolver:
 
             self.factor = qdldl.Solver(K)
         self.nnz = K.nnz
+
+    def _index_sums(self, K, n: int) -> None:
+        """Where each edge's four terms of A (+w at (i, i) and (j, j), -w at (i, j) and (j, i))
+        fall in the data of ``K`` (CSC, as stored), ordered by entry, then by edge."""
+        self._pattern = (K.indices.copy(), K.indptr.copy())
+        cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(K.indptr))
+        keys = cols * n + K.indices  # column, then row
+        by_key = np.argsort(keys, kind="stable")
+        sorted_keys = keys[by_key]
+
+        def position(k):
+            return by_key[np.searchsorted(sorted_keys, k)]
+
+        m = len(self.vi)
+        a, b = self.vi.astype(np.int64), self.vj.astype(np.int64)
+        rows = np.stack([a, b, a, b], axis=1).ravel()  # per edge, in edge order
+        cols_ = np.stack([a, b, b, a], axis=1).ravel()
+        at = position(cols_ * n + rows)
+        order = np.argsort(at, kind="stable")  # by entry; each entry's terms in edge order
+        self._sum_at = at[order]
+        self._sum_edge = np.repeat(np.arange(m), 4)[order]
+        self._sum_sign = np.tile([1.0, 1.0, -1.0, -1.0], m)[order]
+        self._diag_at = position(np.arange(n, dtype=np.int64) * (n + 1))  # all in K (lam)
 
     def solve(self, t: np.ndarray) -> np.ndarray:
         rhs = self.G.T @ (self.w * t[self.keep]) + self.lam * self.z0
@@ -212,7 +251,8 @@ def polycube_deform(
     # half-edges of every face: edge k joins corners k and k+1
     I = F[:, [0, 1, 2]].ravel()
     J = F[:, [1, 2, 0]].ravel()
-    E0 = V0[F[:, [1, 2, 0]]] - V0[F[:, [0, 1, 2]]]  # (M, 3, 3): edge k vector
+    F_next = J.reshape(-1, 3)
+    E0 = V0[F_next] - V0[F]  # (M, 3, 3): edge k vector
     W = _edge_weights(V0, F, weights)
     w = W.ravel()
     n0 = mesh.face_normals
@@ -259,7 +299,7 @@ def polycube_deform(
         if flip_reweight > 1 and flipped.any():
             boost[flipped] = np.minimum(boost[flipped] * flip_reweight, 1e2)
             solvers = make_solvers((W * boost[:, None]).ravel(), solvers)
-        E = V[F[:, [1, 2, 0]]] - V[F[:, [0, 1, 2]]]
+        E = V[F_next] - V[F]
         R = _fit_rotations(E0, E, W, n0, axes)
         V = global_step(R)
         it += 1

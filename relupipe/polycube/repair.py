@@ -51,6 +51,42 @@ from relupipe.polycube.charts import label_fidelity
 # Chart graph of a per-face labeling
 
 
+def same_label_components(mesh, same: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of the faces joined by the ``mesh.face_adjacency`` pairs where
+    ``same`` (K,) holds: their number and (M,) int64 component per face, numbered by their
+    lowest face (scipy's ``connected_components``, whatever the graph's storage).
+
+    The graph is the mesh's CSR of the pairs by first face and its transpose (by second face),
+    both cached on the mesh, masked by ``same``; a row's kept pairs end where the running
+    count of kept pairs stands at its end. They go to scipy's undirected traversal itself:
+    ``connected_components`` would check and convert the matrix and build the transpose
+    itself (0.72x the time per chart graph on the 1% knight, the same labels)."""
+    M = mesh.n_faces
+    rows, cols = mesh.face_adjacency_csr
+    order_t, rows_t, cols_t = mesh.face_adjacency_csr_by_second
+    kept = np.zeros(len(same) + 1, dtype=np.int32)
+    keep = same[mesh.face_adjacency_order]
+    np.cumsum(keep, out=kept[1:])
+    indices, indptr = cols[keep], kept[rows]
+    keep = same[order_t]
+    np.cumsum(keep, out=kept[1:])
+    indices_t, indptr_t = cols_t[keep], kept[rows_t]
+    try:
+        from scipy.sparse.csgraph._traversal import _connected_components_undirected
+    except ImportError:  # scipy without the private traversal: its public function, same labels
+        _connected_components_undirected = None
+    if _connected_components_undirected is not None:
+        comp = np.empty(M, dtype=np.int32)
+        n = _connected_components_undirected(indices, indptr, indices_t, indptr_t, comp)
+    else:
+        import scipy.sparse as sp
+        from scipy.sparse.csgraph import connected_components
+
+        n, comp = connected_components(sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(M, M)),
+                                       directed=False)
+    return int(n), comp.astype(np.int64)
+
+
 class FaceChartGraph:
     """Charts, chart adjacency, corners and validity of a per-face labeling (numpy only).
 
@@ -62,24 +98,13 @@ class FaceChartGraph:
     """
 
     def __init__(self, mesh, labels: np.ndarray) -> None:
-        import scipy.sparse as sp
-        from scipy.sparse.csgraph import connected_components
-
         labels = np.asarray(labels, dtype=np.int64).reshape(-1)
         self.labels = labels
         M = mesh.n_faces
         fa = mesh.face_adjacency
         same = labels[fa[:, 0]] == labels[fa[:, 1]]
-        # charts: components of the same-label pairs, a CSR graph from the mesh's sorted pairs
-        # (the components are numbered by their lowest face, whatever the graph's storage);
-        # a row's kept pairs end where the running count of kept pairs stands at its end
-        rows, cols = mesh.face_adjacency_csr
-        keep = same[mesh.face_adjacency_order]
-        kept = np.zeros(len(keep) + 1, dtype=np.int32)
-        np.cumsum(keep, out=kept[1:])
-        g = sp.csr_matrix((np.ones(int(kept[-1])), cols[keep], kept[rows]), shape=(M, M))
-        self.n_charts, self.chart = connected_components(g, directed=False)
-        self.chart = self.chart.astype(np.int64)
+        # charts: components of the same-label pairs (numbered by their lowest face)
+        self.n_charts, self.chart = same_label_components(mesh, same)
         C = self.n_charts
         self.chart_label = np.zeros(C, dtype=np.int64)
         self.chart_label[self.chart] = labels
@@ -143,6 +168,34 @@ class FaceChartGraph:
             "invalid_corners": int(len(self.invalid_corners)),
             "valid": bool(self.valid),
         }
+
+
+class ChartGraphs:
+    """The chart graphs of the last ``size`` labelings of one mesh, by their labels: a
+    ``FaceChartGraph`` built once per labeling while it is among them (least recently used
+    out). ``restore_charts`` repairs one trial labeling after another, and the repair of a
+    trial often passes through labelings an earlier trial's did (the restored chart merged
+    back: the labeling the trials start from): 472 of the 1006 chart graphs of the knight's
+    three restores are of one of the 4 labelings before them. The graphs are shared, so
+    nobody may change one."""
+
+    def __init__(self, mesh, size: int = 8) -> None:
+        from collections import OrderedDict
+
+        self.mesh, self.size = mesh, int(size)
+        self._graphs: "OrderedDict[bytes, FaceChartGraph]" = OrderedDict()
+
+    def __call__(self, labels: np.ndarray) -> FaceChartGraph:
+        labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+        key = labels.tobytes()
+        graph = self._graphs.get(key)
+        if graph is None:
+            graph = self._graphs[key] = FaceChartGraph(self.mesh, labels)
+            if len(self._graphs) > self.size:
+                self._graphs.popitem(last=False)
+        else:
+            self._graphs.move_to_end(key)
+        return graph
 
 
 def _faces_by_chart(graph: FaceChartGraph) -> np.ndarray:
@@ -333,14 +386,17 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
                   min_faces: int = 0, strip_rings: int = 1, corner_keep_labels: bool = True,
                   split_threshold: float | None = None, merge_always: bool = False,
                   graphcut_rings: int = 2, use_graphcut: bool = False,
-                  lexicographic: bool = False, graphcut_backend: str = "maxflow") -> tuple[np.ndarray, dict]:
+                  lexicographic: bool = False, graphcut_backend: str = "maxflow",
+                  graphs: ChartGraphs | None = None) -> tuple[np.ndarray, dict]:
     """Apply the repair operators in rounds until the labeling is valid or nothing changes.
     ``graphcut_backend``: the graph cut's max-flow (``relupipe.polycube.graphcut.BACKENDS``).
+    ``graphs``: optional ``ChartGraphs`` of ``mesh`` the chart graphs come from (the same graphs).
 
     Returns the repaired labels and a report (validity before/after, operator counts, rounds).
     """
     labels = np.asarray(labels, dtype=np.int64).copy()
-    graph = FaceChartGraph(mesh, labels)
+    graph_of = graphs if graphs is not None else (lambda lab: FaceChartGraph(mesh, lab))
+    graph = graph_of(labels)
     before = graph.report()
     ops = {"graphcut": 0, "small_charts": 0, "opposite_boundaries": 0, "corners": 0, "splits": 0}
     rounds = 0
@@ -369,7 +425,7 @@ def repair_labels(mesh, labels, *, max_rounds: int = 100, tiny_area: float = 0.0
             new, count = op(graph, labels)
             if not count or np.array_equal(new, labels):
                 continue
-            new_graph = FaceChartGraph(mesh, new)
+            new_graph = graph_of(new)
             # accept a step that lowers the invalidity count, or keeps it while removing charts
             # (merges make progress the count does not always show)
             merges = name == "small_charts" and merge_always
@@ -481,6 +537,7 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
     order = _faces_by_chart(ref)
     starts = np.concatenate([[0], np.cumsum(ref.chart_faces)])
     current, score, kept = labels.copy(), label_fidelity(mesh, labels), 0
+    graphs = ChartGraphs(mesh)  # the trials' repairs pass through the same labelings
     for _ in range(passes):
         lost = np.bincount(ref.chart, weights=areas * (dots[rows, reference] - dots[rows, current]),
                            minlength=ref.n_charts) / total
@@ -492,7 +549,7 @@ def restore_charts(mesh, labels, reference, *, passes: int = 2, merge_area: floa
             faces = order[starts[c]:starts[c + 1]]
             trial[faces] = reference[faces]
             # repair_labels returns a valid labeling unchanged after one chart graph
-            trial, report = repair_labels(mesh, trial, max_merge_area=merge_area)
+            trial, report = repair_labels(mesh, trial, max_merge_area=merge_area, graphs=graphs)
             if not report["after"]["valid"]:
                 continue
             s = label_fidelity(mesh, trial)
