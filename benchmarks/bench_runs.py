@@ -3,7 +3,9 @@
     python benchmarks/bench_runs.py [--runs 3] [--meshes org_spot.obj cad_fandisk.obj org_bunny.off]
         [--cases naive sphere_thesis sphere polycube] [--threads N] [--json out.json]
 
-Each sample is a fresh subprocess (imports included in ``wall s``):
+The naive loops run under the C allocator's settings of the ``relupipe`` CLI
+(``relupipe.allocator``), so the ratios compare the loops, not malloc. Each sample is a fresh
+subprocess (imports included in ``wall s``):
 
 * ``naive_edges``: the same loop without the triple points (the plain chapter-4 loss: softmax
   area balance at 4 samples, edge smoothness, per-pair edge crossings with a covariance plane
@@ -182,6 +184,9 @@ def main() -> None:
     if args.mesh_dir:
         MESHES = Path(args.mesh_dir)
     if args.one in ("naive", "naive_edges"):
+        from relupipe.allocator import keep_freed_memory
+
+        keep_freed_memory()  # the allocator the CLI runs under: the ratios compare the loops, not malloc
         print(json.dumps(naive_loop(args.iterations, args.threads, triples=args.one == "naive")))
         return
     cases = []
