@@ -4,7 +4,8 @@
         [--cases naive sphere_thesis sphere polycube] [--threads N] [--json out.json]
 
 The naive loops run under the C allocator's settings of the ``relupipe`` CLI
-(``relupipe.allocator``), so the ratios compare the loops, not malloc. Each sample is a fresh
+(``relupipe.allocator``), so the ratios compare the loops, not malloc (``--plain-malloc``:
+glibc's defaults for them, as a plain torch script gets). Each sample is a fresh
 subprocess (imports included in ``wall s``):
 
 * ``naive_edges``: the same loop without the triple points (the plain chapter-4 loss: softmax
@@ -47,6 +48,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "meshes"
 DEFAULT_MESHES = ["org_spot.obj", "cad_fandisk.obj", "org_bunny.off"]
+PLAIN_MALLOC = False  # --plain-malloc
 
 
 def naive_loop(iterations: int, threads: int | None, triples: bool = True) -> dict:
@@ -157,6 +159,7 @@ def case_args(case: str) -> list[str]:
 def run_one(case: str, threads: int | None) -> dict:
     if case in ("naive", "naive_edges"):
         cmd = [sys.executable, __file__, "--one", case] + (["--threads", str(threads)] if threads else [])
+        cmd += ["--plain-malloc"] if PLAIN_MALLOC else []
         t0 = time.perf_counter()
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=_env(threads))
         if res.returncode != 0:
@@ -169,7 +172,7 @@ def run_one(case: str, threads: int | None) -> dict:
 
 
 def main() -> None:
-    global MESHES
+    global MESHES, PLAIN_MALLOC
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3, help="samples per case (medians)")
     ap.add_argument("--cases", nargs="+", default=["naive_edges", "naive", "sphere_thesis", "sphere", "polycube"],
@@ -179,14 +182,18 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     ap.add_argument("--iterations", type=int, default=100, help="steps of the naive loop")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--plain-malloc", action="store_true",
+                    help="run the naive loops under glibc's default allocator settings, not the CLI's")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.mesh_dir:
         MESHES = Path(args.mesh_dir)
+    PLAIN_MALLOC = args.plain_malloc
     if args.one in ("naive", "naive_edges"):
-        from relupipe.allocator import keep_freed_memory
+        if not args.plain_malloc:
+            from relupipe.allocator import keep_freed_memory
 
-        keep_freed_memory()  # the allocator the CLI runs under: the ratios compare the loops, not malloc
+            keep_freed_memory()  # the allocator the CLI runs under: the ratios compare the loops, not malloc
         print(json.dumps(naive_loop(args.iterations, args.threads, triples=args.one == "naive")))
         return
     cases = []
@@ -242,7 +249,8 @@ def main() -> None:
             top = sorted(((statistics.median(s["timing_s"][k] for s in samples[c]), k) for k in keys if k != "total"),
                          reverse=True)[:5]
             print(f"  {c} stages: " + ", ".join(f"{k} {v:.1f} s" for v, k in top))
-    print(f"threads: {args.threads or 'torch default'}; 1-min load at the samples: "
+    print(f"threads: {args.threads or 'torch default'}; naive loops' allocator: "
+          f"{'glibc defaults' if args.plain_malloc else 'the CLI settings'}; 1-min load at the samples: "
           f"{min(s['load'] for c in cases for s in samples[c]):.1f}-{max(s['load'] for c in cases for s in samples[c]):.1f}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))

@@ -302,3 +302,29 @@ def test_repair_with_chart_graphs_gives_the_same_labels(sphere):
         plain, plain_report = repair_labels(sphere, labels, max_merge_area=0.02)
         shared, shared_report = repair_labels(sphere, labels, max_merge_area=0.02, graphs=graphs)
         assert np.array_equal(plain, shared) and plain_report == shared_report
+
+
+def test_chart_components_match_scipys_public_function_with_or_without_its_private_traversal(sphere, monkeypatch):
+    """Charts come from scipy's private undirected traversal when it is there; a scipy without
+    it (or with another signature) gets the public ``connected_components``: the same charts,
+    numbered by their lowest face, on random labelings."""
+    import sys
+
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    from relupipe.polycube.repair import same_label_components
+
+    fa = sphere.face_adjacency
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        labels = rng.integers(0, 3, sphere.n_faces)
+        same = labels[fa[:, 0]] == labels[fa[:, 1]]
+        g = sp.coo_matrix((np.ones(int(same.sum())), (fa[same, 0], fa[same, 1])), shape=(sphere.n_faces,) * 2)
+        n_ref, comp_ref = connected_components(g, directed=False)
+        n, comp = same_label_components(sphere, same)
+        assert n == n_ref and np.array_equal(comp, comp_ref)
+        monkeypatch.setitem(sys.modules, "scipy.sparse.csgraph._traversal", None)  # import fails
+        n2, comp2 = same_label_components(sphere, same)
+        monkeypatch.undo()
+        assert n2 == n_ref and np.array_equal(comp2, comp_ref)

@@ -71,14 +71,12 @@ def same_label_components(mesh, same: np.ndarray) -> tuple[int, np.ndarray]:
     keep = same[order_t]
     np.cumsum(keep, out=kept[1:])
     indices_t, indptr_t = cols_t[keep], kept[rows_t]
-    try:
+    try:  # scipy's private traversal; a scipy without it, or with another signature: the public function
         from scipy.sparse.csgraph._traversal import _connected_components_undirected
-    except ImportError:  # scipy without the private traversal: its public function, same labels
-        _connected_components_undirected = None
-    if _connected_components_undirected is not None:
+
         comp = np.empty(M, dtype=np.int32)
         n = _connected_components_undirected(indices, indptr, indices_t, indptr_t, comp)
-    else:
+    except (ImportError, TypeError, ValueError):
         import scipy.sparse as sp
         from scipy.sparse.csgraph import connected_components
 
