@@ -83,6 +83,17 @@ def test_tetrahedralize_keeps_the_surface():
     assert {tuple(f) for f in bnd} == {tuple(f) for f in np.sort(mesh.faces, axis=1)}
 
 
+def test_tetrahedralize_prints_nothing(capfd):
+    """TetGen's wrapper prints "parsing switches" and "success" from C on the process's stdout,
+    which a quiet run (-q) and a script reading the CLI's last line must not see."""
+    box = _box((1.0, 1.0, 1.0))
+    print("before", flush=True)
+    tetrahedralize(box.vertices, box.faces)
+    print("after", flush=True)
+    out, err = capfd.readouterr()
+    assert out.split() == ["before", "after"] and not err
+
+
 def _medit_hexahedra(path):
     """Independent parse of a Medit file's Vertices and Hexahedra (1-based, with a ref column)."""
     tokens = path.read_text().split()

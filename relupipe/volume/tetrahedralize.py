@@ -9,6 +9,8 @@ mesh, whose polycube position is known.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 
 from relupipe.errors import MeshError
@@ -29,6 +31,35 @@ def tet_boundary(T: np.ndarray) -> np.ndarray:
     key = np.sort(faces, axis=1)
     _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
     return faces[cnt[inv.reshape(-1)] == 1]
+
+
+@contextmanager
+def _quiet_stdout():
+    """The process's file descriptor 1 onto /dev/null for the block (C libraries' prints; C
+    stdio is flushed before it comes back, so nothing buffered leaks out later). Python's own
+    output is flushed first and is not affected otherwise."""
+    import ctypes
+    import os
+    import sys
+
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError, AttributeError):  # no descriptor 1: nothing to silence
+        yield
+        return
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        yield
+    finally:
+        try:
+            ctypes.CDLL(None).fflush(None)
+        except (OSError, AttributeError):
+            pass
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
 
 
 def tetrahedralize(V: np.ndarray, F: np.ndarray, *, quality: float = 1.5, max_volume: float | None = None,
@@ -55,7 +86,8 @@ def tetrahedralize(V: np.ndarray, F: np.ndarray, *, quality: float = 1.5, max_vo
     with tempfile.TemporaryDirectory(prefix="relupipe-tetgen-") as tmp:
         os.chdir(tmp)
         try:
-            nodes, elems, *_ = tg.tetrahedralize(switches=switches)
+            with _quiet_stdout():  # the wrapper prints "parsing switches", "success" whatever the Q switch says
+                nodes, elems, *_ = tg.tetrahedralize(switches=switches)
         except RuntimeError as exc:  # TetGen's self-intersection and other input errors
             raise MeshError(f"TetGen failed on the surface ({switches}): {' '.join(str(exc).split())}") from exc
         finally:
