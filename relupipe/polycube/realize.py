@@ -237,14 +237,33 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
                 for side, lab, k, new in collapse_candidates(mesh, g, cur, int(bd), widths):
                     yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
 
+    # The repair and the target are functions of the labels alone: candidates that coincide
+    # (before or after the repair, within a round or across rounds) are solved once.
+    repaired, solved = {}, {}  # labels' bytes: repaired labels; (graph, target, [non-disk charts, once needed])
     for r in range(1, rounds + 1):
         best = None
+        seen = set()  # repaired labelings of this round: one seen again has the same key, so cannot win
         for what, trial in candidates(current, cur_graph, cur_target):
             if report["evaluated"] >= max_evaluations:
                 break
-            trial, _ = repair_labels(mesh, trial, max_merge_area=merge_area)
+            raw = trial.tobytes()
+            if raw not in repaired:
+                repaired[raw] = repair_labels(mesh, trial, max_merge_area=merge_area)[0]
+            trial = repaired[raw]
             report["evaluated"] += 1
-            tg, tt = target_of(mesh, trial)
+            h = trial.tobytes()
+            if h in seen:
+                continue
+            seen.add(h)
+            fid = label_fidelity(mesh, trial)
+            # a realizable best keeping every chart a disk loses only to a realizable candidate
+            # with more fidelity: one with no more needs no target (the key's lower bound for
+            # it, (False, (0, 0, 0), 0, -fid), is not below the best's)
+            if best is not None and best[0][:3] == (False, (0, 0, 0), 0) and not -fid < best[0][3]:
+                continue
+            if h not in solved:
+                solved[h] = target_of(mesh, trial) + ([],)
+            tg, tt, nd = solved[h]
             if tt is None:
                 continue
             left = _defects(tt)
@@ -253,8 +272,10 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
             # a chart closed into an annulus (a band folded onto a chart that wraps around an
             # arm) ranks after one without: the map onto an annulus may fold (octopus: 14 flipped
             # faces, against none for the split that kept every chart a disk)
-            closed = max(non_disk_charts(mesh, tg) - holes, 0)
-            key = (not tt.feasible, left, closed, -label_fidelity(mesh, trial))
+            if not nd:
+                nd.append(non_disk_charts(mesh, tg))
+            closed = max(nd[0] - holes, 0)
+            key = (not tt.feasible, left, closed, -fid)
             if best is None or key < best[0]:
                 best = (key, trial, tg, tt, what)
         if best is None:
