@@ -240,6 +240,7 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
     # The repair and the target are functions of the labels alone: candidates that coincide
     # (before or after the repair, within a round or across rounds) are solved once.
     repaired, solved = {}, {}  # labels' bytes: repaired labels; (graph, target, [non-disk charts, once needed])
+    solved[labels.tobytes()] = (graph, target, [holes])  # a candidate the repair takes back: no progress
     for r in range(1, rounds + 1):
         best = None
         seen = set()  # repaired labelings of this round: one seen again has the same key, so cannot win
@@ -280,7 +281,7 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
                 best = (key, trial, tg, tt, what)
         if best is None:
             break
-        _, current, cur_graph, cur_target, what = best
+        _, current, cur_graph, cur_target, what = best  # (in ``solved`` already)
         bad = _defects(cur_target)
         report["rounds"] = r
         for k, v in what.items():
