@@ -238,21 +238,26 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
                     yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
 
     # The repair and the target are functions of the labels alone: candidates that coincide
-    # (before or after the repair, within a round or across rounds) are solved once.
-    repaired, solved = {}, {}  # labels' bytes: repaired labels; (graph, target, [non-disk charts, once needed])
-    solved[labels.tobytes()] = (graph, target, [holes])  # a candidate the repair takes back: no progress
+    # (before or after the repair, within a round or across rounds) are solved once. Labels are
+    # kept as int8 bytes (0..5), and of a target only what ranks it, so the caches stay small
+    # (a few MB at 20k faces and 300 evaluations).
+    def key_of(lab):
+        return lab.astype(np.int8).tobytes()
+
+    repaired = {}  # key: repaired labels (int8)
+    solved = {key_of(labels): (True, bad, False, holes)}  # key: (valid, defects, feasible, non-disk charts or None)
     for r in range(1, rounds + 1):
         best = None
         seen = set()  # repaired labelings of this round: one seen again has the same key, so cannot win
         for what, trial in candidates(current, cur_graph, cur_target):
             if report["evaluated"] >= max_evaluations:
                 break
-            raw = trial.tobytes()
+            raw = key_of(trial)
             if raw not in repaired:
-                repaired[raw] = repair_labels(mesh, trial, max_merge_area=merge_area)[0]
-            trial = repaired[raw]
+                repaired[raw] = repair_labels(mesh, trial, max_merge_area=merge_area)[0].astype(np.int8)
+            trial = repaired[raw].astype(np.int64)
             report["evaluated"] += 1
-            h = trial.tobytes()
+            h = key_of(trial)
             if h in seen:
                 continue
             seen.add(h)
@@ -262,22 +267,29 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
             # it, (False, (0, 0, 0), 0, -fid), is not below the best's)
             if best is not None and best[0][:3] == (False, (0, 0, 0), 0) and not -fid < best[0][3]:
                 continue
+            tg = tt = None
             if h not in solved:
-                solved[h] = target_of(mesh, trial) + ([],)
-            tg, tt, nd = solved[h]
-            if tt is None:
+                tg, tt = target_of(mesh, trial)
+                solved[h] = (tt is not None, None if tt is None else _defects(tt),
+                             tt is not None and tt.feasible, None)
+            valid, left, feasible, nd = solved[h]
+            if not valid:
                 continue
-            left = _defects(tt)
             if not left < bad:
                 continue  # no progress
             # a chart closed into an annulus (a band folded onto a chart that wraps around an
             # arm) ranks after one without: the map onto an annulus may fold (octopus: 14 flipped
             # faces, against none for the split that kept every chart a disk)
-            if not nd:
-                nd.append(non_disk_charts(mesh, tg))
-            closed = max(nd[0] - holes, 0)
-            key = (not tt.feasible, left, closed, -fid)
+            if nd is None:
+                if tg is None:  # solved in an earlier round: the graph again (the target is not needed yet)
+                    tg = chart_graph(mesh, trial)
+                nd = non_disk_charts(mesh, tg)
+                solved[h] = (valid, left, feasible, nd)
+            closed = max(nd - holes, 0)
+            key = (not feasible, left, closed, -fid)
             if best is None or key < best[0]:
+                if tt is None:  # solved in an earlier round: solve again (deterministic) for its graph and target
+                    tg, tt = target_of(mesh, trial)
                 best = (key, trial, tg, tt, what)
         if best is None:
             break
