@@ -201,8 +201,10 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
     inverted charts), the one whose target exists, then with the fewest defects, then with the
     fewest charts closed into an annulus (:func:`non_disk_charts`), then with the most fidelity
     wins. At most ``max_evaluations`` candidates are evaluated in all (a count, so the result
-    does not depend on the machine; the octopus needs 111, about 40 ms each at 7.5k faces). A labeling whose target is missing for
-    another reason (chart polygons that cross) is left as it is (``reason`` says so). Returns
+    does not depend on the machine; the octopus's 7.5k-face surface counts 111, of which 48
+    distinct labelings need a target: a labeling met again, before or after its repair, is
+    solved once). A labeling whose target is missing for another reason (chart polygons that
+    cross) is left as it is (``reason`` says so). Returns
     labels and a report (``realized``, ``rounds``, ``degenerate`` / ``cyclic`` /
     ``rigid_cyclic`` before, fidelity before / after, ``changed_faces``, ``folded`` and
     ``split``: what each round changed).
