@@ -48,7 +48,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "meshes"
 DEFAULT_MESHES = ["org_spot.obj", "cad_fandisk.obj", "org_bunny.off"]
-PLAIN_MALLOC = False  # --plain-malloc
 
 
 def naive_loop(iterations: int, threads: int | None, triples: bool = True) -> dict:
@@ -156,10 +155,10 @@ def case_args(case: str) -> list[str]:
     raise ValueError(case)
 
 
-def run_one(case: str, threads: int | None) -> dict:
+def run_one(case: str, threads: int | None, plain_malloc: bool = False) -> dict:
     if case in ("naive", "naive_edges"):
         cmd = [sys.executable, __file__, "--one", case] + (["--threads", str(threads)] if threads else [])
-        cmd += ["--plain-malloc"] if PLAIN_MALLOC else []
+        cmd += ["--plain-malloc"] if plain_malloc else []
         t0 = time.perf_counter()
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=_env(threads))
         if res.returncode != 0:
@@ -172,7 +171,7 @@ def run_one(case: str, threads: int | None) -> dict:
 
 
 def main() -> None:
-    global MESHES, PLAIN_MALLOC
+    global MESHES
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3, help="samples per case (medians)")
     ap.add_argument("--cases", nargs="+", default=["naive_edges", "naive", "sphere_thesis", "sphere", "polycube"],
@@ -188,7 +187,6 @@ def main() -> None:
     args = ap.parse_args()
     if args.mesh_dir:
         MESHES = Path(args.mesh_dir)
-    PLAIN_MALLOC = args.plain_malloc
     if args.one in ("naive", "naive_edges"):
         if not args.plain_malloc:
             from relupipe.allocator import keep_freed_memory
@@ -213,7 +211,7 @@ def main() -> None:
         for c in cases:
             load = os.getloadavg()[0]
             try:
-                r = run_one(c, args.threads)
+                r = run_one(c, args.threads, args.plain_malloc)
             except RuntimeError as exc:
                 print(f"  run {k + 1} {c}: failed: {exc}", file=sys.stderr)
                 continue

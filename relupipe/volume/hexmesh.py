@@ -1035,7 +1035,6 @@ def fit_to_surface(V, H, surface_V, proj, *, reference: np.ndarray | None = None
             best = (far, V, delta)
     # the rounds are not monotone (a bump halved, the largest distance is elsewhere): the best
     far, V, delta = best
-    best = (far, V, delta)
     if reference is None or not barrier_rounds:
         return V, info
     h = float(np.linalg.norm(V[H[:, 1]] - V[H[:, 0]], axis=1).mean()) or 1.0

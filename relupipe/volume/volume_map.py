@@ -71,7 +71,6 @@ def reference_gradients(V: np.ndarray, T: np.ndarray, scale: float = 1.0,
         Pf = P[flat]
         edges = Pf[:, [1, 2, 3, 2, 3, 3]] - Pf[:, [0, 0, 0, 1, 1, 2]]
         rms = np.sqrt((edges ** 2).sum(axis=2).mean(axis=1))
-        P = P.copy()
         P[flat] = Pf.mean(axis=1, keepdims=True) + rms[:, None, None] * (REGULAR_TET - REGULAR_TET.mean(0))
     E = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0], P[:, 3] - P[:, 0]], axis=2)  # columns
     vol = np.linalg.det(E) / 6.0
