@@ -155,10 +155,10 @@ def case_args(case: str) -> list[str]:
     raise ValueError(case)
 
 
-def run_one(case: str, threads: int | None, plain_malloc: bool = False) -> dict:
+def run_one(case: str, threads: int | None, plain_malloc: bool = False, iterations: int = 100) -> dict:
     if case in ("naive", "naive_edges"):
         cmd = [sys.executable, __file__, "--one", case] + (["--threads", str(threads)] if threads else [])
-        cmd += ["--plain-malloc"] if plain_malloc else []
+        cmd += ["--iterations", str(iterations)] + (["--plain-malloc"] if plain_malloc else [])
         t0 = time.perf_counter()
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=_env(threads))
         if res.returncode != 0:
@@ -211,7 +211,7 @@ def main() -> None:
         for c in cases:
             load = os.getloadavg()[0]
             try:
-                r = run_one(c, args.threads, args.plain_malloc)
+                r = run_one(c, args.threads, args.plain_malloc, args.iterations)
             except RuntimeError as exc:
                 print(f"  run {k + 1} {c}: failed: {exc}", file=sys.stderr)
                 continue
