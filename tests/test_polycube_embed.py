@@ -607,3 +607,55 @@ def test_phase_one_untangles_each_chart_with_its_own_eps():
     assert not flipped_collapsed(m.vertices, out, m.faces, labels)[0].any()
     others = ~on0
     np.testing.assert_array_equal(out[others], S[others])
+
+
+def helical_tube(turns=1.25, rings=160, around=24, radius=0.25, pitch=0.25):
+    """A closed tube along a helix of ``turns`` turns about Z (unit radius, rising ``pitch`` per
+    radian), its ends capped: its top and bottom charts are spirals over more than a turn."""
+    t = np.linspace(0, 2 * np.pi * turns, rings)
+    c = np.stack([np.cos(t), np.sin(t), pitch * t], 1)
+    T = np.gradient(c, axis=0)
+    T /= np.linalg.norm(T, axis=1)[:, None]
+    N = c * [1, 1, 0]
+    N = N - T * np.sum(N * T, 1)[:, None]
+    N /= np.linalg.norm(N, axis=1)[:, None]
+    B = np.cross(T, N)
+    th = np.linspace(0, 2 * np.pi, around, endpoint=False)
+    V = (c[:, None] + radius * (np.cos(th)[None, :, None] * N[:, None] + np.sin(th)[None, :, None] * B[:, None]))
+    V = np.vstack([V.reshape(-1, 3), c[0], c[-1]])
+    k, j = np.meshgrid(np.arange(rings - 1), np.arange(around), indexing="ij")
+    a0, a1 = k * around + j, k * around + (j + 1) % around
+    F = [np.stack([a0, a1, a1 + around], -1).reshape(-1, 3), np.stack([a0, a1 + around, a0 + around], -1).reshape(-1, 3)]
+    j = np.arange(around)
+    n = len(V)
+    F += [np.stack([np.full(around, n - 2), (j + 1) % around, j], 1),
+          np.stack([np.full(around, n - 1), (rings - 1) * around + j, (rings - 1) * around + (j + 1) % around], 1)]
+    tm = trimesh.Trimesh(V, np.concatenate(F), process=True)
+    tm.fix_normals()
+    return Mesh(tm.vertices, tm.faces)
+
+
+def test_realize_cuts_a_spiral_chart_into_treads():
+    """A helical tube's top and bottom charts overlap themselves in their planes (their polygon
+    edges cross, whatever the heights): no target. realize cuts each into treads at their own
+    heights (a split between the chart's highest and lowest corners, crossing_sites), the second
+    where the first split moves the crossing; without those sites nothing realizes it."""
+    from relupipe.polycube import realize as R
+    from relupipe.polycube.graphcut import graphcut_labels
+    from relupipe.polycube.repair import repair_with_schedule
+
+    m = helical_tube()
+    labels, _ = repair_with_schedule(m, graphcut_labels(m))
+    g, t = R.target_of(m, labels)
+    assert g.valid and not t.feasible and t.info.get("crossing")
+    assert R.crossing_sites(m, g, t)
+    new, report = R.realize_labels(m, labels)
+    g2, t2 = R.target_of(m, new)
+    assert report["realized"] and report.get("split") and g2.valid and t2.feasible
+    orig = R.crossing_sites
+    try:
+        R.crossing_sites = lambda mesh, graph, target: []
+        _, without = R.realize_labels(m, labels)
+    finally:
+        R.crossing_sites = orig
+    assert not without["realized"]

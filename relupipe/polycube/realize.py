@@ -20,7 +20,9 @@ two charts at their own heights. The split also breaks the LP's other way to be 
 cycle of plane orders that the input fixes (``info['rigid_cyclic']``: no boundary on it has a
 turning point, so no free direction helps): the octopus's +Y chart runs over the top of one arm
 and under the curl of another. A chart the free directions would turn inside out (a twisted arm
-tip, ``info['inverted']``) is folded into a neighbour. Every candidate is made valid by the
+tip, ``info['inverted']``) is folded into a neighbour. A chart that climbs far enough along its
+own axis to overlap itself in its plane (``info['crossing']``: the top of a helical tube) is
+split between its highest and its lowest corners, into treads. Every candidate is made valid by the
 repair's operators (``relupipe.polycube.repair.repair_labels``) and kept only when it is valid
 and leaves fewer defects (zero-length boundaries, then rigid cycles, then inverted charts); of
 those, a realizable one, then the fewest defects, then the fewest charts closed into an annulus,
@@ -110,6 +112,34 @@ def split_sites(graph, target):
             below = R[(R[:, 0] == d) & (R[:, 1] == grp), 4]
             if len(above) and len(below):
                 sites.append((int(d), int(grp), above, below))
+    return sites
+
+
+def crossing_sites(mesh, graph, target, fraction: float = 0.25):
+    """Split sites (as :func:`split_sites`) of the charts whose polygon edges cross
+    (``target.info['crossing']``): a chart that climbs along its own axis on the input far enough
+    to overlap itself in its plane (the top of a helical tube, a spiral over more than one turn)
+    must be cut into treads at different heights. Per chart: the corners on it in the top and
+    the bottom ``fraction`` of its input height range along its axis (all its vertices there
+    when it has fewer than two corners), the chart's group along that axis."""
+    F = np.asarray(mesh.faces, np.int64)
+    V = np.asarray(mesh.vertices, float)
+    corner = np.zeros(len(V), bool)
+    corner[graph.boundaries.corners] = True
+    sites = []
+    for c in target.info.get("crossing", []):
+        faces = graph.face_chart == c
+        if not faces.any():
+            continue
+        d = int(graph.chart_label[c]) // 2
+        vs = np.unique(F[faces])
+        grp = int(target.var[d][vs[0]])
+        pick = vs[corner[vs]] if np.count_nonzero(corner[vs]) >= 2 else vs
+        x = V[pick, d]
+        lo, hi = float(x.min()), float(x.max())
+        if hi <= lo:
+            continue
+        sites.append((d, grp, pick[x >= hi - fraction * (hi - lo)], pick[x <= lo + fraction * (hi - lo)]))
     return sites
 
 
@@ -203,8 +233,12 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
     wins. At most ``max_evaluations`` candidates are evaluated in all (a count, so the result
     does not depend on the machine; the octopus's 7.5k-face surface counts 111, of which 48
     distinct labelings need a target: a labeling met again, before or after its repair, is
-    solved once). A labeling whose target is missing for another reason (chart polygons that
-    cross) is left as it is (``reason`` says so). Returns
+    solved once). A labeling whose chart polygons cross (``target.info['crossing']``: a chart
+    overlapping itself in its plane, the top of a helical tube) gets the split candidates of
+    those charts between their highest and lowest corners (:func:`crossing_sites`), a split
+    that moves the crossing onto other charts split again there (up to three splits in one
+    candidate: the tube's bottom spiral crosses once its top is cut). A labeling whose target is
+    missing for another reason is left as it is (``reason`` says so). Returns
     labels and a report (``realized``, ``rounds``, ``degenerate`` / ``cyclic`` /
     ``rigid_cyclic`` before, fidelity before / after, ``changed_faces``, ``folded`` and
     ``split``: what each round changed).
@@ -233,11 +267,31 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
             for bd in (info.get("degenerate") or info["rigid_cyclic"])[:4]:
                 for side, lab, k, new in collapse_candidates(mesh, g, cur, bd, widths):
                     yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
+        elif info.get("crossing"):  # a chart overlapping itself in its plane: cut it into treads
+            yield from crossing_splits(cur, t, [], 3)
         elif info.get("inverted"):  # fold the inside-out chart, or a neighbour, at (four of) its boundaries
             chart = info["inverted"][0]
             for bd in np.flatnonzero((g.boundaries.charts == chart).any(1))[:4]:
                 for side, lab, k, new in collapse_candidates(mesh, g, cur, int(bd), widths):
                     yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
+
+    def crossing_splits(cur, t, done, depth):
+        # a split that moves the crossing onto other charts (the helix's top spiral cut into
+        # treads: its bottom spiral crosses next) is split again there, ``depth`` splits in all
+        for site in crossing_sites(mesh, chart_graph(mesh, cur), t)[:4]:
+            for k, lab, new in split_candidates(mesh, cur, t, site, split_widths):
+                what = done + [{"axis": site[0], "group": site[1], "label": lab, "rings": k}]
+                yield {"split": what if len(what) > 1 else what[0]}, new
+                if depth <= 1 or report["evaluated"] >= max_evaluations:
+                    continue
+                raw = key_of(new)
+                if raw not in repaired:
+                    repaired[raw] = repair_labels(mesh, new, max_merge_area=merge_area)[0].astype(np.int8)
+                rep = repaired[raw].astype(np.int64)
+                g2, t2 = target_of(mesh, rep)
+                if (t2 is not None and not t2.feasible and t2.info.get("crossing")
+                        and not set(t2.info["crossing"]) & set(t.info["crossing"])):
+                    yield from crossing_splits(rep, t2, what, depth - 1)
 
     # The repair and the target are functions of the labels alone: candidates that coincide
     # (before or after the repair, within a round or across rounds) are solved once. Labels are
