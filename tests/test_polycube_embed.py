@@ -659,3 +659,39 @@ def test_realize_cuts_a_spiral_chart_into_treads():
     finally:
         R.crossing_sites = orig
     assert not without["realized"]
+
+
+def test_faces_of_charts_that_cross_on_the_map_are_kept_apart():
+    """Two boxes one above the other, mapped from targets that press the upper one down into
+    the lower: every chart polygon is simple, so the LP alone gives a target whose boxes pass
+    through each other. The crossing face pairs give orders (the lower box's top below the upper
+    box's bottom, as on the input) and the map onto the target with them is an embedding."""
+    from relupipe.polycube.embed import separating_crossing_orders
+
+    a, b = subdivided_box(2), subdivided_box(2)
+    V = np.r_[a.vertices, b.vertices + [0.0, 0.0, 1.5]]
+    m = Mesh(V, np.r_[a.faces, b.faces + len(a.vertices)])
+    labels = argmax_labels(m)
+    charts = face_charts(m, labels)[0]
+    pressed = V.copy()
+    pressed[len(a.vertices):, 2] -= 1.0  # the upper box's bottom at z = 0.5, inside the lower one
+    results = {}
+    for rounds in (0, 3):
+        mesh, lab, ch, P, info = build_polycube(m, labels, charts, start=pressed, separate_rounds=rounds)
+        results[rounds] = (polycube_quality(mesh.vertices, P, mesh.faces, lab), info)
+    q0, _ = results[0]
+    assert q0["flipped"] == 0 and q0["collapsed"] == 0 and q0["self_intersections"] > 0
+    q, info = results[3]
+    assert_embedding(q)
+    assert info["separation_rounds"] >= 1 and len(info["intersecting_pairs"]) == 0
+    # the orders: planes along Z, the upper box's bottom group above the lower box's top group
+    g = chart_graph(m, labels)
+    t = solve_target(m, labels, g.face_chart, g, targets=pressed)
+    P0 = build_polycube(m, labels, charts, start=pressed, separate_rounds=0)[3]
+    from relupipe.polycube.quality import self_intersecting_pairs as sip
+
+    orders = separating_crossing_orders(m, g, t, sip(P0, m.faces), margin=1e-3)
+    top = t.var[2][np.flatnonzero(np.isclose(V[:, 2], 0.5))[0]]
+    bottom = t.var[2][np.flatnonzero(np.isclose(V[:, 2], 1.0))[0]]
+    off = len(t.heights[0]) + len(t.heights[1])
+    assert (off + bottom, off + top) in {o[:2] for o in orders}

@@ -54,6 +54,7 @@ class Polycube(Stage):
         method: Literal["embed", "deform"] = Field("embed", description="'embed': a deformation that is not an embedding is the start of a foldover-free map onto a target polycube solved by LP (relupipe.polycube), kept when it measures better; 'deform': the deformation alone.")
         time_limit: float = Field(600.0, gt=0, description="Seconds after which the foldover-free optimization stops early (a safety against a runaway: its budget is counted in iterations, so results do not depend on the machine's load; metrics time_limit_reached says when it stopped a run).")
         theta: float = Field(0.5, ge=0, le=1, description="Weight of the area term against the angle term of the untangling energy.")
+        separate_rounds: int = Field(3, ge=0, le=20, description="Rounds of keeping apart faces of different charts that cross on the map (orders between the planes bounding them added to the target LP, then mapped again; relupipe.polycube.embed.separating_crossing_orders); 0: none.")
         self_intersections: bool = Field(True, description="Count self-intersecting face pairs (an exact test; part of 'embedding').")
         filename: OutputName(*MESH_SUFFIXES) = Field("polycube.obj", description="Output file in the run folder, in the format its extension names (.obj: exact doubles, geometry only; .ply / .vtu / .vtk: with the 'label' and 'chart' face properties and label colours; '' to skip the export).")
         labelled_filename: OutputName(".ply", ".vtu", ".vtk") = Field("polycube.ply", description="Also the polycube with its 'label' and 'chart' face properties and label colours on faces and vertices ('' to skip).")
@@ -83,7 +84,7 @@ class Polycube(Stage):
             from relupipe.polycube.embed import build_polycube
 
             m2, l2, c2, V2, binfo = build_polycube(mesh, labels, charts, start=V, theta=cfg.theta,
-                                                   time_limit=cfg.time_limit)
+                                                   time_limit=cfg.time_limit, separate_rounds=cfg.separate_rounds)
             extra = {"method": "deform", "feasible": binfo["feasible"], "splits": binfo["splits"],
                      "deform": {k: quality[k] for k in ("flipped", "collapsed", "self_intersections",
                                                        "area_distortion", "angle_distortion",
@@ -93,7 +94,10 @@ class Polycube(Stage):
             if V2 is not None:  # (a target whose polygons overlap is mapped onto too: it may fold less)
                 extra.update(edge_length_min=binfo["edge_length_min"], outer=binfo["outer"],
                              start=binfo["start"], time_limit_reached=binfo["time_limit_reached"])
-                q2 = polycube_quality(m2.vertices, V2, m2.faces, l2, intersections=cfg.self_intersections)
+                if "separation_rounds" in binfo:
+                    extra["separation_rounds"] = binfo["separation_rounds"]
+                q2 = polycube_quality(m2.vertices, V2, m2.faces, l2, intersections=cfg.self_intersections,
+                                      pairs=binfo.get("intersecting_pairs"))
 
                 def rank(q):
                     bad = q["flipped"] + q["collapsed"] + q.get("self_intersections", 0)

@@ -25,7 +25,13 @@ that a correctly oriented face (normal along its label's axis) has a positive de
    collapsed faces), so every segment ``a -> b`` of a polycube edge is an element too, of
    ``J = sign (x_b - x_a) / length`` (``length``: its arc-length start's) with the 1D energy
    ``(J^2 + 1) / chi(J, eps)`` under the same ``eps``, weighted 5% in all;
-3. the result is checked by :mod:`relupipe.polycube.quality` (flips, collapsed faces,
+3. **apart**: the LP keeps every chart polygon simple, not the charts apart: parts far apart
+   on the surface may be pressed through each other (a helical tube's turns onto one height).
+   Faces of different charts that cross on the map give orders between the planes that bound
+   them (:func:`separating_crossing_orders`: along the axis that separates them most on the
+   input, the nearest plane above the lower face below the nearest one under the upper face);
+   the target is solved with them and mapped again, a few rounds (``separate_rounds``);
+4. the result is checked by :mod:`relupipe.polycube.quality` (flips, collapsed faces,
    self-intersections), never assumed.
 """
 
@@ -597,7 +603,7 @@ def split_boundary_chords(mesh, face_chart, extra=None):
 
 
 def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
-                   time_limit: float = 600.0, refine: bool = True):
+                   time_limit: float = 600.0, refine: bool = True, separate_rounds: int = 3):
     """The whole construction: refine chords, solve the target LP, map foldover-free.
 
     Returns ``(mesh, labels, charts, V, info)``: the (possibly refined) source mesh with its
@@ -629,4 +635,117 @@ def build_polycube(mesh, labels, face_chart, *, start=None, theta: float = 0.5,
     # the deformation; ``feasible`` stays False)
     V, oinfo = embed(mesh, labels, target, graph, theta=theta, start=start, time_limit=time_limit)
     info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min", "time_limit_reached", "start")})
+    if separate_rounds > 0 and target.feasible:
+        V, info = _separate_crossings(mesh, labels, graph, target, start, V, info, theta, time_limit,
+                                      separate_rounds)
     return mesh, labels, graph.face_chart, V, info
+
+
+def local_bounds(mesh, graph, target: Target, faces, d: int, below: bool):
+    """For each face of ``faces``, the group of axis ``d`` that bounds its chart nearest to it on
+    the side ``below`` (lower coordinates along ``d``) or above, on the polycube: its own plane's
+    group for a chart of axis ``d``; else the group of the nearest vertex of the chart (on the
+    input) that lies on a plane of axis ``d`` (a boundary or corner) on that side of the face.
+    -1 where the chart has no such vertex."""
+    from scipy.spatial import cKDTree
+
+    V0 = np.asarray(mesh.vertices, float)
+    F = np.asarray(mesh.faces, np.int64)
+    fc = graph.face_chart
+    var = target.var[d]
+    out = np.full(len(faces), -1, np.int64)
+    own = graph.chart_label[fc[faces]] // 2 == d
+    out[own] = var[F[faces[own], 0]]
+    cen = V0[F[faces]].mean(1)
+    for c in np.unique(fc[faces[~own]]):
+        sel = np.flatnonzero(~own & (fc[faces] == c))
+        vs = np.unique(F[fc == c])
+        vs = vs[var[vs] >= 0]
+        for i in sel:
+            side = V0[vs, d] < cen[i, d] if below else V0[vs, d] > cen[i, d]
+            if not side.any():
+                continue
+            cand = vs[side]
+            out[i] = var[cand[int(np.argmin(np.linalg.norm(V0[cand] - cen[i], axis=1)))]]
+    return out
+
+
+def separating_crossing_orders(mesh, graph, target: Target, pairs, *, margin: float) -> list[tuple]:
+    """Orders that keep apart two faces of different charts that cross on the polycube
+    (``pairs``): along the axis ``d`` that separates their centroids most on the input, the face
+    below must stay below: the nearest plane of axis ``d`` bounding its chart above it
+    (:func:`local_bounds`) lies below the nearest one bounding the other face's chart below it,
+    by ``margin``. (The target LP keeps each chart polygon simple, not the charts apart: a
+    helical tube's turns pressed onto one height pass through each other.) Returns (higher group,
+    lower group, margin, chart) tuples, groups numbered over all axes as ``solve_target``'s."""
+    V0 = np.asarray(mesh.vertices, float)
+    F = np.asarray(mesh.faces, np.int64)
+    pairs = np.asarray(pairs, np.int64)
+    fc = graph.face_chart
+    pairs = pairs[fc[pairs[:, 0]] != fc[pairs[:, 1]]]
+    if not len(pairs):
+        return []
+    off = np.concatenate([[0], np.cumsum([len(h) for h in target.heights])])
+    diff = V0[F[pairs[:, 1]]].mean(1) - V0[F[pairs[:, 0]]].mean(1)
+    d = np.argmax(np.abs(diff), axis=1)
+    up = diff[np.arange(len(pairs)), d] > 0  # face 1 above face 0 along d
+    lo_f = np.where(up, pairs[:, 0], pairs[:, 1])
+    hi_f = np.where(up, pairs[:, 1], pairs[:, 0])
+    out = {}
+    for ax in range(3):
+        m = d == ax
+        if not m.any():
+            continue
+        a = local_bounds(mesh, graph, target, lo_f[m], ax, below=False)  # the lower face's upper bound
+        b = local_bounds(mesh, graph, target, hi_f[m], ax, below=True)  # the upper face's lower bound
+        ok = (a >= 0) & (b >= 0) & (a != b)
+        for ga, gb, f in zip(a[ok], b[ok], lo_f[m][ok]):
+            key = (int(off[ax] + gb), int(off[ax] + ga))
+            n, _ = out.get(key, (0, None))
+            out[key] = (n + 1, key + (margin, int(fc[f])))
+    # the orders of the most crossing pairs first
+    return [o for _, o in sorted(out.values(), key=lambda x: (-x[0], x[1][:2]))]
+
+
+def _separate_crossings(mesh, labels, graph, target, start, V, info, theta, time_limit, rounds):
+    """Rounds of: the face pairs of the map that cross, orders that keep them apart
+    (:func:`separating_crossing_orders`) added to the target LP, the map again; it stops at a map without
+    any, when the orders admit no target, or when they bring nothing new (a map with fewer
+    inverted faces, then fewer crossing pairs, replaces the one before).
+    ``info['intersecting_pairs']``: the kept map's crossing pairs (the polycube stage counts
+    them from there)."""
+    from .quality import flipped_collapsed, self_intersecting_pairs
+    from .target import solve_target
+
+    V0 = np.asarray(mesh.vertices, float)
+    F = np.asarray(mesh.faces, np.int64)
+    diag = float(np.linalg.norm(V0.max(0) - V0.min(0))) or 1.0
+
+    def crossing(P):
+        _, collapsed = flipped_collapsed(V0, P, F, labels)
+        return self_intersecting_pairs(P, F, skip=collapsed)
+
+    pairs = crossing(V)
+    info = dict(info, intersecting_pairs=pairs, separation_rounds=0)
+    extra, seen = [], set()
+    for r in range(rounds):
+        if not len(pairs):
+            break
+        new = [o for o in separating_crossing_orders(mesh, graph, target, pairs, margin=1e-3 * diag)
+               if o[:2] not in seen]
+        if not new:
+            break
+        extra += new
+        seen |= {o[:2] for o in new}
+        t2 = solve_target(mesh, labels, graph.face_chart, graph, targets=start, _extra=tuple(extra))
+        if not t2.feasible:
+            break
+        V2, oinfo = embed(mesh, labels, t2, graph, theta=theta, start=start, time_limit=time_limit)
+        pairs = crossing(V2)
+        if (oinfo["inverted"], len(pairs)) < (info["inverted"], len(info["intersecting_pairs"])):
+            V = V2
+            info.update({k: oinfo[k] for k in ("outer", "evaluations", "inverted", "det_min",
+                                               "time_limit_reached", "start")})
+            info.update(intersecting_pairs=pairs, separation_rounds=r + 1, lp_constraints=t2.n_constraints,
+                        edge_length_min=t2.edge_length_min)
+    return V, info

@@ -244,8 +244,10 @@ def self_intersecting_pairs(V, F, skip=None, *, tol: float | None = None) -> np.
     return pairs[hits]
 
 
-def polycube_quality(V0, V, F, labels, *, intersections: bool = True) -> dict:
-    """Embedding checks and distortion of the polycube ``V`` of ``V0`` over all faces."""
+def polycube_quality(V0, V, F, labels, *, intersections: bool = True, pairs=None) -> dict:
+    """Embedding checks and distortion of the polycube ``V`` of ``V0`` over all faces
+    (``pairs``: the crossing face pairs of this ``V`` when already found, as
+    ``self_intersecting_pairs(V, F, skip=collapsed)`` finds them)."""
     F = np.asarray(F, np.int64)
     flipped, collapsed = flipped_collapsed(V0, V, F, labels)
     d = face_distortion(V0, V, F, bad=flipped | collapsed)
@@ -255,7 +257,7 @@ def polycube_quality(V0, V, F, labels, *, intersections: bool = True) -> dict:
         "collapsed": int(collapsed.sum()),
     }
     if intersections:
-        out["self_intersections"] = int(len(self_intersecting_pairs(V, F, skip=collapsed)))
+        out["self_intersections"] = int(len(self_intersecting_pairs(V, F, skip=collapsed) if pairs is None else pairs))
     for k in ("area", "angle", "isometric"):
         out[f"{k}_distortion"] = float(np.sum(w * d[k]))
         out[f"{k}_distortion_max"] = float(d[k].max()) if len(F) else 0.0
