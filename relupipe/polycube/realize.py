@@ -268,17 +268,17 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
                 for side, lab, k, new in collapse_candidates(mesh, g, cur, bd, widths):
                     yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
         elif info.get("crossing"):  # a chart overlapping itself in its plane: cut it into treads
-            yield from crossing_splits(cur, t, [], 3)
+            yield from crossing_splits(cur, g, t, [], 3)
         elif info.get("inverted"):  # fold the inside-out chart, or a neighbour, at (four of) its boundaries
             chart = info["inverted"][0]
             for bd in np.flatnonzero((g.boundaries.charts == chart).any(1))[:4]:
                 for side, lab, k, new in collapse_candidates(mesh, g, cur, int(bd), widths):
                     yield {"folded": {"chart": side, "label": lab, "rings": k}}, new
 
-    def crossing_splits(cur, t, done, depth):
+    def crossing_splits(cur, g, t, done, depth):
         # a split that moves the crossing onto other charts (the helix's top spiral cut into
         # treads: its bottom spiral crosses next) is split again there, ``depth`` splits in all
-        for site in crossing_sites(mesh, chart_graph(mesh, cur), t)[:4]:
+        for site in crossing_sites(mesh, g, t)[:4]:
             for k, lab, new in split_candidates(mesh, cur, t, site, split_widths):
                 what = done + [{"axis": site[0], "group": site[1], "label": lab, "rings": k}]
                 yield {"split": what if len(what) > 1 else what[0]}, new
@@ -291,7 +291,7 @@ def realize_labels(mesh, labels, *, widths=(1, 2, 4, 8, 16, None), merge_area: f
                 g2, t2 = target_of(mesh, rep)
                 if (t2 is not None and not t2.feasible and t2.info.get("crossing")
                         and not set(t2.info["crossing"]) & set(t.info["crossing"])):
-                    yield from crossing_splits(rep, t2, what, depth - 1)
+                    yield from crossing_splits(rep, g2, t2, what, depth - 1)
 
     # The repair and the target are functions of the labels alone: candidates that coincide
     # (before or after the repair, within a round or across rounds) are solved once. Labels are
