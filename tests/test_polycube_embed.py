@@ -607,3 +607,91 @@ def test_phase_one_untangles_each_chart_with_its_own_eps():
     assert not flipped_collapsed(m.vertices, out, m.faces, labels)[0].any()
     others = ~on0
     np.testing.assert_array_equal(out[others], S[others])
+
+
+def helical_tube(turns=1.25, rings=160, around=24, radius=0.25, pitch=0.25):
+    """A closed tube along a helix of ``turns`` turns about Z (unit radius, rising ``pitch`` per
+    radian), its ends capped: its top and bottom charts are spirals over more than a turn."""
+    t = np.linspace(0, 2 * np.pi * turns, rings)
+    c = np.stack([np.cos(t), np.sin(t), pitch * t], 1)
+    T = np.gradient(c, axis=0)
+    T /= np.linalg.norm(T, axis=1)[:, None]
+    N = c * [1, 1, 0]
+    N = N - T * np.sum(N * T, 1)[:, None]
+    N /= np.linalg.norm(N, axis=1)[:, None]
+    B = np.cross(T, N)
+    th = np.linspace(0, 2 * np.pi, around, endpoint=False)
+    V = (c[:, None] + radius * (np.cos(th)[None, :, None] * N[:, None] + np.sin(th)[None, :, None] * B[:, None]))
+    V = np.vstack([V.reshape(-1, 3), c[0], c[-1]])
+    k, j = np.meshgrid(np.arange(rings - 1), np.arange(around), indexing="ij")
+    a0, a1 = k * around + j, k * around + (j + 1) % around
+    F = [np.stack([a0, a1, a1 + around], -1).reshape(-1, 3), np.stack([a0, a1 + around, a0 + around], -1).reshape(-1, 3)]
+    j = np.arange(around)
+    n = len(V)
+    F += [np.stack([np.full(around, n - 2), (j + 1) % around, j], 1),
+          np.stack([np.full(around, n - 1), (rings - 1) * around + j, (rings - 1) * around + (j + 1) % around], 1)]
+    tm = trimesh.Trimesh(V, np.concatenate(F), process=True)
+    tm.fix_normals()
+    return Mesh(tm.vertices, tm.faces)
+
+
+def test_realize_cuts_a_spiral_chart_into_treads():
+    """A helical tube's top and bottom charts overlap themselves in their planes (their polygon
+    edges cross, whatever the heights): no target. realize cuts each into treads at their own
+    heights (a split between the chart's highest and lowest corners, crossing_sites), the second
+    where the first split moves the crossing; without those sites nothing realizes it."""
+    from relupipe.polycube import realize as R
+    from relupipe.polycube.graphcut import graphcut_labels
+    from relupipe.polycube.repair import repair_with_schedule
+
+    m = helical_tube()
+    labels, _ = repair_with_schedule(m, graphcut_labels(m))
+    g, t = R.target_of(m, labels)
+    assert g.valid and not t.feasible and t.info.get("crossing")
+    assert R.crossing_sites(m, g, t)
+    new, report = R.realize_labels(m, labels)
+    g2, t2 = R.target_of(m, new)
+    assert report["realized"] and report.get("split") and g2.valid and t2.feasible
+    orig = R.crossing_sites
+    try:
+        R.crossing_sites = lambda mesh, graph, target: []
+        _, without = R.realize_labels(m, labels)
+    finally:
+        R.crossing_sites = orig
+    assert not without["realized"]
+
+
+def test_faces_of_charts_that_cross_on_the_map_are_kept_apart():
+    """Two boxes one above the other, mapped from targets that press the upper one down into
+    the lower: every chart polygon is simple, so the LP alone gives a target whose boxes pass
+    through each other. The crossing face pairs give orders (the lower box's top below the upper
+    box's bottom, as on the input) and the map onto the target with them is an embedding."""
+    from relupipe.polycube.embed import separating_crossing_orders
+
+    a, b = subdivided_box(2), subdivided_box(2)
+    V = np.r_[a.vertices, b.vertices + [0.0, 0.0, 1.5]]
+    m = Mesh(V, np.r_[a.faces, b.faces + len(a.vertices)])
+    labels = argmax_labels(m)
+    charts = face_charts(m, labels)[0]
+    pressed = V.copy()
+    pressed[len(a.vertices):, 2] -= 1.0  # the upper box's bottom at z = 0.5, inside the lower one
+    results = {}
+    for rounds in (0, 3):
+        mesh, lab, ch, P, info = build_polycube(m, labels, charts, start=pressed, separate_rounds=rounds)
+        results[rounds] = (polycube_quality(mesh.vertices, P, mesh.faces, lab), info)
+    q0, _ = results[0]
+    assert q0["flipped"] == 0 and q0["collapsed"] == 0 and q0["self_intersections"] > 0
+    q, info = results[3]
+    assert_embedding(q)
+    assert info["separation_rounds"] >= 1 and len(info["intersecting_pairs"]) == 0
+    # the orders: planes along Z, the upper box's bottom group above the lower box's top group
+    g = chart_graph(m, labels)
+    t = solve_target(m, labels, g.face_chart, g, targets=pressed)
+    P0 = build_polycube(m, labels, charts, start=pressed, separate_rounds=0)[3]
+    from relupipe.polycube.quality import self_intersecting_pairs as sip
+
+    orders = separating_crossing_orders(m, g, t, sip(P0, m.faces), margin=1e-3)
+    top = t.var[2][np.flatnonzero(np.isclose(V[:, 2], 0.5))[0]]
+    bottom = t.var[2][np.flatnonzero(np.isclose(V[:, 2], 1.0))[0]]
+    off = len(t.heights[0]) + len(t.heights[1])
+    assert (off + bottom, off + top) in {o[:2] for o in orders}
