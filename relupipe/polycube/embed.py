@@ -647,8 +647,6 @@ def local_bounds(mesh, graph, target: Target, faces, d: int, below: bool):
     group for a chart of axis ``d``; else the group of the nearest vertex of the chart (on the
     input) that lies on a plane of axis ``d`` (a boundary or corner) on that side of the face.
     -1 where the chart has no such vertex."""
-    from scipy.spatial import cKDTree
-
     V0 = np.asarray(mesh.vertices, float)
     F = np.asarray(mesh.faces, np.int64)
     fc = graph.face_chart
@@ -657,16 +655,22 @@ def local_bounds(mesh, graph, target: Target, faces, d: int, below: bool):
     own = graph.chart_label[fc[faces]] // 2 == d
     out[own] = var[F[faces[own], 0]]
     cen = V0[F[faces]].mean(1)
-    for c in np.unique(fc[faces[~own]]):
-        sel = np.flatnonzero(~own & (fc[faces] == c))
+    rest = np.flatnonzero(~own)
+    charts = fc[faces[rest]]
+    for c in np.unique(charts):
         vs = np.unique(F[fc == c])
         vs = vs[var[vs] >= 0]
-        for i in sel:
-            side = V0[vs, d] < cen[i, d] if below else V0[vs, d] > cen[i, d]
-            if not side.any():
-                continue
-            cand = vs[side]
-            out[i] = var[cand[int(np.argmin(np.linalg.norm(V0[cand] - cen[i], axis=1)))]]
+        if not len(vs):
+            continue
+        sel = rest[charts == c]
+        # (faces, vertices) distances by chunks of about a million pairs; off the side: inf
+        for part in np.array_split(sel, -(-len(sel) * len(vs) // 1_000_000)):
+            x, cx = V0[vs, d][None, :], cen[part, d][:, None]
+            dist = np.linalg.norm(V0[vs][None, :, :] - cen[part][:, None, :], axis=2)
+            dist[~(x < cx if below else x > cx)] = np.inf
+            j = np.argmin(dist, axis=1)
+            ok = np.isfinite(dist[np.arange(len(part)), j])
+            out[part[ok]] = var[vs[j[ok]]]
     return out
 
 
