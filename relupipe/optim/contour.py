@@ -233,7 +233,7 @@ class ActiveSet:
                 # Both tests as float signs (x <= c as x - c <= 0: the same decisions; bool tensors
                 # are 5-10x slower on CPU): the gate's margin per vertex, >= 0 where it passes
                 gv = (f @ Sm - f.gather(1, om)).add_(lim + 2 * slack)
-                a, b = e[:, 0], e[:, 1]
+                a, b = mt.edge_ends
                 shape = (len(e), len(pairs))  # the (E, P) tables: in the scratch buffers when free
                 buf = ((lambda name: self.scratch.get(name, shape, f)) if self.scratch.claim(self)
                        else (lambda name: f.new_empty(shape)))
@@ -449,7 +449,7 @@ class DenseResiduals(torch.autograd.Function):
     @staticmethod
     def forward(ctx, cr, z, *inputs):
         _, _, (_, _, alpha, _, w) = cr._vals
-        a, b = cr.edges[:, 0], cr.edges[:, 1]
+        a, b = cr.ends()
         buf = cr.buffer
         r = torch.index_select(z, 0, a, out=buf("r"))
         t = torch.index_select(z, 0, b, out=buf("t")).sub_(r)  # n . (v_b - v_a)
@@ -837,7 +837,7 @@ class Crossings:
                 with torch.no_grad():
                     terms = entry_terms(self.flat, self.entries.pair_ids, self.oidx)
             else:
-                a, b = self.edges[:, 0], self.edges[:, 1]
+                a, b = self.ends()
                 beta = float(self.beta)
                 if self.active is not None and self.active.scratch.claim(self):
                     self.scratch = self.active.scratch
@@ -857,6 +857,16 @@ class Crossings:
             with torch.no_grad():
                 self._vals = (inputs, terms, crossing_values(*terms, float(self.beta)))
         return self._vals
+
+    def ends(self):
+        """The dense grid's edges' end vertices as contiguous columns (all edges: the mesh's; else
+        kept until the active set's next refresh)."""
+        if self.eidx is None:
+            return self.mt.edge_ends
+        cache = self.active.edge_cache
+        if "ends" not in cache:
+            cache["ends"] = (self.edges[:, 0].contiguous(), self.edges[:, 1].contiguous())
+        return cache["ends"]
 
     def buffer(self, name: str):
         """An (E, P) table of the dense grid to write into: the scratch buffer ``name`` while this
@@ -901,7 +911,7 @@ class Crossings:
         cache, key = (self.mt.cache, "contour_edge_scatter") if self.eidx is None else (self.active.edge_cache, "scatter")
         if key not in cache:
             n = self.f.shape[0]
-            cache[key] = (scatter_matrix(self.edges[:, 0], n, self.f.dtype), scatter_matrix(self.edges[:, 1], n, self.f.dtype))
+            cache[key] = tuple(scatter_matrix(k, n, self.f.dtype) for k in self.ends())
         return cache[key]
 
     def plane_residuals(self, normals, centres):

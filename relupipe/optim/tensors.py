@@ -39,6 +39,12 @@ class MeshTensors:
         self.cache: dict = {}
 
     @cached_property
+    def edge_ends(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The edges' first and second vertices as contiguous (E,) columns (an ``index_select``
+        by a column view of ``edges`` copies it first, every call)."""
+        return self.edges[:, 0].contiguous(), self.edges[:, 1].contiguous()
+
+    @cached_property
     def face_vertices(self) -> torch.Tensor:
         """(M, 3, 3) corner positions of each face."""
         return self.V[self.F]
