@@ -441,7 +441,9 @@ def test_other_max_and_top_triples_match_topk():
         outside = f[:, None, :].expand(-1, len(pairs), -1).clone()
         outside[:, torch.arange(len(pairs)), pairs[:, 0]] = -math.inf
         outside[:, torch.arange(len(pairs)), pairs[:, 1]] = -math.inf
-        assert torch.equal(om, outside.argmax(dim=2)), c
+        assert om.shape == (400, K.grid_width(len(pairs))), c
+        assert torch.equal(om[:, :len(pairs)], outside.argmax(dim=2)), c
+        assert torch.equal(om[:, len(pairs):], om[:, :1].expand(-1, om.shape[1] - len(pairs))), c
         assert torch.equal(K.top_channels(f.T, 3), f.topk(3, dim=1).indices.T), c
         faces = torch.randint(0, 400, (300, 3), generator=g)
         score = torch.maximum(torch.maximum(f[faces[:, 0]], f[faces[:, 1]]), f[faces[:, 2]])

@@ -115,15 +115,14 @@ class Entries:
         i, j = pairs[p, 0], pairs[p, 1]
         # flat ids into the channel-major (C, N) field: f_i, f_j at a, then at b
         self.pair_ids = torch.stack([i * n + a, j * n + a, i * n + b, j * n + b])  # (4, K)
-        self.ap, self.bp = a * self.P + p, b * self.P + p  # into the (N, P) other_max table
         self.cache: dict = {}  # per-geometry gathers, valid while the entries are
 
     def other_ids(self, om):
         """(2, K) flat ids into the channel-major field of the other maximum's channel at a and b
-        (``om`` (N, P) from ``other_max``)."""
-        omf = om.reshape(-1)
-        return torch.stack([omf.index_select(0, self.ap) * self.n + self.a,
-                            omf.index_select(0, self.bp) * self.n + self.b])
+        (``om`` (N, W) from ``other_max``)."""
+        omf, w = om.reshape(-1), om.shape[1]
+        return torch.stack([omf.index_select(0, self.a * w + self.p) * self.n + self.a,
+                            omf.index_select(0, self.b * w + self.p) * self.n + self.b])
 
     def geometry(self, geo):
         """Edge starts and directions of the entries as (3, K) float64 rows (cached)."""
@@ -226,15 +225,15 @@ class ActiveSet:
             with torch.no_grad():
                 # vertex-major (N, P) tables (gathering whole rows per edge is the fast direction):
                 # differences and means of every pair by one small GEMM each
-                Dm, Sm = pair_operators(f.shape[1], pairs, f.dtype)
-                d = f @ Dm
+                Dm, Sm, pad = grid_operators(f.shape[1], pairs, f.dtype)
+                d = torch.addmm(pad, f, Dm)  # (N, W): the padding columns never pass
                 lim = o.active_tau / max(beta, 1e-12)
                 # values may move by `slack` before the next refresh: d by 2 slack, g by 2 slack.
                 # Both tests as float signs (x <= c as x - c <= 0: the same decisions; bool tensors
                 # are 5-10x slower on CPU): the gate's margin per vertex, >= 0 where it passes
                 gv = (f @ Sm - f.gather(1, om)).add_(lim + 2 * slack)
                 a, b = mt.edge_ends
-                shape = (len(e), len(pairs))  # the (E, P) tables: in the scratch buffers when free
+                shape = (len(e), om.shape[1])  # the (E, W) tables: in the scratch buffers when free
                 buf = ((lambda name: self.scratch.get(name, shape, f)) if self.scratch.claim(self)
                        else (lambda name: f.new_empty(shape)))
                 da, db = (torch.index_select(d, 0, k, out=buf(n)) for k, n in ((a, "da"), (b, "db")))
@@ -245,7 +244,7 @@ class ActiveSet:
                 gate = torch.maximum(torch.index_select(gv, 0, a, out=buf("ga")),
                                      torch.index_select(gv, 0, b, out=buf("gb")), out=buf("s"))
                 mask = torch.le(torch.maximum(prod, gate.neg_(), out=prod), 0.0, out=gate)  # 1.0: active
-                per_edge = mask @ torch.ones(len(pairs), dtype=mask.dtype, device=mask.device)
+                per_edge = mask @ torch.ones(mask.shape[1], dtype=mask.dtype, device=mask.device)
                 act = per_edge > 0
                 self.entries = None
                 if float(per_edge.sum()) * DENSE_ABOVE <= int(act.sum()) * len(pairs):
@@ -314,6 +313,36 @@ def pair_operators(c: int, pairs, dtype):
     return _INDEX[key]
 
 
+#: the padding pairs' difference at every vertex: their crossing factor sigmoid(-beta d_a d_b) is 0
+#: for any beta above 1e-28 (float32), so they add nothing forward or backward
+PAD_DIFFERENCE = 1e15
+
+
+def grid_width(n_pairs: int) -> int:
+    """Columns of the dense grid's (E, W) tables for ``n_pairs`` pairs: the next multiple of 16 when
+    that adds at most one column in 15 (6 channels: 15 pairs in 16 columns), else ``n_pairs``.
+    MKL's GEMMs over the grid's long edge axis are 3x faster with 16 columns than with 15
+    (0.19 against 0.55 ms for (10, E) @ (E, 15) at 30k edges) while the other passes cost 1/15
+    more; the extra columns are padding pairs that never cross (``grid_operators``)."""
+    w = -(-n_pairs // 16) * 16
+    return w if 15 * (w - n_pairs) <= n_pairs else n_pairs
+
+
+def grid_operators(c: int, pairs, dtype):
+    """``pair_operators`` over the dense grid's ``grid_width`` columns, and the (1, W) row added
+    to ``f @ D``: zero columns past the pairs, whose differences are then ``PAD_DIFFERENCE``
+    everywhere (no crossing, weight 0) and whose margins are those of the other maximum."""
+    key = ("grid_ops", c, str(pairs.device), dtype)
+    if key not in _INDEX:
+        D, S = pair_operators(c, pairs, dtype)
+        p, w = len(pairs), grid_width(len(pairs))
+        pad = torch.zeros(c, w - p, dtype=dtype, device=pairs.device)
+        row = torch.zeros(1, w, dtype=dtype, device=pairs.device)
+        row[0, p:] = PAD_DIFFERENCE
+        _INDEX[key] = (torch.cat([D, pad], 1), torch.cat([S, pad], 1), row)
+    return _INDEX[key]
+
+
 def union_count(flags, faces):
     """Per face, how many channels are flagged at one of its corners at least ((N, C) bool)."""
     c = flags.shape[1]
@@ -349,10 +378,11 @@ def top_channels(x, k: int, scratch: bool = False):
 
 
 def other_max(field, pairs, fcm=None):
-    """(N, P) long channel ids, vertex-major: per vertex and pair, the channel with the largest
+    """(N, W) long channel ids, vertex-major: per vertex and pair, the channel with the largest
     value outside the pair (C >= 3; no gradient: the values are gathered where needed, with
     theirs; ``fcm``: the field's channel-major copy, ``channels_first``, when the caller has
-    one). Of the vertex's three leading channels the first outside the pair: a (C^3, P) table of
+    one). ``W = grid_width(P)``: the columns past the P pairs (the dense grid's padding) repeat
+    the first pair's. Of the vertex's three leading channels the first outside the pair: a (C^3, P) table of
     which channel, read at each vertex's first three by one gather of whole rows (8x faster on
     CPU than gathering single entries of the leading three); up to 16 channels, then the first
     outside among the first two, else the third."""
@@ -363,8 +393,10 @@ def other_max(field, pairs, fcm=None):
         ks = [t.reshape(-1, 1) for t in torch.meshgrid(*(k,) * (3 if c <= 16 else 2), indexing="ij")]
         i, j = pairs[:, 0][None, :], pairs[:, 1][None, :]
         out1, out2 = ((t != i) & (t != j) for t in ks[:2])
-        _INDEX[key] = (torch.where(out1, ks[0], torch.where(out2, ks[1], ks[2])).contiguous() if c <= 16
-                       else torch.stack([torch.where(out1, ks[0], ks[1]), (~out1 & ~out2).long()], dim=2))
+        table = (torch.where(out1, ks[0], torch.where(out2, ks[1], ks[2])) if c <= 16
+                 else torch.stack([torch.where(out1, ks[0], ks[1]), (~out1 & ~out2).long()], dim=2))
+        pad = grid_width(len(pairs)) - len(pairs)
+        _INDEX[key] = torch.cat([table, table[:, :1].expand(-1, pad, *table.shape[2:])], 1).contiguous()
     with torch.no_grad():
         top = (top_channels(channels_first(field.detach()), 3, scratch=True) if fcm is None
                else top_channels(fcm, 3))  # (3, N)
@@ -497,7 +529,7 @@ class DenseResiduals(torch.autograd.Function):
         nldb = ka.mul_(torch.sign(db, out=sign)).addcmul_(m, da)  # minus dloss/d db
         Gd = torch.addmm(Sa @ lda, Sb, nldb, alpha=-1.0)  # (N, P): of the differences' table
         # the tables: d = f D, g = f S - f[om] (the other maximum's value)
-        Dm, Sm = pair_operators(cr.f.shape[1], cr.pairs, Gd.dtype)
+        Dm, Sm, _ = grid_operators(cr.f.shape[1], cr.pairs, Gd.dtype)
         # channel-major products: (C, P) @ (P, N) is 5x faster on CPU than (N, P) @ (P, C)
         cr.backward_done = True
         if gt is None:
@@ -561,7 +593,7 @@ def edge_crossings(field, edges, pairs, beta: float, visible: bool, om=None):
     if visible and field.shape[1] > 2:
         if om is None:
             om = other_max(field, pairs)
-        g = field @ Sm - field.gather(1, om)  # (N, P)
+        g = field @ Sm - field.gather(1, om[:, :len(pairs)])  # (N, P)
         ga, gb = g.index_select(0, edges[:, 0]), g.index_select(0, edges[:, 1])
     _, _, alpha, _, w = crossing_weights(da, db, ga, gb, beta)
     return w, alpha
@@ -741,6 +773,7 @@ class Crossings:
     def __init__(self, f, mt, V, pairs, ctx, active, visible: bool, om, sparse: bool = True):
         self.V, self.geo = V, edge_geometry(mt, V)
         self.pairs, self.P, self.mt, self.active = pairs, len(pairs), mt, active
+        self.W = grid_width(self.P)  # the dense grid's columns
         self.f, self.om, self.beta = f, om, ctx.beta
         self.visible = visible and f.shape[1] > 2
         self._w = self._alpha = self._points = self._vals = None
@@ -842,9 +875,9 @@ class Crossings:
                 if self.active is not None and self.active.scratch.claim(self):
                     self.scratch = self.active.scratch
                 with torch.no_grad():  # DenseResiduals writes the tables' backward out too
-                    Dm, Sm = pair_operators(self.f.shape[1], self.pairs, self.f.dtype)
+                    Dm, Sm, pad = grid_operators(self.f.shape[1], self.pairs, self.f.dtype)
                     f = self.f.detach()
-                    d = f @ Dm  # (N, P)
+                    d = torch.addmm(pad, f, Dm)  # (N, W)
                     # the margins times beta (dense_values)
                     g = torch.addmm(f.gather(1, self.om), f, Sm, beta=-beta, alpha=beta) if self.visible else None
                     inputs = (self.f,)
@@ -869,9 +902,9 @@ class Crossings:
         return cache["ends"]
 
     def buffer(self, name: str):
-        """An (E, P) table of the dense grid to write into: the scratch buffer ``name`` while this
+        """An (E, W) table of the dense grid to write into: the scratch buffer ``name`` while this
         grid holds the scratch, else a fresh one."""
-        shape = (len(self.edges), self.P)
+        shape = (len(self.edges), self.W)
         if self.scratch is not None:
             return self.scratch.get(name, shape, self.f)
         return self.f.new_empty(shape)
@@ -886,7 +919,7 @@ class Crossings:
                 m = Y0 @ w  # (10, P): rows W, S1 (3), S2's 6 entries
                 m[1:] += Y1 @ wa
                 m[4:] += Y2 @ wa.mul_(alpha)
-                m = m.T.double()
+                m = m.T[:self.P].double()
                 return m[:, 0], m[:, 1:4], sym3(m[:, 4:10])
             va, dv = self.entries.geometry(self.geo)
             m = moment_sums(w.double(), va + alpha.double()[None, :] * dv, self.entries.lengths)
@@ -923,9 +956,11 @@ class Crossings:
         inputs, _, _ = self._values()
         n = normals.detach().to(self.f.dtype)
         off = (n * centres.detach().to(self.f.dtype)).sum(1)  # n_p . c_p
-        if not self.sparse:  # n_p . v - n_p . c_p per vertex (N, P), read at the edges' ends
+        if not self.sparse:  # n_p . v - n_p . c_p per vertex (N, W; 0 on the padding), read at the edges' ends
+            if self.W > self.P:
+                n, off = (torch.cat([x, x.new_zeros(self.W - self.P, *x.shape[1:])]) for x in (n, off))
             out = DenseResiduals.apply(self, torch.addmm(off[None, :], self.V.to(n.dtype), n.T, alpha=1.0, beta=-1.0), *inputs)
-            return out[:, 0], out[:, 1]
+            return out[:self.P, 0], out[:self.P, 1]
         va, dv = self.geo[0].to(n.dtype), self.geo[1].to(n.dtype)
         flat_ids = self.e * self.P + self.p
         u = (va @ n.T).reshape(-1).index_select(0, flat_ids) - off.index_select(0, self.p)

@@ -23,26 +23,43 @@ import torch
 
 from relupipe.optim.contour import cramer_terms, triple_index, triple_rows
 
+
 def _cramer(fcm, cols, ch):
     """Flat ids (9M,) into the channel-major field ``fcm`` (C, N) of (slot s, corner k) and the
     triple point's barycentric a, b by Cramer's rule, with the intermediates of the backward
     (``cols`` (3 corners, M) and ``ch`` (3 slots, M): the faces' corners and their triple's
     channels, int32 rows)."""
-    n, m = fcm.shape[1], cols.shape[1]
-    idx = torch.add(cols[None, :, :], ch[:, None, :], alpha=n).reshape(-1)
-    sel = fcm.reshape(-1).index_select(0, idx).reshape(3, 3, m)
+    idx = _corner_ids(fcm, cols, ch)
+    sel = fcm.reshape(-1).index_select(0, idx).reshape(3, 3, cols.shape[1])
     h1, h2 = sel[0] - sel[1], sel[0] - sel[2]  # (3 corners, M): both vanish at the point
     return idx, cramer_terms(h1, h2, 0)
 
 
+def _corner_ids(fcm, cols, ch):
+    """Flat ids (9M,) into ``fcm`` (C, N) of channel ``ch[s]`` at corner ``cols[k]``, (slot, corner) order."""
+    return torch.add(cols[None, :, :], ch[:, None, :], alpha=fcm.shape[1]).reshape(-1)
+
+
 def _minors(P):
     """(3, 3, M): ``minor[s, k]``, the permanent of P (3 slots, 3 corners, M) without slot s and
-    corner k: ``P[s+1, k+1] P[s+2, k+2] + P[s+2, k+1] P[s+1, k+2]`` (indices mod 3), by rolls of
-    the whole table."""
-    def r(a, b):  # r(a, b)[s, k] = P[s + a, k + b]
-        return torch.roll(P, shifts=(-a, -b), dims=(0, 1))
+    corner k: ``P[s+1, k+1] P[s+2, k+2] + P[s+2, k+1] P[s+1, k+2]`` (indices mod 3), its four
+    shifted tables read by one gather of whole rows of the (9, M) view (``torch.roll`` of the
+    (3, 3, M) table copies it element by element, 4x slower)."""
+    m = P.shape[2]
+    four = P.reshape(9, m).index_select(0, _minor_rows(P.device)).view(4, 3, 3, m)
+    return four[0].mul_(four[1]).add_(four[2].mul_(four[3]))
 
-    return r(1, 1) * r(2, 2) + r(2, 1) * r(1, 2)
+
+def _minor_rows(device):
+    """(36,) row ids into the (9, M) view: the tables P[s + a, k + b] for (a, b) = (1, 1), (2, 2),
+    (2, 1), (1, 2)."""
+    from relupipe.optim.contour import _INDEX
+
+    key = ("minor_rows", str(device))
+    if key not in _INDEX:
+        _INDEX[key] = torch.tensor([((s + a) % 3) * 3 + (k + b) % 3 for a, b in ((1, 1), (2, 2), (2, 1), (1, 2))
+                                    for s in range(3) for k in range(3)], dtype=torch.long, device=device)
+    return _INDEX[key]
 
 
 class TopTriples:
@@ -71,10 +88,12 @@ class TopTriples:
                 a, b = cr[1], cr[2]
                 keep = torch.nonzero(torch.minimum(torch.minimum(a, b), 1 - a - b) >= -tau / self.k).reshape(-1)
                 if len(keep) < cols.shape[1]:
-                    cols, corners, tid = cols.index_select(1, keep), corners.index_select(2, keep), tid.index_select(0, keep)
-                    # every term is per face: the kept faces' columns are their own
-                    idx = idx.view(9, -1).index_select(1, keep).reshape(-1)
-                    cr = tuple(t.index_select(0, keep) for t in cr)
+                    # every term is per face: the kept faces' columns are their own, gathered as
+                    # whole rows of (rows, M) tables (a (3, 3, M) table along its last dim is 10x slower)
+                    cols, tid = cols.index_select(1, keep), tid.index_select(0, keep)
+                    corners = corners.reshape(9, -1).index_select(1, keep).view(3, 3, -1)
+                    idx = _corner_ids(fcm, cols, triple_rows(c, f.device).index_select(1, tid))
+                    cr = tuple(torch.stack(cr).index_select(1, keep).unbind(0))
             self.cols, self.corners, self.tid, self.idx = cols, corners, tid, idx
             self.pp = tp.T.contiguous().index_select(1, tid)  # (3, M): the triple's pairs
             m = cols.shape[1]
@@ -106,9 +125,8 @@ class TopTriples:
         x = torch.stack([wd, wq[0], wq[1], wq[2], wq[0] * q[0], wq[1] * q[1], wq[2] * q[2],
                          wq[0] * q[1], wq[0] * q[2], wq[1] * q[2]])  # (10, M), contour._SYM order
         t = triple_index(self.c, wd.device)[0].shape[0]
-        key = (self.tid[None, :] + t * torch.arange(10, device=wd.device)[:, None]).reshape(-1)
-        per_triple = torch.zeros(10 * t, dtype=wd.dtype, device=wd.device).index_add_(0, key, x.reshape(-1))
-        m = per_triple.reshape(10, t) @ triple_pair_incidence(self.c, n_pairs, wd.device)  # (10, P)
+        per_triple = torch.zeros(10, t, dtype=wd.dtype, device=wd.device).index_add_(1, self.tid, x)
+        m = per_triple @ triple_pair_incidence(self.c, n_pairs, wd.device)  # (10, P)
         return m[0], m[1:4].T, sym3(m[4:10].T)
 
     def residuals(self, normals, centres):
