@@ -814,6 +814,34 @@ def nested_line(options: Any, loc, default: int | None) -> int | None:
     return line
 
 
+def _model_at(config_cls, loc: tuple):
+    """The pydantic model whose fields a key at ``loc`` (a path of field names and list indices
+    below ``config_cls``) belongs to: the nested model of a field like ``losses: list[LossSpec]``,
+    else ``config_cls``."""
+    import typing
+
+    from pydantic import BaseModel
+
+    model = config_cls
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        field = getattr(model, "model_fields", {}).get(part)
+        if field is None:
+            return config_cls
+        todo, found = [field.annotation], None
+        while todo and found is None:
+            t = todo.pop()
+            if isinstance(t, type) and issubclass(t, BaseModel):
+                found = t
+            else:
+                todo.extend(typing.get_args(t))
+        if found is None:
+            return config_cls
+        model = found
+    return model
+
+
 def pydantic_problem(err: dict, config_cls, *, file, stage, line_of: Callable[[Any], int | None],
                      loc_line: Callable[[tuple], int | None] | None = None):
     """Turn one pydantic error into a one-line PipelineError with the YAML line (the nested
@@ -840,8 +868,12 @@ def pydantic_problem(err: dict, config_cls, *, file, stage, line_of: Callable[[A
                 msg += f" (got {err['input']!r})"
         return PipelineError(msg, file=file, line=line, stage=stage, field=field)
     if err.get("type") == "extra_forbidden":
-        known = list(config_cls.model_fields)
+        model = _model_at(config_cls, raw_loc[:-1])
+        known = list(model.model_fields)
         options = f"; options: {', '.join(known) or '(none)'}"
+        if model is not config_cls and "options" in known:  # e.g. a loss spec: type, weight, ramp, options
+            what = model.__name__.removesuffix("Spec").lower()  # LossSpec: a loss
+            options += f" (a {what}'s own options go under 'options')"
         hint = did_you_mean(loc[-1], known, options) if loc else options
         msg = f"unknown option{hint}"
     else:

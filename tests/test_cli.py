@@ -460,6 +460,11 @@ SPEC_ERRORS = {
                    ["iterations", "lots", ":4", "stage 'subdivide'"]),
     "wrong_literal": ("stages:\n  - type: load\n  - type: subdivide\n    method: butterfly\n",
                       ["method", "butterfly", ":4"]),
+    # a loss's own option beside its spec's keys: the spec's keys are listed, not optimize's
+    "loss_option_outside_options": ("stages:\n  - type: load\n  - type: pins\n  - type: optimize\n    losses:\n"
+                                    "      - {type: contour, triples: none}\n",
+                                    ["losses.0.triples", "options: type, weight, ramp, options",
+                                     "a loss's own options go under 'options'", "stage 'optimize'"]),
     "yaml_syntax": ("stages:\n  - type: load\n  - type: [clean\n", ["YAML", ":4"]),
     "yaml_indent": ("stages:\n  - type: load\n   path: x\n", ["YAML", ":3"]),
 }
