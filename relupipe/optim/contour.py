@@ -121,8 +121,11 @@ class Entries:
         """(2, K) flat ids into the channel-major field of the other maximum's channel at a and b
         (``om`` (N, W) from ``other_max``)."""
         omf, w = om.reshape(-1), om.shape[1]
-        return torch.stack([omf.index_select(0, self.a * w + self.p) * self.n + self.a,
-                            omf.index_select(0, self.b * w + self.p) * self.n + self.b])
+        key = ("other_rows", w)  # the entries' flat ids into the (N, W) table
+        if key not in self.cache:
+            self.cache[key] = (self.a * w + self.p, self.b * w + self.p)
+        ap, bp = self.cache[key]
+        return torch.stack([omf.index_select(0, ap) * self.n + self.a, omf.index_select(0, bp) * self.n + self.b])
 
     def geometry(self, geo):
         """Edge starts and directions of the entries as (3, K) float64 rows (cached)."""
@@ -382,7 +385,7 @@ def other_max(field, pairs, fcm=None):
     value outside the pair (C >= 3; no gradient: the values are gathered where needed, with
     theirs; ``fcm``: the field's channel-major copy, ``channels_first``, when the caller has
     one). ``W = grid_width(P)``: the columns past the P pairs (the dense grid's padding) repeat
-    the first pair's. Of the vertex's three leading channels the first outside the pair: a (C^3, P) table of
+    the first pair's. Of the vertex's three leading channels the first outside the pair: a (C^3, W) table of
     which channel, read at each vertex's first three by one gather of whole rows (8x faster on
     CPU than gathering single entries of the leading three); up to 16 channels, then the first
     outside among the first two, else the third."""
@@ -471,10 +474,10 @@ def dense_values(da, db, ga, gb, beta: float, buf):
 
 
 class DenseResiduals(torch.autograd.Function):
-    """``Crossings.plane_residuals`` on the dense grid: per pair ``[sum w, sum w r^2]`` (P, 2)
+    """``Crossings.plane_residuals`` on the dense grid: per column ``[sum w, sum w r^2]`` (W, 2)
     with ``r = (1 - alpha) z_a + alpha z_b`` from the vertex table ``z = n_p . v - n_p . c_p``
-    (N, P) (the crossing point's distance to the plane), values from ``dense_values``. The
-    backward is written out on the grid (16 passes over its (E, P) entries), added into the
+    (N, W) (the crossing point's distance to the plane), values from ``dense_values``. The
+    backward is written out on the grid (16 passes over its (E, W) entries), added into the
     vertex tables of pair differences and margins by two sparse products each, then into the
     field (two small GEMMs and the other maxima's scatter)."""
 
