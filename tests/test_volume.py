@@ -800,3 +800,24 @@ def test_a_try_that_quantizes_to_a_grid_made_before_is_not_run_again():
                  known_grids=grids)
     _, H2, _ = hex_mesh(P, T, X, len(V), F, labels, charts, V, F, size=0.05, known_grids=grids)
     assert len(grids) == 2 and len(H2) == 8 * len(H)
+
+
+def test_the_harmonic_start_reproduces_an_affine_map_on_a_graded_tet_mesh():
+    """The start of volume_map is the harmonic extension of the tet mesh (P1 stiffness,
+    cotangent weights): a boundary moved by an affine map takes the interior with it exactly,
+    however the tets are graded, so no tet starts inverted; the uniform graph Laplacian pulls
+    each interior vertex to its neighbours' mean and does not (knight: 2030 inverted start
+    tets with it, 411 with the stiffness matrix)."""
+    from relupipe.volume.volume_map import det3, harmonic_interior, jacobians, reference_gradients
+
+    mesh = _box((1.0, 1.0, 1.0))
+    P, T, _ = tetrahedralize(mesh.vertices, mesh.faces, quality=1.2, max_volume=2e-4)  # irregular interior
+    nb = len(mesh.vertices)
+    assert len(P) > 5 * nb
+    A = np.array([[3.0, 0.4, 0.0], [0.0, 0.5, 0.2], [0.1, 0.0, 1.5]])
+    target = P @ A.T + [1.0, -2.0, 0.5]
+    fixed = np.arange(nb)
+    X = harmonic_interior(P, T, fixed, target[fixed])
+    assert np.abs(X - target).max() < 1e-9 * np.abs(target).max()
+    Xg = harmonic_interior(P, T, fixed, target[fixed], weights="graph")
+    assert np.abs(Xg - target).max() > 1e-3

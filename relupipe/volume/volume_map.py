@@ -13,8 +13,9 @@ decrease), so the minimizer is driven into the set of maps with every ``D > 0``.
 ``eps -> 0`` the energy is a barrier: later iterations only reduce distortion (the first term
 is the conformal distortion, the second the volume distortion) and cannot invert a tet.
 
-Departures from the paper, for speed on 2 cores: the start is the input tet mesh plus the
-harmonic extension of the boundary displacement (fewer inversions than harmonic positions);
+Departures from the paper, for speed on 2 cores: the start is the harmonic extension of the
+boundary (P1 stiffness matrix of the reference tets, :func:`harmonic_interior`: exact for an
+affine boundary map, about a fifth of the inverted start tets of the uniform graph Laplacian);
 only the interior vertices near inverted tets move while some are inverted (one tet ring,
 doubled while inversions remain); eps decreases by at least 50% per step (the paper: 10%);
 the schedule stops when 8 steps bring no fewer inverted tets (a folded surface polycube can
@@ -186,20 +187,34 @@ class TetMapEnergy:
 
 
 def harmonic_interior(P_ref: np.ndarray, T: np.ndarray, fixed: np.ndarray, X_fixed: np.ndarray,
-                      scale: float = 1.0) -> np.ndarray:
+                      scale: float = 1.0, weights: str = "fem", min_quality: float = 1e-3) -> np.ndarray:
     """Positions of every vertex: ``fixed`` ones given, the others ``scale * P_ref`` plus the
-    graph-harmonic extension of the boundary displacement ``X_fixed - scale * P_ref[fixed]``
-    (a harmonic displacement keeps the tet mesh's grading where a harmonic position would
-    pull every interior vertex to its neighbours' mean)."""
+    harmonic extension of the boundary displacement ``X_fixed - scale * P_ref[fixed]``.
+
+    ``weights="fem"``: the harmonic function of the tet mesh (the P1 stiffness matrix of the
+    reference tets, :func:`reference_gradients`, cotangent weights): it reproduces linear
+    maps, so the displacement and the position solve are one, and it does not depend on how
+    the tets are graded; on the shared meshes it starts with about a fifth of the inverted tets
+    of the graph one (knight 2030 -> 411, plate_holes 24044 -> 5385), whose uniform weights
+    pull an interior vertex towards its neighbours' mean wherever the tets are anisotropic.
+    ``weights="graph"``: the uniform graph Laplacian (every tet edge weight 1)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import splu
 
     n = len(P_ref)
-    pairs = np.concatenate([T[:, [a, b]] for a in range(4) for b in range(a + 1, 4)])
-    pairs = np.unique(np.sort(pairs, axis=1), axis=0)
-    W = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    W = (W + W.T).tocsr()
-    L = (coo_matrix((np.asarray(W.sum(axis=1)).ravel(), (np.arange(n), np.arange(n))), shape=(n, n)) - W).tocsr()
+    if weights == "fem":
+        Gr, vol = reference_gradients(P_ref, T, 1.0, min_quality)
+        loc = np.abs(vol)[:, None, None] * np.einsum("kai,kbi->kab", Gr, Gr)
+        L = coo_matrix((loc.ravel(), (np.repeat(T, 4, axis=1).ravel(), np.tile(T, (1, 4)).ravel())),
+                       shape=(n, n)).tocsr()
+    elif weights == "graph":
+        pairs = np.concatenate([T[:, [a, b]] for a in range(4) for b in range(a + 1, 4)])
+        pairs = np.unique(np.sort(pairs, axis=1), axis=0)
+        W = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        W = (W + W.T).tocsr()
+        L = (coo_matrix((np.asarray(W.sum(axis=1)).ravel(), (np.arange(n), np.arange(n))), shape=(n, n)) - W).tocsr()
+    else:
+        raise ValueError(f"weights must be 'fem' or 'graph', not {weights!r}")
     X = np.zeros((n, 3))
     X[fixed] = X_fixed
     free = np.setdiff1d(np.arange(n), fixed)
@@ -359,19 +374,21 @@ def mean_ratio(X: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 def volume_map(P: np.ndarray, T: np.ndarray, boundary: np.ndarray, X_boundary: np.ndarray, *,
                theta: float = 1.0 / 128, max_outer: int = 40, inner_iterations: int = 60,
-               final_iterations: int = 100, log=None) -> tuple[np.ndarray, dict]:
+               final_iterations: int = 100, harmonic: str = "fem", min_quality: float = 1e-3, log=None) -> tuple[np.ndarray, dict]:
     """Polycube positions of every vertex of the tet mesh (P, T) with ``boundary`` vertices
-    fixed at ``X_boundary``; returns (X, info) with inversion counts and timings."""
+    fixed at ``X_boundary``; returns (X, info) with inversion counts and timings.
+    ``harmonic``: the weights of the start (:func:`harmonic_interior`)."""
     from .tetrahedralize import tet_volumes
 
     t0 = time.perf_counter()
     vol_in = float(tet_volumes(P, T).sum())
-    X_h = harmonic_interior(P, T, boundary, X_boundary)
+    X_h = P.astype(float).copy()
+    X_h[boundary] = X_boundary
     vol_pc = float(tet_volumes(X_h, T).sum())  # boundary fixed: the same for every interior
     scale = np.cbrt(vol_pc / vol_in) if vol_in > 0 and vol_pc > 0 else 1.0
-    X_h = harmonic_interior(P, T, boundary, X_boundary, scale)
+    X_h = harmonic_interior(P, T, boundary, X_boundary, scale, weights=harmonic, min_quality=min_quality)
     t_h = time.perf_counter() - t0
-    G, w = reference_gradients(P, T, scale)
+    G, w = reference_gradients(P, T, scale, min_quality)
     free = np.setdiff1d(np.arange(len(P)), boundary)
     # tets with every corner on the boundary are fixed by the surface polycube: they take no
     # part in the solve (one the surface polycube collapses, at a degenerate triangle, would
