@@ -821,3 +821,24 @@ def test_the_harmonic_start_reproduces_an_affine_map_on_a_graded_tet_mesh():
     assert np.abs(X - target).max() < 1e-9 * np.abs(target).max()
     Xg = harmonic_interior(P, T, fixed, target[fixed], weights="graph")
     assert np.abs(Xg - target).max() > 1e-3
+
+
+def test_untangling_gives_up_a_region_after_stall_steps_without_fewer_inversions():
+    """A boundary folded through itself cannot be untangled: a region round of the local
+    untangling stops once its inverted count is no lower than 4 epsilon steps before (the
+    default ``stall``; plate_holes' four stalled rounds cost 36 steps with 8), not later."""
+    mesh = _box((1.0, 1.0, 1.0))
+    V = mesh.vertices
+    Xb = V.copy()
+    top = np.flatnonzero(np.isclose(V[:, 2], 0.5) & (np.abs(V[:, 0]) < 0.3) & (np.abs(V[:, 1]) < 0.3))
+    Xb[top, 2] = -0.9
+    P, T, _ = tetrahedralize(V, mesh.faces)
+    P, T, _ = split_boundary_edges(P, T, len(V))
+    kw = dict(max_outer=40, inner_iterations=10, final_iterations=0)
+    X, info = volume_map(P, T, np.arange(len(V)), Xb, **kw)
+    _, info8 = volume_map(P, T, np.arange(len(V)), Xb, stall=8, **kw)
+    assert info["inverted"] > 0
+    hist = info["untangle_history"]
+    first = [h["inverted"] for h in hist if h["region_vertices"] == hist[0]["region_vertices"]]
+    assert first[-1] >= min(first[:-4]) and all(first[j] < min(first[:j - 3]) for j in range(5, len(first) - 1))
+    assert info["untangle_outer"] < info8["untangle_outer"] < kw["max_outer"]

@@ -18,7 +18,7 @@ boundary (P1 stiffness matrix of the reference tets, :func:`harmonic_interior`: 
 affine boundary map, about a fifth of the inverted start tets of the uniform graph Laplacian);
 only the interior vertices near inverted tets move while some are inverted (one tet ring,
 doubled while inversions remain); eps decreases by at least 50% per step (the paper: 10%);
-the schedule stops when 8 steps bring no fewer inverted tets (a folded surface polycube can
+the schedule stops when 4 steps bring no fewer inverted tets (a folded surface polycube can
 force some); once untangled, one barrier solve over every interior vertex lowers distortion;
 an input tet flatter than mean ratio 1e-3 has the regular tet of its size as reference
 (:func:`reference_gradients`: its own shape's gradients overflow the energy).
@@ -246,6 +246,8 @@ def boundary_forced(X: np.ndarray, T: np.ndarray, fixed: np.ndarray) -> np.ndarr
 def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iterations=60,
              final_iterations=100, tol=1e-7, min_decrease=0.5, stall=8, basis=None, anchor=None, log=None):
     """Garanzha et al.'s untangling of ``X0`` (only rows ``free`` move): returns X and info.
+    When it stalls (``stall`` steps with no fewer inverted tets), X is the position with the
+    fewest inverted tets it went through (``X0`` included), not the last.
 
     ``basis``: optional sparse (3 len(free), m) matrix: the free rows move only within its
     columns' span, ``X[free].ravel() = X0[free].ravel() + basis @ t`` (e.g. tangent planes).
@@ -257,6 +259,7 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
     energy = TetMapEnergy(X, T, G, w, free, theta, anchor)
     _, _, D = energy(X[free], 1.0, grad=False)
     mindet = float(D.min())
+    best = (int(np.sum(D <= 0)), X.copy())  # the fewest inverted so far, returned when it stalls
     eps = np.sqrt(1e-12 + 0.04 * min(mindet, 0.0) ** 2)
     E_prev = None
     history = []
@@ -283,10 +286,15 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
         if log:
             log(f"untangle {outer}: eps {eps:.2e} E {E:.6g} min det {mindet:.3g} inverted {n_inv} "
                 f"({res.nit} iterations)")
+        if n_inv <= best[0]:
+            best = (n_inv, X.copy())
         if n_inv == 0 and (eps <= 1e-10 or (E_prev is not None and abs(E_prev - E) <= tol * abs(E))):
             break
         if len(history) > stall and n_inv >= min(h["inverted"] for h in history[:-stall]):
-            break  # no fewer inverted tets for ``stall`` steps: what is left is not untangleable here
+            # no fewer inverted tets for ``stall`` steps: what is left is not untangleable here;
+            # the steps since raised the count (eps smaller, the energy trades them for distortion)
+            X = best[1]
+            break
         if n_inv == 0:
             # untangled: the last solve, with the barrier (eps ~ 0), only lowers distortion
             eps = 1e-10
@@ -374,7 +382,8 @@ def mean_ratio(X: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 def volume_map(P: np.ndarray, T: np.ndarray, boundary: np.ndarray, X_boundary: np.ndarray, *,
                theta: float = 1.0 / 128, max_outer: int = 40, inner_iterations: int = 60,
-               final_iterations: int = 100, harmonic: str = "fem", min_quality: float = 1e-3, log=None) -> tuple[np.ndarray, dict]:
+               final_iterations: int = 100, harmonic: str = "fem", min_quality: float = 1e-3, stall: int = 4,
+               log=None) -> tuple[np.ndarray, dict]:
     """Polycube positions of every vertex of the tet mesh (P, T) with ``boundary`` vertices
     fixed at ``X_boundary``; returns (X, info) with inversion counts and timings.
     ``harmonic``: the weights of the start (:func:`harmonic_interior`)."""
@@ -404,7 +413,7 @@ def volume_map(P: np.ndarray, T: np.ndarray, boundary: np.ndarray, X_boundary: n
         free_mask = ~on_b
         X, uinfo = untangle_local(X_h, T[moving], G[moving], w[moving], free_mask, theta=theta,
                                   max_outer=max_outer, inner_iterations=inner_iterations,
-                                  final_iterations=final_iterations, log=log)
+                                  final_iterations=final_iterations, stall=stall, log=log)
     D = det3(jacobians(X, T, G))
     q = tet_quality(X, T, G)
     info = {
