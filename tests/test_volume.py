@@ -842,3 +842,26 @@ def test_untangling_gives_up_a_region_after_stall_steps_without_fewer_inversions
     first = [h["inverted"] for h in hist if h["region_vertices"] == hist[0]["region_vertices"]]
     assert first[-1] >= min(first[:-4]) and all(first[j] < min(first[:j - 3]) for j in range(5, len(first) - 1))
     assert info["untangle_outer"] < info8["untangle_outer"] < kw["max_outer"]
+
+
+def test_the_fit_barrier_rounds_stop_when_they_no_longer_bring_the_boundary_nearer(monkeypatch):
+    """The barrier rounds of fit_to_surface go on while they gain: after ``patience`` rounds
+    in a row that bring the largest distance less than ``min_gain`` below the best, they stop
+    (here, an untangling that moves nothing: 3 rounds of the 12 allowed), and the best round
+    is kept."""
+    import relupipe.volume.hexmesh as hm
+
+    g, H = _grid(3)
+    SV, SF = _bumped_box(3, 0.3)
+    proj = hm.SurfaceProjector(SV, SF)
+    calls = []
+
+    def still(V, H, ref, free, **kw):
+        calls.append(1)
+        return V.copy(), {"outer": 0}
+
+    monkeypatch.setattr(hm, "untangle_hexes", still)
+    U, info = hm.fit_to_surface(g, H, SV, proj, reference=g, barrier_rounds=12)
+    assert info["barrier_rounds"] == len(calls) == 3
+    W, _ = hm.fit_to_surface(g, H, SV, proj, barrier_rounds=0)
+    np.testing.assert_allclose(U, W)

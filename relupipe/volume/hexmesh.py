@@ -711,7 +711,7 @@ def cells_for_error(error: np.ndarray, F: np.ndarray, labels: np.ndarray, charts
 def hex_mesh_to_tolerance(P, T, X, n_boundary, F, labels, charts, surface_V, surface_F, input_volume: float, *,
                           distance_max: float = 0.01, distance_mean: float = 0.002, volume: float = 0.03,
                           chord_tolerances=(0.002, 0.001, 0.0005, 0.00025), refinements: int = 1,
-                          min_gain: float = 0.25, fit_rounds: int = 6, fit_barrier_rounds: int = 4,
+                          min_gain: float = 0.25, fit_rounds: int = 6, fit_barrier_rounds: int = 12,
                           fit_floor: float = 0.1, log=None, **options):
     """:func:`hex_mesh` and its :func:`hex_metrics`; while the hex boundary misses the surface
     by more than the targets (fractions of the diagonal; volume: relative error), again with
@@ -948,8 +948,9 @@ def triangle_barycentrics(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nda
 
 
 def fit_to_surface(V, H, surface_V, proj, *, reference: np.ndarray | None = None, rounds: int = 6,
-                   barrier_rounds: int = 4, floor: float = 0.1, power: float = 4.0, halvings: int = 6,
-                   anchor_weight: float = 1000.0, iterations: int = 100):
+                   barrier_rounds: int = 12, floor: float = 0.1, power: float = 4.0, halvings: int = 6,
+                   anchor_weight: float = 1000.0, iterations: int = 100, patience: int = 3,
+                   min_gain: float = 0.01):
     """Boundary vertices moved off the surface where the hex boundary cuts across it (a bulge
     between its vertices, a tip none of them reaches), so that it passes nearer: the two-sided
     distance is lowered, not only the one from the hex vertices (0 once they are projected).
@@ -973,7 +974,11 @@ def fit_to_surface(V, H, surface_V, proj, *, reference: np.ndarray | None = None
     foldover-free energy of the corner tets with the boundary anchored to its moved place
     (``anchor_weight`` x the mean squared offset over the squared mean hex edge), so the
     interior makes room where the rollback stopped a move; the best of all rounds is kept.
-    Returns (V, info)."""
+    The barrier rounds stop after ``patience`` rounds in a row that bring the largest distance
+    less than ``min_gain`` (a fraction) below the best so far: each round gains less than the
+    one before (knight: 2.35, 1.44, 1.11, 1.09, 1.03, 1.03, 0.95 ... 0.90 % of the diagonal at
+    the 9th, then no lower), so a fixed count either stops while they still gain or runs on
+    after they stopped. Returns (V, info)."""
     from scipy.sparse import coo_matrix, diags
     from scipy.sparse.linalg import splu
 
@@ -1039,6 +1044,7 @@ def fit_to_surface(V, H, surface_V, proj, *, reference: np.ndarray | None = None
         return V, info
     h = float(np.linalg.norm(V[H[:, 1]] - V[H[:, 0]], axis=1).mean()) or 1.0
     weight = anchor_weight / (max(len(b), 1) * h * h)
+    idle = 0
     for _ in range(barrier_rounds):
         U, _ = untangle_hexes(V, H, reference, np.ones(len(V), bool), anchor=(b, V[b] + delta, weight),
                               final_iterations=iterations)
@@ -1046,8 +1052,11 @@ def fit_to_surface(V, H, surface_V, proj, *, reference: np.ndarray | None = None
             break
         V, (delta, far_u) = U, moves(U)
         info["barrier_rounds"] += 1
+        idle = 0 if far_u < (1.0 - min_gain) * best[0] else idle + 1
         if far_u < best[0]:
             best = (far_u, V, delta)
+        if idle >= patience:
+            break
     return best[1], info
 
 
