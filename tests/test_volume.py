@@ -823,10 +823,11 @@ def test_the_harmonic_start_reproduces_an_affine_map_on_a_graded_tet_mesh():
     assert np.abs(Xg - target).max() > 1e-3
 
 
-def test_untangling_gives_up_a_region_after_stall_steps_without_fewer_inversions():
-    """A boundary folded through itself cannot be untangled: a region round of the local
-    untangling stops once its inverted count is no lower than 4 epsilon steps before (the
-    default ``stall``; plate_holes' four stalled rounds cost 36 steps with 8), not later."""
+def test_a_stalled_untangling_returns_the_position_with_the_fewest_inverted_tets():
+    """A boundary folded through itself cannot be untangled: a region round stops once its
+    inverted count is no lower than ``stall`` epsilon steps before, and what comes back is the
+    position with the fewest inverted tets the schedule went through, not its last one (the
+    steps after the best trade inversions for distortion as eps shrinks)."""
     mesh = _box((1.0, 1.0, 1.0))
     V = mesh.vertices
     Xb = V.copy()
@@ -835,13 +836,13 @@ def test_untangling_gives_up_a_region_after_stall_steps_without_fewer_inversions
     P, T, _ = tetrahedralize(V, mesh.faces)
     P, T, _ = split_boundary_edges(P, T, len(V))
     kw = dict(max_outer=40, inner_iterations=10, final_iterations=0)
-    X, info = volume_map(P, T, np.arange(len(V)), Xb, **kw)
+    _, info4 = volume_map(P, T, np.arange(len(V)), Xb, stall=4, **kw)
     _, info8 = volume_map(P, T, np.arange(len(V)), Xb, stall=8, **kw)
-    assert info["inverted"] > 0
-    hist = info["untangle_history"]
-    first = [h["inverted"] for h in hist if h["region_vertices"] == hist[0]["region_vertices"]]
-    assert first[-1] >= min(first[:-4]) and all(first[j] < min(first[:j - 3]) for j in range(5, len(first) - 1))
-    assert info["untangle_outer"] < info8["untangle_outer"] < kw["max_outer"]
+    for info in (info4, info8):
+        counts = [h["inverted"] for h in info["untangle_history"]]
+        assert 0 < info["inverted"] <= min(counts + [info["harmonic_inverted"]])
+        assert info["inverted"] < counts[-1]  # the last step is not the best one here
+    assert info4["untangle_outer"] < info8["untangle_outer"] < kw["max_outer"]
 
 
 def test_the_fit_barrier_rounds_stop_when_they_no_longer_bring_the_boundary_nearer(monkeypatch):

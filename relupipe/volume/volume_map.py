@@ -18,7 +18,7 @@ boundary (P1 stiffness matrix of the reference tets, :func:`harmonic_interior`: 
 affine boundary map, about a fifth of the inverted start tets of the uniform graph Laplacian);
 only the interior vertices near inverted tets move while some are inverted (one tet ring,
 doubled while inversions remain); eps decreases by at least 50% per step (the paper: 10%);
-the schedule stops when 4 steps bring no fewer inverted tets (a folded surface polycube can
+the schedule stops when 8 steps bring no fewer inverted tets (a folded surface polycube can
 force some); once untangled, one barrier solve over every interior vertex lowers distortion;
 an input tet flatter than mean ratio 1e-3 has the regular tet of its size as reference
 (:func:`reference_gradients`: its own shape's gradients overflow the energy).
@@ -382,7 +382,7 @@ def mean_ratio(X: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 def volume_map(P: np.ndarray, T: np.ndarray, boundary: np.ndarray, X_boundary: np.ndarray, *,
                theta: float = 1.0 / 128, max_outer: int = 40, inner_iterations: int = 60,
-               final_iterations: int = 100, harmonic: str = "fem", min_quality: float = 1e-3, stall: int = 4,
+               final_iterations: int = 100, harmonic: str = "fem", min_quality: float = 1e-3, stall: int = 8,
                log=None) -> tuple[np.ndarray, dict]:
     """Polycube positions of every vertex of the tet mesh (P, T) with ``boundary`` vertices
     fixed at ``X_boundary``; returns (X, info) with inversion counts and timings.
