@@ -823,11 +823,9 @@ def test_the_harmonic_start_reproduces_an_affine_map_on_a_graded_tet_mesh():
     assert np.abs(Xg - target).max() > 1e-3
 
 
-def test_a_stalled_untangling_returns_the_position_with_the_fewest_inverted_tets():
+def test_a_stalled_untangling_round_stops_after_stall_steps():
     """A boundary folded through itself cannot be untangled: a region round stops once its
-    inverted count is no lower than ``stall`` epsilon steps before, and what comes back is the
-    position with the fewest inverted tets the schedule went through, not its last one (the
-    steps after the best trade inversions for distortion as eps shrinks)."""
+    inverted count is no lower than ``stall`` epsilon steps before (volume_map's option)."""
     mesh = _box((1.0, 1.0, 1.0))
     V = mesh.vertices
     Xb = V.copy()
@@ -838,10 +836,11 @@ def test_a_stalled_untangling_returns_the_position_with_the_fewest_inverted_tets
     kw = dict(max_outer=40, inner_iterations=10, final_iterations=0)
     _, info4 = volume_map(P, T, np.arange(len(V)), Xb, stall=4, **kw)
     _, info8 = volume_map(P, T, np.arange(len(V)), Xb, stall=8, **kw)
-    for info in (info4, info8):
-        counts = [h["inverted"] for h in info["untangle_history"]]
-        assert 0 < info["inverted"] <= min(counts + [info["harmonic_inverted"]])
-        assert info["inverted"] < counts[-1]  # the last step is not the best one here
+    for info, stall in ((info4, 4), (info8, 8)):
+        assert info["inverted"] > 0
+        hist = info["untangle_history"]
+        first = [h["inverted"] for h in hist if h["region_vertices"] == hist[0]["region_vertices"]]
+        assert first[-1] >= min(first[:-stall])
     assert info4["untangle_outer"] < info8["untangle_outer"] < kw["max_outer"]
 
 

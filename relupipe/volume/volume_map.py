@@ -246,8 +246,6 @@ def boundary_forced(X: np.ndarray, T: np.ndarray, fixed: np.ndarray) -> np.ndarr
 def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iterations=60,
              final_iterations=100, tol=1e-7, min_decrease=0.5, stall=8, basis=None, anchor=None, log=None):
     """Garanzha et al.'s untangling of ``X0`` (only rows ``free`` move): returns X and info.
-    When it stalls (``stall`` steps with no fewer inverted tets), X is the position with the
-    fewest inverted tets it went through (``X0`` included), not the last.
 
     ``basis``: optional sparse (3 len(free), m) matrix: the free rows move only within its
     columns' span, ``X[free].ravel() = X0[free].ravel() + basis @ t`` (e.g. tangent planes).
@@ -259,7 +257,6 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
     energy = TetMapEnergy(X, T, G, w, free, theta, anchor)
     _, _, D = energy(X[free], 1.0, grad=False)
     mindet = float(D.min())
-    best = (int(np.sum(D <= 0)), X.copy())  # the fewest inverted so far, returned when it stalls
     eps = np.sqrt(1e-12 + 0.04 * min(mindet, 0.0) ** 2)
     E_prev = None
     history = []
@@ -286,15 +283,10 @@ def untangle(X0, T, G, w, free, *, theta=1.0 / 128, max_outer=40, inner_iteratio
         if log:
             log(f"untangle {outer}: eps {eps:.2e} E {E:.6g} min det {mindet:.3g} inverted {n_inv} "
                 f"({res.nit} iterations)")
-        if n_inv <= best[0]:
-            best = (n_inv, X.copy())
         if n_inv == 0 and (eps <= 1e-10 or (E_prev is not None and abs(E_prev - E) <= tol * abs(E))):
             break
         if len(history) > stall and n_inv >= min(h["inverted"] for h in history[:-stall]):
-            # no fewer inverted tets for ``stall`` steps: what is left is not untangleable here;
-            # the steps since raised the count (eps smaller, the energy trades them for distortion)
-            X = best[1]
-            break
+            break  # no fewer inverted tets for ``stall`` steps: what is left is not untangleable here
         if n_inv == 0:
             # untangled: the last solve, with the barrier (eps ~ 0), only lowers distortion
             eps = 1e-10
