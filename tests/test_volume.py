@@ -800,3 +800,68 @@ def test_a_try_that_quantizes_to_a_grid_made_before_is_not_run_again():
                  known_grids=grids)
     _, H2, _ = hex_mesh(P, T, X, len(V), F, labels, charts, V, F, size=0.05, known_grids=grids)
     assert len(grids) == 2 and len(H2) == 8 * len(H)
+
+
+def test_the_harmonic_start_reproduces_an_affine_map_on_a_graded_tet_mesh():
+    """The start of volume_map is the harmonic extension of the tet mesh (P1 stiffness,
+    cotangent weights): a boundary moved by an affine map takes the interior with it exactly,
+    however the tets are graded, so no tet starts inverted; the uniform graph Laplacian pulls
+    each interior vertex to its neighbours' mean and does not (knight: 2030 inverted start
+    tets with it, 411 with the stiffness matrix)."""
+    from relupipe.volume.volume_map import det3, harmonic_interior, jacobians, reference_gradients
+
+    mesh = _box((1.0, 1.0, 1.0))
+    P, T, _ = tetrahedralize(mesh.vertices, mesh.faces, quality=1.2, max_volume=2e-4)  # irregular interior
+    nb = len(mesh.vertices)
+    assert len(P) > 5 * nb
+    A = np.array([[3.0, 0.4, 0.0], [0.0, 0.5, 0.2], [0.1, 0.0, 1.5]])
+    target = P @ A.T + [1.0, -2.0, 0.5]
+    fixed = np.arange(nb)
+    X = harmonic_interior(P, T, fixed, target[fixed])
+    assert np.abs(X - target).max() < 1e-9 * np.abs(target).max()
+    Xg = harmonic_interior(P, T, fixed, target[fixed], weights="graph")
+    assert np.abs(Xg - target).max() > 1e-3
+
+
+def test_a_stalled_untangling_round_stops_after_stall_steps():
+    """A boundary folded through itself cannot be untangled: a region round stops once its
+    inverted count is no lower than ``stall`` epsilon steps before (volume_map's option)."""
+    mesh = _box((1.0, 1.0, 1.0))
+    V = mesh.vertices
+    Xb = V.copy()
+    top = np.flatnonzero(np.isclose(V[:, 2], 0.5) & (np.abs(V[:, 0]) < 0.3) & (np.abs(V[:, 1]) < 0.3))
+    Xb[top, 2] = -0.9
+    P, T, _ = tetrahedralize(V, mesh.faces)
+    P, T, _ = split_boundary_edges(P, T, len(V))
+    kw = dict(max_outer=40, inner_iterations=10, final_iterations=0)
+    _, info4 = volume_map(P, T, np.arange(len(V)), Xb, stall=4, **kw)
+    _, info8 = volume_map(P, T, np.arange(len(V)), Xb, stall=8, **kw)
+    for info, stall in ((info4, 4), (info8, 8)):
+        assert info["inverted"] > 0
+        hist = info["untangle_history"]
+        first = [h["inverted"] for h in hist if h["region_vertices"] == hist[0]["region_vertices"]]
+        assert first[-1] >= min(first[:-stall])
+    assert info4["untangle_outer"] < info8["untangle_outer"] < kw["max_outer"]
+
+
+def test_the_fit_barrier_rounds_stop_when_they_no_longer_bring_the_boundary_nearer(monkeypatch):
+    """The barrier rounds of fit_to_surface go on while they gain: after ``patience`` rounds
+    in a row that bring the largest distance less than ``min_gain`` below the best, they stop
+    (here, an untangling that moves nothing: 3 rounds of the 12 allowed), and the best round
+    is kept."""
+    import relupipe.volume.hexmesh as hm
+
+    g, H = _grid(3)
+    SV, SF = _bumped_box(3, 0.3)
+    proj = hm.SurfaceProjector(SV, SF)
+    calls = []
+
+    def still(V, H, ref, free, **kw):
+        calls.append(1)
+        return V.copy(), {"outer": 0}
+
+    monkeypatch.setattr(hm, "untangle_hexes", still)
+    U, info = hm.fit_to_surface(g, H, SV, proj, reference=g, barrier_rounds=12)
+    assert info["barrier_rounds"] == len(calls) == 3
+    W, _ = hm.fit_to_surface(g, H, SV, proj, barrier_rounds=0)
+    np.testing.assert_allclose(U, W)
