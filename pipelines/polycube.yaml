@@ -27,6 +27,7 @@ stages:
   - type: clean
   - type: best_of
     name: surface
+    workers: auto  # the candidates at once, one per core (the same result as one after another)
     candidates:
       - [{type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 20000, fit_budget: true}]
       - [{type: remesh, edge_percent: 2.0}]

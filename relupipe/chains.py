@@ -25,6 +25,7 @@ from __future__ import annotations
 import copy
 import os
 import shutil
+import sys
 import time
 from typing import Any
 
@@ -122,21 +123,132 @@ def _copy_files(names, src, dst) -> None:
 _RUN_FIELDS = ("out_dir", "run_name", "device", "seed", "vars", "input_path", "files", "current_stage", "log")
 
 
+def _workers(requested, n_candidates: int) -> int:
+    """Processes for the candidates: ``requested`` ("auto": the cores this process may use),
+    at most ``RELUPIPE_WORKERS`` when set (a batch worker sets it to its share of the cores)
+    and at most the candidates; 1 where ``os.fork`` is missing, where reads are being checked
+    (``RELUPIPE_CHECK_READS``: the check's record lives in this process), or where torch runs
+    on several threads here (a forked child's first parallel torch op waits forever on the
+    parent's OpenMP pool; one thread in the child would change its sums at round-off)."""
+    if requested == "auto":
+        try:
+            n = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            n = os.cpu_count() or 1
+    else:
+        n = int(requested or 1)
+    cap = os.environ.get("RELUPIPE_WORKERS", "").strip()
+    if cap.isdigit() and int(cap) > 0:
+        n = min(n, int(cap))
+    torch = sys.modules.get("torch")
+    if (not hasattr(os, "fork") or os.environ.get("RELUPIPE_CHECK_READS") == "1"
+            or (torch is not None and torch.get_num_threads() > 1)):
+        n = 1
+    return max(1, min(n, n_candidates))
+
+
 def run_alternatives(state, stage_name: str, candidates: list, chains: list[list], rank: list,
-                     keep_files: bool = False, stop_when: list[str] | tuple = ()) -> None:
+                     keep_files: bool = False, stop_when: list[str] | tuple = (), workers=1) -> None:
     """Run each chain (validated entries; ``candidates[k]`` has its ``stages`` and ``set``) on its
     own copy of ``state`` in ``<out_dir>/<stage_name>-<k>``; the winner by ``rank`` (``RankKey``s: metric,
     order, tolerance) becomes ``state``, its files the run's; ``state.metrics[stage_name]`` says which.
     ``stop_when``: metrics that, all true for a candidate, leave the later ones unrun (listed as
-    skipped): a cheap or preferred candidate first, the others only where it falls short."""
+    skipped): a cheap or preferred candidate first, the others only where it falls short.
+    ``workers`` > 1 (or "auto", see ``_workers``): candidates that share no first stages run in
+    forked processes, that many at a time, in order; a later one still running when an earlier
+    one meets ``stop_when`` is stopped and counts as skipped, so the result, the metrics and the
+    files are those of running them one after another (each candidate only reads its own copy of
+    the state). A candidate whose result cannot come back from its process (a stage error, an
+    object that does not pickle) runs again here, as it would have."""
     from dataclasses import fields
-
-    from relupipe.errors import RelupipeError
-    from relupipe.pipeline import _RUN_CONTEXT, _record_stage, run_stages
 
     shared = [f.name for f in fields(state) if f.name not in _RUN_FIELDS]
     chains = list(chains)
     source = shared_prefixes(chains)
+    n_workers = _workers(workers, len(chains))
+    if n_workers > 1 and not any(n for _, n in source):
+        outcome = _run_forked(state, stage_name, candidates, chains, rank, stop_when, shared, n_workers)
+    else:
+        outcome = _run_in_turn(state, stage_name, candidates, chains, rank, stop_when, shared, source)
+    _keep_winner(state, stage_name, rank, keep_files, *outcome)
+
+
+def _run_one(state, stage_name: str, k: int, n: int, cand_cfg, entries, rank, stop_when, shared,
+             start: int = 0, snap=None, shared_from: int = 0, stops=None, snapshots=None):
+    """Run candidate ``k`` (of ``n``) on a copy of ``state`` in its sub-folder: (result, score),
+    result ``{"state", "dir", "info"}``, score None when a stage failed (the error in
+    ``result["error"]``). ``snap``: the (state, timing, folder) of an earlier candidate whose
+    first ``start`` stages are this one's; ``stops``: the prefix lengths after which to save a
+    snapshot into ``snapshots``."""
+    from relupipe.errors import RelupipeError
+    from relupipe.pipeline import _RUN_CONTEXT, _record_stage, run_stages
+
+    sub = state.out_dir / f"{stage_name}-{k + 1}"
+    shutil.rmtree(sub, ignore_errors=True)
+    sub.mkdir(parents=True)
+    timing: dict[str, float] = {}
+    if snap is None:
+        start = 0
+        cand = _copy_state(state, shared)  # state itself is untouched until the winner is known
+        cand.files = []
+    else:  # the same first stages ran in candidate j: go on from a copy of its state then
+        held, done, folder = snap
+        cand = _copy_state(held, shared)
+        timing.update(done)
+        _copy_files(cand.files, folder, sub)
+    cand.out_dir = sub
+    t0, c0 = time.perf_counter(), time.process_time()
+    own = [e.name for e in entries[:len(cand_cfg.stages)]]
+    info: dict[str, Any] = {"stages": own, "set": cand_cfg.set}
+    if start:
+        info["shared"] = {"candidate": shared_from + 1, "stages": start}
+    stops = sorted(s for s in (stops or ()) if s > start) + [len(entries)]
+    log = None
+    if state.log:
+        todo = len([e for e in entries[start:] if e.enabled])
+        log = _candidate_log(state.log, f"{stage_name} {k + 1}/{n}", todo)
+        if start:
+            what = "stage" if start == 1 else f"{start} stages"
+            state.log(f"  {stage_name} {k + 1}/{n}: its first {what} ran in candidate {shared_from + 1}")
+    stack = _RUN_CONTEXT["stack"]
+    top = len(stack) - 1  # this stage's own entry: it names the candidate while it runs
+    if top >= 0:
+        stack[top] = f"{stage_name} {k + 1}/{n}"
+    try:
+        at = start
+        for stop in stops:
+            run_stages(entries[at:stop], cand, timing, log)
+            at = stop
+            if stop < len(entries):
+                hold = state.out_dir / f".{stage_name}-{k + 1}-{stop}"
+                shutil.rmtree(hold, ignore_errors=True)
+                _copy_files(cand.files, sub, hold)
+                snapshots[(k, stop)] = (_copy_state(cand, shared), dict(timing), hold)
+    except RelupipeError as exc:
+        info.update(error=str(exc), seconds=time.perf_counter() - t0)
+        return {"state": None, "dir": sub, "info": info, "error": exc}, None
+    finally:
+        if top >= 0:
+            stack[top] = stage_name
+            _record_stage()
+    score = {key: metric_value(cand.metrics, key)
+             for key in dict.fromkeys([key.metric for key in rank] + list(stop_when))}
+    # cpu_s: this process's CPU seconds over the candidate (its own when it ran in a child)
+    info.update(score=score, seconds=time.perf_counter() - t0, cpu_s=time.process_time() - c0, timing_s=timing)
+    return {"state": cand, "dir": sub, "info": info}, score
+
+
+def _skipped(cand_cfg, entries, met: int, stop_when) -> dict:
+    return {"stages": [e.name for e in entries[:len(cand_cfg.stages)]], "set": cand_cfg.set,
+            "skipped": f"candidate {met + 1} met stop_when ({', '.join(stop_when)})"}
+
+
+def _meets(score, stop_when) -> bool:
+    return bool(stop_when) and score is not None and all(bool(score.get(m)) for m in stop_when)
+
+
+def _run_in_turn(state, stage_name, candidates, chains, rank, stop_when, shared, source):
+    """The candidates one after another in this process: (results, scores, skipped)."""
     # the prefix lengths after which a candidate's state is copied for later ones
     wanted: dict[int, set[int]] = {}
     for k, (j, n) in enumerate(source):
@@ -145,80 +257,146 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
     snapshots: dict[tuple[int, int], tuple] = {}  # (candidate, stages run): (state, timing, files)
     results: list[dict] = []
     scores: list[dict | None] = []
-    first_error: RelupipeError | None = None
     skipped: list[dict] = []
     met: int | None = None  # the first candidate whose stop_when metrics are all true
-    for k, (cand_cfg, entries) in enumerate(zip(candidates, chains)):
-        if met is not None:
-            skipped.append({"stages": [e.name for e in entries[:len(cand_cfg.stages)]], "set": cand_cfg.set,
-                            "skipped": f"candidate {met + 1} met stop_when ({', '.join(stop_when)})"})
-            continue
-        sub = state.out_dir / f"{stage_name}-{k + 1}"
-        shutil.rmtree(sub, ignore_errors=True)
-        sub.mkdir(parents=True)
-        j, start = source[k]
-        timing: dict[str, float] = {}
-        snap = snapshots.get((j, start)) if start else None
-        if snap is None:
-            start = 0
-            cand = _copy_state(state, shared)  # state itself is untouched until the winner is known
-            cand.files = []
-        else:  # the same first stages ran in candidate j: go on from a copy of its state then
-            held, done, folder = snap
-            cand = _copy_state(held, shared)
-            timing.update(done)
-            _copy_files(cand.files, folder, sub)
-        cand.out_dir = sub
-        t0 = time.perf_counter()
-        own = [e.name for e in entries[:len(cand_cfg.stages)]]
-        info: dict[str, Any] = {"stages": own, "set": cand_cfg.set}
-        if start:
-            info["shared"] = {"candidate": j + 1, "stages": start}
-        stops = sorted(n for n in wanted.get(k, ()) if n > start) + [len(entries)]
-        log = None
-        if state.log:
-            todo = len([e for e in entries[start:] if e.enabled])
-            log = _candidate_log(state.log, f"{stage_name} {k + 1}/{len(chains)}", todo)
-            if start:
-                what = "stage" if start == 1 else f"{start} stages"
-                state.log(f"  {stage_name} {k + 1}/{len(chains)}: its first {what} ran in candidate {j + 1}")
-        stack = _RUN_CONTEXT["stack"]
-        top = len(stack) - 1  # this stage's own entry: it names the candidate while it runs
-        if top >= 0:
-            stack[top] = f"{stage_name} {k + 1}/{len(chains)}"
-        try:
-            at = start
-            for stop in stops:
-                run_stages(entries[at:stop], cand, timing, log)
-                at = stop
-                if stop < len(entries):
-                    hold = state.out_dir / f".{stage_name}-{k + 1}-{stop}"
-                    shutil.rmtree(hold, ignore_errors=True)
-                    _copy_files(cand.files, sub, hold)
-                    snapshots[(k, stop)] = (_copy_state(cand, shared), dict(timing), hold)
-        except RelupipeError as exc:
-            first_error = first_error or exc
-            info.update(error=str(exc), seconds=time.perf_counter() - t0)
-            results.append({"state": None, "dir": sub, "info": info})
-            scores.append(None)
-            continue
-        finally:
-            if top >= 0:
-                stack[top] = stage_name
-                _record_stage()
-        score = {key: metric_value(cand.metrics, key)
-                 for key in dict.fromkeys([key.metric for key in rank] + list(stop_when))}
-        info.update(score=score, seconds=time.perf_counter() - t0, timing_s=timing)
-        results.append({"state": cand, "dir": sub, "info": info})
-        scores.append(score)
-        if stop_when and all(bool(score.get(m)) for m in stop_when):
-            met = k
-    for _, _, hold in snapshots.values():
-        shutil.rmtree(hold, ignore_errors=True)
+    try:
+        for k, (cand_cfg, entries) in enumerate(zip(candidates, chains)):
+            if met is not None:
+                skipped.append(_skipped(cand_cfg, entries, met, stop_when))
+                continue
+            j, start = source[k]
+            snap = snapshots.get((j, start)) if start else None
+            result, score = _run_one(state, stage_name, k, len(chains), cand_cfg, entries, rank, stop_when,
+                                     shared, start, snap, j, wanted.get(k, ()), snapshots)
+            results.append(result)
+            scores.append(score)
+            if _meets(score, stop_when):
+                met = k
+    finally:
+        for _, _, hold in snapshots.values():
+            shutil.rmtree(hold, ignore_errors=True)
+    return results, scores, skipped
+
+
+def _run_forked(state, stage_name, candidates, chains, rank, stop_when, shared, n_workers):
+    """The candidates in forked processes, ``n_workers`` at a time, in order (none shares first
+    stages with another): (results, scores, skipped), as ``_run_in_turn`` gives them."""
+    import pickle
+    import signal
+    import tempfile
+
+    n = len(chains)
+    done: dict[int, tuple] = {}  # candidate: (result, score)
+    running: dict[int, tuple[int, str]] = {}  # pid: (candidate, result file)
+    tmp = tempfile.mkdtemp(prefix=f".{stage_name}-", dir=state.out_dir)
+    nxt = 0
+
+    def met() -> int | None:
+        hits = [k for k, (_, score) in done.items() if _meets(score, stop_when)]
+        return min(hits) if hits else None
+
+    def launch(k: int) -> None:
+        path = os.path.join(tmp, f"{k}.pkl")
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        pid = os.fork()
+        if pid == 0:  # the child: run candidate k, leave (state fields, files, info, score) in path
+            code = 1
+            try:
+                result, score = _run_one(state, stage_name, k, n, candidates[k], chains[k], rank, stop_when, shared)
+                if score is not None:
+                    cand = result["state"]
+                    payload = ({name: getattr(cand, name) for name in shared}, cand.files, result["info"], score)
+                else:  # a stage error: its message and the error itself
+                    payload = (None, None, result["info"], result["error"])
+                with open(path + ".part", "wb") as fh:
+                    pickle.dump(payload, fh, protocol=pickle.HIGHEST_PROTOCOL)
+                os.replace(path + ".part", path)
+                code = 0
+            except BaseException:  # noqa: BLE001 - the parent runs it again and sees what happens
+                code = 1
+            finally:
+                for stream in (sys.stdout, sys.stderr):
+                    try:
+                        stream.flush()
+                    except Exception:  # noqa: BLE001
+                        pass
+                os._exit(code)
+        running[pid] = (k, path)
+
+    def collect(k: int, path: str, status: int) -> None:
+        result = None
+        if os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0 and os.path.exists(path):
+            try:
+                with open(path, "rb") as fh:
+                    values, files, info, score = pickle.load(fh)
+                sub = state.out_dir / f"{stage_name}-{k + 1}"
+                if values is None:  # the candidate failed (score: its error)
+                    if not isinstance(score, Exception):
+                        raise TypeError("not an error")
+                    done[k] = ({"state": None, "dir": sub, "info": info, "error": score}, None)
+                    return
+                cand = copy.copy(state)
+                for name, value in values.items():
+                    setattr(cand, name, value)
+                cand.files = files
+                cand.out_dir = sub
+                cand.current_stage = None
+                result = ({"state": cand, "dir": cand.out_dir, "info": info}, score)
+            except Exception:  # noqa: BLE001 - run it here instead
+                result = None
+        if result is None:  # a stage error, or a result that did not come back: run it here
+            result = _run_one(state, stage_name, k, n, candidates[k], chains[k], rank, stop_when, shared)
+        done[k] = result
+
+    try:
+        while True:
+            stop = met()
+            while len(running) < n_workers and nxt < n and (stop is None or nxt < stop):
+                launch(nxt)
+                nxt += 1
+            if not running:
+                break
+            pid, status = os.waitpid(-1, 0)
+            if pid not in running:
+                continue
+            k, path = running.pop(pid)
+            collect(k, path, status)
+            stop = met()
+            if stop is not None:  # later ones would not have run
+                for other, (j, _) in list(running.items()):
+                    if j > stop:
+                        os.kill(other, signal.SIGKILL)
+                        os.waitpid(other, 0)
+                        running.pop(other)
+                        shutil.rmtree(state.out_dir / f"{stage_name}-{j + 1}", ignore_errors=True)
+    finally:
+        for other in list(running):
+            try:
+                os.kill(other, signal.SIGKILL)
+                os.waitpid(other, 0)
+            except OSError:
+                pass
+        shutil.rmtree(tmp, ignore_errors=True)
+    stop = met()
+    last = n - 1 if stop is None else stop
+    for k in list(done):
+        if k > last:
+            shutil.rmtree(done.pop(k)[0]["dir"], ignore_errors=True)
+    results = [done[k][0] for k in range(last + 1)]
+    scores = [done[k][1] for k in range(last + 1)]
+    skipped = [_skipped(candidates[k], chains[k], stop, stop_when) for k in range(last + 1, n)]
+    return results, scores, skipped
+
+
+def _keep_winner(state, stage_name, rank, keep_files, results, scores, skipped) -> None:
+    """The best-ranked candidate's state and files become the run's."""
+    from dataclasses import fields
+
     if all(s is None for s in scores):
         for r in results:
             shutil.rmtree(r["dir"], ignore_errors=True)
-        raise first_error
+        raise next(r["error"] for r in results if r.get("error") is not None)
     win = rank_first(scores, rank)
     chosen = results[win]["state"]
     for f in fields(state):

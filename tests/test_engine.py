@@ -1,6 +1,7 @@
 """Pipeline spec, validation and runner, with out-of-tree stages named by module:Class."""
 
 import json
+import sys
 import textwrap
 
 import pytest
@@ -46,6 +47,21 @@ class Score(Stage):
     def run(self, state):
         write_text(state.path("score.txt"), str(self.config.value))
         state.metrics["score"] = {"value": self.config.value, "other": self.config.other}
+
+
+class Pid(Stage):
+    """Record the process it ran in, after ``sleep`` seconds."""
+    writes = ("metrics",)
+
+    class Config(StageConfig):
+        sleep: float = 0.0
+
+    def run(self, state):
+        import os
+        import time
+
+        time.sleep(self.config.sleep)
+        state.metrics["pid"] = os.getpid()
 
 
 class WithLosses(Stage):
@@ -219,6 +235,75 @@ def test_best_of_stop_when_leaves_the_later_candidates_unrun(plug, tmp_path):
     assert not any(x.name.startswith("pick-") for x in run_dir.iterdir())
     _, m = run_best_of(tmp_path, spec([0.0, 0.0]))  # none is enough: all run, ranked as usual
     assert [c.get("skipped") for c in m["pick"]["candidates"]] == [None, None]
+
+
+def _without_times(m):
+    """metrics of a best_of run without its seconds and the processes' ids."""
+    m = json.loads(json.dumps(m))
+    m.pop("timing_s", None)
+    m.pop("pid", None)
+    for c in m["pick"]["candidates"]:
+        c.pop("seconds", None)
+        c.pop("cpu_s", None)
+        c.pop("timing_s", None)
+    return m
+
+
+@pytest.mark.parametrize("workers", [2, 3, "auto"])
+def test_best_of_workers_give_what_running_in_turn_gives(plug, tmp_path, workers, monkeypatch, request):
+    """Candidates in forked processes: the same winner, metrics, files and skipped candidates as
+    one after another, whether a candidate wins, fails, or meets stop_when while a later one runs."""
+    import os
+
+    import yaml
+
+    monkeypatch.delenv("RELUPIPE_WORKERS", raising=False)
+    torch = sys.modules.get("torch")
+    if torch is not None:  # (forks only where torch runs on one thread: see relupipe.chains._workers)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        request.addfinalizer(lambda: torch.set_num_threads(threads))
+
+    def spec(cands, stop_when=(), n=1):
+        doc = yaml.safe_load(best_of_spec(plug, cands, rank=[{"metric": "score.value"}]))
+        doc["stages"][0]["workers"] = n
+        if stop_when:
+            doc["stages"][0]["stop_when"] = list(stop_when)
+        return yaml.safe_dump(doc, sort_keys=False)
+
+    def score(v, sleep=0.0, other=0.0):
+        return [{"type": f"{plug}:Score", "value": v, "other": other}, {"type": f"{plug}:Pid", "sleep": sleep}]
+
+    cases = [
+        ([score(0.2), score(0.9), score(0.5)], ()),
+        ([[{"type": f"{plug}:Boom"}], score(0.1), score(0.05)], ()),
+        # 0.3 meets stop_when while the last one (when workers allow) is still running: it is stopped
+        ([score(0.0), score(0.3), score(0.9, sleep=1.0)], ("score.value",)),
+        ([score(0.0), score(0.0, other=1.0)], ("score.value",)),
+    ]
+    for i, (cands, stop_when) in enumerate(cases):
+        d1, m1 = run_best_of(tmp_path / f"a{i}", spec(cands, stop_when))
+        d2, m2 = run_best_of(tmp_path / f"b{i}", spec(cands, stop_when, workers))
+        assert _without_times(m2) == _without_times(m1)
+        assert sorted(p.name for p in d2.iterdir()) == sorted(p.name for p in d1.iterdir())
+        assert (d2 / "score.txt").read_text() == (d1 / "score.txt").read_text()
+        assert m1["pid"] == os.getpid() and m2["pid"] != os.getpid(), i  # the winner ran in a child
+    assert m2["pick"]["candidates"][1].get("skipped") is None
+    _, m = run_best_of(tmp_path / "c", spec(cases[2][0], ("score.value",), workers))
+    assert m["pick"]["candidates"][2]["skipped"] == "candidate 2 met stop_when (score.value)"
+    p, _ = parse_spec(spec([[{"type": f"{plug}:Boom"}], [{"type": f"{plug}:Boom"}]], n=workers), "bo.yaml")
+    with pytest.raises(StageError, match="boom"):
+        run(p, tmp_path / "d")
+    # RELUPIPE_WORKERS (a batch worker's share of the cores) caps them: in turn, in this process
+    monkeypatch.setenv("RELUPIPE_WORKERS", "1")
+    _, m = run_best_of(tmp_path / "e", spec(cases[0][0], n=workers))
+    assert m["pid"] == os.getpid() and _without_times(m) == _without_times(run_best_of(tmp_path / "f",
+                                                                                         spec(cases[0][0]))[1])
+    monkeypatch.delenv("RELUPIPE_WORKERS")
+    if torch is not None:  # torch on several threads: in turn too
+        torch.set_num_threads(2)
+        _, m = run_best_of(tmp_path / "g", spec(cases[0][0], n=workers))
+        assert m["pid"] == os.getpid()
 
 
 def test_best_of_tolerance_passes_ties_to_the_next_key(plug, tmp_path):

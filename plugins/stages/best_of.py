@@ -54,6 +54,19 @@ class BestOfConfig(StageConfig):
                                                                     "true for a candidate, leave the later candidates "
                                                                     "unrun: the others run only where it falls short")
 
+    workers: int | Literal["auto"] = Field(
+        1, description="candidates run at once, each in a forked process ('auto': one per core this process may "
+                       "use; at most RELUPIPE_WORKERS when set, as a batch worker sets it). The result is that of "
+                       "running them in turn: a later candidate still running when an earlier one meets stop_when "
+                       "is stopped. Candidates that share first stages run in turn")
+
+    @field_validator("workers")
+    @classmethod
+    def _workers(cls, value):
+        if value != "auto" and value < 1:
+            raise ValueError("workers must be 'auto' or at least 1")
+        return value
+
     @field_validator("candidates")
     @classmethod
     def _candidates(cls, value):
@@ -86,4 +99,5 @@ class BestOf(Stage):
         from relupipe.chains import run_alternatives
 
         cfg = self.config
-        run_alternatives(state, self.name, cfg.candidates, cfg._chains, cfg.rank, cfg.keep_files, cfg.stop_when)
+        run_alternatives(state, self.name, cfg.candidates, cfg._chains, cfg.rank, cfg.keep_files, cfg.stop_when,
+                         cfg.workers)

@@ -45,7 +45,8 @@ def _prepare_worker(options: dict) -> None:
             sys.path.insert(0, entry)
     threads = int(options.get("threads") or 0)
     if threads and _PREPARED.get("threads") != threads:
-        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        # RELUPIPE_WORKERS: a best_of stage's candidate processes share the same cores
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "RELUPIPE_WORKERS"):
             os.environ[var] = str(threads)
         _PREPARED["threads"] = threads
     for name in options.get("preload") or ():
