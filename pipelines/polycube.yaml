@@ -55,7 +55,7 @@ stages:
   - type: best_of
     name: map
     candidates:
-      - [{type: straighten}]  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS
+      - [{type: straighten, workers: auto}]  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS (its moves scored on every core)
       - []  # the labeling as it is, when the straightened one's polycube is no embedding
     then:
       - type: charts

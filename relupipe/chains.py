@@ -123,30 +123,6 @@ def _copy_files(names, src, dst) -> None:
 _RUN_FIELDS = ("out_dir", "run_name", "device", "seed", "vars", "input_path", "files", "current_stage", "log")
 
 
-def _workers(requested, n_candidates: int) -> int:
-    """Processes for the candidates: ``requested`` ("auto": the cores this process may use),
-    at most ``RELUPIPE_WORKERS`` when set (a batch worker sets it to its share of the cores)
-    and at most the candidates; 1 where ``os.fork`` is missing, where reads are being checked
-    (``RELUPIPE_CHECK_READS``: the check's record lives in this process), or where torch runs
-    on several threads here (a forked child's first parallel torch op waits forever on the
-    parent's OpenMP pool; one thread in the child would change its sums at round-off)."""
-    if requested == "auto":
-        try:
-            n = len(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            n = os.cpu_count() or 1
-    else:
-        n = int(requested or 1)
-    cap = os.environ.get("RELUPIPE_WORKERS", "").strip()
-    if cap.isdigit() and int(cap) > 0:
-        n = min(n, int(cap))
-    torch = sys.modules.get("torch")
-    if (not hasattr(os, "fork") or os.environ.get("RELUPIPE_CHECK_READS") == "1"
-            or (torch is not None and torch.get_num_threads() > 1)):
-        n = 1
-    return max(1, min(n, n_candidates))
-
-
 def run_alternatives(state, stage_name: str, candidates: list, chains: list[list], rank: list,
                      keep_files: bool = False, stop_when: list[str] | tuple = (), workers=1) -> None:
     """Run each chain (validated entries; ``candidates[k]`` has its ``stages`` and ``set``) on its
@@ -154,7 +130,7 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
     order, tolerance) becomes ``state``, its files the run's; ``state.metrics[stage_name]`` says which.
     ``stop_when``: metrics that, all true for a candidate, leave the later ones unrun (listed as
     skipped): a cheap or preferred candidate first, the others only where it falls short.
-    ``workers`` > 1 (or "auto", see ``_workers``): candidates that share no first stages run in
+    ``workers`` > 1 (or "auto", see ``relupipe.parallel.workers``): candidates that share no first stages run in
     forked processes, that many at a time, in order; a later one still running when an earlier
     one meets ``stop_when`` is stopped and counts as skipped, so the result, the metrics and the
     files are those of running them one after another (each candidate only reads its own copy of
@@ -162,10 +138,12 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
     object that does not pickle) runs again here, as it would have."""
     from dataclasses import fields
 
+    from relupipe.parallel import workers as n_processes
+
     shared = [f.name for f in fields(state) if f.name not in _RUN_FIELDS]
     chains = list(chains)
     source = shared_prefixes(chains)
-    n_workers = _workers(workers, len(chains))
+    n_workers = n_processes(workers, len(chains))
     if n_workers > 1 and not any(n for _, n in source):
         outcome = _run_forked(state, stage_name, candidates, chains, rank, stop_when, shared, n_workers)
     else:
@@ -281,9 +259,10 @@ def _run_in_turn(state, stage_name, candidates, chains, rank, stop_when, shared,
 def _run_forked(state, stage_name, candidates, chains, rank, stop_when, shared, n_workers):
     """The candidates in forked processes, ``n_workers`` at a time, in order (none shares first
     stages with another): (results, scores, skipped), as ``_run_in_turn`` gives them."""
-    import pickle
     import signal
     import tempfile
+
+    from relupipe.parallel import fork, result as child_result, wait_any
 
     n = len(chains)
     done: dict[int, tuple] = {}  # candidate: (result, score)
@@ -296,40 +275,22 @@ def _run_forked(state, stage_name, candidates, chains, rank, stop_when, shared, 
         return min(hits) if hits else None
 
     def launch(k: int) -> None:
+        def work():  # in the child: (state fields, files, info, score), or (None, None, info, error)
+            result, score = _run_one(state, stage_name, k, n, candidates[k], chains[k], rank, stop_when, shared)
+            if score is None:
+                return None, None, result["info"], result["error"]
+            cand = result["state"]
+            return {name: getattr(cand, name) for name in shared}, cand.files, result["info"], score
+
         path = os.path.join(tmp, f"{k}.pkl")
-        for stream in (sys.stdout, sys.stderr):
-            stream.flush()
-        pid = os.fork()
-        if pid == 0:  # the child: run candidate k, leave (state fields, files, info, score) in path
-            code = 1
-            try:
-                result, score = _run_one(state, stage_name, k, n, candidates[k], chains[k], rank, stop_when, shared)
-                if score is not None:
-                    cand = result["state"]
-                    payload = ({name: getattr(cand, name) for name in shared}, cand.files, result["info"], score)
-                else:  # a stage error: its message and the error itself
-                    payload = (None, None, result["info"], result["error"])
-                with open(path + ".part", "wb") as fh:
-                    pickle.dump(payload, fh, protocol=pickle.HIGHEST_PROTOCOL)
-                os.replace(path + ".part", path)
-                code = 0
-            except BaseException:  # noqa: BLE001 - the parent runs it again and sees what happens
-                code = 1
-            finally:
-                for stream in (sys.stdout, sys.stderr):
-                    try:
-                        stream.flush()
-                    except Exception:  # noqa: BLE001
-                        pass
-                os._exit(code)
-        running[pid] = (k, path)
+        running[fork(work, path)] = (k, path)
 
     def collect(k: int, path: str, status: int) -> None:
         result = None
-        if os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0 and os.path.exists(path):
+        ok, payload = child_result(path, status)
+        if ok:
             try:
-                with open(path, "rb") as fh:
-                    values, files, info, score = pickle.load(fh)
+                values, files, info, score = payload
                 sub = state.out_dir / f"{stage_name}-{k + 1}"
                 if values is None:  # the candidate failed (score: its error)
                     if not isinstance(score, Exception):
@@ -357,9 +318,7 @@ def _run_forked(state, stage_name, candidates, chains, rank, stop_when, shared, 
                 nxt += 1
             if not running:
                 break
-            pid, status = os.waitpid(-1, 0)
-            if pid not in running:
-                continue
+            pid, status = wait_any(list(running))
             k, path = running.pop(pid)
             collect(k, path, status)
             stop = met()

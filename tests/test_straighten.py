@@ -97,6 +97,29 @@ def test_zig_zag_boundaries_become_planar_and_the_labeling_stays_valid(sphere, t
     assert state.field is None  # labels in, labels out: the cut away from the bands is the labeling's
 
 
+def test_workers_score_the_moves_with_the_same_result(sphere, tmp_path, monkeypatch, request):
+    """The moves scored by forked processes: the same report, labels and cut as in turn."""
+    import sys
+
+    monkeypatch.delenv("RELUPIPE_WORKERS", raising=False)
+    torch = sys.modules.get("torch")
+    if torch is not None:  # (forks only where torch runs on one thread: relupipe.parallel.workers)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        request.addfinalizer(lambda: torch.set_num_threads(threads))
+    out = []
+    for workers in (1, 2):
+        state = labels_state(sphere, normal_labels(sphere), tmp_path / str(workers), snap=0.001, snap_value=0.01)
+        state.current_stage = "straighten"
+        Straighten(StraightenConfig(workers=workers), name="straighten").run(state)
+        out.append(state)
+    assert out[0].metrics["straighten"] == out[1].metrics["straighten"]
+    assert out[0].metrics["straighten"]["straightened"] > 0
+    assert np.array_equal(out[0].cut_mesh.vertices, out[1].cut_mesh.vertices)
+    assert np.array_equal(out[0].cut_mesh.faces, out[1].cut_mesh.faces)
+    assert np.array_equal(out[0].cut_mesh.face_attributes["label"], out[1].cut_mesh.face_attributes["label"])
+
+
 def test_max_cost_zero_keeps_only_free_straightenings(sphere, tmp_path):
     state = labels_state(sphere, normal_labels(sphere), tmp_path)
     before = labeling_metrics(state.cut_mesh, state.cut_mesh.face_attributes["label"])

@@ -290,14 +290,18 @@ def apply_bands(field: np.ndarray, bands: list[Band]) -> np.ndarray:
 
 
 def score_bands(mesh, field: np.ndarray, labels: np.ndarray, bands: list[Band], options: dict,
-                has_field: bool) -> np.ndarray:
+                has_field: bool, workers=1) -> np.ndarray:
     """(K, 2) fidelity change and RMS change (over the diagonal) of each band applied alone, on
-    the faces its band touches (cut as a part: the cut of a face depends on its own corners)."""
+    the faces its band touches (cut as a part: the cut of a face depends on its own corners).
+    ``workers``: processes scoring the bands (``relupipe.parallel.fork_map``: the same scores)."""
     from relupipe.field.cut import cut_by_labels
+    from relupipe.parallel import fork_map
 
     out = np.zeros((len(bands), 2))
     normals = mesh.face_normals
-    for k, band in enumerate(bands):
+    _ = (mesh.edges, mesh.edge_faces, mesh.area, mesh.bbox_diagonal)  # cached before the processes part
+
+    def one(band):
         at = np.zeros(mesh.n_vertices, dtype=bool)
         at[band.vertices] = True
         # with a field, the faces around the band keep their own cut (the field changes only at
@@ -311,16 +315,20 @@ def score_bands(mesh, field: np.ndarray, labels: np.ndarray, bands: list[Band], 
             before = cut_by_labels(part, labels[idx])
         fb = _fidelity_and_rms(before, normals[idx], band.la, band.lb)
         fa = _fidelity_and_rms(after, normals[idx], band.la, band.lb)
-        out[k] = [(fa[0] - fb[0]) / mesh.area, (fa[1] - fb[1]) / mesh.bbox_diagonal]
+        return [(fa[0] - fb[0]) / mesh.area, (fa[1] - fb[1]) / mesh.bbox_diagonal]
+
+    for k, row in enumerate(fork_map(one, bands, workers)):
+        out[k] = row
     return out
 
 
 def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | None, *, options: dict,
-                          rings: int, max_cost: float) -> tuple[dict, tuple | None]:
+                          rings: int, max_cost: float, workers=1) -> tuple[dict, tuple | None]:
     """Straighten the boundaries of ``labels`` (valid, with ``cut`` its cut mesh) as the module
     docstring says. ``field``: the field the cut came from, or None for a labeling cut along its
-    edges (then the bands start from the labels' tie field). Returns the report and, when some
-    boundary was straightened, ``(field, cut result, chart graph)`` of the new cut."""
+    edges (then the bands start from the labels' tie field). ``workers``: processes scoring
+    the bands (the same result). Returns the report and, when some boundary was straightened,
+    ``(field, cut result, chart graph)`` of the new cut."""
     from relupipe.field.cut import cut_by_field
     from relupipe.field.init import field_from_labels
     from relupipe.polycube.charts import chart_graph, labeling_metrics
@@ -339,7 +347,7 @@ def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | Non
 
     graph_in = chart_graph(mesh, labels)  # the per-face labels' charts: bands and chart planes
     bands = boundary_bands(mesh, labels, graph_in, rings)
-    score = score_bands(mesh, field, labels, bands, options, has_field)
+    score = score_bands(mesh, field, labels, bands, options, has_field, workers)
     # a boundary moved part of the way: the fidelity lost grows faster than the distance moved
     # (the cut sits where the normals turn), so where the whole way costs over half the rule's
     # rate, a part of it may pay more planarity per fidelity
@@ -347,7 +355,7 @@ def straighten_boundaries(mesh, labels: np.ndarray, cut, field: np.ndarray | Non
     partial = [bands[k].partial(lam) for k in dear for lam in PARTIAL_MOVES]
     if partial:
         bands = bands + partial
-        score = np.concatenate([score, score_bands(mesh, field, labels, partial, options, has_field)])
+        score = np.concatenate([score, score_bands(mesh, field, labels, partial, options, has_field, workers)])
     dfid, drms = score[:, 0], score[:, 1]
     net = dfid - max_cost * drms  # planarity gained less fidelity lost, at the rule's rate
     move: dict[int, int] = {}  # one move per boundary: the one of most net gain, if it pays

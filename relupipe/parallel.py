@@ -1,0 +1,138 @@
+"""Independent pieces of work in forked processes, with the result of doing them in turn.
+
+``workers(requested, n)`` says how many processes a piece of work may use; ``fork_map(fn,
+items, requested)`` is ``[fn(x) for x in items]`` computed by that many processes (this one
+among them): each result comes back pickled, in order, and an item whose result does not come
+back (its process failed, or the result does not pickle) is computed here, so an error is raised
+as doing it in turn would raise it. ``fn`` need not pickle (the children are forks).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any, Callable
+
+
+def workers(requested, n_items: int) -> int:
+    """Processes for ``n_items`` pieces: ``requested`` ("auto": the cores this process may use),
+    at most ``RELUPIPE_WORKERS`` when set (a batch worker sets it to its share of the cores)
+    and at most the pieces; 1 where ``os.fork`` is missing, where reads are being checked
+    (``RELUPIPE_CHECK_READS``: the check's record lives in this process), or where torch runs
+    on several threads here (a forked child's first parallel torch op waits forever on the
+    parent's OpenMP pool; one thread in the child would change its sums at round-off)."""
+    if requested == "auto":
+        try:
+            n = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            n = os.cpu_count() or 1
+    else:
+        n = int(requested or 1)
+    cap = os.environ.get("RELUPIPE_WORKERS", "").strip()
+    if cap.isdigit() and int(cap) > 0:
+        n = min(n, int(cap))
+    torch = sys.modules.get("torch")
+    if (not hasattr(os, "fork") or os.environ.get("RELUPIPE_CHECK_READS") == "1"
+            or (torch is not None and torch.get_num_threads() > 1)):
+        n = 1
+    return max(1, min(n, n_items))
+
+
+def fork(run: Callable[[], Any], path: str) -> int:
+    """Fork a child that pickles ``run()`` into ``path`` and exits (status 0 when it did); the
+    child's pid."""
+    import pickle
+
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    pid = os.fork()
+    if pid:
+        return pid
+    code = 1
+    try:
+        value = run()
+        with open(path + ".part", "wb") as fh:
+            pickle.dump(value, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(path + ".part", path)
+        code = 0
+    except BaseException:  # noqa: BLE001 - the parent does it again and sees what happens
+        code = 1
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:  # noqa: BLE001
+                pass
+        os._exit(code)
+
+
+def wait_any(pids) -> tuple[int, int]:
+    """(pid, status) of the first of ``pids`` to end (only these are reaped: other children of
+    this process are left to whoever started them)."""
+    import time
+
+    delay = 0.001
+    while True:
+        for pid in pids:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                return pid, status
+        time.sleep(delay)
+        delay = min(2 * delay, 0.02)
+
+
+def result(path: str, status: int):
+    """(True, value) of a child that exited 0 leaving ``path``; (False, None) otherwise."""
+    import pickle
+
+    if not (os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0 and os.path.exists(path)):
+        return False, None
+    try:
+        with open(path, "rb") as fh:
+            return True, pickle.load(fh)
+    except Exception:  # noqa: BLE001 - done again in the parent
+        return False, None
+
+
+def fork_map(fn: Callable[[Any], Any], items, requested=1) -> list:
+    """``[fn(x) for x in items]``, by ``workers(requested, len(items))`` processes: item ``i``
+    goes to process ``i % n`` (process 0 is this one)."""
+    import shutil
+    import tempfile
+
+    items = list(items)
+    n = workers(requested, len(items))
+    if n <= 1:
+        return [fn(x) for x in items]
+    tmp = tempfile.mkdtemp(prefix="relupipe-fork-")
+    out: list = [None] * len(items)
+    running: dict[int, tuple[int, str]] = {}
+    try:
+        for w in range(1, n):
+            path = os.path.join(tmp, f"{w}.pkl")
+            pid = fork(lambda w=w: [fn(items[i]) for i in range(w, len(items), n)], path)
+            running[pid] = (w, path)
+        for i in range(0, len(items), n):
+            out[i] = fn(items[i])
+        for pid in list(running):
+            _, status = os.waitpid(pid, 0)
+            w, path = running.pop(pid)
+            ok, values = result(path, status)
+            idx = range(w, len(items), n)
+            if ok and isinstance(values, list) and len(values) == len(idx):
+                for i, v in zip(idx, values):
+                    out[i] = v
+            else:
+                for i in idx:
+                    out[i] = fn(items[i])
+    finally:
+        import signal
+
+        for pid in list(running):
+            try:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+            except OSError:
+                pass
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
