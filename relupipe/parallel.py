@@ -5,6 +5,11 @@ items, requested)`` is ``[fn(x) for x in items]`` computed by that many processe
 among them): each result comes back pickled, in order, and an item whose result does not come
 back (its process failed, or the result does not pickle) is computed here, so an error is raised
 as doing it in turn would raise it. ``fn`` need not pickle (the children are forks).
+
+``batched_svd(S)``: numpy's SVD of a stack of small matrices by blocks of the stack on threads
+(it releases the GIL and factors each matrix alone): the same factors to the bit. (Sparse
+matrix-vector products split the same way cost more than they saved: at ~0.5 ms a product, a
+thread's hand-off on a busy machine took 0.3 ms of CPU.)
 """
 
 from __future__ import annotations
@@ -136,3 +141,45 @@ def fork_map(fn: Callable[[Any], Any], items, requested=1) -> list:
                 pass
         shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+_POOL: dict[int, Any] = {}  # pid: thread pool (a forked child makes its own: it has no threads)
+
+
+def threads() -> int:
+    """Threads for one batch: the cores this process may use, at most ``RELUPIPE_WORKERS``."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    cap = os.environ.get("RELUPIPE_WORKERS", "").strip()
+    if cap.isdigit() and int(cap) > 0:
+        n = min(n, int(cap))
+    return max(1, n)
+
+
+def _pool(n: int):
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = _POOL.get(os.getpid())
+    if pool is None or pool._max_workers < n:
+        pool = _POOL[os.getpid()] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="relupipe-svd")
+    return pool
+
+
+#: matrices per block at least, of a batched SVD split on threads (each takes ~3 us)
+MIN_SVD_BATCH = 4_000
+
+
+def batched_svd(S):
+    """``np.linalg.svd(S)`` of a stack of small matrices, by blocks of the stack on ``threads()``
+    threads (numpy's SVD releases the GIL and factors each matrix alone): the same factors to
+    the bit."""
+    import numpy as np
+
+    k = min(threads(), len(S) // MIN_SVD_BATCH)
+    if k <= 1:
+        return np.linalg.svd(S)
+    cuts = [len(S) * i // k for i in range(k + 1)]
+    parts = list(_pool(k).map(lambda ab: np.linalg.svd(S[ab[0]:ab[1]]), zip(cuts[:-1], cuts[1:])))
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))

@@ -70,3 +70,19 @@ def test_no_fork_while_torch_runs_on_several_threads(one_torch_thread):
         assert workers(4, 9) == min(4, 9)
     finally:
         torch.set_num_threads(threads)
+
+
+def test_batched_svd_gives_numpys_factors_to_the_bit(monkeypatch):
+    import numpy as np
+
+    import relupipe.parallel as par
+
+    monkeypatch.delenv("RELUPIPE_WORKERS", raising=False)
+    monkeypatch.setattr(par, "MIN_SVD_BATCH", 100)
+    monkeypatch.setattr(par, "threads", lambda: 3)  # three blocks, whatever the cores
+    S = np.random.default_rng(0).normal(size=(1001, 3, 3))
+    S[5] = 0.0  # a degenerate one among them
+    for a, b in zip(np.linalg.svd(S), par.batched_svd(S)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    small = S[:50]  # under a block: numpy's own call
+    assert all(np.array_equal(a, b) for a, b in zip(np.linalg.svd(small), par.batched_svd(small)))

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from relupipe.parallel import batched_svd
 from relupipe.polycube.charts import face_charts
 from relupipe.polycube.quality import orientation_check
 
@@ -68,7 +69,7 @@ def _fit_rotations(E0: np.ndarray, E: np.ndarray, w: np.ndarray, n0: np.ndarray,
     S = np.einsum("mk,mki,mkj->mij", w, E0, E)  # sum w e0 e^T
     scale = np.einsum("mk,mki,mki->m", w, E0, E0)
     S += scale[:, None, None] * n0[:, :, None] * a[:, None, :]
-    U, _, Vt = np.linalg.svd(S)
+    U, _, Vt = batched_svd(S)  # (np.linalg.svd by blocks of faces on the cores: the same factors)
     R = np.einsum("mji,mkj->mik", Vt, U)  # V U^T
     # the sign of det R (+-1 to round-off: R is orthogonal) from the triple product, without LU
     det = np.einsum("mi,mi->m", R[:, 0], np.cross(R[:, 1], R[:, 2]))
