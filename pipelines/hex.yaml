@@ -15,6 +15,7 @@ stages:
   - type: clean
   - type: best_of
     name: surface
+    workers: auto  # the candidates at once, one per core (the same result as one after another)
     candidates:
       - [{type: subdivide, method: midpoint, edge_percent: 2.0, iterations: 12, max_faces: 20000, fit_budget: true}]
       - [{type: remesh, edge_percent: 2.0}]
@@ -42,7 +43,7 @@ stages:
   - type: best_of
     name: map
     candidates:
-      - [{type: straighten}]  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS
+      - [{type: straighten, workers: auto}]  # each boundary onto a plane where that costs at most 0.15 fidelity per unit RMS
       - []  # the labeling as it is, when the straightened one's polycube is no embedding
     then:
       - type: charts
