@@ -134,8 +134,8 @@ def run_alternatives(state, stage_name: str, candidates: list, chains: list[list
     forked processes, that many at a time, in order; a later one still running when an earlier
     one meets ``stop_when`` is stopped and counts as skipped, so the result, the metrics and the
     files are those of running them one after another (each candidate only reads its own copy of
-    the state). A candidate whose result cannot come back from its process (a stage error, an
-    object that does not pickle) runs again here, as it would have."""
+    the state). A stage error comes back with its message; a candidate whose result cannot
+    come back from its process (an object that does not pickle, a crash) runs again here."""
     from dataclasses import fields
 
     from relupipe.parallel import workers as n_processes
