@@ -259,10 +259,9 @@ def _run_in_turn(state, stage_name, candidates, chains, rank, stop_when, shared,
 def _run_forked(state, stage_name, candidates, chains, rank, stop_when, shared, n_workers):
     """The candidates in forked processes, ``n_workers`` at a time, in order (none shares first
     stages with another): (results, scores, skipped), as ``_run_in_turn`` gives them."""
-    import signal
     import tempfile
 
-    from relupipe.parallel import fork, result as child_result, wait_any
+    from relupipe.parallel import fork, kill, result as child_result, wait_any
 
     n = len(chains)
     done: dict[int, tuple] = {}  # candidate: (result, score)
@@ -325,17 +324,12 @@ def _run_forked(state, stage_name, candidates, chains, rank, stop_when, shared, 
             if stop is not None:  # later ones would not have run
                 for other, (j, _) in list(running.items()):
                     if j > stop:
-                        os.kill(other, signal.SIGKILL)
-                        os.waitpid(other, 0)
+                        kill(other)
                         running.pop(other)
                         shutil.rmtree(state.out_dir / f"{stage_name}-{j + 1}", ignore_errors=True)
     finally:
         for other in list(running):
-            try:
-                os.kill(other, signal.SIGKILL)
-                os.waitpid(other, 0)
-            except OSError:
-                pass
+            kill(other)
         shutil.rmtree(tmp, ignore_errors=True)
     stop = met()
     last = n - 1 if stop is None else stop

@@ -131,16 +131,21 @@ def fork_map(fn: Callable[[Any], Any], items, requested=1) -> list:
                 for i in idx:
                     out[i] = fn(items[i])
     finally:
-        import signal
-
         for pid in list(running):
-            try:
-                os.kill(pid, signal.SIGKILL)
-                os.waitpid(pid, 0)
-            except OSError:
-                pass
+            kill(pid)
         shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def kill(pid: int) -> None:
+    """Stop the child ``pid`` and reap it (nothing when it is already gone)."""
+    import signal
+
+    try:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    except OSError:
+        pass
 
 
 _POOL: dict[int, Any] = {}  # pid: thread pool (a forked child makes its own: it has no threads)

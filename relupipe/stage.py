@@ -19,7 +19,7 @@ that listing and validating pipelines stays fast.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict
 
@@ -84,6 +84,16 @@ def name_problem(name: str, what: str = "name") -> str | None:
     if len(name.encode("utf-8", "surrogateescape")) > MAX_NAME_BYTES:
         return f"{what} is longer than {MAX_NAME_BYTES} bytes"
     return None
+
+
+def _check_workers(value):
+    if value != "auto" and value < 1:
+        raise ValueError("workers must be 'auto' or at least 1")
+    return value
+
+
+#: The type of an option counting processes: at least 1, or "auto" (``relupipe.parallel.workers``).
+Workers = Annotated[int | Literal["auto"], AfterValidator(_check_workers)]
 
 
 def OutputName(*suffixes: str, allow_empty: bool = True):  # noqa: N802 - used as a type

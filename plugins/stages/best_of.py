@@ -8,7 +8,7 @@ from typing import Any, Literal
 from pydantic import Field, PrivateAttr, field_validator, model_validator
 
 from relupipe.chains import chain_entries
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import Stage, StageConfig, Workers
 
 
 class RankKey(StageConfig):
@@ -54,18 +54,11 @@ class BestOfConfig(StageConfig):
                                                                     "true for a candidate, leave the later candidates "
                                                                     "unrun: the others run only where it falls short")
 
-    workers: int | Literal["auto"] = Field(
+    workers: Workers = Field(
         1, description="candidates run at once, each in a forked process ('auto': one per core this process may "
                        "use; at most RELUPIPE_WORKERS when set, as a batch worker sets it). The result is that of "
                        "running them in turn: a later candidate still running when an earlier one meets stop_when "
                        "is stopped. Candidates that share first stages run in turn")
-
-    @field_validator("workers")
-    @classmethod
-    def _workers(cls, value):
-        if value != "auto" and value < 1:
-            raise ValueError("workers must be 'auto' or at least 1")
-        return value
 
     @field_validator("candidates")
     @classmethod

@@ -3,12 +3,10 @@ fidelity (``relupipe.polycube.straighten``: the bands, the planes tried, the cos
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from relupipe.stage import Stage, StageConfig
+from relupipe.stage import Stage, StageConfig, Workers
 
 
 class StraightenConfig(StageConfig):
@@ -20,16 +18,9 @@ class StraightenConfig(StageConfig):
     snap: float = Field(0.05, ge=0, le=0.2, description="edge points closer than this fraction of their edge to a "
                                                         "vertex become that vertex (at least the cut options' snap): "
                                                         "no sliver sub-faces for the polycube to squash")
-    workers: int | Literal["auto"] = Field(1, description="processes scoring the boundaries' moves, each alone "
-                                                          "('auto': one per core this process may use, at most "
-                                                          "RELUPIPE_WORKERS when set): the same scores, the same result")
-
-    @field_validator("workers")
-    @classmethod
-    def _workers(cls, value):
-        if value != "auto" and value < 1:
-            raise ValueError("workers must be 'auto' or at least 1")
-        return value
+    workers: Workers = Field(1, description="processes scoring the boundaries' moves, each alone "
+                                            "('auto': one per core this process may use, at most "
+                                            "RELUPIPE_WORKERS when set): the same scores, the same result")
 
 
 class Straighten(Stage):
