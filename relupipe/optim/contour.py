@@ -521,7 +521,7 @@ class DenseResiduals(torch.autograd.Function):
             la.addcmul_(lh, gdiff, value=1.0 / beta)  # gdiff is beta (gb - ga)
             lgb = torch.mul(lh, alpha, out=buf("lgb"))
             lga = lh.sub_(lgb)
-            Gg = torch.addmm(Sa @ lga, Sb, lgb)  # (N, P): of the margins' table
+            Gg = torch.addmm(Sa @ lga, Sb, lgb)  # (N, W): of the margins' table
             del lh, lga, lgb
         m = L.addcmul_(L, w1, value=-1.0)  # L (1 - w1): dloss/d(da db) = -m
         # alpha = |da| / s, s = |da| + |db| + eps: d alpha / d|da| = (1 - alpha) / s, d alpha / d|db| = -alpha / s
@@ -530,10 +530,10 @@ class DenseResiduals(torch.autograd.Function):
         sign = torch.sign(da, out=buf("lgb"))
         lda = k.sub_(ka).mul_(sign).addcmul_(m, db, value=-1.0)
         nldb = ka.mul_(torch.sign(db, out=sign)).addcmul_(m, da)  # minus dloss/d db
-        Gd = torch.addmm(Sa @ lda, Sb, nldb, alpha=-1.0)  # (N, P): of the differences' table
+        Gd = torch.addmm(Sa @ lda, Sb, nldb, alpha=-1.0)  # (N, W): of the differences' table
         # the tables: d = f D, g = f S - f[om] (the other maximum's value)
         Dm, Sm, _ = grid_operators(cr.f.shape[1], cr.pairs, Gd.dtype)
-        # channel-major products: (C, P) @ (P, N) is 5x faster on CPU than (N, P) @ (P, C)
+        # channel-major products: (C, W) @ (W, N) is 5x faster on CPU than (N, W) @ (W, C)
         cr.backward_done = True
         if gt is None:
             return None, None, (Dm @ Gd.T).T

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import torch
 
+from relupipe.field.ops import channels_first
 from relupipe.optim.contour import cramer_terms, triple_index, triple_rows
 
 
@@ -82,17 +83,18 @@ class TopTriples:
         trip, tp = triple_index(c, f.device)
         self.f, self.beta_t, self.k, self.symmetric, self.c = f, float(beta_t), float(sharpness), symmetric, c
         with torch.no_grad():
-            fcm = f.detach().T.contiguous() if fcm is None else fcm  # (C, N)
-            idx, cr = _cramer(fcm, cols, triple_rows(c, f.device).index_select(1, tid))
+            fcm = channels_first(f.detach()) if fcm is None else fcm  # (C, N)
+            ch = triple_rows(c, f.device).index_select(1, tid)  # (3 slots, M): each face's triple's channels
+            idx, cr = _cramer(fcm, cols, ch)
             if tau is not None and cols.shape[1]:
                 a, b = cr[1], cr[2]
                 keep = torch.nonzero(torch.minimum(torch.minimum(a, b), 1 - a - b) >= -tau / self.k).reshape(-1)
                 if len(keep) < cols.shape[1]:
                     # every term is per face: the kept faces' columns are their own, gathered as
                     # whole rows of (rows, M) tables (a (3, 3, M) table along its last dim is 10x slower)
-                    cols, tid = cols.index_select(1, keep), tid.index_select(0, keep)
+                    cols, tid, ch = cols.index_select(1, keep), tid.index_select(0, keep), ch.index_select(1, keep)
                     corners = corners.reshape(9, -1).index_select(1, keep).view(3, 3, -1)
-                    idx = _corner_ids(fcm, cols, triple_rows(c, f.device).index_select(1, tid))
+                    idx = _corner_ids(fcm, cols, ch)
                     cr = tuple(torch.stack(cr).index_select(1, keep).unbind(0))
             self.cols, self.corners, self.tid, self.idx = cols, corners, tid, idx
             self.pp = tp.T.contiguous().index_select(1, tid)  # (3, M): the triple's pairs
