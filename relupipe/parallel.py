@@ -26,16 +26,7 @@ def workers(requested, n_items: int) -> int:
     (``RELUPIPE_CHECK_READS``: the check's record lives in this process), or where torch runs
     on several threads here (a forked child's first parallel torch op waits forever on the
     parent's OpenMP pool; one thread in the child would change its sums at round-off)."""
-    if requested == "auto":
-        try:
-            n = len(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            n = os.cpu_count() or 1
-    else:
-        n = int(requested or 1)
-    cap = os.environ.get("RELUPIPE_WORKERS", "").strip()
-    if cap.isdigit() and int(cap) > 0:
-        n = min(n, int(cap))
+    n = _capped(_cores() if requested == "auto" else int(requested or 1))
     torch = sys.modules.get("torch")
     if (not hasattr(os, "fork") or os.environ.get("RELUPIPE_CHECK_READS") == "1"
             or (torch is not None and torch.get_num_threads() > 1)):
@@ -153,14 +144,21 @@ _POOL: dict[int, Any] = {}  # pid: thread pool (a forked child makes its own: it
 
 def threads() -> int:
     """Threads for one batch: the cores this process may use, at most ``RELUPIPE_WORKERS``."""
+    return max(1, _capped(_cores()))
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
     try:
-        n = len(os.sched_getaffinity(0))
+        return len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        n = os.cpu_count() or 1
+        return os.cpu_count() or 1
+
+
+def _capped(n: int) -> int:
+    """``n``, at most ``RELUPIPE_WORKERS`` when that is set to a positive count."""
     cap = os.environ.get("RELUPIPE_WORKERS", "").strip()
-    if cap.isdigit() and int(cap) > 0:
-        n = min(n, int(cap))
-    return max(1, n)
+    return min(n, int(cap)) if cap.isdigit() and int(cap) > 0 else n
 
 
 def _pool(n: int):
